@@ -1,0 +1,22 @@
+# eve_gym: the two README commands. Both run `make setup` first (idempotent).
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PYTEST_ARGS ?=
+
+.PHONY: setup demo test lint bench
+setup:
+	bash scripts/setup.sh
+
+## The main job: a steered vs unsteered evaluation on the embedded defaults (prints the table).
+demo: setup
+	$(PY) -m eve_gym.eval.cli --preset demo
+
+## The whole test suite (sim, vlm and slow markers included).
+test: setup
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+lint: setup
+	$(VENV)/bin/ruff check eve_gym tests benchmarks
+
+bench: setup
+	$(PY) benchmarks/run_all.py

@@ -1,0 +1,85 @@
+"""Demonstration windows for training chunk policies from ManiSkill3 ``.h5`` trajectories."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+__all__ = ["DemoDataset", "load_demos"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class DemoDataset:
+    """Every (observation window, action chunk) pair of a set of demos, as tensors.
+
+    Windows follow Diffusion Policy's convention: a chunk of H actions starts at the *oldest* of
+    the O conditioning observations (executed rows are [O-1, O-1+n_action_steps)). Before the start
+    the first observation and action are repeated; after the end the chunk is padded with zero
+    motion deltas and the last gripper command (ManiSkill's DP baseline).
+
+    Attributes:
+        obs: (N, O, D_raw) float32.  actions: (N, H, A) float32.  num_episodes: demos used.
+    """
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    num_episodes: int
+
+    def __len__(self) -> int:
+        return self.obs.shape[0]
+
+
+def _episode_windows(obs: np.ndarray, act: np.ndarray, n_obs: int, horizon: int, gripper_index: int | None):
+    t_len = act.shape[0]
+    pad_end = np.zeros((horizon, act.shape[1]), np.float32)
+    if gripper_index is not None:
+        pad_end[:, gripper_index] = act[-1, gripper_index]
+    act_p = np.concatenate([np.repeat(act[:1], n_obs - 1, 0), act, pad_end], 0)
+    obs_p = np.concatenate([np.repeat(obs[:1], n_obs - 1, 0), obs], 0)
+    o_list, a_list = [], []
+    for t in range(t_len):  # window whose newest observation is obs[t]
+        o_list.append(obs_p[t:t + n_obs])
+        a_list.append(act_p[t:t + horizon])
+    return np.stack(o_list), np.stack(a_list)
+
+
+def load_demos(files: list[str | Path], *, n_obs_steps: int, chunk_size: int, num_demos: int | None = None,
+               is_grasped_index: int | None = None, gripper_index: int | None = -1) -> DemoDataset:
+    """Loads successful demos from ManiSkill trajectory files into training windows.
+
+    Args:
+        files: ``.h5`` files written by ``replay_trajectory -o state``.
+        n_obs_steps, chunk_size: O and H.
+        num_demos: use at most this many episodes (in file order).
+        is_grasped_index: index of ``extra/is_grasped`` in the flat state; ManiSkill's replay carries
+            the previous episode's value into the first observation of each episode, so it is
+            replaced by the second observation's value.
+        gripper_index: action dim of the gripper (for end padding), None if none.
+    """
+    obs_all, act_all, n = [], [], 0
+    for f in files:
+        with h5py.File(f, "r") as h5:
+            for key in sorted(h5.keys(), key=lambda k: int(k.split("_")[-1])):
+                if num_demos is not None and n >= num_demos:
+                    break
+                g = h5[key]
+                if "success" in g and not bool(np.asarray(g["success"])[-1]):
+                    continue
+                obs = np.asarray(g["obs"], dtype=np.float32)
+                act = np.asarray(g["actions"], dtype=np.float32)
+                if is_grasped_index is not None and obs.shape[0] > 1:
+                    obs[0, is_grasped_index] = obs[1, is_grasped_index]
+                o, a = _episode_windows(obs[:-1], act, n_obs_steps, chunk_size, gripper_index)
+                obs_all.append(o)
+                act_all.append(a)
+                n += 1
+    if n == 0:
+        raise ValueError(f"no successful demos in {[str(f) for f in files]}")
+    logger.info("loaded %d demos, %d windows", n, sum(len(o) for o in obs_all))
+    return DemoDataset(torch.from_numpy(np.concatenate(obs_all)), torch.from_numpy(np.concatenate(act_all)), n)

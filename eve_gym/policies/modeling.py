@@ -1,0 +1,191 @@
+"""Shared machinery of the project's generative chunk policies: observation transform,
+normalisation, checkpoint I/O and the ChunkPolicy metadata."""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from eve_gym.policies.base import GuidedSampleOutput, PolicyMetadata
+from eve_gym.policies.configuration import PolicyConfig, load_config
+from eve_gym.policies.normalize import MinMaxNormalizer
+from eve_gym.policies.unet1d import ConditionalUnet1D
+
+__all__ = ["GenerativeChunkPolicy", "CheckpointError"]
+
+logger = logging.getLogger(__name__)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder is missing files or does not match its config."""
+
+
+class GenerativeChunkPolicy(nn.Module):
+    """Base class: a UNet denoiser over normalised chunks, conditioned on O flat observations.
+
+    Subclasses implement ``_integrate(cond, x, guidance)`` (the written-out denoising loop) and
+    ``compute_loss(obs, actions, generator)``.
+    """
+
+    def __init__(self, config: PolicyConfig, obs_normalizer: MinMaxNormalizer | None = None,
+                 action_normalizer: MinMaxNormalizer | None = None) -> None:
+        super().__init__()
+        self.config = config
+        d, a = config.obs_dim, config.action_dim
+        self.obs_normalizer = obs_normalizer or MinMaxNormalizer(-torch.ones(d), torch.ones(d))
+        self.action_normalizer = action_normalizer or MinMaxNormalizer(-torch.ones(a), torch.ones(a))
+        self.register_buffer("obs_keep", torch.tensor(config.obs_keep or list(range(config.obs_dim_raw)),
+                                                      dtype=torch.long))
+        self.net = ConditionalUnet1D(a, d * config.n_obs_steps, down_dims=tuple(config.down_dims),
+                                     step_embed_dim=config.step_embed_dim,
+                                     kernel_size=config.kernel_size, n_groups=config.n_groups)
+        self.metadata = PolicyMetadata(
+            chunk_size=config.chunk_size, n_action_steps=config.n_action_steps,
+            n_obs_steps=config.n_obs_steps, action_offset=config.action_offset, action_dim=a,
+            obs_dim=d, control_mode=config.control_mode, env_id=config.env_id,
+            action_low=tuple(config.action_low), action_high=tuple(config.action_high),
+            gripper_index=config.gripper_index)
+
+    # ------------------------------------------------------------------ conditioning
+    def encode_obs(self, obs_history: torch.Tensor) -> torch.Tensor:
+        """(B, O, D_raw) raw env observations -> (B, O * D) normalised condition."""
+        if obs_history.ndim != 3 or obs_history.shape[1] != self.config.n_obs_steps:
+            raise ValueError(f"`obs_history` must be (B, {self.config.n_obs_steps}, D), got "
+                             f"{tuple(obs_history.shape)}")
+        obs = obs_history.float()[..., self.obs_keep]
+        return self.obs_normalizer.normalize(obs).flatten(1)
+
+    def _noise(self, shape: tuple[int, ...], noise: torch.Tensor | None,
+               generator: torch.Generator | None) -> torch.Tensor:
+        if noise is not None:
+            if tuple(noise.shape) != shape:
+                raise ValueError(f"`noise` must have shape {shape}, got {tuple(noise.shape)}")
+            return noise.float()
+        return torch.randn(shape, generator=generator, device=self.obs_keep.device)
+
+    # ------------------------------------------------------------------ ChunkPolicy
+    @torch.no_grad()
+    def sample(self, obs_history: torch.Tensor, num_samples: int = 1, *,
+               generator: torch.Generator | None = None,
+               noise: torch.Tensor | None = None) -> torch.Tensor:
+        """K chunks per env from one batched call.
+
+        Args:
+            obs_history: (B, O, D_raw) float.
+            num_samples: K.
+            generator: seeds the initial noise (and DDPM's per-step noise).
+            noise: (B, K, H, A) initial noise; overrides ``generator`` for the start.
+
+        Returns:
+            (B, K, H, A) float32 chunks in env action units (not clipped).
+        """
+        b, k = obs_history.shape[0], num_samples
+        h, a = self.config.chunk_size, self.config.action_dim
+        x = self._noise((b, k, h, a), noise, generator).reshape(b * k, h, a)
+        cond = self.encode_obs(obs_history).repeat_interleave(k, dim=0)
+        x = self._integrate(cond, x, None, generator)
+        return self.action_normalizer.unnormalize(x).reshape(b, k, h, a)
+
+    @torch.no_grad()
+    def guided_sample(self, obs_history: torch.Tensor, reference: torch.Tensor, *,
+                      guidance_scale: float, guidance_steps: int | None = None,
+                      mask: torch.Tensor | None = None,
+                      generator: torch.Generator | None = None,
+                      noise: torch.Tensor | None = None) -> GuidedSampleOutput:
+        """One chunk per env, re-denoised from fresh noise with guidance toward ``reference``.
+
+        Args:
+            obs_history: (B, O, D_raw).
+            reference: (B, H, A) in env action units (the aggregated verifier trajectory z).
+            guidance_scale: the paper's beta_k / gamma (0 reproduces ``sample`` bitwise).
+            guidance_steps: guide only the last n denoising steps (None = all).
+            mask: (B, H, A) bool, entries the reference defines (None = all).
+            generator, noise: as in ``sample``; ``noise`` is (B, H, A).
+        """
+        b, h, a = obs_history.shape[0], self.config.chunk_size, self.config.action_dim
+        if tuple(reference.shape) != (b, h, a):
+            raise ValueError(f"`reference` must be ({b}, {h}, {a}), got {tuple(reference.shape)}")
+        if guidance_scale < 0:
+            raise ValueError(f"`guidance_scale` must be >= 0, got {guidance_scale}")
+        x = self._noise((b, 1, h, a), None if noise is None else noise.reshape(b, 1, h, a), generator)
+        x = x.reshape(b, h, a)
+        z = self.action_normalizer.normalize(reference.float())
+        m = None if mask is None else mask.to(x.dtype)
+        guidance = (z, guidance_scale, guidance_steps, m)
+        x = self._integrate(self.encode_obs(obs_history), x, guidance, generator)
+        actions = self.action_normalizer.unnormalize(x)
+        if m is None:
+            dist = (actions - reference).pow(2).mean(dim=(1, 2)).sqrt()
+        else:
+            dist = ((actions - reference).pow(2) * m).sum(dim=(1, 2)).div(m.sum(dim=(1, 2)).clamp_min(1)).sqrt()
+        return GuidedSampleOutput(actions=actions, max_abs=x.abs().amax(dim=(1, 2)), ref_distance=dist)
+
+    def _integrate(self, cond, x, guidance, generator):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def compute_loss(self, obs_history: torch.Tensor, actions: torch.Tensor,
+                     generator: torch.Generator | None = None) -> torch.Tensor:  # pragma: no cover
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ I/O
+    def save_pretrained(self, folder: str | Path) -> None:
+        """Writes ``config.json`` and ``model.safetensors`` (never pickle)."""
+        from safetensors.torch import save_file
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        self.config.to_json(folder / "config.json")
+        save_file({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()},
+                  str(folder / "model.safetensors"))
+
+    @classmethod
+    def from_pretrained(cls, folder: str | Path) -> GenerativeChunkPolicy:
+        """Loads a checkpoint folder; raises :class:`CheckpointError` naming what is wrong."""
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        folder = Path(folder)
+        for name in ("config.json", "model.safetensors"):
+            if not (folder / name).is_file():
+                raise CheckpointError(f"checkpoint {folder} is missing {name}")
+        try:
+            config = load_config(folder / "config.json")
+        except (ValueError, TypeError) as e:
+            raise CheckpointError(str(e)) from None
+        policy_cls = _policy_class(config.policy_type)
+        if cls is not GenerativeChunkPolicy and not issubclass(policy_cls, cls):
+            raise CheckpointError(f"{folder} holds a {config.policy_type} policy, not {cls.__name__}")
+        try:
+            state = load_file(str(folder / "model.safetensors"))
+        except (SafetensorError, OSError) as e:
+            raise CheckpointError(f"{folder}/model.safetensors is unreadable: {e}") from None
+        model = policy_cls(config)
+        expected = model.state_dict()
+        missing = sorted(set(expected) - set(state))
+        unexpected = sorted(set(state) - set(expected))
+        bad = [k for k in expected if k in state and tuple(state[k].shape) != tuple(expected[k].shape)]
+        if missing or unexpected or bad:
+            detail = "; ".join(s for s in [
+                f"missing {missing[:5]}" if missing else "",
+                f"unexpected {unexpected[:5]}" if unexpected else "",
+                "shape mismatch " + ", ".join(f"{k}: file {tuple(state[k].shape)} vs config "
+                                              f"{tuple(expected[k].shape)}" for k in bad[:5]) if bad else ""] if s)
+            raise CheckpointError(f"{folder}/model.safetensors does not match config.json: {detail}")
+        model.load_state_dict(state)
+        model.eval()
+        card = folder / "card.json"
+        model.card = json.loads(card.read_text()) if card.is_file() else {}
+        return model
+
+
+def _policy_class(policy_type: str) -> type[GenerativeChunkPolicy]:
+    if policy_type == "diffusion":
+        from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
+        return DiffusionPolicy
+    if policy_type == "flow_matching":
+        from eve_gym.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
+        return FlowMatchingPolicy
+    raise CheckpointError(f"unknown policy_type {policy_type!r}")

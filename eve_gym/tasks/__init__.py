@@ -1,0 +1,1 @@
+"""eve_gym tasks: adapters (instructions, goals, cameras, horizons) and shift variants."""

@@ -1,0 +1,1 @@
+"""eve_gym.wrappers."""

@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Retrains every shipped checkpoint (two queues in parallel, one thread each, ~1.5 h on 2 cores).
+# Demos first: eve-demos --env PickCube-v1 --control-mode pd_ee_delta_pos --control-mode pd_joint_delta_pos
+#              eve-demos --env PushCube-v1 --env StackCube-v1 --env PullCube-v1
+# Resumable: rerun the same script after an interruption. Then `scripts/ship_checkpoints.sh`.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+T=".venv/bin/eve-train --num-threads 1"
+queue_a() {
+  $T --env-id PickCube-v1 --iterations 5000 --eval-every 1250 --eval-episodes 10 --max-episode-steps 150 --out runs/train/PickCube-v1-diffusion
+  $T --env-id PushCube-v1 --iterations 5000 --eval-every 1250 --eval-episodes 10 --max-episode-steps 100 --out runs/train/PushCube-v1-diffusion
+  $T --env-id PickCube-v1 --policy-type flow_matching --iterations 5000 --eval-every 1250 --eval-episodes 10 --max-episode-steps 150 --out runs/train/PickCube-v1-flow
+}
+queue_b() {
+  $T --env-id StackCube-v1 --iterations 10000 --eval-every 2500 --eval-episodes 10 --max-episode-steps 250 --out runs/train/StackCube-v1-diffusion
+  $T --env-id PickCube-v1 --control-mode pd_joint_delta_pos --iterations 5000 --eval-every 1250 --eval-episodes 10 --max-episode-steps 150 --out runs/train/PickCube-v1-joint-diffusion
+}
+mkdir -p runs/train
+queue_a > runs/train/queue_a.log 2>&1 &
+queue_b > runs/train/queue_b.log 2>&1 &
+wait
