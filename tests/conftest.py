@@ -26,7 +26,9 @@ def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.hstack([rot, (-rot @ eye)[:, None]])
 
 
-def fake_primitive_mapper(disp: np.ndarray, gripper_cmd: float | None, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+def fake_primitive_mapper(
+    disp: np.ndarray, gripper_cmd: float | None, horizon: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Spread `disp` evenly over `horizon` steps of the fake controller; gripper at the last dim."""
     traj = np.zeros((horizon, ACTION_DIM), np.float32)
     mask = np.zeros_like(traj, dtype=bool)
@@ -73,7 +75,12 @@ def make_input() -> Callable[..., VerifierInput]:
         fields: dict[str, Any] = {
             "instruction": "pick up the red cube",
             "images": {"base_camera": image},
-            "camera_params": {"base_camera": {"intrinsic_cv": intrinsic, "extrinsic_cv": look_at(np.array([1.0, 0, 0.5]), np.array([0.0, 0, 0.15]))}},
+            "camera_params": {
+                "base_camera": {
+                    "intrinsic_cv": intrinsic,
+                    "extrinsic_cv": look_at(np.array([1.0, 0, 0.5]), np.array([0.0, 0, 0.15])),
+                }
+            },
             "tcp_pose": np.r_[tcp, 1.0, 0, 0, 0],
             "control_mode": "pd_ee_delta_pos",
             "action_low": -np.ones(ACTION_DIM, np.float32),

@@ -82,7 +82,9 @@ def aggregate(
             raise ValueError(f"{out.verifier!r} trajectory must be (H, A), got shape {traj.shape}")
         cover = np.ones(traj.shape, bool) if out.mask is None else np.asarray(out.mask, bool)
         if cover.shape != traj.shape:
-            raise ValueError(f"{out.verifier!r} mask shape {cover.shape} differs from its trajectory {traj.shape}")
+            raise ValueError(
+                f"{out.verifier!r} mask shape {cover.shape} differs from its trajectory {traj.shape}"
+            )
         if num is None:
             num, den = np.zeros(traj.shape), np.zeros(traj.shape)
         num += w * np.where(cover, traj, 0.0)

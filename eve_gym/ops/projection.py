@@ -15,10 +15,10 @@ for ManiSkill3's Panda controllers:
   ``gain * scale * a`` (:data:`JOINT_DELTA_POS_GAIN`, :func:`calibrate_joint_gain`) and map joints
   to the TCP with the Panda URDF (:class:`PandaKinematics`).
 
-Both gains are first-order models. They hold for smooth commands (what chunked policies emit);
-the arm's inertia makes the realised motion lag a changing command (by up to about one control
-step for moves that swing joint 1, i.e. along world y), which a single gain cannot express: a chunk
-whose command swings from +0.5 to -0.5 can end 2-3 cm away from its prediction.
+Both gains are first-order models, with no state: the arm's inertia makes the realised motion
+lag a changing command (from rest, the first step realises 0.25-0.34 of a joint command instead of
+0.39), which a single gain cannot express. Measured 8-step endpoint errors: motion-planned demos
+~3 mm median (1 cm worst); smooth commands of amplitude 0.25 on every axis ~1 cm; 0.4 ~1.5-2 cm.
 
 Frames: positions are metres; quaternions are ``wxyz`` (SAPIEN/ManiSkill); a pose is ``(7,)`` =
 position then quaternion; camera matrices follow ManiSkill's ``obs["sensor_param"][cam]``
@@ -56,8 +56,8 @@ EE_DELTA_POS_GAIN: float = 0.39
 step on the Panda (PickCube-v1, CPU sim). ``calibrate_ee_gain(num_episodes=20, steps=40)`` gave
 0.386 and 0.383 (seeds 0 and 100; cosine 0.99; 8-step endpoint error median 6 mm, max 2 cm);
 least squares over motion-planned demos gave 0.391, and 8-step endpoints of those demos are
-predicted to 2.7 mm median, 1 cm at worst. ``pd_ee_delta_pose`` gives the same
-value. It is close to ``1 - exp(-dt * stiffness / damping) = 1 - exp(-0.05 * 1e3 / 1e2) = 0.393``,
+predicted to 2.7 mm median, 1 cm at worst. ``pd_ee_delta_pose`` gives the same value. It is
+close to ``1 - exp(-dt * stiffness / damping) = 1 - exp(-0.05 * 1e3 / 1e2) = 0.393``,
 the first-order response of the joint PD drives within one 50 ms control step. Recalibrate when
 the robot, the controller gains or the control frequency change."""
 
@@ -65,8 +65,9 @@ JOINT_DELTA_POS_GAIN: float = 0.39
 """Realised fraction of a ``pd_joint_delta_pos`` arm command per control step on the Panda
 (PickCube-v1, CPU sim): ``calibrate_joint_gain(num_episodes=20, steps=40)`` gave 0.390 (seeds 0
 and 100; cosine 0.996; 8-step TCP endpoint error median 5 mm); least squares over motion-planned
-demos gave 0.393 (their 8-step TCP endpoints predicted to 2.5 mm median, 1 cm at worst). Same PD drives as the end-effector modes, so the same ~0.39; from rest the
-first step realises only 0.25-0.34 and the third about 0.39 (the arm's inertia)."""
+demos gave 0.393 (their 8-step TCP endpoints predicted to 2.5 mm median, 1 cm at worst). These
+are the same PD drives as in the end-effector modes, hence the same ~0.39. From rest the first step
+realises only 0.25-0.34 of its command and the third about 0.39 (the arm's inertia)."""
 
 ControlMode = Literal["pd_ee_delta_pos", "pd_ee_delta_pose", "pd_joint_delta_pos"]
 SUPPORTED_CONTROL_MODES: tuple[str, ...] = (
@@ -94,9 +95,15 @@ def _quat_to_matrix(quat_wxyz: Array) -> Array:
         xp, q = np, quat_wxyz / np.linalg.norm(quat_wxyz, axis=-1, keepdims=True)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     rows = [
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - w * z),
+        2 * (x * z + w * y),
+        2 * (x * y + w * z),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - w * x),
+        2 * (x * z - w * y),
+        2 * (y * z + w * x),
+        1 - 2 * (x * x + y * y),
     ]
     m = xp.stack(rows, -1)
     return m.reshape(*m.shape[:-1], 3, 3)
@@ -221,9 +228,11 @@ def integrate_ee_delta_pos(
     if _is_torch(actions):
         start = torch.as_tensor(start_pos, dtype=actions.dtype, device=actions.device)
         cmd = actions[..., :3].clamp(-1.0, 1.0)
-        quat = None if base_quat_wxyz is None else torch.as_tensor(
-            base_quat_wxyz, dtype=actions.dtype, device=actions.device
-        )[..., None, :]
+        quat = (
+            None
+            if base_quat_wxyz is None
+            else torch.as_tensor(base_quat_wxyz, dtype=actions.dtype, device=actions.device)[..., None, :]
+        )
         steps = gain * scale * _rotate(quat, cmd)
         zero = torch.zeros_like(steps[..., :1, :])
         return start[..., None, :] + torch.cat([zero, steps], -2).cumsum(-2)
@@ -318,9 +327,7 @@ def panda_urdf_path() -> str:
     """
     import mani_skill
 
-    return os.path.join(
-        os.path.dirname(mani_skill.__file__), "assets", "robots", "panda", "panda_v2.urdf"
-    )
+    return os.path.join(os.path.dirname(mani_skill.__file__), "assets", "robots", "panda", "panda_v2.urdf")
 
 
 class PandaKinematics:
@@ -372,9 +379,7 @@ class PandaKinematics:
         self.ee_link = ee_link
         self.joint_names: list[str] = list(self.chain.get_joint_parameter_names())
         if len(self.joint_names) != self.arm_dof:
-            raise ValueError(
-                f"expected a {self.arm_dof}-joint chain to {ee_link!r}, got {self.joint_names}"
-            )
+            raise ValueError(f"expected a {self.arm_dof}-joint chain to {ee_link!r}, got {self.joint_names}")
         low, high = self.chain.get_joint_limits()
         self._low = torch.tensor(low, dtype=torch.float64)
         self._high = torch.tensor(high, dtype=torch.float64)
@@ -533,7 +538,8 @@ class PandaKinematics:
             if hold_orientation:
                 rel = r0 @ m[..., :3, :3].transpose(-1, -2)
                 skew = 0.5 * (rel - rel.transpose(-1, -2))
-                err = torch.cat([err, torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], -1)], -1)
+                rot_err = torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], -1)
+                err = torch.cat([err, rot_err], -1)
             jac = self._jacobian(q)[..., :rows, :]
             jjt = jac @ jac.transpose(-1, -2) + damping**2 * eye
             dq = (jac.transpose(-1, -2) @ torch.linalg.solve(jjt, err[..., None]))[..., 0]
@@ -620,7 +626,9 @@ class PathDecoder:
             path = self.kinematics.tcp_path_from_joint_deltas(
                 q, chunks, pose, gain=self.gain, scale=self.scale
             )
-            return _as_like(path, chunks) if _is_torch(chunks) else path
+            if _is_torch(chunks):
+                return _as_like(path, chunks)
+            return path.detach().cpu().numpy() if _is_torch(path) else path
         return integrate_ee_delta_pos(
             tcp_pose[..., None, :3],
             chunks,
@@ -653,10 +661,10 @@ def make_path_decoder(
         ValueError: for an unsupported ``control_mode`` (the message lists the supported ones).
 
     Example:
-        >>> make_path_decoder("pd_joint_pos", gain=1.0)
+        >>> make_path_decoder("pd_joint_pos", gain=1.0)  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        ValueError: `control_mode` 'pd_joint_pos' is not supported; supported: pd_ee_delta_pos, pd_ee_delta_pose, pd_joint_delta_pos
+        ValueError: `control_mode` 'pd_joint_pos' is not supported; supported: pd_ee_delta_pos, ...
     """
     return PathDecoder(control_mode, gain=gain, scale=scale, kinematics=kinematics)
 
@@ -669,7 +677,10 @@ def _make_env(env_id: str, control_mode: str):
     import mani_skill.envs  # noqa: F401  (registers the tasks)
 
     return gym.make(
-        env_id, obs_mode="state", control_mode=control_mode, sim_backend="cpu",
+        env_id,
+        obs_mode="state",
+        control_mode=control_mode,
+        sim_backend="cpu",
         render_backend="cpu",
     )
 
@@ -683,8 +694,9 @@ def _segments(rng: np.random.Generator, steps: int) -> list[int]:
     return [n for n in out if n > 0]
 
 
-def _window_errors(paths_real: list[np.ndarray], paths_pred: Callable[[int, int], np.ndarray],
-                   window: int) -> np.ndarray:
+def _window_errors(
+    paths_real: list[np.ndarray], paths_pred: Callable[[int, int], np.ndarray], window: int
+) -> np.ndarray:
     errs = []
     for ep, real in enumerate(paths_real):
         for s in range(0, len(real) - window):
@@ -781,8 +793,9 @@ def calibrate_ee_gain(
     gain = float((c * d).sum() / (c * c).sum())
 
     def predict(ep: int, s: int) -> np.ndarray:
-        p = integrate_ee_delta_pos(paths[ep][s], acts_all[ep][s : s + window], gain=gain,
-                                   scale=scale, base_quat_wxyz=quats[ep])
+        p = integrate_ee_delta_pos(
+            paths[ep][s], acts_all[ep][s : s + window], gain=gain, scale=scale, base_quat_wxyz=quats[ep]
+        )
         return p[-1]
 
     errs = _window_errors(paths, predict, window)
@@ -872,8 +885,9 @@ def calibrate_joint_gain(
     gain = float((c * d).sum() / (c * c).sum())
 
     def predict(ep: int, s: int) -> np.ndarray:
-        p = kin.tcp_path_from_joint_deltas(qposs[ep][s], acts_all[ep][s : s + window], bases[ep],
-                                           gain=gain, scale=scale)
+        p = kin.tcp_path_from_joint_deltas(
+            qposs[ep][s], acts_all[ep][s : s + window], bases[ep], gain=gain, scale=scale
+        )
         return p[-1]
 
     errs = _window_errors(tcps, predict, window)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from eve_gym.testing.fakes import FakeChunkEnv, ScriptedPolicy
 from eve_gym.testing.vlm_server import Reply, ScriptedVLMServer, payload_from_schema
 
-__all__ = ["Reply", "ScriptedVLMServer", "payload_from_schema"]
+__all__ = ["FakeChunkEnv", "ScriptedPolicy", "Reply", "ScriptedVLMServer", "payload_from_schema"]

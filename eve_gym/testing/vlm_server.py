@@ -56,8 +56,16 @@ __all__ = ["BEHAVIOURS", "Reply", "ScriptedVLMServer", "payload_from_schema"]
 logger = logging.getLogger(__name__)
 
 BEHAVIOURS = (
-    "valid", "fenced", "prose", "trailing_comma", "malformed", "invalid_choice",
-    "http500", "http400", "hang", "response_format_400",
+    "valid",
+    "fenced",
+    "prose",
+    "trailing_comma",
+    "malformed",
+    "invalid_choice",
+    "http500",
+    "http400",
+    "hang",
+    "response_format_400",
 )
 DEFAULT_PAYLOAD = {"reasoning": "scripted reply", "chosen_trajectory": "none"}
 
@@ -91,7 +99,10 @@ def payload_from_schema(schema: dict[str, Any]) -> Any:
 
 
 def _invalidate(payload: dict[str, Any]) -> dict[str, Any]:
-    return {k: (v if k == "reasoning" else _invalidate(v) if isinstance(v, dict) else "ultraviolet") for k, v in payload.items()}
+    return {
+        k: (v if k == "reasoning" else _invalidate(v) if isinstance(v, dict) else "ultraviolet")
+        for k, v in payload.items()
+    }
 
 
 class ScriptedVLMServer:
@@ -137,7 +148,7 @@ class ScriptedVLMServer:
 
     @property
     def base_url(self) -> str:
-        """"http://127.0.0.1:PORT/v1"."""
+        """ "http://127.0.0.1:PORT/v1"."""
         if self._httpd is None:
             raise RuntimeError("the server is not running; call start() or use `with`")
         return f"http://127.0.0.1:{self._httpd.server_address[1]}/v1"
@@ -152,7 +163,10 @@ class ScriptedVLMServer:
         handler = type("_Handler", (_Handler,), {"owner": self})
         self._httpd = _HTTPServer(("127.0.0.1", 0), handler)
         self._thread = threading.Thread(
-            target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05}, name="ScriptedVLMServer", daemon=True
+            target=self._httpd.serve_forever,
+            kwargs={"poll_interval": 0.05},
+            name="ScriptedVLMServer",
+            daemon=True,
         )
         self._thread.start()
         return self
@@ -177,7 +191,9 @@ class ScriptedVLMServer:
         with self._lock:
             i = self._chat_count
             self._chat_count += 1
-        return self.replies[i % len(self.replies)] if self.cycle else self.replies[min(i, len(self.replies) - 1)]
+        return (
+            self.replies[i % len(self.replies)] if self.cycle else self.replies[min(i, len(self.replies) - 1)]
+        )
 
     def _payload_for(self, request: dict[str, Any], reply: Reply) -> dict[str, Any]:
         if reply.payload is not None or self.payload is not None:
@@ -256,15 +272,30 @@ class _Handler(BaseHTTPRequestHandler):
         key = self.owner.api_key
         if key is None or self.headers.get("Authorization") == f"Bearer {key}":
             return True
-        self._send(401, {"error": {"message": "invalid API key", "type": "authentication_error", "code": 401}})
+        self._send(
+            401, {"error": {"message": "invalid API key", "type": "authentication_error", "code": 401}}
+        )
         return False
 
     def do_GET(self) -> None:  # noqa: N802 - stdlib naming
-        self.owner.record({"method": "GET", "path": self.path, "headers": {k.lower(): v for k, v in self.headers.items()}, "json": None})
+        self.owner.record(
+            {
+                "method": "GET",
+                "path": self.path,
+                "headers": {k.lower(): v for k, v in self.headers.items()},
+                "json": None,
+            }
+        )
         if not self._authorised():
             return
         if self.path.rstrip("/").endswith("/v1/models"):
-            self._send(200, {"object": "list", "data": [{"id": self.owner.model, "object": "model", "owned_by": "eve_gym"}]})
+            self._send(
+                200,
+                {
+                    "object": "list",
+                    "data": [{"id": self.owner.model, "object": "model", "owned_by": "eve_gym"}],
+                },
+            )
         else:
             self._send(404, {"error": {"message": f"no route {self.path}", "code": 404}})
 
@@ -274,7 +305,12 @@ class _Handler(BaseHTTPRequestHandler):
             body = json.loads(raw or b"{}")
         except json.JSONDecodeError:
             body = None
-        entry = {"method": "POST", "path": self.path, "headers": {k.lower(): v for k, v in self.headers.items()}, "json": body}
+        entry = {
+            "method": "POST",
+            "path": self.path,
+            "headers": {k.lower(): v for k, v in self.headers.items()},
+            "json": body,
+        }
         self.owner.record(entry)  # NOTE: at arrival, so a request still hanging is already visible
         if not self.path.rstrip("/").endswith("/chat/completions") or not isinstance(body, dict):
             self._send(404 if isinstance(body, dict) else 400, {"error": {"message": "bad route or body"}})
@@ -298,6 +334,8 @@ def _completion(model: str, content: str) -> dict[str, Any]:
         "object": "chat.completion",
         "created": int(time.time()),
         "model": model,
-        "choices": [{"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}],
+        "choices": [
+            {"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}
+        ],
         "usage": {"prompt_tokens": 0, "completion_tokens": 0, "total_tokens": 0},
     }

@@ -32,7 +32,7 @@ Example:
     >>> with tempfile.TemporaryDirectory() as d:
     ...     log = AuditLog(d)
     ...     _ = log.record(VerifierOutput("pivot", None, parse_status="abstain"), {"env_idx": 0, "step": 8})
-    ...     line = json.loads(open(f"{d}/verifier_calls.jsonl").read())
+    ...     line = json.loads(log.calls_path.read_text())
     >>> line["verifier"], line["choice"], line["meta"]
     ('pivot', -1, {'env_idx': 0, 'step': 8})
 

@@ -29,13 +29,18 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
+from eve_gym.verifiers.client import VLMRequestError
+from eve_gym.verifiers.parsing import parse_json_reply
+
 __all__ = [
+    "Exchange",
     "ParseStatus",
     "PrimitiveMapper",
     "Verifier",
     "VerifierInput",
     "VerifierOutput",
     "abstain",
+    "ask_json",
     "verify",
 ]
 
@@ -151,7 +156,9 @@ class Verifier(Protocol):
         ...
 
 
-def abstain(verifier: str, parse_status: ParseStatus, *, error: str | None = None, **fields: Any) -> VerifierOutput:
+def abstain(
+    verifier: str, parse_status: ParseStatus, *, error: str | None = None, **fields: Any
+) -> VerifierOutput:
     """Build an abstaining output and log why (warning for failures, debug for a "none" choice).
 
     Args:
@@ -164,7 +171,54 @@ def abstain(verifier: str, parse_status: ParseStatus, *, error: str | None = Non
         logger.warning("verifier %s abstains (%s): %s", verifier, parse_status, error)
     else:
         logger.debug("verifier %s abstains (%s)", verifier, parse_status)
-    return VerifierOutput(verifier, None, choice=-1, choice_label="none", parse_status=parse_status, error=error, **fields)
+    return VerifierOutput(
+        verifier, None, choice=-1, choice_label="none", parse_status=parse_status, error=error, **fields
+    )
+
+
+@dataclass
+class Exchange:
+    """One prompt/reply round trip: the parsed reply, or the abstention that ends the call.
+
+    Attributes:
+        data: the reply's JSON object, None when the call already failed.
+        status: "ok" or "repaired" (how `data` was parsed); the failure's status otherwise.
+        fields: `VerifierOutput` fields to pass on: prompt, image_sent, raw_reply, endpoint,
+            reasoning.
+        failure: the abstaining output to return when `data` is None.
+    """
+
+    data: dict[str, Any] | None
+    status: ParseStatus
+    fields: dict[str, Any]
+    failure: VerifierOutput | None = None
+
+
+async def ask_json(
+    verifier: str,
+    client: Any,
+    prompt: str,
+    images: list[np.ndarray],
+    schema: dict[str, Any],
+    *,
+    image_sent: np.ndarray,
+) -> Exchange:
+    """Send the prompt, parse the JSON reply; server errors and unparsable replies become abstentions."""
+    fields: dict[str, Any] = {"prompt": prompt, "image_sent": image_sent}
+    try:
+        result = await client.achat(prompt, images, schema)
+    except VLMRequestError as err:
+        return Exchange(
+            None, "error", fields, abstain(verifier, "error", error=str(err), endpoint=err.endpoint, **fields)
+        )
+    fields.update(raw_reply=result.text, endpoint=result.endpoint)
+    data, status = parse_json_reply(result.text)
+    if data is None:
+        return Exchange(
+            None, "failed", fields, abstain(verifier, "failed", error="no JSON object in the reply", **fields)
+        )
+    fields["reasoning"] = str(data.get("reasoning", ""))
+    return Exchange(data, status, fields)
 
 
 def verify(verifier: Verifier, inp: VerifierInput) -> VerifierOutput:

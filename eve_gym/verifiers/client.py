@@ -23,7 +23,8 @@ endpoints with an `asyncio.Semaphore`.
 The API key is read from the environment variable `api_key_env` at each request and sent as
 `Authorization: Bearer ...`; it is never stored on the client, logged, or put in an error.
 The underlying `httpx.AsyncClient` is created lazily for each event loop (`verify()` runs a fresh
-loop per call); call `await client.aclose()` before the loop ends (`verify()` does).
+loop per call) and keeps no idle connections, so a loop that ends without `await client.aclose()`
+leaks no sockets; closing is still the clean way to end (`verify()` and `async with` do it).
 
 Example:
     >>> import asyncio, numpy as np
@@ -83,7 +84,9 @@ class ChatResult:
 class VLMRequestError(RuntimeError):
     """A chat call that produced no reply; `kind` is "timeout", "connection", "http" or "bad_response"."""
 
-    def __init__(self, kind: str, message: str, *, endpoint: str | None, attempts: int, status: int | None = None):
+    def __init__(
+        self, kind: str, message: str, *, endpoint: str | None, attempts: int, status: int | None = None
+    ):
         super().__init__(f"{kind}: {message}")
         self.kind, self.endpoint, self.attempts, self.status = kind, endpoint, attempts, status
 
@@ -173,7 +176,11 @@ class VLMClient:
             raise ValueError(f"`image_format` must be 'png' or 'jpeg', got {image_format!r}")
         self.base_urls = [u.rstrip("/") for u in urls]
         self.model, self.api_key_env = model, api_key_env
-        self.timeout_s, self.max_retries, self.max_concurrency = float(timeout_s), max_retries, max_concurrency
+        self.timeout_s, self.max_retries, self.max_concurrency = (
+            float(timeout_s),
+            max_retries,
+            max_concurrency,
+        )
         self.image_size, self.image_format = image_size, image_format
         self.temperature, self.max_tokens, self.backoff_s = temperature, max_tokens, backoff_s
         self.use_response_format = use_response_format
@@ -201,7 +208,9 @@ class VLMClient:
         for old in [lp for lp in self._states if lp.is_closed()]:
             del self._states[old]  # NOTE: its loop is gone, so it cannot be closed; drop the reference
         if loop not in self._states:
-            limits = httpx.Limits(max_connections=None, max_keepalive_connections=self.max_concurrency)
+            # NOTE: no keep-alive: a loop that ends without aclose() then leaves no open sockets
+            # behind, and a TCP connect is nothing next to a VLM reply.
+            limits = httpx.Limits(max_connections=None, max_keepalive_connections=0)
             http = httpx.AsyncClient(timeout=httpx.Timeout(self.timeout_s), limits=limits)
             self._states[loop] = _LoopState(http, asyncio.Semaphore(self.max_concurrency))
         return self._states[loop]
@@ -228,10 +237,15 @@ class VLMClient:
         }
         if json_schema is not None and self.use_response_format:
             name = str(json_schema.get("title", "verifier_reply")).replace(" ", "_")
-            body["response_format"] = {"type": "json_schema", "json_schema": {"name": name, "schema": json_schema}}
+            body["response_format"] = {
+                "type": "json_schema",
+                "json_schema": {"name": name, "schema": json_schema},
+            }
         return body
 
-    async def achat(self, prompt: str, images: list[np.ndarray], json_schema: dict[str, Any] | None = None) -> ChatResult:
+    async def achat(
+        self, prompt: str, images: list[np.ndarray], json_schema: dict[str, Any] | None = None
+    ) -> ChatResult:
         """Send one multimodal chat request and return the reply text.
 
         Args:
@@ -251,11 +265,15 @@ class VLMClient:
                 attempts += 1
                 sent_rf = json_schema is not None and self.use_response_format
                 try:
-                    text = await self._attempt(state.http, idx, self._body(prompt, urls, json_schema), attempts)
+                    text = await self._attempt(
+                        state.http, idx, self._body(prompt, urls, json_schema), attempts
+                    )
                     return ChatResult(text, self.base_urls[idx], time.perf_counter() - start, attempts)
                 except VLMRequestError as err:
                     if err.status == 400 and sent_rf and "response_format" in str(err):
-                        logger.warning("%s rejected response_format; retrying without it", self.base_urls[idx])
+                        logger.warning(
+                            "%s rejected response_format; retrying without it", self.base_urls[idx]
+                        )
                         self.use_response_format = False
                         continue
                     if err.kind not in ("connection", "http") or (err.status or 500) < 500:
@@ -274,7 +292,9 @@ class VLMClient:
                 http.post(f"{url}/chat/completions", json=body, headers=self._headers()), self.timeout_s
             )
         except (asyncio.TimeoutError, httpx.TimeoutException):
-            raise VLMRequestError("timeout", f"no reply within {self.timeout_s} s", endpoint=url, attempts=attempts) from None
+            raise VLMRequestError(
+                "timeout", f"no reply within {self.timeout_s} s", endpoint=url, attempts=attempts
+            ) from None
         except httpx.TransportError as exc:
             raise VLMRequestError("connection", type(exc).__name__, endpoint=url, attempts=attempts) from None
         finally:
@@ -286,7 +306,9 @@ class VLMClient:
         try:
             content = resp.json()["choices"][0]["message"]["content"]
         except (ValueError, KeyError, IndexError, TypeError):
-            raise VLMRequestError("bad_response", "not a chat completion", endpoint=url, attempts=attempts) from None
+            raise VLMRequestError(
+                "bad_response", "not a chat completion", endpoint=url, attempts=attempts
+            ) from None
         if content is None:
             return ""
         return content if isinstance(content, str) else json.dumps(content)

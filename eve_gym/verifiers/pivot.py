@@ -44,9 +44,8 @@ import cv2
 import numpy as np
 
 from eve_gym.ops.projection import project_points
-from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
-from eve_gym.verifiers.client import VLMRequestError
-from eve_gym.verifiers.parsing import parse_json_reply, validate_choice
+from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, ask_json
+from eve_gym.verifiers.parsing import validate_choice
 
 __all__ = [
     "PALETTE",
@@ -80,7 +79,10 @@ def path_colours(n: int) -> list[str]:
 
 
 def select_diverse(
-    candidates: np.ndarray, n: int, *, seed_index: int | Literal["farthest_from_mean", "first"] = "farthest_from_mean"
+    candidates: np.ndarray,
+    n: int,
+    *,
+    seed_index: int | Literal["farthest_from_mean", "first"] = "farthest_from_mean",
 ) -> np.ndarray:
     """Greedy farthest-point selection of `n` chunks under cosine distance.
 
@@ -115,7 +117,9 @@ def select_diverse(
     elif isinstance(seed_index, (int, np.integer)) and 0 <= seed_index < k:
         seed = int(seed_index)
     else:
-        raise ValueError(f"`seed_index` must be 'farthest_from_mean', 'first' or an index < {k}, got {seed_index!r}")
+        raise ValueError(
+            f"`seed_index` must be 'farthest_from_mean', 'first' or an index < {k}, got {seed_index!r}"
+        )
     chosen = [seed]
     nearest = dist[seed].copy()
     for _ in range(n - 1):
@@ -182,7 +186,14 @@ def draw_paths(
             cv2.circle(out, end, radius + 1, (255, 255, 255), -1, cv2.LINE_AA)
             cv2.circle(out, end, radius, rgb, -1, cv2.LINE_AA)
         if start_marker and i == 0:
-            cv2.circle(out, tuple(int(v) for v in np.round(pts[finite][0])), max(2, radius // 2), (255, 255, 255), -1, cv2.LINE_AA)
+            cv2.circle(
+                out,
+                tuple(int(v) for v in np.round(pts[finite][0])),
+                max(2, radius // 2),
+                (255, 255, 255),
+                -1,
+                cv2.LINE_AA,
+            )
     return out
 
 
@@ -311,30 +322,38 @@ class PivotVerifier:
     async def averify(self, inp: VerifierInput) -> VerifierOutput:
         """Pick a candidate with the VLM; see the class docstring. Never raises for server/parse problems."""
         start = time.perf_counter()
+        out = await self._verify(inp)
+        out.latency_s = time.perf_counter() - start
+        return out
+
+    async def _verify(self, inp: VerifierInput) -> VerifierOutput:
         problem = self._check(inp)
         if problem is not None:
-            return abstain(self.name, "error", error=problem, latency_s=time.perf_counter() - start)
+            return abstain(self.name, "error", error=problem)
         idx = select_diverse(inp.candidates, min(self.num_paths, len(inp.candidates)))
         image = render_pivot_image(inp, idx, camera=self.camera, perturb_std=self.traj_perturb, rng=self._rng)
         colours = path_colours(len(idx))
-        prompt = build_pivot_prompt(inp.instruction, colours, camera=self.camera, template=self.prompt_template)
-        common = {"prompt": prompt, "image_sent": image}
-        try:
-            result = await self.client.achat(prompt, [image], pivot_schema(colours))
-        except VLMRequestError as err:
-            return abstain(self.name, "error", error=str(err), endpoint=err.endpoint, latency_s=time.perf_counter() - start, **common)
-        common.update(raw_reply=result.text, endpoint=result.endpoint)
-        data, status = parse_json_reply(result.text)
-        reasoning = str(data.get("reasoning", "")) if data else ""
-        label = validate_choice(data.get("chosen_trajectory"), [*colours, "none"]) if data else None
-        if data is None or label is None:
-            error = "no JSON object in the reply" if data is None else f"invalid choice {data.get('chosen_trajectory')!r}"
-            return abstain(self.name, "failed", error=error, reasoning=reasoning, latency_s=time.perf_counter() - start, **common)
+        prompt = build_pivot_prompt(
+            inp.instruction, colours, camera=self.camera, template=self.prompt_template
+        )
+        reply = await ask_json(
+            self.name, self.client, prompt, [image], pivot_schema(colours), image_sent=image
+        )
+        if reply.failure is not None:
+            return reply.failure
+        label = validate_choice(reply.data.get("chosen_trajectory"), [*colours, "none"])
+        if label is None:
+            error = f"invalid choice {reply.data.get('chosen_trajectory')!r}"
+            return abstain(self.name, "failed", error=error, **reply.fields)
         if label == "none":
-            return abstain(self.name, "abstain", reasoning=reasoning, latency_s=time.perf_counter() - start, **common)
+            return abstain(self.name, "abstain", **reply.fields)
         choice = int(idx[colours.index(label)])
         trajectory = np.asarray(inp.candidates[choice], dtype=np.float32).copy()
         return VerifierOutput(
-            self.name, trajectory, choice=choice, choice_label=label, reasoning=reasoning,
-            parse_status=status, latency_s=time.perf_counter() - start, **common,
+            self.name,
+            trajectory,
+            choice=choice,
+            choice_label=label,
+            parse_status=reply.status,
+            **reply.fields,
         )

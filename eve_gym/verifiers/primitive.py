@@ -4,26 +4,23 @@ The generator-agnostic verifier of the EVE paper (appendix "Verifier Ensemble De
 the current image (the goal marked on it when known) and a fixed vocabulary of primitives, and
 never the base policy's candidates. Two prompt styles:
 
-"arm" (SimplerEnv-like): "Nudge Left/Right/Up/Down", "Nudge Forward", "Retreat", "Gripper Open",
-"Gripper Close"; reply `{"reasoning", "chosen_trajectory": name | "none", "gripper_state":
-"open" | "close"}`. The motion is a displacement of `magnitude_m` metres in the CAMERA's view,
-computed from `extrinsic_cv` (world->camera, rows of its rotation = camera axes in world):
-    - right = camera x-axis (image right) projected onto the horizontal plane, normalised;
-      left = -right;
-    - forward = camera viewing direction (z-axis) projected onto the horizontal plane; for a
-      camera looking straight down, image-up (-y) projected instead; Retreat = -forward;
-    - up / down = world +z / -z, whatever the camera's tilt.
-So "left" is toward the image's left edge and "forward" is into the scene as the VLM sees it.
+"arm" (SimplerEnv-like): `PRIMITIVES`; reply `{"reasoning", "chosen_trajectory": name | "none",
+"gripper_state": "open" | "close"}`. The motion is a displacement of `magnitude_m` metres in the
+CAMERA's view, from `extrinsic_cv` (world->camera; rows of its rotation = camera axes in world):
+right = camera x-axis (image right) projected onto the horizontal plane and normalised, left =
+-right; forward = viewing direction (z-axis) projected likewise (image-up, -y, for a camera
+looking straight down), Retreat = -forward; up / down = world +z / -z whatever the tilt. So
+"left" is toward the image's left edge and "forward" into the scene, as the VLM sees it.
 `inp.primitive_mapper(displacement, gripper_cmd, H)` turns it into a chunk and mask in action
 units (the env knows its controller); nudges leave the gripper to the base policy
-(gripper_cmd None) unless `hold_gripper=True`, which holds the state the VLM reports.
+(gripper_cmd None) unless `hold_gripper=True`, which holds the state the VLM reports; gripper
+primitives pass a zero displacement (the mapper decides whether that holds the arm still).
 
-"mobile" (MS-HAB-like): reply `{"reasoning", "action": {"move", "rotate", "grip"}}` with values
--1, 0, 1 or null (grip: -1 hold, 1 drop, null); each non-null value defines one action dim
-(`base_action_dims` = (forward velocity, yaw rate), `inp.gripper_index`) at the bound of that
-sign (0 -> 0); null dims stay masked out, all null = abstain. rotate +1 is counter-clockwise seen
-from above (turn left). The choice index packs the three values as 16*m + 4*r + g with codes
--1 -> 0, 0 -> 1, 1 -> 2, null -> 3.
+"mobile" (MS-HAB-like): reply `{"reasoning", "action": {"move", "rotate", "grip"}}`, each -1, 0,
+1 or null (grip: -1 hold, 1 drop). A non-null value sets its dim (`base_action_dims` = (forward
+velocity, yaw rate), `inp.gripper_index`) to the bound of its sign, 0 to 0; null dims stay masked
+out; all null = abstain. rotate +1 = counter-clockwise from above (turn left). `choice` packs the
+values as 16*m + 4*r + g with codes -1 -> 0, 0 -> 1, 1 -> 2, null -> 3.
 
 Example:
     >>> import numpy as np
@@ -50,9 +47,8 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
-from eve_gym.verifiers.client import VLMRequestError
-from eve_gym.verifiers.parsing import parse_json_reply, validate_choice
+from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, ask_json
+from eve_gym.verifiers.parsing import validate_choice
 from eve_gym.verifiers.pivot import project_points
 
 __all__ = [
@@ -77,7 +73,11 @@ PRIMITIVES: dict[str, str] = {
     "Gripper Open": "open the gripper fingers",
     "Gripper Close": "close the gripper fingers",
 }
-MOBILE_OPTIONS: dict[str, tuple[int | None, ...]] = {"move": (-1, 0, 1, None), "rotate": (-1, 0, 1, None), "grip": (-1, 1, None)}
+MOBILE_OPTIONS: dict[str, tuple[int | None, ...]] = {
+    "move": (-1, 0, 1, None),
+    "rotate": (-1, 0, 1, None),
+    "grip": (-1, 1, None),
+}
 _UP = np.array([0.0, 0.0, 1.0])
 
 
@@ -110,7 +110,9 @@ def camera_horizontal_axes(extrinsic_cv: np.ndarray) -> tuple[np.ndarray, np.nda
     return right, forward
 
 
-def primitive_displacement(name: str, extrinsic_cv: np.ndarray, magnitude_m: float) -> tuple[np.ndarray, float | None]:
+def primitive_displacement(
+    name: str, extrinsic_cv: np.ndarray, magnitude_m: float
+) -> tuple[np.ndarray, float | None]:
     """World displacement (metres) and gripper command (+1 open, -1 close, None) of an arm primitive.
 
     Args:
@@ -127,8 +129,12 @@ def primitive_displacement(name: str, extrinsic_cv: np.ndarray, magnitude_m: flo
         return np.zeros(3), -1.0
     right, forward = camera_horizontal_axes(extrinsic_cv)
     direction = {
-        "Nudge Left": -right, "Nudge Right": right, "Nudge Up": _UP, "Nudge Down": -_UP,
-        "Nudge Forward": forward, "Retreat": -forward,
+        "Nudge Left": -right,
+        "Nudge Right": right,
+        "Nudge Up": _UP,
+        "Nudge Down": -_UP,
+        "Nudge Forward": forward,
+        "Retreat": -forward,
     }[label]
     return magnitude_m * direction + 0.0, None
 
@@ -162,23 +168,24 @@ def mark_goal(image: np.ndarray, goal_px: np.ndarray) -> np.ndarray | None:
     c, r = tuple(int(v) for v in np.round(goal_px)), max(4, round(min(h, w) / 25))
     cv2.circle(out, c, r + 1, (0, 0, 0), 3, cv2.LINE_AA)
     cv2.circle(out, c, r, (0, 255, 0), 2, cv2.LINE_AA)
-    for du, dv in ((1, 0), (0, 1)):
-        cv2.line(out, (c[0] - du * r // 2, c[1] - dv * r // 2), (c[0] + du * r // 2, c[1] + dv * r // 2), (0, 255, 0), 1, cv2.LINE_AA)
+    cv2.drawMarker(out, c, (0, 255, 0), cv2.MARKER_CROSS, r, 1, cv2.LINE_AA)
     return out
 
 
+def _object(props: dict[str, Any]) -> dict[str, Any]:
+    return {"type": "object", "properties": props, "required": list(props), "additionalProperties": False}
+
+
 def primitive_schema(style: Literal["arm", "mobile"] = "arm") -> dict[str, Any]:
-    """JSON schema of the reply for a prompt style (reasoning first)."""
+    """JSON schema of the reply for a prompt style (reasoning first, so it is generated first)."""
     if style == "mobile":
-        action = {k: {"enum": list(v)} for k, v in MOBILE_OPTIONS.items()}
-        props: dict[str, Any] = {"action": {"type": "object", "properties": action, "required": list(action), "additionalProperties": False}}
+        props: dict[str, Any] = {"action": _object({k: {"enum": list(v)} for k, v in MOBILE_OPTIONS.items()})}
     else:
         props = {
             "chosen_trajectory": {"type": "string", "enum": [*PRIMITIVES, "none"]},
             "gripper_state": {"type": "string", "enum": ["open", "close"]},
         }
-    props = {"reasoning": {"type": "string"}, **props}
-    return {"title": f"primitive_{style}", "type": "object", "properties": props, "required": list(props), "additionalProperties": False}
+    return {"title": f"primitive_{style}", **_object({"reasoning": {"type": "string"}, **props})}
 
 
 def _template(style: str) -> str:
@@ -199,13 +206,18 @@ def build_primitive_prompt(
     """Fill the "arm" or "mobile" section of `prompts/primitive.txt` (`string.Template` syntax)."""
     images = "You are given one image, the current view."
     if num_history:
-        images = f"You are given {num_history + 1} images from the same camera, oldest first; the last one is the current view."
+        images = f"You are given {num_history + 1} images from the same camera, oldest first; "
+        images += "the last one is the current view."
     goal = " The goal location is marked with a green ring and cross." if goal_marked else ""
     options = [*PRIMITIVES, "none"]
     return Template(template or _template(style)).substitute(
-        instruction=instruction.strip(), camera=camera, images_note=images, goal_note=goal,
+        instruction=instruction.strip(),
+        camera=camera,
+        images_note=images,
+        goal_note=goal,
         primitive_lines="\n".join(f'- "{k}": {v}.' for k, v in PRIMITIVES.items()),
-        options=", ".join(f'"{o}"' for o in options), schema=json.dumps(primitive_schema(style)),
+        options=", ".join(f'"{o}"' for o in options),
+        schema=json.dumps(primitive_schema(style)),
     )
 
 
@@ -271,7 +283,8 @@ class PrimitiveVerifier:
             raise ValueError("`base_action_dims` is required with style='mobile', got None")
         self.client, self.camera, self.magnitude_m, self.noise_std = client, camera, magnitude_m, noise_std
         self.history_frames, self.mark_goal, self.style = history_frames, mark_goal, style
-        self.base_action_dims, self.hold_gripper, self.prompt_template = base_action_dims, hold_gripper, prompt_template
+        self.base_action_dims, self.hold_gripper = base_action_dims, hold_gripper
+        self.prompt_template = prompt_template
         self._rng = np.random.default_rng(seed)
 
     def _horizon(self, inp: VerifierInput) -> int | None:
@@ -294,47 +307,53 @@ class PrimitiveVerifier:
         image, marked = inp.images[self.camera], False
         if self.mark_goal and inp.goal_pos is not None:
             params = inp.camera_params[self.camera]
-            px = project_points(np.asarray(inp.goal_pos)[None], params["intrinsic_cv"], params["extrinsic_cv"])[0]
+            px = project_points(
+                np.asarray(inp.goal_pos)[None], params["intrinsic_cv"], params["extrinsic_cv"]
+            )[0]
             drawn = mark_goal(image, px)
             image, marked = (drawn, True) if drawn is not None else (image, False)
-        past = [f[self.camera] for f in inp.history if self.camera in f][-self.history_frames:] if self.history_frames else []
+        past = [f[self.camera] for f in inp.history if self.camera in f]
+        past = past[max(0, len(past) - self.history_frames) :] if self.history_frames else []
         return image, [*past, image], marked
 
     async def averify(self, inp: VerifierInput) -> VerifierOutput:
         """Pick a primitive with the VLM; see the class docstring. Never raises for server/parse problems."""
         start = time.perf_counter()
+        out = await self._verify(inp)
+        out.latency_s = time.perf_counter() - start
+        return out
+
+    async def _verify(self, inp: VerifierInput) -> VerifierOutput:
         problem = self._check(inp)
         if problem is not None:
-            return abstain(self.name, "error", error=problem, latency_s=time.perf_counter() - start)
+            return abstain(self.name, "error", error=problem)
         image, images, marked = self._images(inp)
         prompt = build_primitive_prompt(
             inp.instruction, style=self.style, camera=self.camera, goal_marked=marked,
             num_history=len(images) - 1, template=self.prompt_template,
+        )  # fmt: skip
+        reply = await ask_json(
+            self.name, self.client, prompt, images, primitive_schema(self.style), image_sent=image
         )
-        common: dict[str, Any] = {"prompt": prompt, "image_sent": image}
-        try:
-            result = await self.client.achat(prompt, images, primitive_schema(self.style))
-        except VLMRequestError as err:
-            return abstain(self.name, "error", error=str(err), endpoint=err.endpoint, latency_s=time.perf_counter() - start, **common)
-        common.update(raw_reply=result.text, endpoint=result.endpoint)
-        data, status = parse_json_reply(result.text)
-        common["reasoning"] = str(data.get("reasoning", "")) if data else ""
-        if data is None:
-            return abstain(self.name, "failed", error="no JSON object in the reply", latency_s=time.perf_counter() - start, **common)
+        if reply.failure is not None:
+            return reply.failure
         decide = self._decide_mobile if self.style == "mobile" else self._decide_arm
-        out = decide(inp, data, common)
-        out.latency_s = time.perf_counter() - start
+        out = decide(inp, reply.data, reply.fields)
         if not out.abstained:
-            out.parse_status = status
+            out.parse_status = reply.status
         return out
 
     def _decide_arm(self, inp: VerifierInput, data: dict[str, Any], common: dict[str, Any]) -> VerifierOutput:
         label = validate_choice(data.get("chosen_trajectory"), [*PRIMITIVES, "none"])
         if label is None:
-            return abstain(self.name, "failed", error=f"invalid choice {data.get('chosen_trajectory')!r}", **common)
+            return abstain(
+                self.name, "failed", error=f"invalid choice {data.get('chosen_trajectory')!r}", **common
+            )
         if label == "none":
             return abstain(self.name, "abstain", **common)
-        disp, grip = primitive_displacement(label, inp.camera_params[self.camera]["extrinsic_cv"], self.magnitude_m)
+        disp, grip = primitive_displacement(
+            label, inp.camera_params[self.camera]["extrinsic_cv"], self.magnitude_m
+        )
         if grip is None and self.noise_std > 0:
             disp = disp + self._rng.normal(0.0, self.noise_std, size=3)
         state = validate_choice(data.get("gripper_state"), ["open", "close"])
@@ -343,9 +362,18 @@ class PrimitiveVerifier:
         horizon = int(self._horizon(inp))
         trajectory, mask = inp.primitive_mapper(disp, grip, horizon)
         trajectory, mask = self._checked(inp, trajectory, mask, horizon)
-        return VerifierOutput(self.name, trajectory, mask=mask, choice=list(PRIMITIVES).index(label), choice_label=label, **common)
+        return VerifierOutput(
+            self.name,
+            trajectory,
+            mask=mask,
+            choice=list(PRIMITIVES).index(label),
+            choice_label=label,
+            **common,
+        )
 
-    def _decide_mobile(self, inp: VerifierInput, data: dict[str, Any], common: dict[str, Any]) -> VerifierOutput:
+    def _decide_mobile(
+        self, inp: VerifierInput, data: dict[str, Any], common: dict[str, Any]
+    ) -> VerifierOutput:
         parsed = mobile_choice(data.get("action"))
         if parsed is None:
             return abstain(self.name, "failed", error=f"invalid action {data.get('action')!r}", **common)
@@ -363,9 +391,12 @@ class PrimitiveVerifier:
                 mask[:, dim] = True
         return VerifierOutput(self.name, trajectory, mask=mask, choice=choice, choice_label=label, **common)
 
-    def _checked(self, inp: VerifierInput, trajectory: np.ndarray, mask: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    def _checked(
+        self, inp: VerifierInput, trajectory: np.ndarray, mask: np.ndarray, horizon: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         shape = (horizon, len(np.atleast_1d(inp.action_low)))
         trajectory, mask = np.asarray(trajectory, np.float32), np.asarray(mask, bool)
         if trajectory.shape != shape or mask.shape != shape:
-            raise ValueError(f"`primitive_mapper` must return (H, A) = {shape} arrays, got {trajectory.shape} and {mask.shape}")
+            got = f"{trajectory.shape} and {mask.shape}"
+            raise ValueError(f"`primitive_mapper` must return (H, A) = {shape} arrays, got {got}")
         return trajectory, mask

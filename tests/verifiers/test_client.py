@@ -15,7 +15,11 @@ import pytest
 
 from eve_gym.verifiers.client import VLMClient, VLMRequestError, resize_for_vlm
 
-SCHEMA = {"type": "object", "properties": {"answer": {"type": "string", "enum": ["yes", "no"]}}, "required": ["answer"]}
+SCHEMA = {
+    "type": "object",
+    "properties": {"answer": {"type": "string", "enum": ["yes", "no"]}},
+    "required": ["answer"],
+}
 IMAGE = np.zeros((64, 128, 3), np.uint8)
 SECRET = "sk-test-SECRET-0123456789"
 
@@ -25,7 +29,9 @@ def chat(client: VLMClient, n: int = 1, schema: dict | None = SCHEMA) -> list:
 
     async def main() -> list:
         async with client:
-            return await asyncio.gather(*(client.achat("Is it red?", [IMAGE], schema) for _ in range(n)), return_exceptions=True)
+            return await asyncio.gather(
+                *(client.achat("Is it red?", [IMAGE], schema) for _ in range(n)), return_exceptions=True
+            )
 
     return asyncio.run(main())
 
@@ -52,7 +58,10 @@ def test_client_sends_openai_chat_request(make_server, monkeypatch) -> None:
     assert url.startswith("data:image/png;base64,")
     decoded = cv2.imdecode(np.frombuffer(base64.b64decode(url.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
     assert decoded.shape == (28, 56, 3)
-    assert body["response_format"] == {"type": "json_schema", "json_schema": {"name": "verifier_reply", "schema": SCHEMA}}
+    assert body["response_format"] == {
+        "type": "json_schema",
+        "json_schema": {"name": "verifier_reply", "schema": SCHEMA},
+    }
 
 
 @pytest.mark.vlm
@@ -163,7 +172,10 @@ def test_client_honours_max_concurrency(make_server) -> None:
 @pytest.mark.vlm
 def test_client_never_logs_the_api_key(make_server, monkeypatch, caplog) -> None:
     monkeypatch.setenv("EVE_VLM_API_KEY", SECRET)
-    servers = [make_server(replies=r, hang_s=5.0) for r in ("valid", "http500", "http400", "response_format_400", "hang")]
+    servers = [
+        make_server(replies=r, hang_s=5.0)
+        for r in ("valid", "http500", "http400", "response_format_400", "hang")
+    ]
     caplog.set_level(logging.DEBUG)  # every logger, httpx and httpcore included
     errors = []
     for server in servers:
@@ -210,7 +222,10 @@ def test_client_rejects_bad_arguments(kwargs, match) -> None:
         VLMClient(["http://127.0.0.1:1/v1"], "m", **kwargs)
 
 
-@pytest.mark.parametrize(("shape", "size", "expected"), [((512, 512), 448, (448, 448)), ((480, 640), 448, (336, 448)), ((20, 20), 56, (56, 56))])
+@pytest.mark.parametrize(
+    ("shape", "size", "expected"),
+    [((512, 512), 448, (448, 448)), ((480, 640), 448, (336, 448)), ((20, 20), 56, (56, 56))],
+)
 def test_resize_for_vlm_gives_multiples_of_28(shape, size, expected) -> None:
     assert resize_for_vlm(np.zeros((*shape, 3), np.uint8), size).shape[:2] == expected
 

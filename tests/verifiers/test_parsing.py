@@ -15,12 +15,24 @@ OBJ = {"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}
         ('{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}', "ok"),
         ('  \n{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}\n', "ok"),
         ('```json\n{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}\n```', "ok"),
-        ('Answer:\n```\n{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}\n```\nDone.', "ok"),
-        ('I looked {carefully}. {"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"} Thanks', "ok"),
-        ('<think>maybe {"chosen_trajectory": "blue"}</think>{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}', "ok"),
+        (
+            'Answer:\n```\n{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}\n```\nDone.',
+            "ok",
+        ),
+        (
+            'I looked {carefully}. {"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"} Thanks',
+            "ok",
+        ),
+        (
+            '<think>maybe {"chosen_trajectory": "blue"}</think>{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}',
+            "ok",
+        ),
         ('{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red",}', "repaired"),
         ("Sure: {'reasoning': 'the red path reaches the cube', 'chosen_trajectory': 'red'}", "repaired"),
-        ('```json\n{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red",\n```', "repaired"),
+        (
+            '```json\n{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red",\n```',
+            "repaired",
+        ),
     ],
 )
 def test_parse_json_reply_extracts_object(text: str, status: str) -> None:

@@ -30,7 +30,9 @@ def test_select_diverse_pinned_example() -> None:
     assert select_diverse(CHUNKS, 3).tolist() == [2, 0, 1]
 
 
-@pytest.mark.parametrize(("seed_index", "expected"), [("first", [0, 2, 1]), (3, [3, 1, 0]), ("farthest_from_mean", [2, 0, 1])])
+@pytest.mark.parametrize(
+    ("seed_index", "expected"), [("first", [0, 2, 1]), (3, [3, 1, 0]), ("farthest_from_mean", [2, 0, 1])]
+)
 def test_select_diverse_seed_rules(seed_index, expected) -> None:
     assert select_diverse(CHUNKS, 3, seed_index=seed_index).tolist() == expected
 
@@ -47,7 +49,9 @@ def test_select_diverse_handles_duplicates_and_zeros() -> None:
     assert select_diverse(chunks, 3).tolist() == [0, 1, 2]
 
 
-@pytest.mark.parametrize(("n", "seed_index"), [(6, "farthest_from_mean"), (0, "first"), (2, 5), (2, "middle")])
+@pytest.mark.parametrize(
+    ("n", "seed_index"), [(6, "farthest_from_mean"), (0, "first"), (2, 5), (2, "middle")]
+)
 def test_select_diverse_rejects_bad_arguments(n, seed_index) -> None:
     with pytest.raises(ValueError, match="`n`|`seed_index`"):
         select_diverse(CHUNKS, n, seed_index=seed_index)
@@ -72,7 +76,14 @@ def test_path_colours_prefixes_the_palette() -> None:
 
 def test_draw_paths_draws_along_the_path_only() -> None:
     image = np.zeros((64, 64, 3), np.uint8)
-    out = draw_paths(image, [np.array([[10.0, 32.0], [50.0, 32.0]])], ["red"], end_markers=False, start_marker=False, thickness=3)
+    out = draw_paths(
+        image,
+        [np.array([[10.0, 32.0], [50.0, 32.0]])],
+        ["red"],
+        end_markers=False,
+        start_marker=False,
+        thickness=3,
+    )
     assert image.sum() == 0  # input untouched
     assert tuple(out[32, 30]) == (230, 25, 25) and out[5:20].sum() == 0
 
@@ -80,7 +91,9 @@ def test_draw_paths_draws_along_the_path_only() -> None:
 def test_draw_paths_skips_nan_and_marks_ends() -> None:
     image = np.zeros((64, 64, 3), np.uint8)
     path = np.array([[np.nan, np.nan], [10.0, 10.0], [20.0, 20.0]])
-    out = draw_paths(image, [path, np.full((3, 2), np.nan)], ["blue", "cyan"], orientations=[np.array([1.0, 0.0]), None])
+    out = draw_paths(
+        image, [path, np.full((3, 2), np.nan)], ["blue", "cyan"], orientations=[np.array([1.0, 0.0]), None]
+    )
     assert out[20, 20].any() and out[40:, :].sum() == 0
     with pytest.raises(ValueError, match="`colours`"):
         draw_paths(image, [path], ["red", "blue"])
@@ -127,7 +140,11 @@ def test_pivot_verifier_rejects_bad_arguments() -> None:
 
 @pytest.mark.parametrize(
     ("overrides", "error"),
-    [({"candidates": None}, "no candidates"), ({"paths": None}, "no decoded paths"), ({"images": {}}, "camera")],
+    [
+        ({"candidates": None}, "no candidates"),
+        ({"paths": None}, "no decoded paths"),
+        ({"images": {}}, "camera"),
+    ],
 )
 def test_pivot_verifier_abstains_on_missing_inputs(make_input, overrides, error) -> None:
     out = verify(PivotVerifier(None), make_input(**overrides))
@@ -149,7 +166,10 @@ def test_pivot_verifier_abstains_on_missing_inputs(make_input, overrides, error)
     ],
 )
 def test_pivot_verifier_outcomes(make_server, make_input, behaviour, status, abstained) -> None:
-    server = make_server(replies=Reply(behaviour, payload={"reasoning": "cyan reaches it", "chosen_trajectory": "Cyan"}), hang_s=10.0)
+    server = make_server(
+        replies=Reply(behaviour, payload={"reasoning": "cyan reaches it", "chosen_trajectory": "Cyan"}),
+        hang_s=10.0,
+    )
     client = VLMClient([server.base_url], "m", timeout_s=0.5, max_retries=1, backoff_s=0.0)
     inp = make_input()
     out = verify(PivotVerifier(client, num_paths=5), inp)
@@ -169,7 +189,12 @@ def test_pivot_verifier_outcomes(make_server, make_input, behaviour, status, abs
 def test_pivot_verifier_none_is_a_deliberate_abstention(make_server, make_input) -> None:
     server = make_server(payload={"reasoning": "all collide", "chosen_trajectory": "none"})
     out = verify(PivotVerifier(VLMClient([server.base_url], "m")), make_input())
-    assert out.abstained and out.parse_status == "abstain" and out.error is None and out.reasoning == "all collide"
+    assert (
+        out.abstained
+        and out.parse_status == "abstain"
+        and out.error is None
+        and out.reasoning == "all collide"
+    )
 
 
 @pytest.mark.vlm

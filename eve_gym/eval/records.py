@@ -1,0 +1,594 @@
+"""Run directories: the manifest, one JSON line per episode, resume, sharding and shard merging.
+
+A run directory (``--out``) holds, in the order they are written:
+
+* ``manifest.json``: written first, atomically (temp file + rename), by
+  :meth:`RunDirectory.write_manifest`; see :func:`build_manifest` for its fields.
+* ``episodes.jsonl``: one :class:`EpisodeRecord` per line, appended, flushed and ``fsync``-ed as
+  each episode finishes, so a crash loses at most the episode being written. A truncated last
+  line (a crash mid-write) is skipped with a warning when read, and cut off before the next append.
+* ``summary.json``: the aggregates of :func:`eve_gym.eval.report.summarize`, written atomically.
+
+Episode record fields (one JSON object per line; every arm uses the same schema):
+
+* ``arm`` (str): the arm's name, e.g. ``"base"`` (unsteered) or ``"eve"`` (steered).
+* ``task`` (str): the environment id, e.g. ``"PickCube-v1"``.
+* ``episode_id`` (int): the episode index ``i`` within the run; seed ``seed + i`` (STYLE §11).
+* ``seed`` (int): the seed the episode was reset with; equal across arms for a paired comparison.
+* ``success_once`` (bool): the task succeeded on at least one step (ManiSkill's name). This is the
+  success the report counts.
+* ``success_at_end`` (bool): the task was in success on the last step.
+* ``length`` (int): env steps taken.
+* ``return`` (float): sum of rewards.
+* ``subtask`` (str): the failure classifier's subtask (``pick``, ``place``, ``open``, ``close``).
+* ``failure_label`` (str): the episode's label from :mod:`eve_gym.ops.failure_modes`.
+* ``events`` (list[str]): the event sequence the label was computed from.
+* ``triggers`` (int): replans on which STAC flagged the candidates.
+* ``interventions`` (int): replans where the executed chunk was changed from the base policy's.
+* ``verifier_calls`` (int): verifier requests made (each ensemble member counts).
+* ``abstentions`` (int): verifier replies that abstained (no choice).
+* ``fallbacks`` (int): triggered replans that ended with no reference, so the base policy's chunk
+  was executed.
+* ``diverged`` (int): interventions whose guided sample diverged.
+* ``stac_max`` (float): the largest per-replan MMD score of the episode; NaN when none was scored.
+* ``stac_cum`` (float): the final cumulative STAC score.
+* ``latency`` (dict[str, float]): seconds summed over the episode, keys ``sample_s``, ``stac_s``,
+  ``verify_s``, ``incorporate_s``, ``env_s`` and ``total_s``.
+* ``wall_s`` (float): wall-clock seconds of the episode, as measured by the runner.
+* ``error`` (str | null): the exception text when the episode crashed, else null. A crashed
+  episode keeps its record and counts as a failure.
+* ``extra`` (dict, optional): anything else (e.g. video path); not interpreted here.
+
+The identity of a record is ``(arm, task, episode_id)`` (:func:`record_key`); resume skips the
+keys already present and merging de-duplicates on them.
+
+NOTE: NaN (e.g. ``stac_max`` of an episode that never replanned) is written as the bare token
+``NaN`` (``json.dumps(allow_nan=True)``), which Python's ``json`` reads back as ``float("nan")``.
+This is not strict JSON: readers in other languages need a NaN-tolerant parser.
+
+Example:
+    >>> import tempfile
+    >>> run = RunDirectory(tempfile.mkdtemp())
+    >>> _ = run.write_manifest({"seeds": [0, 1]})
+    >>> run.append(make_record(arm="base", task="PickCube-v1", episode_id=0, seed=0))
+    >>> run.done_keys()
+    {('base', 'PickCube-v1', 0)}
+    >>> shard_episodes(5, 1, 2)
+    [1, 3]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import platform
+import shlex
+import socket
+import subprocess
+import tempfile
+from collections.abc import Iterable, Sequence
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+from typing import Any, TypedDict
+
+import numpy as np
+
+import eve_gym
+
+__all__ = [
+    "EPISODES_NAME",
+    "LATENCY_FIELDS",
+    "MANIFEST_NAME",
+    "RECORD_FIELDS",
+    "SUMMARY_NAME",
+    "EpisodeRecord",
+    "LatencyRecord",
+    "RunDirectory",
+    "build_manifest",
+    "make_record",
+    "merge_runs",
+    "record_key",
+    "shard_episodes",
+    "validate_record",
+]
+
+logger = logging.getLogger(__name__)
+
+MANIFEST_NAME = "manifest.json"
+EPISODES_NAME = "episodes.jsonl"
+SUMMARY_NAME = "summary.json"
+
+LATENCY_FIELDS: tuple[str, ...] = ("sample_s", "stac_s", "verify_s", "incorporate_s", "env_s", "total_s")
+"""Keys of ``EpisodeRecord["latency"]``: seconds per stage, summed over the episode."""
+
+_LIBRARIES: tuple[str, ...] = ("torch", "numpy", "gymnasium", "mani_skill", "sapien", "diffusers")
+
+# Fields ignored when deciding whether two records of the same key disagree: timings never repeat.
+_TIMING_FIELDS: frozenset[str] = frozenset({"latency", "wall_s"})
+
+
+class LatencyRecord(TypedDict):
+    """Seconds spent per stage, summed over one episode."""
+
+    sample_s: float
+    stac_s: float
+    verify_s: float
+    incorporate_s: float
+    env_s: float
+    total_s: float
+
+
+# NOTE: functional syntax because `return` is a keyword; `extra` is optional (subclass below).
+_EpisodeRecordBase = TypedDict(
+    "_EpisodeRecordBase",
+    {
+        "arm": str,
+        "task": str,
+        "episode_id": int,
+        "seed": int,
+        "success_once": bool,
+        "success_at_end": bool,
+        "length": int,
+        "return": float,
+        "subtask": str,
+        "failure_label": str,
+        "events": list[str],
+        "triggers": int,
+        "interventions": int,
+        "verifier_calls": int,
+        "abstentions": int,
+        "fallbacks": int,
+        "diverged": int,
+        "stac_max": float,
+        "stac_cum": float,
+        "latency": LatencyRecord,
+        "wall_s": float,
+        "error": "str | None",
+    },
+)
+
+
+class EpisodeRecord(_EpisodeRecordBase, total=False):
+    """One line of ``episodes.jsonl``; the fields are documented in the module docstring."""
+
+    extra: dict[str, Any]
+
+
+RECORD_FIELDS: tuple[str, ...] = tuple(_EpisodeRecordBase.__annotations__)
+"""The required fields of an :class:`EpisodeRecord`, in schema order."""
+
+_INT_FIELDS = ("episode_id", "seed", "length", "triggers", "interventions", "verifier_calls",
+               "abstentions", "fallbacks", "diverged")
+_FLOAT_FIELDS = ("return", "stac_max", "stac_cum", "wall_s")
+_BOOL_FIELDS = ("success_once", "success_at_end")
+_STR_FIELDS = ("arm", "task", "subtask", "failure_label")
+
+
+def record_key(record: EpisodeRecord | dict[str, Any]) -> tuple[str, str, int]:
+    """The identity key ``(arm, task, episode_id)`` of a record.
+
+    Example:
+        >>> record_key({"arm": "eve", "task": "PickCube-v1", "episode_id": 3})
+        ('eve', 'PickCube-v1', 3)
+    """
+    return str(record["arm"]), str(record["task"]), int(record["episode_id"])
+
+
+def make_record(*, arm: str, task: str, episode_id: int, seed: int, **fields: Any) -> EpisodeRecord:
+    """An :class:`EpisodeRecord` with neutral defaults for every field not given.
+
+    Defaults: a failure (``success_once = success_at_end = False``), zero counts and latencies,
+    NaN STAC scores, ``failure_label = "unknown"``, no error. Meant for runners that fill the
+    record field by field, and for tests.
+
+    Raises:
+        ValueError: on an unknown field name or a field of the wrong type (:func:`validate_record`).
+
+    Example:
+        >>> r = make_record(arm="base", task="PickCube-v1", episode_id=0, seed=7, success_once=True)
+        >>> r["success_once"], r["latency"]["total_s"], r["error"]
+        (True, 0.0, None)
+    """
+    latency = {name: 0.0 for name in LATENCY_FIELDS}
+    latency.update(fields.pop("latency", {}))
+    record: dict[str, Any] = {
+        "arm": arm, "task": task, "episode_id": episode_id, "seed": seed,
+        "success_once": False, "success_at_end": False, "length": 0, "return": 0.0,
+        "subtask": "", "failure_label": "unknown", "events": [],
+        "triggers": 0, "interventions": 0, "verifier_calls": 0, "abstentions": 0,
+        "fallbacks": 0, "diverged": 0, "stac_max": float("nan"), "stac_cum": float("nan"),
+        "latency": latency, "wall_s": 0.0, "error": None,
+    }
+    unknown = set(fields) - set(RECORD_FIELDS) - {"extra"}
+    if unknown:
+        raise ValueError(f"unknown record fields {sorted(unknown)}; known: {list(RECORD_FIELDS)}")
+    record.update(fields)
+    validate_record(record)
+    return record  # type: ignore[return-value]
+
+
+def validate_record(record: dict[str, Any]) -> None:
+    """Checks that ``record`` has every schema field with a value of the right type.
+
+    Raises:
+        ValueError: naming the missing fields, or the field and the bad value.
+
+    Example:
+        >>> record = make_record(arm="base", task="T", episode_id=0, seed=0)
+        >>> del record["wall_s"]
+        >>> validate_record(record)
+        Traceback (most recent call last):
+        ...
+        ValueError: record ('base', 'T', 0) lacks fields ['wall_s']
+    """
+    missing = [name for name in RECORD_FIELDS if name not in record]
+    if missing:
+        ident = tuple(record.get(k, "?") for k in ("arm", "task", "episode_id"))
+        raise ValueError(f"record {ident} lacks fields {missing}")
+    for name in _INT_FIELDS:
+        if isinstance(record[name], (bool, np.bool_)) or not isinstance(record[name], (int, np.integer)):
+            raise ValueError(f"record field `{name}` must be an int, got {record[name]!r}")
+    for name in _FLOAT_FIELDS:
+        if isinstance(record[name], (bool, np.bool_)) or not isinstance(record[name], (int, float, np.number)):
+            raise ValueError(f"record field `{name}` must be a float, got {record[name]!r}")
+    for name in _BOOL_FIELDS:
+        if not isinstance(record[name], (bool, np.bool_)):
+            raise ValueError(f"record field `{name}` must be a bool, got {record[name]!r}")
+    for name in _STR_FIELDS:
+        if not isinstance(record[name], str):
+            raise ValueError(f"record field `{name}` must be a str, got {record[name]!r}")
+    if not isinstance(record["events"], (list, tuple)):
+        raise ValueError(f"record field `events` must be a list of str, got {record['events']!r}")
+    if record["error"] is not None and not isinstance(record["error"], str):
+        raise ValueError(f"record field `error` must be a str or None, got {record['error']!r}")
+    latency = record["latency"]
+    if not isinstance(latency, dict) or any(name not in latency for name in LATENCY_FIELDS):
+        raise ValueError(f"record field `latency` must be a dict with keys {list(LATENCY_FIELDS)}, got {latency!r}")
+
+
+def _json_default(value: Any) -> Any:
+    """Converts numpy (and torch) scalars and arrays, paths and dataclasses for ``json.dumps``."""
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if hasattr(value, "detach") and hasattr(value, "tolist"):  # torch tensor, without importing torch
+        return value.detach().cpu().tolist()
+    if isinstance(value, Path):
+        return str(value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    if isinstance(value, (set, frozenset, tuple)):
+        return list(value)
+    raise TypeError(f"cannot write {type(value).__name__} to JSON: {value!r}")
+
+
+def _dumps(obj: Any, **kwargs: Any) -> str:
+    return json.dumps(obj, allow_nan=True, default=_json_default, **kwargs)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    """Writes ``text`` to a temp file next to ``path``, fsyncs it and renames it over ``path``."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+class RunDirectory:
+    """The files of one evaluation run: ``manifest.json``, ``episodes.jsonl``, ``summary.json``.
+
+    Writes are crash-safe: the manifest and summary replace their file atomically, and each
+    episode line is flushed and ``fsync``-ed before :meth:`append` returns. The manifest must be
+    written before the first episode, so that no run directory holds episodes of unknown origin.
+
+    Args:
+        out_dir: the run's folder; created (with parents) if missing.
+
+    Example:
+        >>> import tempfile
+        >>> run = RunDirectory(tempfile.mkdtemp())
+        >>> run.append(make_record(arm="base", task="T", episode_id=0, seed=0))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        RuntimeError: write_manifest() must come before the first append() ...
+    """
+
+    def __init__(self, out_dir: str | os.PathLike[str]) -> None:
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self._tail_checked = False
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.out_dir / MANIFEST_NAME
+
+    @property
+    def episodes_path(self) -> Path:
+        return self.out_dir / EPISODES_NAME
+
+    @property
+    def summary_path(self) -> Path:
+        return self.out_dir / SUMMARY_NAME
+
+    def write_manifest(self, manifest: dict[str, Any]) -> Path:
+        """Writes ``manifest.json`` atomically (indented JSON, NaN allowed) and returns its path."""
+        _atomic_write_text(self.manifest_path, _dumps(manifest, indent=2, sort_keys=False) + "\n")
+        return self.manifest_path
+
+    def read_manifest(self) -> dict[str, Any] | None:
+        """The manifest, or None if it has not been written."""
+        if not self.manifest_path.exists():
+            return None
+        return json.loads(self.manifest_path.read_text(encoding="utf-8"))
+
+    def append(self, record: EpisodeRecord | dict[str, Any]) -> None:
+        """Validates ``record`` and appends it as one line of ``episodes.jsonl``, flushed and fsynced.
+
+        Raises:
+            RuntimeError: if the manifest has not been written yet.
+            ValueError: if the record does not follow the schema.
+        """
+        if not self.manifest_path.exists():
+            raise RuntimeError(
+                f"write_manifest() must come before the first append() in {self.out_dir}"
+            )
+        validate_record(dict(record))
+        line = _dumps(record) + "\n"
+        if not self._tail_checked:
+            self._drop_partial_tail()
+            self._tail_checked = True
+        with open(self.episodes_path, "a", encoding="utf-8") as f:
+            f.write(line)
+            f.flush()
+            os.fsync(f.fileno())
+
+    def _drop_partial_tail(self) -> None:
+        """Cuts a last line without its newline (a crash mid-write) so new lines start cleanly."""
+        path = self.episodes_path
+        if not path.exists() or path.stat().st_size == 0:
+            return
+        with open(path, "rb+") as f:
+            data = f.read()
+            if data.endswith(b"\n"):
+                return
+            keep = data.rfind(b"\n") + 1
+            logger.warning(
+                "%s: dropping a truncated last line of %d bytes before appending", path, len(data) - keep
+            )
+            f.truncate(keep)
+            f.flush()
+            os.fsync(f.fileno())
+
+    def read_records(self) -> list[EpisodeRecord]:
+        """All records of ``episodes.jsonl`` in file order; [] if there is none.
+
+        A last line that does not parse (a crash mid-write) is skipped with a logged warning.
+
+        Raises:
+            ValueError: if a line other than the last does not parse, or a record breaks the schema.
+        """
+        return _read_jsonl(self.episodes_path)
+
+    def done_keys(self) -> set[tuple[str, str, int]]:
+        """Keys ``(arm, task, episode_id)`` already recorded, for ``--resume``.
+
+        A crashed episode (``error`` set) has a record and so counts as done.
+        """
+        return {record_key(r) for r in self.read_records()}
+
+    def write_summary(self, summary: dict[str, Any]) -> Path:
+        """Writes ``summary.json`` atomically (indented JSON, NaN allowed) and returns its path."""
+        _atomic_write_text(self.summary_path, _dumps(summary, indent=2) + "\n")
+        return self.summary_path
+
+
+def _read_jsonl(path: Path) -> list[EpisodeRecord]:
+    if not path.exists():
+        return []
+    lines = path.read_text(encoding="utf-8").split("\n")
+    # A complete file ends with "\n", so the last element is "" unless the last line is partial.
+    records: list[EpisodeRecord] = []
+    last = max((i for i, line in enumerate(lines) if line.strip()), default=-1)
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as exc:
+            if i == last:
+                logger.warning("%s: skipping a truncated last line %d (%s)", path, i + 1, exc)
+                continue
+            raise ValueError(f"{path}: line {i + 1} is not valid JSON ({exc})") from exc
+        if not isinstance(record, dict):
+            raise ValueError(f"{path}: line {i + 1} is not a JSON object")
+        try:
+            validate_record(record)
+        except ValueError as exc:
+            raise ValueError(f"{path}: line {i + 1}: {exc}") from exc
+        records.append(record)  # type: ignore[arg-type]
+    return records
+
+
+def _git_info() -> tuple[str, bool | None]:
+    """``(commit, dirty)`` of the checkout eve_gym is imported from; ``("unknown", None)`` outside git."""
+    cwd = Path(eve_gym.__file__).resolve().parent
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=cwd, capture_output=True, text=True, timeout=30, check=True,
+        ).stdout
+    except (OSError, subprocess.SubprocessError):
+        return "unknown", None
+    return (commit or "unknown"), bool(status.strip())
+
+
+def _library_versions() -> dict[str, str | None]:
+    versions: dict[str, str | None] = {}
+    for name in _LIBRARIES:
+        version = None
+        for dist in (name, name.replace("_", "-")):
+            try:
+                version = metadata.version(dist)
+                break
+            except metadata.PackageNotFoundError:
+                continue
+        versions[name] = version
+    return versions
+
+
+def build_manifest(
+    config: dict[str, Any] | Any,
+    *,
+    argv: Sequence[str],
+    seeds: Iterable[int],
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The provenance of a run, for :meth:`RunDirectory.write_manifest`.
+
+    Fields:
+
+    * ``format_version`` (int): 1, bumped when the record schema changes.
+    * ``config`` (dict): the resolved config (a dataclass is converted with ``asdict``).
+    * ``eve_gym_version`` (str): ``eve_gym.__version__``.
+    * ``git_commit`` (str): ``git rev-parse HEAD`` of the eve_gym checkout, ``"unknown"`` outside git.
+    * ``git_dirty`` (bool | null): tracked files differ from the commit; null outside git.
+    * ``argv`` (list[str]) and ``command`` (str, shell-quoted): the command line.
+    * ``seeds`` (list[int]): the episode seeds of the run.
+    * ``libraries`` (dict[str, str | null]): versions of torch, numpy, gymnasium, mani_skill,
+      sapien and diffusers; null when not installed.
+    * ``python`` (str), ``hostname`` (str), ``start_time`` (str, UTC ISO 8601).
+    * ``extra`` (dict): ``extra`` as given, ``{}`` by default.
+
+    Example:
+        >>> m = build_manifest({"num_episodes": 2}, argv=["eve-eval", "--seed", "0"], seeds=[0, 1])
+        >>> m["command"], m["seeds"], m["eve_gym_version"] == eve_gym.__version__
+        ('eve-eval --seed 0', [0, 1], True)
+        >>> sorted(m["libraries"])
+        ['diffusers', 'gymnasium', 'mani_skill', 'numpy', 'sapien', 'torch']
+    """
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        config = dataclasses.asdict(config)
+    commit, dirty = _git_info()
+    argv = [str(a) for a in argv]
+    # Round-trip through JSON so the manifest holds plain types only (numpy scalars, paths, ...).
+    return json.loads(_dumps({
+        "format_version": 1,
+        "config": config,
+        "eve_gym_version": eve_gym.__version__,
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "argv": argv,
+        "command": shlex.join(argv),
+        "seeds": [int(s) for s in seeds],
+        "libraries": _library_versions(),
+        "python": platform.python_version(),
+        "hostname": socket.gethostname(),
+        "start_time": datetime.now(timezone.utc).isoformat(),
+        "extra": dict(extra or {}),
+    }))
+
+
+def shard_episodes(num_episodes: int, shard_id: int, num_shards: int) -> list[int]:
+    """Episode ids of one shard: episode ``i`` belongs to shard ``i % num_shards``.
+
+    Args:
+        num_episodes: episodes in the whole run, >= 0.
+        shard_id: this shard, ``0 <= shard_id < num_shards``.
+        num_shards: shards in all, >= 1.
+
+    Raises:
+        ValueError: naming the argument that is out of range.
+
+    Example:
+        >>> shard_episodes(10, 0, 3), shard_episodes(10, 2, 3)
+        ([0, 3, 6, 9], [2, 5, 8])
+    """
+    for name, value in (("num_episodes", num_episodes), ("shard_id", shard_id), ("num_shards", num_shards)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise ValueError(f"`{name}` must be an int, got {value!r}")
+    if num_episodes < 0:
+        raise ValueError(f"`num_episodes` must be >= 0, got {num_episodes}")
+    if num_shards < 1:
+        raise ValueError(f"`num_shards` must be >= 1, got {num_shards}")
+    if not 0 <= shard_id < num_shards:
+        raise ValueError(f"`shard_id` must be in [0, {num_shards}), got {shard_id}")
+    return list(range(int(shard_id), int(num_episodes), int(num_shards)))
+
+
+def _same_outcome(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether two records of one key agree on everything but timings (NaN equals NaN)."""
+    strip = lambda r: {k: v for k, v in r.items() if k not in _TIMING_FIELDS}
+    return _dumps(strip(a), sort_keys=True) == _dumps(strip(b), sort_keys=True)
+
+
+def merge_runs(in_dirs: Sequence[str | os.PathLike[str]], out_dir: str | os.PathLike[str]) -> dict[str, int]:
+    """Merges the episodes of several run directories (shards, resumed runs) into ``out_dir``.
+
+    Steps:
+
+    1. Read every ``episodes.jsonl`` in the order of ``in_dirs``.
+    2. Keep the first record of each key ``(arm, task, episode_id)``; a later one is a duplicate,
+       and a duplicate that disagrees on any field but the timings (``latency``, ``wall_s``) is
+       also a conflict (logged; the first record is kept).
+    3. Write ``out_dir/manifest.json`` first: ``merged_from`` (one entry per input: ``path``,
+       ``records`` read, and its ``manifest`` or null), ``merge_stats``, ``eve_gym_version``,
+       ``created`` (UTC ISO 8601); then ``out_dir/episodes.jsonl`` sorted by
+       ``(task, arm, episode_id)``, atomically.
+
+    Args:
+        in_dirs: run directories; one without ``episodes.jsonl`` contributes nothing.
+        out_dir: where the merged run goes; may be one of ``in_dirs``.
+
+    Returns:
+        ``{"records": unique records written, "duplicates": d, "conflicts": c}``.
+
+    Raises:
+        ValueError: if ``in_dirs`` is empty.
+    """
+    if not in_dirs:
+        raise ValueError("`in_dirs` must name at least one run directory, got []")
+    merged: dict[tuple[str, str, int], EpisodeRecord] = {}
+    sources = []
+    duplicates = conflicts = 0
+    for in_dir in in_dirs:
+        run = RunDirectory(in_dir)
+        records = run.read_records()
+        sources.append({"path": str(Path(in_dir).resolve()), "records": len(records), "manifest": run.read_manifest()})
+        for record in records:
+            key = record_key(record)
+            if key not in merged:
+                merged[key] = record
+                continue
+            duplicates += 1
+            if not _same_outcome(dict(merged[key]), dict(record)):
+                conflicts += 1
+                logger.warning("merge: conflicting records for %s; keeping the first (from an earlier input)", key)
+    stats = {"records": len(merged), "duplicates": duplicates, "conflicts": conflicts}
+    out = RunDirectory(out_dir)
+    out.write_manifest({
+        "merged_from": sources,
+        "merge_stats": stats,
+        "eve_gym_version": eve_gym.__version__,
+        "created": datetime.now(timezone.utc).isoformat(),
+    })
+    ordered = sorted(merged.values(), key=lambda r: (r["task"], r["arm"], int(r["episode_id"])))
+    _atomic_write_text(out.episodes_path, "".join(_dumps(r) + "\n" for r in ordered))
+    return stats

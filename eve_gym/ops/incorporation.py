@@ -1,0 +1,65 @@
+"""Incorporators that turn the base chunk and the aggregated reference into the executed chunk.
+
+Pure functions on (B, H, A) tensors; ``mask`` (B, H, A) bool marks the entries the reference
+defines (a primitive defines only some dimensions). The guided incorporator lives in the policy
+(``ChunkPolicy.guided_sample``) because it re-runs the denoiser; these are the ablation baselines.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["average", "override", "select_nearest", "masked_rms"]
+
+
+def _mask(reference: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    return torch.ones_like(reference, dtype=torch.bool) if mask is None else mask.bool()
+
+
+def masked_rms(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """RMS of a - b over the masked entries of the last two dims: (..., H, A) -> (...).
+
+    Example:
+        >>> masked_rms(torch.ones(1, 2, 2), torch.zeros(1, 2, 2)).tolist()
+        [1.0]
+    """
+    m = torch.ones_like(a) if mask is None else mask.to(a.dtype).expand_as(a)
+    return ((a - b).pow(2) * m).sum((-2, -1)).div(m.sum((-2, -1)).clamp_min(1)).sqrt()
+
+
+def average(nominal: torch.Tensor, reference: torch.Tensor, mask: torch.Tensor | None = None,
+            weight: float = 0.5) -> torch.Tensor:
+    """(1 - w) nominal + w reference on the masked entries; nominal elsewhere.
+
+    Example:
+        >>> average(torch.zeros(1, 1, 2), torch.ones(1, 1, 2), weight=0.25).tolist()
+        [[[0.25, 0.25]]]
+    """
+    if not 0.0 <= weight <= 1.0:
+        raise ValueError(f"`weight` must be in [0, 1], got {weight}")
+    m = _mask(reference, mask)
+    return torch.where(m, (1 - weight) * nominal + weight * reference, nominal)
+
+
+def override(nominal: torch.Tensor, reference: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Executes the reference where it is defined (the nominal chunk elsewhere).
+
+    Example:
+        >>> override(torch.zeros(1, 1, 2), torch.ones(1, 1, 2)).tolist()
+        [[[1.0, 1.0]]]
+    """
+    return torch.where(_mask(reference, mask), reference, nominal)
+
+
+def select_nearest(candidates: torch.Tensor, reference: torch.Tensor,
+                   mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Index (B,) of the candidate (B, K, H, A) nearest the reference (B, H, A) in masked RMS.
+
+    The best-of-N mechanism of RoboMonkey / V-GPS: the executed chunk stays on the policy's support.
+
+    Example:
+        >>> c = torch.stack([torch.zeros(2, 1), torch.ones(2, 1)])[None]
+        >>> select_nearest(c, torch.full((1, 2, 1), 0.9)).tolist()
+        [1]
+    """
+    m = None if mask is None else mask[:, None]
+    return masked_rms(candidates, reference[:, None], m).argmin(dim=1)

@@ -1,0 +1,26 @@
+"""Small helpers shared by the wrappers (tensor coercion, partial-reset indices, timing)."""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["as_bool", "reset_index", "set_timing"]
+
+
+def as_bool(x, num_envs: int) -> torch.Tensor:
+    """Any flag (python bool, numpy, tensor) -> (B,) bool tensor."""
+    t = torch.as_tensor(x)
+    return t.reshape(-1).to(torch.bool).expand(num_envs).clone() if t.numel() == 1 else t.reshape(num_envs).bool()
+
+
+def reset_index(options: dict | None, num_envs: int) -> torch.Tensor:
+    """Rows a reset touches: ``options["env_idx"]`` (partial reset) or all."""
+    if options and options.get("env_idx") is not None:
+        idx = torch.as_tensor(options["env_idx"]).reshape(-1)
+        if idx.dtype == torch.bool:
+            idx = idx.nonzero().reshape(-1)
+        return idx.long()
+    return torch.arange(num_envs)
+
+
+def set_timing(info: dict, name: str, seconds: float) -> None:
+    info.setdefault("eve", {}).setdefault("timing", {})[name] = float(seconds)

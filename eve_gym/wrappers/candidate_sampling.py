@@ -1,0 +1,88 @@
+"""Samples K candidate chunks from the frozen policy at every replan, in one batched call."""
+from __future__ import annotations
+
+import time
+
+import gymnasium as gym
+import torch
+
+from eve_gym.keys import CANDIDATES, claim
+from eve_gym.wrappers._util import set_timing
+
+__all__ = ["CandidateSampling", "nominal_chunk"]
+
+
+def nominal_chunk(info: dict) -> torch.Tensor:
+    """The chunk the base policy would execute: candidate ``nominal`` of each env, (B, H, A)."""
+    cand = info["eve"][CANDIDATES]
+    chunks, nominal = cand["chunks"], cand["nominal"]
+    return chunks[torch.arange(chunks.shape[0]), nominal]
+
+
+class CandidateSampling(gym.Wrapper):
+    """Draws ``num_candidates`` chunks for the *current* observation after every reset and step.
+
+    The policy is called once per replan with (B, O, D) history from :class:`ChunkExecution`; its
+    K samples go to ``info["eve"]["candidates"]``. The executed nominal chunk is candidate 0 (one of
+    the K, not a separate sample as in STAC): the base arm then executes exactly what the monitor
+    and the verifiers see, and no extra policy call is spent. The sampler owns a ``torch.Generator``
+    reseeded by ``reset(seed=...)``, so candidates replay exactly, and two arms run on the same
+    seed draw the same candidates until one of them changes the executed chunk. Cost: one batched
+    denoising call per replan (DDIM-10, K = 40, 1.2 M-parameter UNet: ~0.1-0.2 s on 2 CPU cores).
+
+    Reads:
+        ``obs_history`` (B, O, D) from ChunkExecution.
+    Writes:
+        info["eve"]["candidates"]: ``chunks`` (B, K, H, A) float32; ``nominal`` (B,) long (0).
+        info["eve"]["timing"]["sample_s"]: float.
+    Spaces:
+        unchanged.
+
+    Example:
+        >>> from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
+        >>> from eve_gym.wrappers import ChunkExecution
+        >>> policy = ScriptedPolicy(chunk_size=4, n_action_steps=2)
+        >>> env = CandidateSampling(ChunkExecution(FakeChunkEnv(), chunk_size=4, n_action_steps=2),
+        ...                         policy, num_candidates=6)
+        >>> obs, info = env.reset(seed=0)
+        >>> info["eve"]["candidates"]["chunks"].shape, nominal_chunk(info).shape
+        (torch.Size([1, 6, 4, 2]), torch.Size([1, 4, 2]))
+
+    Change logs:
+        v0.1.0: added.
+    """
+
+    def __init__(self, env: gym.Env, policy, *, num_candidates: int = 40, seed: int = 0) -> None:
+        if num_candidates < 1:
+            raise ValueError(f"`num_candidates` must be >= 1, got {num_candidates}")
+        if not env.has_wrapper_attr("obs_history"):
+            raise TypeError("CandidateSampling must wrap a stack that contains ChunkExecution "
+                            "(it reads `obs_history`)")
+        if not callable(getattr(policy, "sample", None)):
+            raise TypeError(f"`policy` must implement ChunkPolicy.sample, got {type(policy).__name__}")
+        super().__init__(env)
+        self.policy, self.num_candidates = policy, num_candidates
+        self.generator = torch.Generator().manual_seed(seed)
+        self.num_envs = int(getattr(env.unwrapped, "num_envs", 1))
+        self.last_chunks: torch.Tensor | None = None
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self.generator.manual_seed(int(seed))
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._sample(info)
+        return obs, info
+
+    def step(self, action):
+        obs, reward, term, trunc, info = self.env.step(action)
+        self._sample(info)
+        return obs, reward, term, trunc, info
+
+    def _sample(self, info: dict) -> None:
+        t0 = time.perf_counter()
+        hist = self.env.get_wrapper_attr("obs_history")
+        chunks = self.policy.sample(hist, self.num_candidates, generator=self.generator).float()
+        self.last_chunks = chunks
+        claim(info, CANDIDATES, {"chunks": chunks, "nominal": torch.zeros(self.num_envs, dtype=torch.long)},
+              writer="CandidateSampling")
+        set_timing(info, "sample_s", time.perf_counter() - t0)

@@ -1,0 +1,168 @@
+"""Replaces the agent's chunk with one steered toward the verifiers' reference when there is one."""
+from __future__ import annotations
+
+import time
+
+import gymnasium as gym
+import torch
+
+from eve_gym.keys import CANDIDATES, INCORPORATION, VERIFIERS, claim
+from eve_gym.ops.incorporation import average, masked_rms, override, select_nearest
+from eve_gym.wrappers._util import reset_index, set_timing
+
+__all__ = ["GuidedIncorporation", "METHODS"]
+
+METHODS = ("guided", "average", "override", "select")
+
+
+class GuidedIncorporation(gym.Wrapper):
+    """Fuses the aggregated reference z into the executed chunk (EVE's action incorporator).
+
+    The reference computed on the observation the agent is acting on (the last ``reset``/``step``
+    info) is applied in the next ``step(chunk)`` to the envs that have one; other envs execute the
+    agent's chunk unchanged. Methods:
+
+    * ``"guided"``: re-denoise from fresh noise with guidance toward z (``policy.guided_sample``:
+      guided DDIM/DDPM for diffusion, guided Euler for flow matching), ``guidance_scale`` /
+      ``guidance_steps``; the noise comes from this wrapper's own generator, so the candidate stream
+      of :class:`CandidateSampling` is not shifted by an intervention;
+    * ``"average"``: (1 - w) nominal + w z on the entries z defines;
+    * ``"override"``: execute z where it is defined;
+    * ``"select"``: execute the candidate nearest z (best-of-N).
+
+    Every intervention records the guided sample's largest normalised magnitude and its distance to
+    z and to the nominal chunk; a sample with ``max_abs > divergence_threshold`` counts as diverged
+    (divergence is silent once the env clips actions).
+
+    Reads:
+        info["eve"]["verifiers"]: ``reference``, ``mask``, ``_reference``; info["eve"]["candidates"].
+    Writes:
+        info["eve"]["incorporation"] (about the chunk just executed): ``applied`` (B,) bool;
+        ``ref_distance``, ``nominal_distance``, ``max_abs`` (B,) float (NaN where not applied);
+        ``diverged`` (B,) bool; ``num_interventions``, ``num_diverged`` (B,) long.
+        info["eve"]["timing"]["incorporate_s"].
+    Spaces:
+        unchanged.
+
+    Example:
+        >>> from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
+        >>> from eve_gym.wrappers import (CandidateSampling, ChunkExecution, STACMonitor,
+        ...                               VerifierEnsemble, nominal_chunk)
+        >>> from eve_gym.verifiers.base import VerifierInput, VerifierOutput
+        >>> class Zero:
+        ...     name, uses_candidates = "zero", False
+        ...     async def averify(self, inp):
+        ...         return VerifierOutput("zero", np.zeros((4, 2), np.float32), choice=0)
+        >>> import numpy as np
+        >>> ctx = lambda env, b, info: VerifierInput("", {}, {}, np.zeros(7), "fake", -np.ones(2), np.ones(2))
+        >>> p = ScriptedPolicy(chunk_size=4, n_action_steps=2)
+        >>> env = ChunkExecution(FakeChunkEnv(), chunk_size=4, n_action_steps=2)
+        >>> env = STACMonitor(CandidateSampling(env, p, num_candidates=4), threshold=0.0,
+        ...                   n_action_steps=2, triggers=("always",))
+        >>> env = GuidedIncorporation(VerifierEnsemble(env, [Zero()], context_fn=ctx), p, method="override")
+        >>> _, info = env.reset(seed=0)
+        >>> _, _, _, _, info = env.step(nominal_chunk(info))
+        >>> info["eve"]["incorporation"]["applied"].tolist(), info["action"].abs().max().item()
+        ([True], 0.0)
+
+    Change logs:
+        v0.1.0: added.
+    """
+
+    def __init__(self, env: gym.Env, policy, *, method: str = "guided", guidance_scale: float = 1.0,
+                 guidance_steps: int | None = None, average_weight: float = 0.5,
+                 divergence_threshold: float = 3.0, seed: int = 0) -> None:
+        if method not in METHODS:
+            raise ValueError(f"`method` must be one of {METHODS}, got {method!r}")
+        if method == "guided" and not callable(getattr(policy, "guided_sample", None)):
+            raise TypeError(f"`method='guided'` needs a policy with a denoiser (guided_sample); "
+                            f"{type(policy).__name__} has none: use 'average', 'override' or 'select'")
+        if guidance_scale < 0:
+            raise ValueError(f"`guidance_scale` must be >= 0, got {guidance_scale}")
+        if not 0 <= average_weight <= 1:
+            raise ValueError(f"`average_weight` must be in [0, 1], got {average_weight}")
+        if not env.has_wrapper_attr("verifiers"):
+            raise TypeError("GuidedIncorporation must wrap a stack that contains VerifierEnsemble")
+        super().__init__(env)
+        self.policy, self.method = policy, method
+        self.guidance_scale, self.guidance_steps = float(guidance_scale), guidance_steps
+        self.average_weight, self.divergence_threshold = average_weight, divergence_threshold
+        self.generator = torch.Generator().manual_seed(seed + 7919)
+        b = self.num_envs = int(getattr(env.unwrapped, "num_envs", 1))
+        self.num_interventions = torch.zeros(b, dtype=torch.long)
+        self.num_diverged = torch.zeros(b, dtype=torch.long)
+        self._pending: dict | None = None
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self.generator.manual_seed(int(seed) + 7919)
+        obs, info = self.env.reset(seed=seed, options=options)
+        idx = reset_index(options, self.num_envs)
+        self.num_interventions[idx] = 0
+        self.num_diverged[idx] = 0
+        self._remember(info)
+        claim(info, INCORPORATION, self._empty(), writer="GuidedIncorporation")
+        return obs, info
+
+    def step(self, action):
+        t0 = time.perf_counter()
+        chunk = torch.as_tensor(action).float().clone()
+        if chunk.ndim == 2:
+            chunk = chunk[None]
+        rec = self._empty()
+        p = self._pending
+        if p is not None and bool(p["has_ref"].any()):
+            idx = p["has_ref"].nonzero().reshape(-1)
+            new, max_abs = self._incorporate(chunk[idx], p, idx)
+            rec["applied"][idx] = True
+            rec["ref_distance"][idx] = masked_rms(new, p["reference"][idx], p["mask"][idx])
+            rec["nominal_distance"][idx] = masked_rms(new, chunk[idx])
+            rec["max_abs"][idx] = max_abs
+            div = max_abs > self.divergence_threshold
+            rec["diverged"][idx] = div
+            self.num_interventions[idx] += 1
+            self.num_diverged[idx] += div.long()
+            chunk[idx] = new
+        t_inc = time.perf_counter() - t0
+        obs, reward, term, trunc, info = self.env.step(chunk)
+        self._remember(info)
+        rec["num_interventions"], rec["num_diverged"] = self.num_interventions.clone(), self.num_diverged.clone()
+        claim(info, INCORPORATION, rec, writer="GuidedIncorporation")
+        set_timing(info, "incorporate_s", t_inc)
+        return obs, reward, term, trunc, info
+
+    def _incorporate(self, nominal: torch.Tensor, p: dict, idx: torch.Tensor):
+        ref, mask = p["reference"][idx].nan_to_num(0.0), p["mask"][idx]
+        if self.method == "guided":
+            hist = self.env.get_wrapper_attr("obs_history")[idx]
+            out = self.policy.guided_sample(hist, ref, guidance_scale=self.guidance_scale,
+                                            guidance_steps=self.guidance_steps, mask=mask,
+                                            generator=self.generator)
+            return out.actions.float(), out.max_abs.float()
+        if self.method == "average":
+            new = average(nominal, ref, mask, self.average_weight)
+        elif self.method == "override":
+            new = override(nominal, ref, mask)
+        else:
+            cands = p["candidates"][idx]
+            new = cands[torch.arange(len(idx)), select_nearest(cands, ref, mask)]
+        return new, self._normalised_max(new)
+
+    def _normalised_max(self, chunk: torch.Tensor) -> torch.Tensor:
+        m = self.policy.metadata
+        low, high = torch.tensor(m.action_low), torch.tensor(m.action_high)
+        scale = ((high - low) / 2).clamp_min(1e-8)
+        return ((chunk - (high + low) / 2) / scale).abs().amax(dim=(1, 2))
+
+    def _remember(self, info: dict) -> None:
+        v, c = info["eve"][VERIFIERS], info["eve"][CANDIDATES]
+        self._pending = {"has_ref": v["_reference"].clone(), "reference": v["reference"].clone(),
+                         "mask": v["mask"].clone(), "candidates": c["chunks"]}
+
+    def _empty(self) -> dict:
+        b = self.num_envs
+        nan = torch.full((b,), float("nan"))
+        return {"applied": torch.zeros(b, dtype=torch.bool), "ref_distance": nan.clone(),
+                "nominal_distance": nan.clone(), "max_abs": nan.clone(),
+                "diverged": torch.zeros(b, dtype=torch.bool),
+                "num_interventions": self.num_interventions.clone(), "num_diverged": self.num_diverged.clone()}

@@ -1,0 +1,199 @@
+"""Asks the verifiers, concurrently, when the monitor triggers, and aggregates their answers."""
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable, Mapping, Sequence
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from eve_gym.keys import CANDIDATES, STAC, VERIFIERS, claim
+from eve_gym.ops.aggregation import aggregate
+from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
+from eve_gym.wrappers._util import reset_index, set_timing
+
+__all__ = ["VerifierEnsemble"]
+
+logger = logging.getLogger(__name__)
+
+
+class VerifierEnsemble(gym.Wrapper):
+    """On a trigger, builds each env's verifier input, queries all verifiers concurrently, aggregates.
+
+    Inputs (camera images rendered on demand, camera parameters, decoded candidate paths, the
+    primitive mapper, privileged state for an oracle) come from ``context_fn(env, env_idx, info)``,
+    normally :meth:`eve_gym.tasks.TaskAdapter.verifier_input`; images are rendered only at
+    interventions. All (env, verifier) calls of one replan run concurrently in one event loop, so an
+    ensemble costs its slowest verifier, not the sum. The answers are blended by
+    :func:`eve_gym.ops.aggregation.aggregate` with per-verifier ``weights``; if every verifier
+    abstains there is no reference and the base policy's chunk is executed (a counted *fallback*).
+    Any failure (timeout, HTTP error, refused connection, bad JSON, invalid choice, an exception in
+    a verifier or in ``context_fn``) is a counted, logged abstention, never a crash.
+
+    Reads:
+        info["eve"]["stac"]["triggered"] (B,) bool; info["eve"]["candidates"]["chunks"] (B, K, H, A).
+    Writes:
+        info["eve"]["verifiers"]: ``choice`` (B, J) long (-1 = abstain / not asked);
+        ``reference`` (B, H, A) float (NaN where ``_reference`` is False); ``mask`` (B, H, A) bool;
+        ``_reference`` (B,) bool; ``fallback`` (B,) bool; ``num_calls``, ``num_abstentions``,
+        ``num_fallbacks`` (B,) long. info["eve"]["timing"]["verify_s"]. ``last_outputs``: the
+        VerifierOutputs of the last replan (attribute, for logging and videos).
+    Spaces:
+        unchanged.
+
+    Example:
+        >>> from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
+        >>> from eve_gym.wrappers import CandidateSampling, ChunkExecution, STACMonitor
+        >>> from eve_gym.verifiers.base import VerifierOutput
+        >>> class Pick0:
+        ...     name, uses_candidates = "first", True
+        ...     async def averify(self, inp):
+        ...         return VerifierOutput("first", inp.candidates[0], choice=0, choice_label="0")
+        >>> def ctx(env, b, info):
+        ...     c = info["eve"]["candidates"]["chunks"][b].numpy()
+        ...     return VerifierInput("reach the origin", {}, {}, np.zeros(7), "fake", -np.ones(2),
+        ...                          np.ones(2), candidates=c)
+        >>> p = ScriptedPolicy(chunk_size=4, n_action_steps=2)
+        >>> env = ChunkExecution(FakeChunkEnv(), chunk_size=4, n_action_steps=2)
+        >>> env = STACMonitor(CandidateSampling(env, p, num_candidates=4), threshold=0.0,
+        ...                   n_action_steps=2, triggers=("always",))
+        >>> env = VerifierEnsemble(env, [Pick0()], context_fn=ctx)
+        >>> _, info = env.reset(seed=0)
+        >>> info["eve"]["verifiers"]["_reference"].tolist(), info["eve"]["verifiers"]["num_calls"].tolist()
+        ([True], [1])
+
+    Change logs:
+        v0.1.0: added.
+    """
+
+    def __init__(self, env: gym.Env, verifiers: Sequence, *, context_fn: Callable,
+                 weights: Mapping[str, float] | None = None, timeout_s: float = 120.0,
+                 audit=None, use_nominal_for_undefined: bool = False) -> None:
+        if not verifiers:
+            raise ValueError("`verifiers` must name at least one verifier")
+        names = [v.name for v in verifiers]
+        if len(set(names)) != len(names):
+            raise ValueError(f"verifier names must be unique, got {names}")
+        weights = dict(weights) if weights is not None else {n: 1.0 for n in names}
+        missing = [n for n in names if n not in weights]
+        if missing:
+            raise ValueError(f"`weights` has no entry for {missing}; got {sorted(weights)}")
+        if timeout_s <= 0:
+            raise ValueError(f"`timeout_s` must be > 0, got {timeout_s}")
+        if not env.has_wrapper_attr("threshold"):
+            raise TypeError("VerifierEnsemble must wrap a stack that contains STACMonitor (it reads "
+                            "info['eve']['stac']['triggered'])")
+        super().__init__(env)
+        self.verifiers, self.names, self.weights = list(verifiers), names, weights
+        self.context_fn, self.timeout_s, self.audit = context_fn, timeout_s, audit
+        self.use_nominal_for_undefined = use_nominal_for_undefined
+        b = self.num_envs = int(getattr(env.unwrapped, "num_envs", 1))
+        self.num_calls = torch.zeros(b, dtype=torch.long)
+        self.num_abstentions = torch.zeros(b, dtype=torch.long)
+        self.num_fallbacks = torch.zeros(b, dtype=torch.long)
+        self.last_outputs: dict[int, list[VerifierOutput]] = {}
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        idx = reset_index(options, self.num_envs)
+        for t in (self.num_calls, self.num_abstentions, self.num_fallbacks):
+            t[idx] = 0
+        self._verify(info)
+        return obs, info
+
+    def step(self, action):
+        obs, reward, term, trunc, info = self.env.step(action)
+        self._verify(info)
+        return obs, reward, term, trunc, info
+
+    # ------------------------------------------------------------------
+    def _verify(self, info: dict) -> None:
+        t0 = time.perf_counter()
+        eve = info["eve"]
+        chunks = eve[CANDIDATES]["chunks"]
+        b, _, h, a = chunks.shape
+        j = len(self.verifiers)
+        choice = torch.full((b, j), -1, dtype=torch.long)
+        reference = torch.full((b, h, a), float("nan"))
+        mask = torch.zeros((b, h, a), dtype=torch.bool)
+        has_ref = torch.zeros(b, dtype=torch.bool)
+        triggered = eve[STAC]["triggered"].bool()
+        self.last_outputs = {}
+        envs = triggered.nonzero().reshape(-1).tolist()
+        if envs:
+            results = self._run_all(envs, info)
+            for env_i, outputs in results.items():
+                self.last_outputs[env_i] = outputs
+                self.num_calls[env_i] += len(outputs)
+                self.num_abstentions[env_i] += sum(o.abstained for o in outputs)
+                for jj, o in enumerate(outputs):
+                    choice[env_i, jj] = o.choice if not o.abstained else -1
+                nominal = chunks[env_i, 0].numpy() if self.use_nominal_for_undefined else None
+                try:
+                    ref, m = aggregate(outputs, self.weights, nominal=nominal)
+                except ValueError as e:  # e.g. a verifier returned a wrongly shaped trajectory
+                    logger.warning("aggregation failed for env %d: %s", env_i, e)
+                    ref, m = None, None
+                if ref is not None:
+                    reference[env_i] = torch.as_tensor(ref, dtype=torch.float32)
+                    mask[env_i] = torch.as_tensor(m, dtype=torch.bool)
+                    has_ref[env_i] = bool(mask[env_i].any())
+        fallback = triggered & ~has_ref
+        self.num_fallbacks += fallback.long()
+        if bool(fallback.any()):
+            logger.info("verifier fallback to the base policy for envs %s", fallback.nonzero().reshape(-1).tolist())
+        claim(info, VERIFIERS, {"choice": choice, "reference": reference, "mask": mask, "_reference": has_ref,
+                                "fallback": fallback, "num_calls": self.num_calls.clone(),
+                                "num_abstentions": self.num_abstentions.clone(),
+                                "num_fallbacks": self.num_fallbacks.clone()}, writer="VerifierEnsemble")
+        set_timing(info, "verify_s", time.perf_counter() - t0)
+
+    def _run_all(self, envs: list[int], info: dict) -> dict[int, list[VerifierOutput]]:
+        inputs: dict[int, VerifierInput | None] = {}
+        for env_i in envs:
+            try:
+                inputs[env_i] = self.context_fn(self.env.unwrapped, env_i, info)
+            except Exception as e:  # noqa: BLE001 - a broken context must not end the evaluation
+                logger.exception("building the verifier input for env %d failed", env_i)
+                inputs[env_i] = None
+                inputs[f"err{env_i}"] = f"{type(e).__name__}: {e}"  # type: ignore[index]
+
+        async def one(v, inp: VerifierInput | None, err: str | None) -> VerifierOutput:
+            if inp is None:
+                return abstain(v.name, "error", error=f"no verifier input: {err}")
+            t = time.perf_counter()
+            try:
+                return await asyncio.wait_for(v.averify(inp), self.timeout_s)
+            except asyncio.TimeoutError:
+                return abstain(v.name, "error", error=f"timed out after {self.timeout_s} s",
+                               latency_s=time.perf_counter() - t)
+            except Exception as e:  # noqa: BLE001
+                logger.exception("verifier %s raised", v.name)
+                return abstain(v.name, "error", error=f"{type(e).__name__}: {e}", latency_s=time.perf_counter() - t)
+
+        async def run() -> list[list[VerifierOutput]]:
+            try:
+                return list(await asyncio.gather(*[
+                    asyncio.gather(*[one(v, inputs[e], inputs.get(f"err{e}")) for v in self.verifiers])
+                    for e in envs]))
+            finally:
+                for v in self.verifiers:
+                    client = getattr(v, "client", None)
+                    if client is not None and hasattr(client, "aclose"):
+                        await client.aclose()
+
+        outs = asyncio.run(run())
+        results = {e: list(o) for e, o in zip(envs, outs)}
+        if self.audit is not None:
+            for e, outputs in results.items():
+                inp = inputs[e]
+                meta = dict(inp.meta) if inp is not None else {"env_idx": e}
+                for o in outputs:
+                    try:
+                        self.audit.record(o, meta)
+                    except OSError:
+                        logger.exception("could not write the verifier audit record")
+        return results
