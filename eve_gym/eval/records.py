@@ -160,8 +160,17 @@ class EpisodeRecord(_EpisodeRecordBase, total=False):
 RECORD_FIELDS: tuple[str, ...] = tuple(_EpisodeRecordBase.__annotations__)
 """The required fields of an :class:`EpisodeRecord`, in schema order."""
 
-_INT_FIELDS = ("episode_id", "seed", "length", "triggers", "interventions", "verifier_calls",
-               "abstentions", "fallbacks", "diverged")
+_INT_FIELDS = (
+    "episode_id",
+    "seed",
+    "length",
+    "triggers",
+    "interventions",
+    "verifier_calls",
+    "abstentions",
+    "fallbacks",
+    "diverged",
+)
 _FLOAT_FIELDS = ("return", "stac_max", "stac_cum", "wall_s")
 _BOOL_FIELDS = ("success_once", "success_at_end")
 _STR_FIELDS = ("arm", "task", "subtask", "failure_label")
@@ -195,12 +204,28 @@ def make_record(*, arm: str, task: str, episode_id: int, seed: int, **fields: An
     latency = {name: 0.0 for name in LATENCY_FIELDS}
     latency.update(fields.pop("latency", {}))
     record: dict[str, Any] = {
-        "arm": arm, "task": task, "episode_id": episode_id, "seed": seed,
-        "success_once": False, "success_at_end": False, "length": 0, "return": 0.0,
-        "subtask": "", "failure_label": "unknown", "events": [],
-        "triggers": 0, "interventions": 0, "verifier_calls": 0, "abstentions": 0,
-        "fallbacks": 0, "diverged": 0, "stac_max": float("nan"), "stac_cum": float("nan"),
-        "latency": latency, "wall_s": 0.0, "error": None,
+        "arm": arm,
+        "task": task,
+        "episode_id": episode_id,
+        "seed": seed,
+        "success_once": False,
+        "success_at_end": False,
+        "length": 0,
+        "return": 0.0,
+        "subtask": "",
+        "failure_label": "unknown",
+        "events": [],
+        "triggers": 0,
+        "interventions": 0,
+        "verifier_calls": 0,
+        "abstentions": 0,
+        "fallbacks": 0,
+        "diverged": 0,
+        "stac_max": float("nan"),
+        "stac_cum": float("nan"),
+        "latency": latency,
+        "wall_s": 0.0,
+        "error": None,
     }
     unknown = set(fields) - set(RECORD_FIELDS) - {"extra"}
     if unknown:
@@ -232,7 +257,9 @@ def validate_record(record: dict[str, Any]) -> None:
         if isinstance(record[name], (bool, np.bool_)) or not isinstance(record[name], (int, np.integer)):
             raise ValueError(f"record field `{name}` must be an int, got {record[name]!r}")
     for name in _FLOAT_FIELDS:
-        if isinstance(record[name], (bool, np.bool_)) or not isinstance(record[name], (int, float, np.number)):
+        if isinstance(record[name], (bool, np.bool_)) or not isinstance(
+            record[name], (int, float, np.number)
+        ):
             raise ValueError(f"record field `{name}` must be a float, got {record[name]!r}")
     for name in _BOOL_FIELDS:
         if not isinstance(record[name], (bool, np.bool_)):
@@ -246,7 +273,9 @@ def validate_record(record: dict[str, Any]) -> None:
         raise ValueError(f"record field `error` must be a str or None, got {record['error']!r}")
     latency = record["latency"]
     if not isinstance(latency, dict) or any(name not in latency for name in LATENCY_FIELDS):
-        raise ValueError(f"record field `latency` must be a dict with keys {list(LATENCY_FIELDS)}, got {latency!r}")
+        raise ValueError(
+            f"record field `latency` must be a dict with keys {list(LATENCY_FIELDS)}, got {latency!r}"
+        )
 
 
 def _json_default(value: Any) -> Any:
@@ -282,6 +311,10 @@ def _atomic_write_text(path: Path, text: str) -> None:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
+        # NOTE: mkstemp creates the file 0600; give it the mode a plain open() would.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -344,9 +377,7 @@ class RunDirectory:
             ValueError: if the record does not follow the schema.
         """
         if not self.manifest_path.exists():
-            raise RuntimeError(
-                f"write_manifest() must come before the first append() in {self.out_dir}"
-            )
+            raise RuntimeError(f"write_manifest() must come before the first append() in {self.out_dir}")
         validate_record(dict(record))
         line = _dumps(record) + "\n"
         if not self._tail_checked:
@@ -433,7 +464,11 @@ def _git_info() -> tuple[str, bool | None]:
         ).stdout.strip()
         status = subprocess.run(
             ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=cwd, capture_output=True, text=True, timeout=30, check=True,
+            cwd=cwd,
+            capture_output=True,
+            text=True,
+            timeout=30,
+            check=True,
         ).stdout
     except (OSError, subprocess.SubprocessError):
         return "unknown", None
@@ -489,21 +524,25 @@ def build_manifest(
     commit, dirty = _git_info()
     argv = [str(a) for a in argv]
     # Round-trip through JSON so the manifest holds plain types only (numpy scalars, paths, ...).
-    return json.loads(_dumps({
-        "format_version": 1,
-        "config": config,
-        "eve_gym_version": eve_gym.__version__,
-        "git_commit": commit,
-        "git_dirty": dirty,
-        "argv": argv,
-        "command": shlex.join(argv),
-        "seeds": [int(s) for s in seeds],
-        "libraries": _library_versions(),
-        "python": platform.python_version(),
-        "hostname": socket.gethostname(),
-        "start_time": datetime.now(timezone.utc).isoformat(),
-        "extra": dict(extra or {}),
-    }))
+    return json.loads(
+        _dumps(
+            {
+                "format_version": 1,
+                "config": config,
+                "eve_gym_version": eve_gym.__version__,
+                "git_commit": commit,
+                "git_dirty": dirty,
+                "argv": argv,
+                "command": shlex.join(argv),
+                "seeds": [int(s) for s in seeds],
+                "libraries": _library_versions(),
+                "python": platform.python_version(),
+                "hostname": socket.gethostname(),
+                "start_time": datetime.now(timezone.utc).isoformat(),
+                "extra": dict(extra or {}),
+            }
+        )
+    )
 
 
 def shard_episodes(num_episodes: int, shard_id: int, num_shards: int) -> list[int]:
@@ -571,7 +610,9 @@ def merge_runs(in_dirs: Sequence[str | os.PathLike[str]], out_dir: str | os.Path
     for in_dir in in_dirs:
         run = RunDirectory(in_dir)
         records = run.read_records()
-        sources.append({"path": str(Path(in_dir).resolve()), "records": len(records), "manifest": run.read_manifest()})
+        sources.append(
+            {"path": str(Path(in_dir).resolve()), "records": len(records), "manifest": run.read_manifest()}
+        )
         for record in records:
             key = record_key(record)
             if key not in merged:
@@ -580,15 +621,19 @@ def merge_runs(in_dirs: Sequence[str | os.PathLike[str]], out_dir: str | os.Path
             duplicates += 1
             if not _same_outcome(dict(merged[key]), dict(record)):
                 conflicts += 1
-                logger.warning("merge: conflicting records for %s; keeping the first (from an earlier input)", key)
+                logger.warning(
+                    "merge: conflicting records for %s; keeping the first (from an earlier input)", key
+                )
     stats = {"records": len(merged), "duplicates": duplicates, "conflicts": conflicts}
     out = RunDirectory(out_dir)
-    out.write_manifest({
-        "merged_from": sources,
-        "merge_stats": stats,
-        "eve_gym_version": eve_gym.__version__,
-        "created": datetime.now(timezone.utc).isoformat(),
-    })
+    out.write_manifest(
+        {
+            "merged_from": sources,
+            "merge_stats": stats,
+            "eve_gym_version": eve_gym.__version__,
+            "created": datetime.now(timezone.utc).isoformat(),
+        }
+    )
     ordered = sorted(merged.values(), key=lambda r: (r["task"], r["arm"], int(r["episode_id"])))
     _atomic_write_text(out.episodes_path, "".join(_dumps(r) + "\n" for r in ordered))
     return stats

@@ -43,13 +43,14 @@ import logging
 import math
 import os
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from eve_gym.eval.metrics import auroc, mcnemar_exact, percentiles, summarize_arm
 from eve_gym.eval.records import LATENCY_FIELDS, EpisodeRecord, RunDirectory, record_key
+from eve_gym.ops.failure_modes import ALL_LABELS, SUCCESS_LABELS
 
 __all__ = [
     "COST_FIELDS",
@@ -58,6 +59,8 @@ __all__ = [
     "failure_mode_table",
     "format_table",
     "is_success",
+    "label_is_success",
+    "label_order",
     "outcome_label",
     "summarize",
     "write_report",
@@ -71,7 +74,14 @@ ERROR_LABEL = "error"
 MIN_POWERED_N = 75
 """Below this many episodes per arm the table warns that the comparison is under-powered."""
 
-COST_FIELDS: tuple[str, ...] = ("triggers", "interventions", "verifier_calls", "abstentions", "fallbacks", "diverged")
+COST_FIELDS: tuple[str, ...] = (
+    "triggers",
+    "interventions",
+    "verifier_calls",
+    "abstentions",
+    "fallbacks",
+    "diverged",
+)
 """Per-episode counters whose means per episode go into ``cost``."""
 
 
@@ -83,6 +93,37 @@ def is_success(record: EpisodeRecord | dict[str, Any]) -> bool:
 def outcome_label(record: EpisodeRecord | dict[str, Any]) -> str:
     """The record's ``failure_label``, or ``"error"`` if the episode crashed."""
     return ERROR_LABEL if record.get("error") else str(record["failure_label"])
+
+
+def label_is_success(label: str) -> bool:
+    """Whether an outcome label is a success: a success label of :mod:`eve_gym.ops.failure_modes`,
+    or, for a label it does not know, one that mentions "success" and not "fail".
+
+    Example:
+        >>> label_is_success("success_then_drop"), label_is_success("error"), label_is_success("success")
+        (True, False, True)
+    """
+    if label in SUCCESS_LABELS:
+        return True
+    if label in ALL_LABELS or label == ERROR_LABEL:
+        return False
+    lower = label.lower()
+    return "success" in lower and "fail" not in lower
+
+
+def label_order(totals: Mapping[str, int]) -> list[str]:
+    """Labels with successes first, then failures, then crashes; each by count (descending), then name.
+
+    Example:
+        >>> label_order({"drop_failure": 3, "error": 5, "winding_success": 1})
+        ['winding_success', 'drop_failure', 'error']
+    """
+
+    def rank(label: str) -> tuple[int, int, str]:
+        group = 0 if label_is_success(label) else 2 if label == ERROR_LABEL else 1
+        return group, -totals[label], label
+
+    return sorted(totals, key=rank)
 
 
 def _group(records: Iterable[EpisodeRecord]) -> dict[str, dict[str, dict[int, EpisodeRecord]]]:
@@ -110,7 +151,9 @@ def _mean(values: Sequence[float]) -> float:
 
 def _success_stats(eps: list[EpisodeRecord], confidence: float) -> dict[str, Any]:
     stats: dict[str, Any] = dict(summarize_arm([is_success(r) for r in eps], confidence))
-    stats["success_at_end_rate"] = _mean([float(bool(r["success_at_end"]) and not r.get("error")) for r in eps])
+    stats["success_at_end_rate"] = _mean(
+        [float(bool(r["success_at_end"]) and not r.get("error")) for r in eps]
+    )
     stats["mean_length"] = _mean([float(r["length"]) for r in eps])
     stats["errors"] = sum(1 for r in eps if r.get("error"))
     return stats
@@ -144,7 +187,7 @@ def _failure_modes(eps: list[EpisodeRecord]) -> dict[str, int]:
     for r in eps:
         label = outcome_label(r)
         counts[label] = counts.get(label, 0) + 1
-    return dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+    return {label: counts[label] for label in label_order(counts)}
 
 
 def _cost(eps: list[EpisodeRecord]) -> dict[str, Any]:
@@ -152,7 +195,9 @@ def _cost(eps: list[EpisodeRecord]) -> dict[str, Any]:
     cost["wall_s"] = _mean([float(r["wall_s"]) for r in eps])
     totals = percentiles([float(r["latency"]["total_s"]) for r in eps], qs=(50, 90))
     cost["total_s_p50"], cost["total_s_p90"] = totals["p50"], totals["p90"]
-    cost["latency_mean"] = {name: _mean([float(r["latency"].get(name, 0.0)) for r in eps]) for name in LATENCY_FIELDS}
+    cost["latency_mean"] = {
+        name: _mean([float(r["latency"].get(name, 0.0)) for r in eps]) for name in LATENCY_FIELDS
+    }
     return cost
 
 
@@ -165,10 +210,14 @@ def _trigger_quality(eps: list[EpisodeRecord]) -> dict[str, Any]:
     ran = [r for r in eps if not r.get("error")]
     for name in ("stac_max", "stac_cum"):
         scored = [r for r in ran if math.isfinite(float(r[name]))]  # type: ignore[literal-required]
-        quality[f"auroc_{name}"] = auroc(
-            [float(r[name]) for r in scored],  # type: ignore[literal-required]
-            [not is_success(r) for r in scored],
-        ) if scored else float("nan")
+        quality[f"auroc_{name}"] = (
+            auroc(
+                [float(r[name]) for r in scored],  # type: ignore[literal-required]
+                [not is_success(r) for r in scored],
+            )
+            if scored
+            else float("nan")
+        )
         quality[f"n_{name}"] = len(scored)
     quality["errors"] = len(eps) - len(ran)
     return quality
@@ -228,9 +277,16 @@ def _p(value: float) -> str:
 
 def _render(header: Sequence[str], rows: list[list[str]], right: set[int]) -> list[str]:
     """Columns padded to their widest cell, ``|``-separated; ``right`` are right-aligned columns."""
-    widths = [max(len(header[j]), *(len(row[j]) for row in rows)) if rows else len(header[j]) for j in range(len(header))]
+    widths = [
+        max(len(header[j]), *(len(row[j]) for row in rows)) if rows else len(header[j])
+        for j in range(len(header))
+    ]
+
     def line(cells: Sequence[str]) -> str:
-        return " | ".join(c.rjust(w) if j in right else c.ljust(w) for j, (c, w) in enumerate(zip(cells, widths))).rstrip()
+        return " | ".join(
+            c.rjust(w) if j in right else c.ljust(w) for j, (c, w) in enumerate(zip(cells, widths))
+        ).rstrip()
+
     out = [line(header), "-+-".join("-" * w for w in widths)]
     out += [line(row) for row in rows]
     return out
@@ -245,22 +301,40 @@ def format_table(summary: dict[str, Any]) -> str:
     than ``MIN_POWERED_N`` episodes.
     """
     level = f"{100 * summary.get('confidence', 0.95):g}%"
-    header = ["task", "arm", "k/n", "rate", f"Wilson {level}", "Δ vs base", "McNemar p", "rescued/lost",
-              "interv/ep", "calls/ep", "s/ep"]
+    header = [
+        "task",
+        "arm",
+        "k/n",
+        "rate",
+        f"Wilson {level}",
+        "Δ vs base",
+        "McNemar p",
+        "rescued/lost",
+        "interv/ep",
+        "calls/ep",
+        "s/ep",
+    ]
     rows: list[list[str]] = []
     min_n = None
     for task in summary["tasks"]:
         for arm, entry in summary["per_task"][task].items():
             s, p, c = entry["success"], entry["paired"], entry["cost"]
             min_n = s["n"] if min_n is None else min(min_n, s["n"])
-            rows.append([
-                task, arm, f"{s['k']}/{s['n']}", _f(s["rate"], ".3f"),
-                f"[{s['ci_low']:.3f}, {s['ci_high']:.3f}]",
-                _f(p["diff"], "+.3f") if p else "—",
-                _p(p["p_value"]) if p else "—",
-                f"{p['rescued']}/{p['lost']}" if p else "—",
-                _f(c["interventions"], ".2f"), _f(c["verifier_calls"], ".2f"), _f(c["wall_s"], ".1f"),
-            ])
+            rows.append(
+                [
+                    task,
+                    arm,
+                    f"{s['k']}/{s['n']}",
+                    _f(s["rate"], ".3f"),
+                    f"[{s['ci_low']:.3f}, {s['ci_high']:.3f}]",
+                    _f(p["diff"], "+.3f") if p else "—",
+                    _p(p["p_value"]) if p else "—",
+                    f"{p['rescued']}/{p['lost']}" if p else "—",
+                    _f(c["interventions"], ".2f"),
+                    _f(c["verifier_calls"], ".2f"),
+                    _f(c["wall_s"], ".1f"),
+                ]
+            )
     lines = _render(header, rows, right={2, 3, 5, 6, 7, 8, 9, 10})
     if min_n is not None and min_n < MIN_POWERED_N:
         lines.append(f"WARNING: under-powered: n < {MIN_POWERED_N} per arm (smallest n = {min_n})")
@@ -270,7 +344,7 @@ def format_table(summary: dict[str, Any]) -> str:
 def failure_mode_table(summary: dict[str, Any]) -> str:
     """Outcome-label counts, one block per task: a row per label, a column per arm.
 
-    Labels are ordered by their total count over the task's arms (then by name).
+    Labels are in :func:`label_order` of their totals over the task's arms; a last row gives n.
     """
     blocks = []
     for task in summary["tasks"]:
@@ -280,10 +354,14 @@ def failure_mode_table(summary: dict[str, Any]) -> str:
         for arm in arms:
             for label, count in entries[arm]["failure_modes"].items():
                 totals[label] = totals.get(label, 0) + count
-        labels = sorted(totals, key=lambda lab: (-totals[lab], lab))
-        rows = [[label, *(str(entries[arm]["failure_modes"].get(label, 0)) for arm in arms)] for label in labels]
+        labels = label_order(totals)
+        rows = [
+            [label, *(str(entries[arm]["failure_modes"].get(label, 0)) for arm in arms)] for label in labels
+        ]
         rows.append(["total", *(str(entries[arm]["success"]["n"]) for arm in arms)])
-        blocks.append("\n".join([f"task: {task}", *_render(["label", *arms], rows, right=set(range(1, len(arms) + 1)))]))
+        blocks.append(
+            "\n".join([f"task: {task}", *_render(["label", *arms], rows, right=set(range(1, len(arms) + 1)))])
+        )
     return "\n\n".join(blocks)
 
 

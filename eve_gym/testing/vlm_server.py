@@ -72,7 +72,15 @@ DEFAULT_PAYLOAD = {"reasoning": "scripted reply", "chosen_trajectory": "none"}
 
 @dataclass
 class Reply:
-    """One scripted answer: a behaviour, optionally its own payload and latency."""
+    """One scripted answer: a behaviour, optionally its own payload and latency.
+
+    Example:
+        >>> Reply("fenced", payload={"chosen_trajectory": "red"}).behaviour
+        'fenced'
+
+    Change logs:
+        0.1.0: first version.
+    """
 
     behaviour: str = "valid"
     payload: dict[str, Any] | None = None
@@ -106,7 +114,16 @@ def _invalidate(payload: dict[str, Any]) -> dict[str, Any]:
 
 
 class ScriptedVLMServer:
-    """Loopback OpenAI-compatible server with scripted replies; use as a context manager."""
+    """Loopback OpenAI-compatible server with scripted replies; use as a context manager.
+
+    Example:
+        >>> with ScriptedVLMServer(replies=["http500", "valid"]) as server:
+        ...     server.base_url.startswith("http://127.0.0.1:")
+        True
+
+    Change logs:
+        0.1.0: first version.
+    """
 
     def __init__(
         self,

@@ -80,6 +80,18 @@ class VerifierInput:
         history: past frames, oldest first, each camera name -> (H, W, 3) uint8 image.
         meta: bookkeeping copied into the audit log: env_idx, episode_id, step, task, and
             optionally chunk_size (the horizon H when `candidates` is None).
+
+    Example:
+        >>> import numpy as np
+        >>> cam = {"intrinsic_cv": np.eye(3), "extrinsic_cv": np.eye(3, 4)}
+        >>> inp = VerifierInput("pick the cube", {"base_camera": np.zeros((8, 8, 3), np.uint8)},
+        ...                     {"base_camera": cam}, np.r_[0, 0, 0, 1, 0, 0, 0], "pd_ee_delta_pos",
+        ...                     -np.ones(4), np.ones(4), meta={"chunk_size": 16})
+        >>> inp.candidates is None, inp.gripper_index
+        (True, -1)
+
+    Change logs:
+        0.1.0: first version.
     """
 
     instruction: str
@@ -118,6 +130,14 @@ class VerifierOutput:
         error: what went wrong, None on success and on a deliberate "none".
         prompt: the prompt text as sent.
         image_sent: (H, W, 3) uint8, the current image with overlays, before client resizing.
+
+    Example:
+        >>> import numpy as np
+        >>> VerifierOutput("primitive", np.zeros((2, 4), np.float32), choice=0).abstained
+        False
+
+    Change logs:
+        0.1.0: first version.
     """
 
     verifier: str
@@ -146,6 +166,14 @@ class Verifier(Protocol):
 
     `uses_candidates` is True for generator-conditioned verifiers (they choose among the base
     policy's candidates) and False for generator-agnostic ones (they propose their own motion).
+
+    Example:
+        >>> from eve_gym.verifiers.pivot import PivotVerifier
+        >>> isinstance(PivotVerifier(client=None), Verifier)
+        True
+
+    Change logs:
+        0.1.0: first version.
     """
 
     name: str

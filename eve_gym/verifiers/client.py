@@ -127,7 +127,17 @@ class _LoopState:
 
 
 class VLMClient:
-    """OpenAI-compatible chat client; see the module docstring for the failure and routing policy."""
+    """OpenAI-compatible chat client; see the module docstring for the failure and routing policy.
+
+    Not thread-safe: use one client per thread (each event loop gets its own HTTP client).
+
+    Example:
+        >>> VLMClient(["http://127.0.0.1:8000/v1", "http://127.0.0.1:8001/v1"], "qwen2.5-vl-7b")
+        VLMClient(base_urls=['http://127.0.0.1:8000/v1', 'http://127.0.0.1:8001/v1'], model='qwen2.5-vl-7b')
+
+    Change logs:
+        0.1.0: first version.
+    """
 
     def __init__(
         self,

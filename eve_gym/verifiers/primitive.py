@@ -73,11 +73,8 @@ PRIMITIVES: dict[str, str] = {
     "Gripper Open": "open the gripper fingers",
     "Gripper Close": "close the gripper fingers",
 }
-MOBILE_OPTIONS: dict[str, tuple[int | None, ...]] = {
-    "move": (-1, 0, 1, None),
-    "rotate": (-1, 0, 1, None),
-    "grip": (-1, 1, None),
-}
+_SIGNS = (-1, 0, 1, None)
+MOBILE_OPTIONS: dict[str, tuple[int | None, ...]] = {"move": _SIGNS, "rotate": _SIGNS, "grip": (-1, 1, None)}
 _UP = np.array([0.0, 0.0, 1.0])
 
 

@@ -7,32 +7,23 @@ import pytest
 from eve_gym.verifiers.parsing import parse_json_reply, validate_choice
 
 OBJ = {"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}
+J = '{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}'
+TRAILING = J[:-1] + ",}"
+SINGLE_QUOTED = J.replace('"', "'")
 
 
 @pytest.mark.parametrize(
     ("text", "status"),
     [
-        ('{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}', "ok"),
-        ('  \n{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}\n', "ok"),
-        ('```json\n{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}\n```', "ok"),
-        (
-            'Answer:\n```\n{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}\n```\nDone.',
-            "ok",
-        ),
-        (
-            'I looked {carefully}. {"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"} Thanks',
-            "ok",
-        ),
-        (
-            '<think>maybe {"chosen_trajectory": "blue"}</think>{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red"}',
-            "ok",
-        ),
-        ('{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red",}', "repaired"),
-        ("Sure: {'reasoning': 'the red path reaches the cube', 'chosen_trajectory': 'red'}", "repaired"),
-        (
-            '```json\n{"reasoning": "the red path reaches the cube", "chosen_trajectory": "red",\n```',
-            "repaired",
-        ),
+        (J, "ok"),
+        (f"  \n{J}\n", "ok"),
+        (f"```json\n{J}\n```", "ok"),
+        (f"Answer:\n```\n{J}\n```\nDone.", "ok"),
+        (f"I looked {{carefully}}. {J} Thanks", "ok"),
+        (f'<think>maybe {{"chosen_trajectory": "blue"}}</think>{J}', "ok"),
+        (TRAILING, "repaired"),
+        (f"Sure: {SINGLE_QUOTED}", "repaired"),
+        (f"```json\n{TRAILING[:-1]}\n```", "repaired"),
     ],
 )
 def test_parse_json_reply_extracts_object(text: str, status: str) -> None:

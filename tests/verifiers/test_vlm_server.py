@@ -65,4 +65,4 @@ def test_server_rejects_unknown_behaviours() -> None:
     with pytest.raises(ValueError, match="`behaviour`"):
         Reply("teleport")
     with pytest.raises(RuntimeError, match="not running"):
-        ScriptedVLMServer().base_url
+        _ = ScriptedVLMServer().base_url

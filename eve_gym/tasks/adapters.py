@@ -1,0 +1,209 @@
+"""Task adapters: what eve_gym must know about a task beyond its Gymnasium interface.
+
+A :class:`TaskAdapter` names the language instruction, the MS-HAB subtask used to label episodes,
+the target object and goal (for the oracle and for goal marking), the camera the verifiers see, and
+the horizon, which is always set explicitly (the registered 50 steps are shorter than the demos).
+It builds the :class:`~eve_gym.verifiers.base.VerifierInput` of one env at an intervention
+(rendering the camera on demand) and the phase-aware targets that :class:`OracleVerifier` scores
+against. Tasks are addressed as ``"<env id>"`` or ``"<env id>@<shift>"`` (see
+:mod:`eve_gym.tasks.shifts`), e.g. ``"PickCube-v1@qpos0.2"``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from eve_gym.verifiers.base import VerifierInput
+
+__all__ = ["TaskAdapter", "TASKS", "get_task", "register_task"]
+
+logger = logging.getLogger(__name__)
+
+
+def _np(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
+
+
+def _pos(actor, b: int) -> np.ndarray:
+    return _np(actor.pose.p[b]).astype(np.float64)
+
+
+@dataclass(frozen=True)
+class TaskAdapter:
+    """Static description of one task plus the functions that read its privileged state.
+
+    Attributes:
+        env_id: the ManiSkill3 id to build.
+        instruction: the language instruction given to VLM verifiers.
+        subtask: MS-HAB subtask for failure labels ("pick", "place", "open", "close").
+        horizon: max_episode_steps used everywhere (demos run longer than the registered 50).
+        target: attribute name of the object on the unwrapped env (``env.cube``...).
+        goal: attribute name of the goal actor, or None.
+        camera: sensor the verifiers see.
+        goal_radius: distance at which the object counts as at the goal (MS-HAB's obj_at_goal).
+        oracle: (state dict) -> (target position (3,), gripper command +1 open / -1 closed / None,
+            phase name): the phase-aware waypoint the oracle scores paths against.
+        extra_state: (unwrapped env, b) -> extra privileged entries.
+        env_kwargs: passed to ``gym.make``.
+    """
+
+    env_id: str
+    instruction: str
+    subtask: str
+    horizon: int
+    target: str
+    goal: str | None
+    camera: str = "base_camera"
+    goal_radius: float = 0.025
+    oracle: Callable[[dict], tuple[np.ndarray, float | None, str]] | None = None
+    extra_state: Callable[[Any, int], dict] | None = None
+    env_kwargs: dict = field(default_factory=dict)
+
+    # -------------------------------------------------------------- state
+    def goal_pos(self, env, b: int) -> np.ndarray | None:
+        if self.goal is None:
+            return None
+        return _pos(getattr(env, self.goal), b)
+
+    def state(self, env, b: int) -> dict[str, Any]:
+        """Privileged state of env ``b`` (the oracle's only input besides the candidates)."""
+        tgt = getattr(env, self.target)
+        s = {"tcp": _np(env.agent.tcp.pose.p[b]).astype(np.float64), "obj": _pos(tgt, b),
+             "obj_quat": _np(tgt.pose.q[b]), "goal": self.goal_pos(env, b),
+             "is_grasped": bool(_np(env.agent.is_grasping(tgt))[b]), "half_size": 0.02,
+             "task": self.env_id}
+        if self.extra_state is not None:
+            s.update(self.extra_state(env, b))
+        return s
+
+    def progress(self, env) -> torch.Tensor:
+        """(B,) task progress, higher is better: minus the object's distance to its goal (or TCP-object)."""
+        tgt = getattr(env, self.target)
+        if self.goal is not None:
+            return -torch.linalg.norm(tgt.pose.p - getattr(env, self.goal).pose.p, dim=-1)
+        return -torch.linalg.norm(env.agent.tcp.pose.p - tgt.pose.p, dim=-1)
+
+    def signals(self):
+        """MS-HAB per-step signals for :class:`~eve_gym.wrappers.EpisodeOutcome`."""
+        from eve_gym.tasks.signals import EventSignals
+
+        goal = None if self.goal is None else (lambda env: getattr(env, self.goal))
+        return EventSignals(target=self.target, goal=goal, goal_radius=self.goal_radius)
+
+    # -------------------------------------------------------------- verifier input
+    def verifier_input(self, env, b: int, info: dict, *, policy, decoder, mapper_factory,
+                       step: int | None = None) -> VerifierInput:
+        """Everything a verifier may use about env ``b`` now; renders the camera on demand."""
+        meta = policy.metadata
+        imgs = env.get_sensor_images()
+        if self.camera not in imgs:
+            raise KeyError(f"camera {self.camera!r} not among the env's sensors {sorted(imgs)}")
+        rgb = _np(imgs[self.camera]["rgb"][b]).astype(np.uint8)
+        params = env.get_sensor_params()[self.camera]
+        cam = {self.camera: {"intrinsic_cv": _np(params["intrinsic_cv"][b]).astype(np.float64),
+                             "extrinsic_cv": _np(params["extrinsic_cv"][b]).astype(np.float64)}}
+        tcp_pose = _np(env.agent.tcp.pose.raw_pose[b]).astype(np.float64)
+        qpos = _np(env.agent.robot.get_qpos()[b]).astype(np.float64)
+        base_pose = _np(env.agent.robot.pose.raw_pose[b]).astype(np.float64)
+        chunks = _np(info["eve"]["candidates"]["chunks"][b]).astype(np.float32)
+        future = chunks[:, meta.action_offset:]
+        paths = np.asarray(decoder(future, tcp_pose, qpos, base_pose), dtype=np.float32)
+        return VerifierInput(
+            instruction=self.instruction, images={self.camera: rgb}, camera_params=cam, tcp_pose=tcp_pose,
+            control_mode=meta.control_mode, action_low=np.asarray(meta.action_low, np.float32),
+            action_high=np.asarray(meta.action_high, np.float32), candidates=chunks, paths=paths,
+            gripper_index=meta.gripper_index, goal_pos=self.goal_pos(env, b),
+            primitive_mapper=mapper_factory(qpos, base_pose), state=self.state(env, b),
+            meta={"env_idx": b, "task": self.env_id, "step": step, "chunk_size": meta.chunk_size,
+                  "action_offset": meta.action_offset, "n_action_steps": meta.n_action_steps})
+
+    def with_kwargs(self, **env_kwargs) -> TaskAdapter:
+        return dataclasses.replace(self, env_kwargs={**self.env_kwargs, **env_kwargs})
+
+
+# ---------------------------------------------------------------------- oracle targets
+def _pick_then(state: dict, place: np.ndarray, release: bool) -> tuple[np.ndarray, float | None, str]:
+    """Phase machine shared by pick-and-place tasks: pre-grasp above, descend, close, carry, place."""
+    tcp, obj, half = state["tcp"], state["obj"], state["half_size"]
+    if not state["is_grasped"]:
+        xy = np.linalg.norm(tcp[:2] - obj[:2])
+        if xy > 0.01:
+            return obj + np.array([0, 0, 2.5 * half]), 1.0, "pre-grasp"
+        if tcp[2] > obj[2] + 0.005:
+            return obj.copy(), 1.0, "descend"
+        return obj.copy(), -1.0, "close"
+    if release and np.linalg.norm(obj - place) < 0.01:
+        return place.copy(), 1.0, "release"
+    return place.copy(), -1.0, "carry"
+
+
+def _pick_cube_oracle(state: dict):
+    return _pick_then(state, state["goal"], release=False)
+
+
+def _stack_cube_oracle(state: dict):
+    above_b = state["cubeB"] + np.array([0, 0, 2 * state["half_size"]])
+    return _pick_then(state, above_b, release=True)
+
+
+def _push_oracle(sign: float):
+    """Push (+1, toward +x goal) or pull (-1): get behind the cube at its height, then drive it."""
+    def oracle(state: dict):
+        tcp, obj, goal, half = state["tcp"], state["obj"], state["goal"], state["half_size"]
+        d = goal[:2] - obj[:2]
+        d = d / max(np.linalg.norm(d), 1e-6)
+        behind = obj.copy()
+        behind[:2] = obj[:2] - d * (half + 0.03)
+        behind[2] = obj[2]
+        if np.linalg.norm(tcp[:2] - behind[:2]) > 0.015 and np.dot(tcp[:2] - obj[:2], d) > -half:
+            above = behind + np.array([0, 0, 0.06])
+            return (above if tcp[2] < obj[2] + 0.04 else behind), -1.0, "reposition"
+        target = goal.copy()
+        target[:2] = goal[:2] - d * half
+        target[2] = obj[2]
+        return target, -1.0, "push" if sign > 0 else "pull"
+    return oracle
+
+
+def _stack_extra(env, b: int) -> dict:
+    return {"cubeB": _pos(env.cubeB, b)}
+
+
+TASKS: dict[str, TaskAdapter] = {}
+
+
+def register_task(task: TaskAdapter) -> TaskAdapter:
+    TASKS[task.env_id] = task
+    return task
+
+
+register_task(TaskAdapter("PickCube-v1", "pick up the red cube and move it to the green goal point", "pick", 150,
+                          "cube", "goal_site", oracle=_pick_cube_oracle))
+register_task(TaskAdapter("StackCube-v1", "pick up the red cube and stack it on top of the green cube", "place",
+                          250, "cubeA", "cubeB", oracle=_stack_cube_oracle, extra_state=_stack_extra))
+register_task(TaskAdapter("PushCube-v1", "push the cube into the red and white target region", "place", 100,
+                          "obj", "goal_region", goal_radius=0.1, oracle=_push_oracle(1.0)))
+register_task(TaskAdapter("PullCube-v1", "pull the cube back into the red and white target region", "place", 100,
+                          "obj", "goal_region", goal_radius=0.1, oracle=_push_oracle(-1.0)))
+
+
+def get_task(name: str) -> tuple[TaskAdapter, dict]:
+    """Adapter and shift spec for ``"<env id>"`` or ``"<env id>@<shift>"``.
+
+    Example:
+        >>> task, shift = get_task("PickCube-v1@qpos0.2")
+        >>> task.horizon, shift
+        (150, {'robot_init_qpos_noise': 0.2})
+    """
+    from eve_gym.tasks.shifts import parse_shift
+
+    env_id, _, shift_name = name.partition("@")
+    if env_id not in TASKS:
+        raise KeyError(f"unknown task {env_id!r}; known: {sorted(TASKS)}")
+    return TASKS[env_id], parse_shift(shift_name)
