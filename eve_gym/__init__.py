@@ -1,2 +1,25 @@
-"""eve_gym: test-time steering of frozen generative robot policies by zero-shot verifiers."""
+"""eve_gym: test-time steering of frozen generative robot policies by zero-shot verifiers.
+
+Public names are imported lazily so that ``import eve_gym`` stays cheap.
+"""
+from __future__ import annotations
+
 __version__ = "0.1.0"
+
+__all__ = ["__version__", "make_steered", "nominal_chunk", "make_env", "load_policy"]
+
+
+def __getattr__(name: str):
+    if name == "make_steered":
+        from eve_gym.stack import make_steered
+        return make_steered
+    if name == "nominal_chunk":
+        from eve_gym.wrappers import nominal_chunk
+        return nominal_chunk
+    if name == "make_env":
+        from eve_gym.envs import make_env
+        return make_env
+    if name == "load_policy":
+        from eve_gym.policies.factory import load_policy
+        return load_policy
+    raise AttributeError(f"module 'eve_gym' has no attribute {name!r}")

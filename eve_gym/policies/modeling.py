@@ -178,6 +178,7 @@ class GenerativeChunkPolicy(nn.Module):
         model.eval()
         card = folder / "card.json"
         model.card = json.loads(card.read_text()) if card.is_file() else {}
+        model.checkpoint_dir = str(folder)
         return model
 
 

@@ -93,8 +93,7 @@ class TaskAdapter:
         """MS-HAB per-step signals for :class:`~eve_gym.wrappers.EpisodeOutcome`."""
         from eve_gym.tasks.signals import EventSignals
 
-        goal = None if self.goal is None else (lambda env: getattr(env, self.goal))
-        return EventSignals(target=self.target, goal=goal, goal_radius=self.goal_radius)
+        return EventSignals(target=self.target, goal=self.goal, goal_radius=self.goal_radius)
 
     # -------------------------------------------------------------- verifier input
     def verifier_input(self, env, b: int, info: dict, *, policy, decoder, mapper_factory,

@@ -7,8 +7,6 @@ from typing import Any
 import numpy as np
 import sapien
 import torch
-from transforms3d.euler import euler2quat
-
 from mani_skill.agents.robots import Panda
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
@@ -22,6 +20,7 @@ __all__ = [
     "CloseDrawerEnv",
     "DrawerEnv",
     "OpenDrawerEnv",
+    "build_drawer_cabinet",
     "drawer_controller",
 ]
 
@@ -41,7 +40,9 @@ def _box(link: Any, centre: tuple[float, ...], half: tuple[float, ...], color: A
     """Adds one box as collision and visual to a link builder."""
     pose = sapien.Pose(p=list(centre))
     link.add_box_collision(pose=pose, half_size=list(half))
-    link.add_box_visual(pose=pose, half_size=list(half), material=sapien.render.RenderMaterial(base_color=color))
+    link.add_box_visual(
+        pose=pose, half_size=list(half), material=sapien.render.RenderMaterial(base_color=color)
+    )
 
 
 def build_drawer_cabinet(scene: Any, name: str = "cabinet") -> Articulation:
@@ -72,14 +73,24 @@ def build_drawer_cabinet(scene: Any, name: str = "cabinet") -> Articulation:
     _box(drawer, ((x0 + x1) / 2, 0, z0 + t / 2), ((x1 - x0) / 2, dw, t / 2), drawer_color)  # bottom
     _box(drawer, (x1 - t / 2, 0, z0 + side_h / 2), (t / 2, dw, side_h / 2), drawer_color)  # back
     for sign in (1, -1):
-        _box(drawer, ((x0 + x1) / 2, sign * (dw - t / 2), z0 + side_h / 2), ((x1 - x0) / 2, t / 2, side_h / 2), drawer_color)
+        _box(
+            drawer,
+            ((x0 + x1) / 2, sign * (dw - t / 2), z0 + side_h / 2),
+            ((x1 - x0) / 2, t / 2, side_h / 2),
+            drawer_color,
+        )
     _box(drawer, (x0 - HANDLE_HALF[0], 0, HANDLE_Z), HANDLE_HALF, handle_color)  # handle fin
     # The joint frame is the cabinet frame turned half a turn about z, so q > 0 slides the drawer
     # out along the cabinet's -x axis, towards the robot.
     turn = sapien.Pose(q=[0, 0, 0, 1])
     drawer.set_joint_name("drawer_joint")
     drawer.set_joint_properties(
-        type="prismatic", limits=[[0.0, TRAVEL]], pose_in_parent=turn, pose_in_child=turn, friction=0.0, damping=5.0
+        type="prismatic",
+        limits=[[0.0, TRAVEL]],
+        pose_in_parent=turn,
+        pose_in_child=turn,
+        friction=0.0,
+        damping=5.0,
     )
     return builder.build(name=name, fix_root_link=True)
 
@@ -111,7 +122,9 @@ class DrawerEnv(BaseEnv):
     xy_jitter = (0.03, 0.05)
     yaw_jitter = 0.15
 
-    def __init__(self, *args: Any, robot_uids: str = "panda", robot_init_qpos_noise: float = 0.02, **kwargs: Any):
+    def __init__(
+        self, *args: Any, robot_uids: str = "panda", robot_init_qpos_noise: float = 0.02, **kwargs: Any
+    ):
         self.robot_init_qpos_noise = robot_init_qpos_noise
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
@@ -119,7 +132,9 @@ class DrawerEnv(BaseEnv):
     def _default_sensor_configs(self) -> list[CameraConfig]:
         # from the robot's left, above and in front of the cabinet: sees the drawer front and tray
         pose = sapien_utils.look_at(eye=[-0.25, 0.5, 0.45], target=[0.05, 0.0, 0.08])
-        return [CameraConfig("base_camera", pose=pose, width=128, height=128, fov=np.pi / 2, near=0.01, far=100)]
+        return [
+            CameraConfig("base_camera", pose=pose, width=128, height=128, fov=np.pi / 2, near=0.01, far=100)
+        ]
 
     @property
     def _default_human_render_camera_configs(self) -> CameraConfig:
@@ -142,11 +157,16 @@ class DrawerEnv(BaseEnv):
             self.table_scene.initialize(env_idx)
             rng = self._batched_episode_rng[env_idx]
             jx, jy = self.xy_jitter
+            draws = np.stack(
+                [rng.uniform(-jx, jx), rng.uniform(-jy, jy), rng.uniform(-self.yaw_jitter, self.yaw_jitter)],
+                1,
+            )
+            draws = torch.as_tensor(draws, dtype=torch.float32, device=self.device)  # (b, 3): dx, dy, yaw
             xyz = torch.zeros((b, 3))
-            xyz[:, 0] = CABINET_XY[0] + torch.from_numpy(rng.uniform(-jx, jx)).float()
-            xyz[:, 1] = CABINET_XY[1] + torch.from_numpy(rng.uniform(-jy, jy)).float()
-            yaw = rng.uniform(-self.yaw_jitter, self.yaw_jitter)
-            quat = torch.from_numpy(np.stack([euler2quat(0, 0, a) for a in yaw])).float()
+            xyz[:, 0] = CABINET_XY[0] + draws[:, 0]
+            xyz[:, 1] = CABINET_XY[1] + draws[:, 1]
+            half_yaw = draws[:, 2] / 2  # a turn about z: q = (cos(yaw/2), 0, 0, sin(yaw/2)), wxyz
+            quat = torch.stack([half_yaw.cos(), 0 * half_yaw, 0 * half_yaw, half_yaw.sin()], 1)
             self.cabinet.set_pose(Pose.create_from_pq(p=xyz, q=quat))
             qmin, qmax = self._qlimits()
             start = qmax[env_idx] if self.start_open else qmin[env_idx]
@@ -169,8 +189,9 @@ class DrawerEnv(BaseEnv):
     @property
     def handle_pose(self) -> Pose:
         """(B,) world pose of the handle grasp point (the drawer link's orientation)."""
+        drawer = self.drawer.pose
         local = torch.tensor(HANDLE_GRASP_LOCAL, device=self.device, dtype=torch.float32)
-        return self.drawer.pose * Pose.create_from_pq(p=local[None])
+        return drawer * Pose.create_from_pq(p=local.expand(drawer.p.shape[0], 3))
 
     @property
     def open_direction(self) -> torch.Tensor:

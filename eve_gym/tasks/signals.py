@@ -19,7 +19,7 @@ ARTICULATION_KEYS: tuple[str, ...] = (
 """The joint keys copied from ``info`` (the drawer tasks' ``evaluate()``) when ``articulation``."""
 
 Target = str | Callable[[Any], Any]
-Goal = Callable[[Any], torch.Tensor]
+Goal = str | Callable[[Any], torch.Tensor]
 
 
 class EventSignals:
@@ -50,7 +50,8 @@ class EventSignals:
         target: The object the robot manipulates: the name of an attribute of the unwrapped env
             (``"cube"`` on PickCube-v1, ``"drawer"`` on the drawer tasks), else of an actor in
             ``scene.actors``; or a callable ``env -> Actor | Link`` (given the unwrapped env).
-        goal: Optional callable ``unwrapped env -> (B, 3)`` goal position; enables ``obj_at_goal``.
+        goal: Optional goal, which enables ``obj_at_goal``: a callable ``unwrapped env -> (B, 3)``
+            goal position, or the name of an env attribute (an actor) whose position is the goal.
         articulation: Copy the joint keys from ``info`` (the env must put them there).
         goal_radius: Radius in metres of the goal sphere (MS-HAB's 0.15 by default), a float or a
             callable ``unwrapped env -> float | (B,) tensor`` for a task-specific radius.
@@ -70,8 +71,8 @@ class EventSignals:
     ) -> None:
         if not (isinstance(target, str) or callable(target)):
             raise TypeError(f"`target` must be a str or a callable env -> Actor, got {target!r}")
-        if goal is not None and not callable(goal):
-            raise TypeError(f"`goal` must be None or a callable env -> (B, 3) tensor, got {goal!r}")
+        if goal is not None and not (isinstance(goal, str) or callable(goal)):
+            raise TypeError(f"`goal` must be None, a str or a callable env -> (B, 3), got {goal!r}")
         if not callable(goal_radius) and not float(goal_radius) > 0:
             raise ValueError(f"`goal_radius` must be > 0 or a callable, got {goal_radius!r}")
         self.target = target
@@ -128,7 +129,8 @@ class EventSignals:
         }
         if self.goal is not None:
             radius = self.goal_radius(base) if callable(self.goal_radius) else self.goal_radius
-            distance = torch.linalg.norm(target.pose.p - self.goal(base), dim=-1)
+            goal = getattr(base, self.goal).pose.p if isinstance(self.goal, str) else self.goal(base)
+            distance = torch.linalg.norm(target.pose.p - torch.as_tensor(goal, device=base.device), dim=-1)
             signals["obj_at_goal"] = distance <= torch.as_tensor(radius, device=distance.device)
         if self.articulation:
             signals.update(self._articulation_signals(info))

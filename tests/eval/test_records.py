@@ -208,7 +208,9 @@ def test_manifest_written_first_with_provenance(tmp_path):
     # The package here is a git checkout: the manifest must name its commit.
     repo = os.path.dirname(os.path.dirname(eve_gym.__file__))
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True).stdout.strip()
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True
+        ).stdout.strip()
     except OSError:
         head = ""
     if head:

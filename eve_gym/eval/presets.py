@@ -1,0 +1,67 @@
+"""Named evaluation presets (Python, not YAML): ``eve-eval --preset NAME``."""
+from __future__ import annotations
+
+import dataclasses
+
+from eve_gym.eval.config import ArmConfig, EvalConfig
+
+__all__ = ["PRESETS", "get_preset", "ARMS"]
+
+BASE = ArmConfig("base", triggers=("never",))
+PIVOT = ArmConfig("pivot", verifiers=("pivot",), weights=(1.0, 0.0))
+PRIMITIVE = ArmConfig("primitive", verifiers=("primitive",), weights=(0.0, 1.0))
+ENSEMBLE = ArmConfig("ensemble", verifiers=("pivot", "primitive"))
+
+#: arms selectable by name with --arms
+ARMS: dict[str, ArmConfig] = {a.name: a for a in [
+    BASE, PIVOT, PRIMITIVE, ENSEMBLE,
+    dataclasses.replace(ENSEMBLE, name="resample", guidance_scale=0.0),
+    dataclasses.replace(ENSEMBLE, name="override", incorporation="override"),
+    dataclasses.replace(ENSEMBLE, name="average", incorporation="average"),
+    dataclasses.replace(ENSEMBLE, name="select", incorporation="select"),
+    dataclasses.replace(ENSEMBLE, name="always", triggers=("always",)),
+    dataclasses.replace(ENSEMBLE, name="fixed_rate", triggers=("fixed_rate",)),
+    dataclasses.replace(ENSEMBLE, name="progress", triggers=("progress",)),
+    dataclasses.replace(ENSEMBLE, name="stac_or_progress", triggers=("stac", "progress")),
+    dataclasses.replace(ENSEMBLE, name="cumulative", mode="cumulative"),
+]}
+
+SHIFTED = ("PickCube-v1@qpos0.2", "PushCube-v1@qpos0.2")
+
+PRESETS: dict[str, EvalConfig] = {
+    # make demo: a few minutes on 2 cores
+    "demo": EvalConfig(tasks=("PickCube-v1@qpos0.2",), arms=(BASE, ENSEMBLE), episodes=12, workers=2,
+                       videos=1),
+    # Table-1-style comparison
+    "table1": EvalConfig(tasks=SHIFTED, arms=(BASE, PIVOT, PRIMITIVE, ENSEMBLE), episodes=100, workers=2),
+    # the first measured effect of steering and its controls (issue 7)
+    "steering": EvalConfig(tasks=SHIFTED, arms=(BASE, ENSEMBLE, ARMS["resample"], ARMS["fixed_rate"],
+                                                ARMS["always"]), episodes=100, workers=2),
+    "incorporators": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["average"], ARMS["override"],
+                                                         ARMS["select"]), episodes=100, workers=2),
+    "guidance": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[
+        dataclasses.replace(ENSEMBLE, name=f"w{w:g}", guidance_scale=w) for w in (0.5, 1, 2, 5, 10)]),
+        episodes=100, workers=2),
+    "paths": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[
+        dataclasses.replace(PIVOT, name=f"paths{n}", num_paths=n) for n in (3, 5, 7)]), episodes=100, workers=2),
+    "weights": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[
+        dataclasses.replace(ENSEMBLE, name=f"pivot{p:g}", weights=(p, 1 - p)) for p in (0.1, 0.3, 0.5, 0.7)]),
+        episodes=100, workers=2),
+    "triggers": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["cumulative"], ARMS["progress"],
+                                                    ARMS["stac_or_progress"], ARMS["fixed_rate"]),
+                           episodes=100, workers=2),
+    "oracle_error": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[
+        dataclasses.replace(ENSEMBLE, name=f"err{e:g}", oracle_error_rate=e) for e in (0.0, 0.25, 0.5, 1.0)]),
+        episodes=100, workers=2),
+    "cost": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["always"], ARMS["fixed_rate"]),
+                       episodes=100, workers=2),
+    # CI smoke: one task, two arms, two short episodes
+    "smoke": EvalConfig(tasks=("PickCube-v1@qpos0.2",), arms=(BASE, ENSEMBLE), episodes=2, num_candidates=8,
+                        workers=1),
+}
+
+
+def get_preset(name: str) -> EvalConfig:
+    if name not in PRESETS:
+        raise KeyError(f"unknown preset {name!r}; known: {sorted(PRESETS)}")
+    return PRESETS[name]

@@ -1,0 +1,196 @@
+"""Runs the episodes of an evaluation: builds each arm's stack, steps it, turns info into records."""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from eve_gym.eval.config import ArmConfig, EvalConfig
+from eve_gym.eval.records import make_record
+
+__all__ = ["ArmRuntime", "build_arm", "run_episode", "load_threshold"]
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_THRESHOLDS = {"per_step": 0.1, "cumulative": 1.0}
+
+
+def load_threshold(policy, mode: str, override: float | None, num_candidates: int) -> tuple[float, str]:
+    """The STAC threshold and where it came from (calibration.json beside the checkpoint)."""
+    if override is not None:
+        return float(override), "command line"
+    folder = getattr(policy, "checkpoint_dir", None)
+    path = Path(folder) / "calibration.json" if folder else None
+    if path is not None and path.is_file():
+        cal = json.loads(path.read_text())
+        if int(cal.get("num_candidates", num_candidates)) != num_candidates:
+            logger.warning("calibration at K=%s used with K=%s: the MMD floor (~2/K) differs",
+                           cal.get("num_candidates"), num_candidates)
+        return float(cal["thresholds"][mode]), str(path)
+    logger.warning("no calibration.json for this policy: using the default %s threshold %s",
+                   mode, DEFAULT_THRESHOLDS[mode])
+    return DEFAULT_THRESHOLDS[mode], "default (uncalibrated)"
+
+
+def _verifiers(arm: ArmConfig, cfg: EvalConfig, task, seed: int):
+    names, vs = [], []
+    if cfg.verifier.backend == "oracle":
+        from eve_gym.verifiers.oracle import OracleVerifier
+
+        for kind in arm.verifiers:
+            vs.append(OracleVerifier(kind, target_fn=task.oracle, num_paths=arm.num_paths, camera=task.camera,
+                                     error_rate=arm.oracle_error_rate, seed=seed))
+            names.append(f"oracle-{kind}")
+    else:
+        from eve_gym.verifiers.client import VLMClient
+        from eve_gym.verifiers.pivot import PivotVerifier
+        from eve_gym.verifiers.primitive import PrimitiveVerifier
+
+        v = cfg.verifier
+        for kind in arm.verifiers:
+            client = VLMClient(list(v.vlm_base_url), v.vlm_model, timeout_s=v.vlm_timeout_s,
+                               max_concurrency=v.vlm_max_concurrency, image_size=v.image_size)
+            vs.append(PivotVerifier(client, num_paths=arm.num_paths, camera=task.camera, seed=seed)
+                      if kind == "pivot" else PrimitiveVerifier(client, camera=task.camera, seed=seed))
+            names.append(vs[-1].name)
+    w = dict(zip(("pivot", "primitive"), arm.weights))
+    weights = {n: w[k] for n, k in zip(names, arm.verifiers)}
+    return vs, weights
+
+
+class ArmRuntime:
+    """An env + policy + stack for one (task, arm), reused across episodes in a worker."""
+
+    def __init__(self, task_name: str, arm: ArmConfig, cfg: EvalConfig, out_dir: str | None) -> None:
+        from eve_gym.envs import make_env
+        from eve_gym.policies.factory import default_checkpoint, load_policy
+        from eve_gym.stack import make_steered
+        from eve_gym.tasks.adapters import get_task
+        from eve_gym.tasks.shifts import apply_shift, env_kwargs
+
+        self.task, shift = get_task(task_name)
+        self.policy = load_policy(cfg.policy or default_checkpoint(self.task.env_id))
+        meta = self.policy.metadata
+        if meta.env_id != self.task.env_id:
+            logger.warning("policy trained on %s evaluated on %s", meta.env_id, self.task.env_id)
+        env = make_env(self.task.env_id, control_mode=meta.control_mode, max_episode_steps=self.task.horizon,
+                       sensor_size=cfg.verifier.sensor_size, **self.task.env_kwargs, **env_kwargs(shift))
+        env = apply_shift(env, shift)
+        self.threshold, self.threshold_source = load_threshold(self.policy, arm.mode, cfg.stac_threshold,
+                                                               cfg.num_candidates)
+        vs, weights = _verifiers(arm, cfg, self.task, cfg.seed)
+        audit = None
+        if vs and cfg.audit and out_dir:
+            from eve_gym.verifiers.audit import AuditLog
+
+            audit = AuditLog(Path(out_dir) / "verifier_calls" / f"{task_name.replace('@', '_')}__{arm.name}")
+        self.env = make_steered(env, self.policy, verifiers=vs, task=self.task, num_candidates=cfg.num_candidates,
+                                threshold=self.threshold * arm.threshold_scale, mode=arm.mode, triggers=arm.triggers,
+                                every=arm.every, weights=weights, incorporation=arm.incorporation,
+                                guidance_scale=arm.guidance_scale, guidance_steps=arm.guidance_steps,
+                                audit=audit, seed=cfg.seed)
+        self.arm, self.task_name, self.cfg = arm, task_name, cfg
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _f(x) -> float:
+    v = float(torch.as_tensor(x).reshape(-1)[0])
+    return v
+
+
+def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = None) -> dict[str, Any]:
+    """Runs one episode of ``rt``'s arm with seed ``cfg.seed + episode_id``; never raises."""
+    from eve_gym.wrappers import nominal_chunk
+
+    seed = rt.cfg.seed + episode_id
+    lat = {"sample_s": 0.0, "stac_s": 0.0, "verify_s": 0.0, "incorporate_s": 0.0, "env_s": 0.0, "total_s": 0.0}
+    t0 = time.perf_counter()
+    frames: list[np.ndarray] = []
+    try:
+        opts = {"reconfigure": True} if rt.cfg.reconfigure else None
+        obs, info = rt.env.reset(seed=seed, options=opts)
+        _add_timing(lat, info)
+        interventions = 0
+        while True:
+            if video_path is not None:
+                frames.append(_frame(rt, info))
+            obs, _, term, trunc, info = rt.env.step(nominal_chunk(info))
+            _add_timing(lat, info)
+            eve = info["eve"]
+            if "incorporation" in eve:
+                interventions = int(eve["incorporation"]["num_interventions"][0])
+            if bool(torch.as_tensor(term).any() or torch.as_tensor(trunc).any()):
+                break
+        ep, st = eve["episode"], eve["stac"]
+        v = eve.get("verifiers")
+        inc = eve.get("incorporation")
+        rec = make_record(
+            arm=rt.arm.name, task=rt.task_name, episode_id=episode_id, seed=seed,
+            success_once=bool(ep["success_once"][0]), success_at_end=bool(ep["success_at_end"][0]),
+            length=int(ep["episode_len"][0]), **{"return": _f(ep["return"])}, subtask=rt.task.subtask,
+            failure_label=(ep.get("labels") or [None])[0] or "unknown", events=list((ep.get("events") or [[]])[0] or []),
+            triggers=int(st["num_triggers"][0]), interventions=interventions,
+            verifier_calls=int(v["num_calls"][0]) if v else 0, abstentions=int(v["num_abstentions"][0]) if v else 0,
+            fallbacks=int(v["num_fallbacks"][0]) if v else 0, diverged=int(inc["num_diverged"][0]) if inc else 0,
+            stac_max=_f(st["max_score"]), stac_cum=_f(st["cumulative"]), latency=lat,
+            wall_s=time.perf_counter() - t0,
+            extra={"cumulative_force": _f(ep["cumulative_force"]), "threshold": rt.threshold})
+    except Exception as e:  # noqa: BLE001 - an env or verifier failure must not end the evaluation
+        logger.error("episode %s/%s/%d failed: %s", rt.task_name, rt.arm.name, episode_id, e)
+        rec = make_record(arm=rt.arm.name, task=rt.task_name, episode_id=episode_id, seed=seed,
+                          error=f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}",
+                          wall_s=time.perf_counter() - t0, latency=lat)
+        rt.broken = True
+    lat["total_s"] = time.perf_counter() - t0
+    if video_path is not None and frames:
+        _write_video(frames, video_path)
+    return rec
+
+
+def _add_timing(lat: dict, info: dict) -> None:
+    for k, v in info.get("eve", {}).get("timing", {}).items():
+        if k in lat and math.isfinite(v):
+            lat[k] += v
+
+
+def _frame(rt: ArmRuntime, info: dict) -> np.ndarray:
+    """The verifier camera now; at an intervention, the image the verifiers were sent."""
+    try:
+        outs = rt.env.get_wrapper_attr("last_outputs")
+    except AttributeError:
+        outs = {}
+    for o in outs.get(0, []):
+        if o.image_sent is not None:
+            return np.asarray(o.image_sent, np.uint8)
+    img = rt.env.unwrapped.get_sensor_images()[rt.task.camera]["rgb"][0]
+    frame = img.cpu().numpy().astype(np.uint8)
+    v = info["eve"].get("verifiers")
+    if v is not None and bool(v["_reference"][0]):
+        import cv2
+        frame = cv2.rectangle(frame.copy(), (1, 1), (frame.shape[1] - 2, frame.shape[0] - 2), (255, 200, 0), 3)
+    return frame
+
+
+def _write_video(frames: list[np.ndarray], path: str) -> None:
+    try:
+        import imageio.v2 as imageio
+
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        h = min(f.shape[0] for f in frames)
+        w = min(f.shape[1] for f in frames)
+        imageio.mimsave(path, [f[:h, :w] for f in frames], fps=4, macro_block_size=1)
+    except Exception:  # noqa: BLE001 - a video is a by-product: log, keep the results
+        logger.exception("could not write video %s", path)
+
+
+def build_arm(task_name: str, arm: ArmConfig, cfg: EvalConfig, out_dir: str | None) -> ArmRuntime:
+    return ArmRuntime(task_name, arm, cfg, out_dir)

@@ -1,0 +1,40 @@
+"""Loading policies: shipped checkpoints by name, checkpoint folders by path (lazy imports)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+__all__ = ["CHECKPOINT_DIR", "available_checkpoints", "load_policy", "default_checkpoint"]
+
+CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
+
+#: task -> shipped checkpoint used when none is named.
+DEFAULTS = {"PickCube-v1": "PickCube-v1-diffusion", "PushCube-v1": "PushCube-v1-diffusion",
+            "StackCube-v1": "StackCube-v1-diffusion"}
+
+
+def available_checkpoints() -> list[str]:
+    """Names of the checkpoints shipped with the package."""
+    return sorted(p.name for p in CHECKPOINT_DIR.glob("*") if (p / "config.json").is_file())
+
+
+def default_checkpoint(env_id: str) -> str:
+    if env_id not in DEFAULTS:
+        raise KeyError(f"no shipped checkpoint for {env_id!r}; shipped: {available_checkpoints()}")
+    return DEFAULTS[env_id]
+
+
+def load_policy(name_or_path: str):
+    """A shipped checkpoint by name (``"PickCube-v1-diffusion"``) or a checkpoint folder by path.
+
+    Raises:
+        eve_gym.policies.modeling.CheckpointError: missing files or shapes that do not match.
+    """
+    from eve_gym.policies.modeling import CheckpointError, GenerativeChunkPolicy
+
+    path = Path(name_or_path)
+    if not path.is_dir():
+        path = CHECKPOINT_DIR / name_or_path
+    if not path.is_dir():
+        raise CheckpointError(f"no checkpoint {name_or_path!r}: not a folder, and not among the shipped "
+                              f"checkpoints {available_checkpoints()}")
+    return GenerativeChunkPolicy.from_pretrained(path)

@@ -1,0 +1,96 @@
+"""``make_steered``: the canonical EVE stack around a ManiSkill3 env and a frozen policy."""
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from eve_gym.ops.projection import (EE_DELTA_POS_GAIN, JOINT_DELTA_POS_GAIN, PandaKinematics,
+                                    displacement_to_ee_actions, make_path_decoder)
+from eve_gym.wrappers import (CandidateSampling, ChunkExecution, EpisodeOutcome, GuidedIncorporation,
+                              STACMonitor, VerifierEnsemble)
+
+__all__ = ["make_steered", "primitive_mapper_factory"]
+
+logger = logging.getLogger(__name__)
+
+
+def primitive_mapper_factory(policy, kinematics: PandaKinematics | None = None):
+    """Returns ``factory(qpos, base_pose) -> mapper(displacement, gripper_cmd, H) -> (traj, mask)``.
+
+    The displacement is spread over the rows that will be executed next,
+    ``[action_offset, action_offset + n_action_steps)``; other rows are masked out.
+    """
+    meta = policy.metadata
+    off, n, a = meta.action_offset, meta.n_action_steps, meta.action_dim
+    gi = meta.gripper_index if meta.gripper_index is not None else -1
+
+    def factory(qpos: np.ndarray, base_pose: np.ndarray):
+        def mapper(disp, grip, h):
+            traj = np.zeros((h, a), np.float32)
+            mask = np.zeros((h, a), bool)
+            if meta.control_mode in ("pd_ee_delta_pos", "pd_ee_delta_pose"):
+                t, m = displacement_to_ee_actions(np.asarray(disp), n, gain=EE_DELTA_POS_GAIN,
+                                                  base_quat_wxyz=base_pose[3:], action_dim=a,
+                                                  gripper_index=gi, gripper_cmd=grip)
+            elif meta.control_mode == "pd_joint_delta_pos":
+                kin = kinematics or PandaKinematics()
+                t, m = kin.displacement_to_joint_actions(qpos, np.asarray(disp), n, base_pose, gripper_cmd=grip)
+            else:
+                raise ValueError(f"no primitive mapper for control mode {meta.control_mode!r}")
+            traj[off:off + n], mask[off:off + n] = np.asarray(t), np.asarray(m)
+            return traj, mask
+        return mapper
+    return factory
+
+
+def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, num_candidates: int = 40,
+                 threshold: float = 0.0, mode: str = "cumulative", triggers: Sequence[str] = ("stac",),
+                 every: int = 4, gamma: float | str | None = None, action_dims: Sequence[int] | None = None,
+                 weights: Mapping[str, float] | None = None, incorporation: str = "guided",
+                 guidance_scale: float = 1.0, guidance_steps: int | None = None, average_weight: float = 0.5,
+                 track_events: bool = True, audit=None, seed: int = 0) -> gym.Env:
+    """Wraps ``env`` (a batched ManiSkill3 env) and ``policy`` (a ChunkPolicy) into the EVE stack.
+
+    Order, innermost first: EpisodeOutcome -> ChunkExecution -> CandidateSampling -> STACMonitor
+    -> VerifierEnsemble -> GuidedIncorporation. With no ``verifiers`` the stack stops at the
+    monitor (the unsteered arm: same candidates, same scores, nothing changed). ``task`` (a
+    :class:`~eve_gym.tasks.adapters.TaskAdapter`) supplies the verifier inputs, the MS-HAB signals
+    and the progress trigger; by default it is looked up from the env id. Every wrapper is usable on
+    its own; each checks that what it reads is inside it.
+
+    Returns:
+        The outermost wrapper: ``reset`` / ``step(chunk (B, H, A))`` with ``info["eve"]`` filled.
+    """
+    meta = policy.metadata
+    if task is None:
+        from eve_gym.tasks.adapters import TASKS
+
+        task = TASKS.get(env.unwrapped.spec.id if env.unwrapped.spec else "")
+    if task is None and (verifiers or track_events):
+        raise ValueError("no task adapter for this env: pass `task=` (see eve_gym.tasks.adapters)")
+    signals = task.signals() if (track_events and task is not None) else None
+    env = EpisodeOutcome(env, subtask=task.subtask if task else None, signals=signals)
+    env = ChunkExecution(env, chunk_size=meta.chunk_size, n_action_steps=meta.n_action_steps,
+                         action_offset=meta.action_offset, n_obs_steps=meta.n_obs_steps)
+    env = CandidateSampling(env, policy, num_candidates=num_candidates, seed=seed)
+    progress_fn = task.progress if (task is not None and "progress" in triggers) else None
+    if action_dims is None and meta.gripper_index is not None:
+        action_dims = [i for i in range(meta.action_dim) if i != meta.gripper_index % meta.action_dim]
+    env = STACMonitor(env, threshold=threshold, n_action_steps=meta.n_action_steps, mode=mode, gamma=gamma,
+                      action_dims=action_dims, triggers=triggers, every=every, progress_fn=progress_fn)
+    if not verifiers:
+        return env
+    kin = PandaKinematics() if meta.control_mode == "pd_joint_delta_pos" else None
+    gain = JOINT_DELTA_POS_GAIN if kin is not None else EE_DELTA_POS_GAIN
+    decoder = make_path_decoder(meta.control_mode, gain=gain, kinematics=kin)
+    factory = primitive_mapper_factory(policy, kin)
+
+    def context_fn(unwrapped, b, info):
+        return task.verifier_input(unwrapped, b, info, policy=policy, decoder=decoder, mapper_factory=factory)
+
+    env = VerifierEnsemble(env, verifiers, context_fn=context_fn, weights=weights, audit=audit)
+    return GuidedIncorporation(env, policy, method=incorporation, guidance_scale=guidance_scale,
+                               guidance_steps=guidance_steps, average_weight=average_weight, seed=seed)
