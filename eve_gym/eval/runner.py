@@ -130,6 +130,7 @@ def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = Non
                 interventions = int(eve["incorporation"]["num_interventions"][0])
             if bool(torch.as_tensor(term).any() or torch.as_tensor(trunc).any()):
                 break
+        lat["total_s"] = time.perf_counter() - t0
         ep, st = eve["episode"], eve["stac"]
         v = eve.get("verifiers")
         inc = eve.get("incorporation")
@@ -145,12 +146,12 @@ def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = Non
             wall_s=time.perf_counter() - t0,
             extra={"cumulative_force": _f(ep["cumulative_force"]), "threshold": rt.threshold})
     except Exception as e:  # noqa: BLE001 - an env or verifier failure must not end the evaluation
+        lat["total_s"] = time.perf_counter() - t0
         logger.error("episode %s/%s/%d failed: %s", rt.task_name, rt.arm.name, episode_id, e)
         rec = make_record(arm=rt.arm.name, task=rt.task_name, episode_id=episode_id, seed=seed,
                           error=f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}",
                           wall_s=time.perf_counter() - t0, latency=lat)
         rt.broken = True
-    lat["total_s"] = time.perf_counter() - t0
     if video_path is not None and frames:
         _write_video(frames, video_path)
     return rec

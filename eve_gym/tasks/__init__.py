@@ -1,1 +1,9 @@
-"""eve_gym tasks: adapters (instructions, goals, cameras, horizons) and shift variants."""
+"""eve_gym tasks: adapters (instructions, goals, cameras, horizons), shift variants, offline tasks.
+
+Importing this package registers the offline articulated tasks ``OpenDrawer-v1`` and
+``CloseDrawer-v1`` (built from primitive shapes, no asset download).
+"""
+from eve_gym.tasks import drawer  # noqa: F401  (registers OpenDrawer-v1, CloseDrawer-v1)
+from eve_gym.tasks.adapters import TASKS, TaskAdapter, get_task, register_task
+
+__all__ = ["TASKS", "TaskAdapter", "get_task", "register_task"]

@@ -64,6 +64,8 @@ class TaskAdapter:
     oracle: Callable[[dict], tuple[np.ndarray, float | None, str]] | None = None
     extra_state: Callable[[Any, int], dict] | None = None
     env_kwargs: dict = field(default_factory=dict)
+    articulation: bool = False
+    """The task has an articulated target whose joint state the env's ``evaluate()`` reports."""
 
     # -------------------------------------------------------------- state
     def goal_pos(self, env, b: int) -> np.ndarray | None:
@@ -74,7 +76,9 @@ class TaskAdapter:
     def state(self, env, b: int) -> dict[str, Any]:
         """Privileged state of env ``b`` (the oracle's only input besides the candidates)."""
         tgt = getattr(env, self.target)
+        qpos = _np(env.agent.robot.get_qpos()[b])
         s = {"tcp": _np(env.agent.tcp.pose.p[b]).astype(np.float64), "obj": _pos(tgt, b),
+             "gripper_open": bool(qpos[-1] > 0.03),
              "obj_quat": _np(tgt.pose.q[b]), "goal": self.goal_pos(env, b),
              "is_grasped": bool(_np(env.agent.is_grasping(tgt))[b]), "half_size": 0.02,
              "task": self.env_id}
@@ -93,7 +97,8 @@ class TaskAdapter:
         """MS-HAB per-step signals for :class:`~eve_gym.wrappers.EpisodeOutcome`."""
         from eve_gym.tasks.signals import EventSignals
 
-        return EventSignals(target=self.target, goal=self.goal, goal_radius=self.goal_radius)
+        return EventSignals(target=self.target, goal=self.goal, goal_radius=self.goal_radius,
+                            articulation=self.articulation)
 
     # -------------------------------------------------------------- verifier input
     def verifier_input(self, env, b: int, info: dict, *, policy, decoder, mapper_factory,
@@ -190,6 +195,12 @@ register_task(TaskAdapter("PushCube-v1", "push the cube into the red and white t
                           "obj", "goal_region", goal_radius=0.1, oracle=_push_oracle(1.0)))
 register_task(TaskAdapter("PullCube-v1", "pull the cube back into the red and white target region", "place", 100,
                           "obj", "goal_region", goal_radius=0.1, oracle=_push_oracle(-1.0)))
+
+
+register_task(TaskAdapter("OpenDrawer-v1", "open the drawer by pulling its handle", "open", 200, "drawer", None,
+                          articulation=True))
+register_task(TaskAdapter("CloseDrawer-v1", "push the drawer closed", "close", 200, "drawer", None,
+                          articulation=True))
 
 
 def get_task(name: str) -> tuple[TaskAdapter, dict]:

@@ -1,0 +1,153 @@
+"""``eve-verify``: ask the verifiers once on a real scene, to check a prompt, a server or a decoder.
+
+Builds the task, runs the shipped policy unsteered for ``--step`` replans, samples K candidates,
+asks each chosen verifier once (concurrently) and writes to ``--out``:
+
+* ``camera.png``: the verifier camera as rendered;
+* ``pivot_overlay.png``: the ``--num-paths`` most diverse candidates drawn as coloured paths;
+* ``<verifier>_sent.png``: the image each VLM verifier was sent (with its overlays);
+* ``messages.json``: each verifier's message (choice, label, reasoning, parse status, latency,
+  endpoint, error, prompt, raw reply; the trajectory as a list).
+
+Examples::
+
+    eve-verify --task PickCube-v1@qpos0.2 --verifiers oracle --out outputs/verify
+    eve-verify --task PickCube-v1 --verifiers pivot primitive --vlm-base-url http://127.0.0.1:8000/v1 \
+        --vlm-model Qwen/Qwen2.5-VL-72B-Instruct --out outputs/verify
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["VerifyArgs", "main", "verify_once"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class VerifyArgs:
+    task: str = "PickCube-v1@qpos0.2"
+    verifiers: tuple[str, ...] = ("oracle",)
+    """Any of: pivot, primitive (VLM), oracle-pivot, oracle-primitive, oracle (= both oracle ones)."""
+    vlm_base_url: tuple[str, ...] = ("http://127.0.0.1:8000/v1",)
+    vlm_model: str = "Qwen/Qwen2.5-VL-72B-Instruct"
+    vlm_timeout_s: float = 60.0
+    policy: str | None = None
+    step: int = 3
+    """Replans of unsteered execution before the verifiers are asked."""
+    seed: int = 0
+    num_candidates: int = 40
+    num_paths: int = 5
+    sensor_size: int = 512
+    out: str = "outputs/verify"
+
+
+def _build_verifiers(args: VerifyArgs, task):
+    from eve_gym.verifiers.oracle import OracleVerifier
+
+    names = []
+    for v in args.verifiers:
+        names += ["oracle-pivot", "oracle-primitive"] if v == "oracle" else [v]
+    out = []
+    for n in names:
+        if n.startswith("oracle-"):
+            out.append(OracleVerifier(n.split("-", 1)[1], target_fn=task.oracle, num_paths=args.num_paths,
+                                      camera=task.camera, seed=args.seed))
+        elif n in ("pivot", "primitive"):
+            from eve_gym.verifiers.client import VLMClient
+            from eve_gym.verifiers.pivot import PivotVerifier
+            from eve_gym.verifiers.primitive import PrimitiveVerifier
+
+            client = VLMClient(list(args.vlm_base_url), args.vlm_model, timeout_s=args.vlm_timeout_s)
+            out.append(PivotVerifier(client, num_paths=args.num_paths, camera=task.camera, seed=args.seed)
+                       if n == "pivot" else PrimitiveVerifier(client, camera=task.camera, seed=args.seed))
+        else:
+            raise SystemExit(f"eve-verify: unknown verifier {n!r}")
+    return out
+
+
+def verify_once(args: VerifyArgs) -> list[dict]:
+    import cv2
+
+    from eve_gym.envs import make_env
+    from eve_gym.ops.projection import EE_DELTA_POS_GAIN, JOINT_DELTA_POS_GAIN, PandaKinematics, make_path_decoder
+    from eve_gym.policies.factory import default_checkpoint, load_policy
+    from eve_gym.stack import make_steered, primitive_mapper_factory
+    from eve_gym.tasks.adapters import get_task
+    from eve_gym.tasks.shifts import apply_shift, env_kwargs
+    from eve_gym.verifiers.pivot import render_pivot_image, select_diverse
+    from eve_gym.wrappers import nominal_chunk
+
+    task, shift = get_task(args.task)
+    policy = load_policy(args.policy or default_checkpoint(task.env_id))
+    meta = policy.metadata
+    env = make_env(task.env_id, control_mode=meta.control_mode, max_episode_steps=task.horizon,
+                   sensor_size=args.sensor_size, **env_kwargs(shift))
+    env = make_steered(apply_shift(env, shift), policy, task=task, num_candidates=args.num_candidates,
+                       triggers=("never",), track_events=False, seed=args.seed)
+    _, info = env.reset(seed=args.seed)
+    for _ in range(args.step):
+        _, _, term, trunc, info = env.step(nominal_chunk(info))
+        if bool(term.any() or trunc.any()):
+            break
+    kin = PandaKinematics() if meta.control_mode == "pd_joint_delta_pos" else None
+    decoder = make_path_decoder(meta.control_mode, gain=JOINT_DELTA_POS_GAIN if kin else EE_DELTA_POS_GAIN,
+                                kinematics=kin)
+    inp = task.verifier_input(env.unwrapped, 0, info, policy=policy, decoder=decoder,
+                              mapper_factory=primitive_mapper_factory(policy, kin), step=args.step)
+    verifiers = _build_verifiers(args, task)
+
+    async def ask():
+        try:
+            return await asyncio.gather(*[v.averify(inp) for v in verifiers])
+        finally:
+            for v in verifiers:
+                c = getattr(v, "client", None)
+                if c is not None and hasattr(c, "aclose"):
+                    await c.aclose()
+
+    outputs = asyncio.run(ask())
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    save = lambda name, img: cv2.imwrite(str(out / name), cv2.cvtColor(np.asarray(img, np.uint8), cv2.COLOR_RGB2BGR))
+    save("camera.png", inp.images[task.camera])
+    save("pivot_overlay.png", render_pivot_image(inp, select_diverse(inp.candidates, args.num_paths),
+                                                 camera=task.camera))
+    messages = []
+    for o in outputs:
+        if o.image_sent is not None:
+            save(f"{o.verifier}_sent.png", o.image_sent)
+        messages.append({"verifier": o.verifier, "choice": o.choice, "choice_label": o.choice_label,
+                         "abstained": o.abstained, "parse_status": o.parse_status, "reasoning": o.reasoning,
+                         "latency_s": o.latency_s, "endpoint": o.endpoint, "error": o.error, "prompt": o.prompt,
+                         "raw_reply": o.raw_reply,
+                         "trajectory": None if o.trajectory is None else np.asarray(o.trajectory).round(4).tolist()})
+    (out / "messages.json").write_text(json.dumps({"task": args.task, "step": args.step, "seed": args.seed,
+                                                   "state": {k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else v)
+                                                             for k, v in inp.state.items()},
+                                                   "messages": messages}, indent=2, default=str))
+    env.close()
+    return messages
+
+
+def main(argv: list[str] | None = None) -> None:
+    import tyro
+
+    logging.basicConfig(level=logging.WARNING)
+    torch.set_num_threads(1)
+    args = tyro.cli(VerifyArgs, args=argv, description=__doc__)
+    for m in verify_once(args):
+        print(f"{m['verifier']:18} -> {m['choice_label']:14} ({m['parse_status']}, {m['latency_s']:.2f} s)"
+              f"{'  error: ' + m['error'] if m['error'] else ''}")
+    print(f"wrote {Path(args.out).resolve()}")
+
+
+if __name__ == "__main__":
+    main()
