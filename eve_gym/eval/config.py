@@ -20,7 +20,8 @@ class ArmConfig:
         triggers: detectors composed with any-of: "stac", "progress", "fixed_rate", "always", "never".
         mode: STAC threshold on the "cumulative" score or the "per_step" score.
         every: replans between fixed-rate triggers.
-        num_paths: candidates drawn for the Pivot verifier (3, 5 or 7).
+        num_paths: candidates drawn for the Pivot verifier (3, 5 or 7; the oracle may score all K,
+            which with ``incorporation="select"`` and ``triggers=("always",)`` is the best-of-K ceiling).
         oracle_error_rate: probability the oracle answers at random (maps verifier accuracy to success).
     """
 
@@ -42,8 +43,8 @@ class ArmConfig:
         bad = [v for v in self.verifiers if v not in ("pivot", "primitive")]
         if bad:
             raise ValueError(f"`verifiers` must be a subset of ('pivot', 'primitive'), got {self.verifiers}")
-        if self.num_paths not in range(1, 8):
-            raise ValueError(f"`num_paths` must be in 1..7, got {self.num_paths}")
+        if not 1 <= self.num_paths <= 64:
+            raise ValueError(f"`num_paths` must be in 1..64 (the VLM Pivot draws at most 7), got {self.num_paths}")
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,9 @@ ARMS: dict[str, ArmConfig] = {a.name: a for a in [
     dataclasses.replace(ENSEMBLE, name="progress", triggers=("progress",)),
     dataclasses.replace(ENSEMBLE, name="stac_or_progress", triggers=("stac", "progress")),
     dataclasses.replace(ENSEMBLE, name="cumulative", mode="cumulative"),
+    # oracle best-of-K ceiling: the oracle scores all K candidates at every replan, the best is executed
+    ArmConfig("ceiling", verifiers=("pivot",), weights=(1.0, 0.0), incorporation="select", triggers=("always",),
+              num_paths=40),
 ]}
 
 SHIFTED = ("PickCube-v1@qpos0.2", "PushCube-v1@qpos0.2")
@@ -36,7 +39,11 @@ PRESETS: dict[str, EvalConfig] = {
     "table1": EvalConfig(tasks=SHIFTED, arms=(BASE, PIVOT, PRIMITIVE, ENSEMBLE), episodes=100, workers=2),
     # the first measured effect of steering and its controls (issue 7)
     "steering": EvalConfig(tasks=SHIFTED, arms=(BASE, ENSEMBLE, ARMS["resample"], ARMS["fixed_rate"],
-                                                ARMS["always"]), episodes=100, workers=2),
+                                                ARMS["always"], ARMS["ceiling"]), episodes=100, workers=2),
+    # base-policy success per task and shift variant (issue 6): base arm only, K = 8 to keep it cheap
+    "shifts": EvalConfig(tasks=tuple(f"{t}{s}" for t in ("PickCube-v1", "PushCube-v1", "StackCube-v1")
+                                     for s in ("", "@qpos0.1", "@qpos0.2", "@qpos0.3", "@anoise0.3", "@delay2")),
+                         arms=(BASE,), episodes=50, num_candidates=8, workers=2),
     "incorporators": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["average"], ARMS["override"],
                                                          ARMS["select"]), episodes=100, workers=2),
     "guidance": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[

@@ -7,9 +7,14 @@ __all__ = ["as_bool", "reset_index", "set_timing"]
 
 
 def as_bool(x, num_envs: int) -> torch.Tensor:
-    """Any flag (python bool, numpy, tensor) -> (B,) bool tensor."""
+    """Any flag (python bool, numpy, tensor) -> a new (B,) bool tensor (never a view of ``x``).
+
+    NOTE: a copy, because wrappers update their flags in place (a partial reset zeroes rows), and
+    that must not write through into a tensor the env returned to the caller.
+    """
     t = torch.as_tensor(x)
-    return t.reshape(-1).to(torch.bool).expand(num_envs).clone() if t.numel() == 1 else t.reshape(num_envs).bool()
+    return t.reshape(-1).to(torch.bool).expand(num_envs).clone() if t.numel() == 1 else \
+        t.reshape(num_envs).to(torch.bool, copy=True)
 
 
 def reset_index(options: dict | None, num_envs: int) -> torch.Tensor:

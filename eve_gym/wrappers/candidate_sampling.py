@@ -7,7 +7,7 @@ import gymnasium as gym
 import torch
 
 from eve_gym.keys import CANDIDATES, claim
-from eve_gym.wrappers._util import set_timing
+from eve_gym.wrappers._util import reset_index, set_timing
 
 __all__ = ["CandidateSampling", "nominal_chunk"]
 
@@ -29,6 +29,8 @@ class CandidateSampling(gym.Wrapper):
     reseeded by ``reset(seed=...)``, so candidates replay exactly, and two arms run on the same
     seed draw the same candidates until one of them changes the executed chunk. Cost: one batched
     denoising call per replan (DDIM-10, K = 40, 1.2 M-parameter UNet: ~0.1-0.2 s on 2 CPU cores).
+    A partial reset (``options["env_idx"]``) samples only the reset rows, in one call; the other
+    rows keep the candidates they are acting on.
 
     Reads:
         ``obs_history`` (B, O, D) from ChunkExecution.
@@ -50,6 +52,7 @@ class CandidateSampling(gym.Wrapper):
 
     Change logs:
         v0.1.0: added.
+        v0.1.0: a partial reset resamples only the reset rows.
     """
 
     def __init__(self, env: gym.Env, policy, *, num_candidates: int = 40, seed: int = 0) -> None:
@@ -70,7 +73,8 @@ class CandidateSampling(gym.Wrapper):
         if seed is not None:
             self.generator.manual_seed(int(seed))
         obs, info = self.env.reset(seed=seed, options=options)
-        self._sample(info)
+        idx = reset_index(options, self.num_envs)
+        self._sample(info, None if self.last_chunks is None or len(idx) == self.num_envs else idx)
         return obs, info
 
     def step(self, action):
@@ -78,10 +82,16 @@ class CandidateSampling(gym.Wrapper):
         self._sample(info)
         return obs, reward, term, trunc, info
 
-    def _sample(self, info: dict) -> None:
+    def _sample(self, info: dict, idx: torch.Tensor | None = None) -> None:
+        """Samples all rows, or (partial reset) only rows ``idx``, keeping the others' candidates."""
         t0 = time.perf_counter()
         hist = self.env.get_wrapper_attr("obs_history")
-        chunks = self.policy.sample(hist, self.num_candidates, generator=self.generator).float()
+        if idx is None:
+            chunks = self.policy.sample(hist, self.num_candidates, generator=self.generator).float()
+        else:
+            chunks = self.last_chunks.clone()
+            if len(idx):
+                chunks[idx] = self.policy.sample(hist[idx], self.num_candidates, generator=self.generator).float()
         self.last_chunks = chunks
         claim(info, CANDIDATES, {"chunks": chunks, "nominal": torch.zeros(self.num_envs, dtype=torch.long)},
               writer="CandidateSampling")

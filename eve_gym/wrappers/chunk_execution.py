@@ -49,7 +49,9 @@ class ChunkExecution(gym.Wrapper):
                         ("n_obs_steps", n_obs_steps)):
             if v < 1:
                 raise ValueError(f"`{name}` must be >= 1, got {v}")
-        if action_offset < 0 or action_offset + n_action_steps > chunk_size:
+        if action_offset < 0:
+            raise ValueError(f"`action_offset` must be >= 0, got {action_offset}")
+        if action_offset + n_action_steps > chunk_size:
             raise ValueError(f"`action_offset + n_action_steps` must be <= `chunk_size`, got "
                              f"{action_offset} + {n_action_steps} > {chunk_size}")
         super().__init__(env)

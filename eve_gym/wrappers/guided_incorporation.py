@@ -20,7 +20,8 @@ class GuidedIncorporation(gym.Wrapper):
 
     The reference computed on the observation the agent is acting on (the last ``reset``/``step``
     info) is applied in the next ``step(chunk)`` to the envs that have one; other envs execute the
-    agent's chunk unchanged. Methods:
+    agent's chunk unchanged. A partial reset (``options["env_idx"]``) replaces only the reset rows'
+    pending references; the other envs still get theirs applied. Methods:
 
     * ``"guided"``: re-denoise from fresh noise with guidance toward z (``policy.guided_sample``:
       guided DDIM/DDPM for diffusion, guided Euler for flow matching), ``guidance_scale`` /
@@ -67,6 +68,7 @@ class GuidedIncorporation(gym.Wrapper):
 
     Change logs:
         v0.1.0: added.
+        v0.1.0: a partial reset keeps the other envs' pending references.
     """
 
     def __init__(self, env: gym.Env, policy, *, method: str = "guided", guidance_scale: float = 1.0,
@@ -100,7 +102,7 @@ class GuidedIncorporation(gym.Wrapper):
         idx = reset_index(options, self.num_envs)
         self.num_interventions[idx] = 0
         self.num_diverged[idx] = 0
-        self._remember(info)
+        self._remember(info, idx)
         claim(info, INCORPORATION, self._empty(), writer="GuidedIncorporation")
         return obs, info
 
@@ -154,10 +156,18 @@ class GuidedIncorporation(gym.Wrapper):
         scale = ((high - low) / 2).clamp_min(1e-8)
         return ((chunk - (high + low) / 2) / scale).abs().amax(dim=(1, 2))
 
-    def _remember(self, info: dict) -> None:
+    def _remember(self, info: dict, idx: torch.Tensor | None = None) -> None:
+        """Keeps the references of ``info`` for the next step: all rows, or (partial reset) rows ``idx``."""
         v, c = info["eve"][VERIFIERS], info["eve"][CANDIDATES]
-        self._pending = {"has_ref": v["_reference"].clone(), "reference": v["reference"].clone(),
-                         "mask": v["mask"].clone(), "candidates": c["chunks"]}
+        new = {"has_ref": v["_reference"].clone(), "reference": v["reference"].clone(),
+               "mask": v["mask"].clone(), "candidates": c["chunks"].clone()}
+        if self._pending is None or idx is None or len(idx) == self.num_envs:
+            self._pending = new
+            return
+        for key, value in new.items():
+            # NOTE: the other rows keep their pending reference: their observation has not changed.
+            self._pending[key] = self._pending[key].clone()
+            self._pending[key][idx] = value[idx]
 
     def _empty(self) -> dict:
         b = self.num_envs

@@ -37,6 +37,10 @@ class STACMonitor(gym.Wrapper):
     computed whatever the triggers, so the unsteered arm still records them for AUROC. Thresholds
     calibrated at one K do not transfer to another K (the estimator's floor is ~2/K).
 
+    A reset scores nothing (no env step separates its candidates from the previous ones). A partial
+    reset (``options["env_idx"]``) changes only the reset rows: the other envs keep their sums,
+    counters and progress window, and are not triggered again by it (their last trigger stands).
+
     Reads:
         info["eve"]["candidates"]["chunks"] (B, K, H, A).
     Writes:
@@ -59,6 +63,7 @@ class STACMonitor(gym.Wrapper):
 
     Change logs:
         v0.1.0: added.
+        v0.1.0: a partial reset no longer scores, triggers or shifts the progress window of the other envs.
     """
 
     def __init__(self, env: gym.Env, *, threshold: float, n_action_steps: int,
@@ -121,7 +126,13 @@ class STACMonitor(gym.Wrapper):
         curr = info["eve"][CANDIDATES]["chunks"]
         b = self.num_envs
         score = torch.full((b,), float("nan"))
-        valid = self.has_prev.clone()
+        # NOTE: at a (partial) reset no env step separates `curr` from `prev`, so nothing is scored,
+        # and only the reset rows may trigger (the others were already decided at the last step).
+        active = torch.ones(b, dtype=torch.bool)
+        if first and reset_idx is not None:
+            active = torch.zeros(b, dtype=torch.bool)
+            active[reset_idx] = True
+        valid = self.has_prev & ~torch.as_tensor(first)
         if self.prev is not None and bool(valid.any()):
             s = stac_score(self.prev.float(), curr.float(), self.n_action_steps, gamma=self.gamma,
                            action_dims=self.action_dims)
@@ -136,7 +147,12 @@ class STACMonitor(gym.Wrapper):
                  else per_step_trigger(score, self.threshold))
             masks.append(m & valid)
         if "progress" in self.triggers:
-            self.progress.append(torch.as_tensor(self.progress_fn(self.env.unwrapped), dtype=torch.float32).reshape(b))
+            p = torch.as_tensor(self.progress_fn(self.env.unwrapped), dtype=torch.float32).reshape(b)
+            if first and self.progress and not bool(active.all()):
+                # partial reset: restart the reset rows' window in place; the others keep theirs
+                self.progress[-1] = torch.where(active, p, self.progress[-1])
+            else:
+                self.progress.append(p)
             masks.append(progress_stalled(torch.stack(self.progress, 1), self.progress_window,
                                           self.progress_min_delta))
         if "fixed_rate" in self.triggers:
@@ -145,7 +161,7 @@ class STACMonitor(gym.Wrapper):
             masks.append(torch.ones(b, dtype=torch.bool))
         if "never" in self.triggers:
             masks.append(torch.zeros(b, dtype=torch.bool))
-        triggered = any_of(*masks)
+        triggered = any_of(*masks) & active
         self.num_triggers += triggered.long()
         claim(info, STAC, {"score": score, "_score": valid, "cumulative": self.cumulative.clone(),
                            "max_score": self.max_score.clone(), "triggered": triggered,

@@ -31,7 +31,8 @@ class VerifierEnsemble(gym.Wrapper):
     :func:`eve_gym.ops.aggregation.aggregate` with per-verifier ``weights``; if every verifier
     abstains there is no reference and the base policy's chunk is executed (a counted *fallback*).
     Any failure (timeout, HTTP error, refused connection, bad JSON, invalid choice, an exception in
-    a verifier or in ``context_fn``) is a counted, logged abstention, never a crash.
+    a verifier or in ``context_fn``, an answer that is not a VerifierOutput or whose trajectory is
+    not (H, A)) is a counted, logged abstention, never a crash.
 
     Reads:
         info["eve"]["stac"]["triggered"] (B,) bool; info["eve"]["candidates"]["chunks"] (B, K, H, A).
@@ -67,6 +68,7 @@ class VerifierEnsemble(gym.Wrapper):
 
     Change logs:
         v0.1.0: added.
+        v0.1.0: an answer that is not a VerifierOutput, or not (H, A), is that verifier's abstention.
     """
 
     def __init__(self, env: gym.Env, verifiers: Sequence, *, context_fn: Callable,
@@ -152,6 +154,7 @@ class VerifierEnsemble(gym.Wrapper):
         set_timing(info, "verify_s", time.perf_counter() - t0)
 
     def _run_all(self, envs: list[int], info: dict) -> dict[int, list[VerifierOutput]]:
+        shape = tuple(info["eve"][CANDIDATES]["chunks"].shape[2:])
         inputs: dict[int, VerifierInput | None] = {}
         for env_i in envs:
             try:
@@ -166,7 +169,8 @@ class VerifierEnsemble(gym.Wrapper):
                 return abstain(v.name, "error", error=f"no verifier input: {err}")
             t = time.perf_counter()
             try:
-                return await asyncio.wait_for(v.averify(inp), self.timeout_s)
+                out = await asyncio.wait_for(v.averify(inp), self.timeout_s)
+                return _checked(out, v.name, shape, time.perf_counter() - t)
             except asyncio.TimeoutError:
                 return abstain(v.name, "error", error=f"timed out after {self.timeout_s} s",
                                latency_s=time.perf_counter() - t)
@@ -197,3 +201,14 @@ class VerifierEnsemble(gym.Wrapper):
                     except OSError:
                         logger.exception("could not write the verifier audit record")
         return results
+
+
+def _checked(out, name: str, shape: tuple[int, ...], latency_s: float) -> VerifierOutput:
+    """``out`` if it is a usable answer; otherwise an abstention saying what was wrong with it."""
+    if not isinstance(out, VerifierOutput):
+        return abstain(name, "error", error=f"returned {type(out).__name__}, not a VerifierOutput",
+                       latency_s=latency_s)
+    if not out.abstained and np.shape(out.trajectory) != shape:
+        return abstain(name, "error", error=f"trajectory must be {shape}, got {np.shape(out.trajectory)}",
+                       latency_s=out.latency_s, raw_reply=out.raw_reply, prompt=out.prompt)
+    return out

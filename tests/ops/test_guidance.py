@@ -1,0 +1,194 @@
+"""Tests for eve_gym.ops.guidance: the guided rules, RTC's weight, DDIM's error factor, step masks."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from diffusers import DDIMScheduler
+
+from eve_gym.eval.config import ArmConfig
+from eve_gym.ops.guidance import (
+    ddim_error_factor,
+    guided_epsilon,
+    guided_step_mask,
+    guided_velocity,
+    rtc_guidance_weight,
+)
+
+NUM_TRAIN_TIMESTEPS, NUM_INFERENCE_STEPS = 100, 10  # the project's PolicyConfig defaults
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Other jobs share this machine's cores; keep torch to one thread."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def _ddim() -> DDIMScheduler:
+    """The inference scheduler DiffusionPolicy builds from the default PolicyConfig."""
+    s = DDIMScheduler(num_train_timesteps=NUM_TRAIN_TIMESTEPS, beta_schedule="squaredcos_cap_v2",
+                      prediction_type="epsilon", clip_sample=False, set_alpha_to_one=True)
+    s.set_timesteps(NUM_INFERENCE_STEPS)
+    return s
+
+
+def _alpha_pairs(s: DDIMScheduler) -> list[tuple[float, float]]:
+    """(alpha_bar_t, alpha_bar_prev) of every inference step, in execution order, as DDIM's step reads them."""
+    ratio = s.config.num_train_timesteps // s.num_inference_steps
+    pairs = []
+    for t in s.timesteps.tolist():
+        prev = t - ratio
+        ab_prev = float(s.alphas_cumprod[prev]) if prev >= 0 else float(s.final_alpha_cumprod)
+        pairs.append((float(s.alphas_cumprod[t]), ab_prev))
+    return pairs
+
+
+def _factors(guidance_scale: float) -> list[float]:
+    return [ddim_error_factor(ab, ab_prev, guidance_scale) for ab, ab_prev in _alpha_pairs(_ddim())]
+
+
+# --------------------------------------------------------------------------------------------
+# guided_epsilon / guided_velocity
+# --------------------------------------------------------------------------------------------
+
+
+def test_guided_epsilon_adds_scaled_gradient():
+    eps, x, z = torch.tensor([0.1, -0.2]), torch.tensor([1.0, 2.0]), torch.tensor([0.0, 3.0])
+    torch.testing.assert_close(guided_epsilon(eps, x, z, 2.0), torch.tensor([2.1, -2.2]))
+
+
+def test_guided_epsilon_scale_zero_returns_input_unchanged():
+    eps = torch.randn(3, 4, 2, generator=torch.Generator().manual_seed(0))
+    assert guided_epsilon(eps, torch.ones_like(eps), torch.zeros_like(eps), 0.0) is eps
+
+
+def test_guided_epsilon_mask_limits_guidance():
+    eps, x, z = torch.zeros(2, 3), torch.ones(2, 3), torch.zeros(2, 3)
+    mask = torch.tensor([[True, False, True], [False, False, False]])
+    out = guided_epsilon(eps, x, z, 1.5, mask)
+    torch.testing.assert_close(out, 1.5 * mask.float())
+
+
+def test_guided_velocity_matches_formula():
+    """v' = v - gamma (1 - tau) (A_tau + (1 - tau) v - A_ref)  (EVE App. D, Eq. 12-14)."""
+    g = torch.Generator().manual_seed(1)
+    v, x, z = (torch.randn(4, 3, generator=g) for _ in range(3))
+    tau, gamma = 0.3, 1.7
+    expected = v - gamma * (1 - tau) * (x + (1 - tau) * v - z)
+    torch.testing.assert_close(guided_velocity(v, x, tau, z, gamma), expected)
+
+
+def test_guided_velocity_scale_zero_and_mask():
+    v = torch.randn(2, 3, generator=torch.Generator().manual_seed(2))
+    assert guided_velocity(v, torch.ones(2, 3), 0.5, torch.zeros(2, 3), 0.0) is v
+    out = guided_velocity(v, torch.ones(2, 3), 0.5, torch.zeros(2, 3), 3.0, torch.zeros(2, 3, dtype=torch.bool))
+    assert torch.equal(out, v)
+
+
+def test_guided_velocity_at_data_time_is_unguided():
+    """At tau = 1 the clean estimate is the sample itself and (1 - tau) = 0: no pull."""
+    v = torch.randn(5, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(guided_velocity(v, torch.zeros(5), 1.0, torch.ones(5), 10.0), v)
+
+
+# --------------------------------------------------------------------------------------------
+# rtc_guidance_weight
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("tau", "expected"), [(0.2, 4.25), (0.8, 4.25), (0.5, 2.0), (0.0, 5.0), (1.0, 5.0),
+                                               (0.05, 5.0), (0.99, 5.0), (-0.1, 5.0), (1.5, 5.0)])
+def test_rtc_guidance_weight_values(tau, expected):
+    assert rtc_guidance_weight(tau) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("tau", [0.15, 0.3, 0.5, 0.7, 0.85])
+def test_rtc_guidance_weight_matches_rtc_form(tau):
+    """Real-Time Chunking (Black et al. 2025, Eq. 5): min(beta, ((1 - tau) / tau) / r^2),
+    r^2 = (1 - tau)^2 / (tau^2 + (1 - tau)^2)."""
+    r2 = (1 - tau) ** 2 / (tau**2 + (1 - tau) ** 2)
+    assert rtc_guidance_weight(tau, beta_max=100.0) == pytest.approx(((1 - tau) / tau) / r2)
+
+
+def test_rtc_guidance_weight_beta_max_clips():
+    assert rtc_guidance_weight(0.5, beta_max=1.0) == 1.0
+    assert rtc_guidance_weight(0.0, beta_max=2.5) == 2.5
+
+
+# --------------------------------------------------------------------------------------------
+# ddim_error_factor
+# --------------------------------------------------------------------------------------------
+
+
+def test_ddim_error_factor_unguided_is_signal_ratio():
+    assert ddim_error_factor(0.25, 0.64, 0.0) == pytest.approx(math.sqrt(0.64 / 0.25))
+
+
+def test_ddim_error_factor_matches_scheduler_step():
+    """The factor is exact for a denoiser whose eps does not depend on the sample: one guided
+    ``DDIMScheduler.step`` maps a deviation d from z to f * d (eps and z terms cancel in the difference)."""
+    s = _ddim()
+    g = torch.Generator().manual_seed(0)
+    z, d, eps = (torch.randn(1, 16, 4, generator=g, dtype=torch.float64) for _ in range(3))
+    for w in (0.0, 1.0, 2.0, 5.0):
+        for t, (ab, ab_prev) in zip(s.timesteps, _alpha_pairs(s)):
+            def step(x):
+                return s.step(guided_epsilon(eps, x, z, w), t, x, eta=0.0).prev_sample
+            got = step(z + d) - step(z)
+            torch.testing.assert_close(got, ddim_error_factor(ab, ab_prev, w) * d, rtol=1e-5, atol=1e-7)
+
+
+def test_ddim_error_factor_below_one_for_default_guidance():
+    """The eval defaults (ArmConfig: scale 2, last 6 of 10 DDIM steps) contract on every guided step."""
+    arm = ArmConfig()
+    guided = guided_step_mask(NUM_INFERENCE_STEPS, arm.guidance_steps)
+    factors = _factors(arm.guidance_scale)
+    assert all(abs(f) < 1 for f, on in zip(factors, guided) if on), factors
+
+
+@pytest.mark.parametrize("w", [1.0, 2.0, 3.0, 5.0, 8.0])
+def test_ddim_error_factor_last_six_steps_contract_from_one_to_eight(w):
+    """Every one of the last 6 steps contracts for 1 <= w <= 8. Below w ~ 0.8 the pull is too weak to
+    beat the schedule's own growth (w = 0.5: f = 1.009 at t = 40); at w = 10 it overshoots
+    (t = 50: f = -1.095), where the measured distance stops shrinking (tests/policies/test_diffusion.py)."""
+    assert all(abs(f) < 1 for f in _factors(w)[-6:])
+    assert abs(_factors(10.0)[-6]) > 1
+    assert _factors(0.5)[-6] > 1
+
+
+def test_ddim_error_factor_first_steps_amplify():
+    """The unguided first step of squaredcos_cap_v2 amplifies deviations (f = 2.09 at t = 90), and
+    strong guidance there overshoots: |f| = 3.5 at w = 5 and 9.0 at w = 10 on the first step. Guiding
+    all 10 steps at w >= 10 diverged in the measurements (the product of |f| is ~20)."""
+    assert _factors(0.0)[0] == pytest.approx(2.087, abs=1e-3)
+    assert all(f > 1 for f in _factors(0.0)[:-1])
+    assert abs(_factors(5.0)[0]) > 3
+    assert math.prod(abs(f) for f in _factors(10.0)) > 10
+    assert math.prod(abs(f) for f in _factors(5.0)) < 1e-3
+
+
+# --------------------------------------------------------------------------------------------
+# guided_step_mask
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("n", "steps", "expected"), [
+    (4, None, [True] * 4),
+    (4, 2, [False, False, True, True]),
+    (4, 0, [False] * 4),
+    (4, 4, [True] * 4),
+    (4, 9, [True] * 4),
+    (1, 1, [True]),
+])
+def test_guided_step_mask(n, steps, expected):
+    assert guided_step_mask(n, steps) == expected
+
+
+def test_guided_step_mask_rejects_negative():
+    with pytest.raises(ValueError, match="`guidance_steps` must be >= 0"):
+        guided_step_mask(10, -1)

@@ -1,0 +1,191 @@
+"""Tests for checkpoint I/O: save/load round trips, CheckpointError messages, and shipped checkpoints."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from eve_gym.policies import factory
+from eve_gym.policies.configuration import PolicyConfig
+from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from eve_gym.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
+from eve_gym.policies.modeling import CheckpointError, GenerativeChunkPolicy
+from eve_gym.policies.normalize import MinMaxNormalizer
+
+D_RAW, A = 6, 2
+SHIPPED = factory.available_checkpoints()  # collected once, so the parametrized ids are the names
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Other jobs share this machine's cores; keep torch to one thread."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def make_policy(policy_type: str = "diffusion") -> GenerativeChunkPolicy:
+    """A tiny policy with non-trivial normalisers and a kept subset of the observation."""
+    cfg = PolicyConfig(policy_type=policy_type, obs_dim_raw=D_RAW, obs_keep=[0, 2, 3, 5], action_dim=A,
+                       action_low=[-1.0, -0.5], action_high=[1.0, 0.5], down_dims=[8, 16], num_inference_steps=4)
+    torch.manual_seed(0)
+    cls = DiffusionPolicy if policy_type == "diffusion" else FlowMatchingPolicy
+    obs_n = MinMaxNormalizer(torch.tensor([-2.0, -1.0, 0.0, 0.5]), torch.tensor([2.0, 3.0, 1.0, 0.6]))
+    act_n = MinMaxNormalizer(torch.tensor([-0.8, -0.3]), torch.tensor([0.6, 0.4]))
+    return cls(cfg, obs_n, act_n).eval()
+
+
+@pytest.fixture
+def saved(tmp_path: Path) -> Path:
+    folder = tmp_path / "ckpt"
+    make_policy().save_pretrained(folder)
+    return folder
+
+
+def _edit_config(folder: Path, **changes) -> None:
+    path = folder / "config.json"
+    data = json.loads(path.read_text())
+    data.update(changes)
+    path.write_text(json.dumps(data))
+
+
+# --------------------------------------------------------------------------------------------
+# round trip
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("policy_type", ["diffusion", "flow_matching"])
+def test_save_load_round_trip_samples_bitwise(tmp_path, policy_type):
+    policy = make_policy(policy_type)
+    policy.save_pretrained(tmp_path / "p")
+    assert sorted(p.name for p in (tmp_path / "p").iterdir()) == ["config.json", "model.safetensors"]
+    loaded = GenerativeChunkPolicy.from_pretrained(tmp_path / "p")
+    assert type(loaded) is type(policy)
+    assert loaded.config == policy.config and loaded.metadata == policy.metadata
+    assert not loaded.training
+    assert loaded.card == {} and loaded.checkpoint_dir == str(tmp_path / "p")
+    obs = torch.randn(2, 2, D_RAW, generator=torch.Generator().manual_seed(1))
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    assert torch.equal(policy.sample(obs, 3, generator=g1), loaded.sample(obs, 3, generator=g2))
+    z = torch.zeros(2, 16, A)
+    assert torch.equal(policy.guided_sample(obs, z, guidance_scale=2.0, generator=torch.Generator().manual_seed(4)).actions,
+                       loaded.guided_sample(obs, z, guidance_scale=2.0, generator=torch.Generator().manual_seed(4)).actions)
+
+
+def test_round_trip_restores_normalizers(saved):
+    loaded = GenerativeChunkPolicy.from_pretrained(saved)
+    torch.testing.assert_close(loaded.action_normalizer.low, torch.tensor([-0.8, -0.3]))
+    torch.testing.assert_close(loaded.obs_normalizer.high, torch.tensor([2.0, 3.0, 1.0, 0.6]))
+    assert loaded.obs_keep.tolist() == [0, 2, 3, 5]
+
+
+def test_from_pretrained_reads_card_and_subclass(saved):
+    (saved / "card.json").write_text(json.dumps({"seed": 0, "eval": {"success_rate": 0.5}}))
+    loaded = DiffusionPolicy.from_pretrained(saved)
+    assert loaded.card["eval"]["success_rate"] == 0.5
+
+
+def test_load_policy_by_path(saved):
+    assert isinstance(factory.load_policy(str(saved)), DiffusionPolicy)
+
+
+# --------------------------------------------------------------------------------------------
+# CheckpointError
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["config.json", "model.safetensors"])
+def test_missing_file_names_it(saved, name):
+    (saved / name).unlink()
+    with pytest.raises(CheckpointError, match=f"is missing {name}"):
+        GenerativeChunkPolicy.from_pretrained(saved)
+
+
+def test_unknown_config_field_names_it(saved):
+    _edit_config(saved, bogus_field=1)
+    with pytest.raises(CheckpointError, match=r"config\.json: unknown policy config fields: \['bogus_field'\]"):
+        GenerativeChunkPolicy.from_pretrained(saved)
+
+
+def test_wrong_shapes_name_the_mismatch(saved):
+    _edit_config(saved, down_dims=[16, 32])
+    with pytest.raises(CheckpointError, match=r"does not match config\.json: shape mismatch .*file \(8, 2, 5\) "
+                                              r"vs config \(16, 2, 5\)"):
+        GenerativeChunkPolicy.from_pretrained(saved)
+
+
+def test_extra_level_names_missing_keys(saved):
+    _edit_config(saved, down_dims=[8, 16, 32])
+    with pytest.raises(CheckpointError, match=r"does not match config\.json: missing \["):
+        GenerativeChunkPolicy.from_pretrained(saved)
+
+
+@pytest.mark.parametrize(("content", "match"), [
+    ("{not json", "is not valid JSON"),
+    (json.dumps({"chunk_size": 0}), "`chunk_size` must be >= 1, got 0"),
+    (json.dumps({"policy_type": "gan"}), "`policy_type` must be 'diffusion' or 'flow_matching'"),
+])
+def test_bad_config_content(saved, content, match):
+    (saved / "config.json").write_text(content)
+    with pytest.raises(CheckpointError, match=match):
+        GenerativeChunkPolicy.from_pretrained(saved)
+
+
+def test_unreadable_weights(saved):
+    (saved / "model.safetensors").write_bytes(b"\x00\x01 not a safetensors file")
+    with pytest.raises(CheckpointError, match="model.safetensors is unreadable"):
+        GenerativeChunkPolicy.from_pretrained(saved)
+
+
+def test_wrong_subclass(saved):
+    with pytest.raises(CheckpointError, match="holds a diffusion policy, not FlowMatchingPolicy"):
+        FlowMatchingPolicy.from_pretrained(saved)
+
+
+def test_load_policy_unknown_name():
+    with pytest.raises(CheckpointError, match="no checkpoint 'NoSuchTask-v0-diffusion'"):
+        factory.load_policy("NoSuchTask-v0-diffusion")
+
+
+# --------------------------------------------------------------------------------------------
+# shipped checkpoints (eve_gym/checkpoints/*/)
+# --------------------------------------------------------------------------------------------
+
+if SHIPPED:
+
+    @pytest.mark.parametrize("name", SHIPPED)
+    def test_shipped_checkpoint_loads_and_samples(name):
+        policy = factory.load_policy(name)
+        folder = factory.CHECKPOINT_DIR / name
+        assert (folder / "card.json").is_file(), f"{folder} has no card.json (training command, seeds, success)"
+        meta = policy.metadata
+        assert meta.env_id == policy.config.env_id and meta.action_dim == len(meta.action_low)
+        obs = torch.zeros(1, meta.n_obs_steps, policy.config.obs_dim_raw)
+        out = policy.sample(obs, 2, generator=torch.Generator().manual_seed(0))
+        assert out.shape == (1, 2, meta.chunk_size, meta.action_dim) and torch.isfinite(out).all()
+
+    @pytest.mark.sim
+    @pytest.mark.parametrize("name", SHIPPED)
+    def test_shipped_checkpoint_rollout(name):
+        from eve_gym.policies.rollout import evaluate_policy
+
+        policy = factory.load_policy(name)
+        res = evaluate_policy(policy, policy.metadata.env_id, num_episodes=1, seed=0, max_episode_steps=16)
+        assert res["num_episodes"] == 1 and len(res["success_once"]) == 1
+        assert 1 <= res["lengths"][0] <= 16
+        assert 0.0 <= res["success_rate"] <= 1.0
+
+else:
+
+    def test_shipped_checkpoints_listed():
+        """No checkpoint is shipped yet; EVE_REQUIRE_CHECKPOINTS=1 (release CI) turns that into a failure."""
+        if os.environ.get("EVE_REQUIRE_CHECKPOINTS") == "1":
+            pytest.fail(f"EVE_REQUIRE_CHECKPOINTS=1 but no checkpoint folder with a config.json exists under "
+                        f"{factory.CHECKPOINT_DIR}; train one with `eve-train` and copy its best/ folder there")
+        assert factory.available_checkpoints() == []
+        assert isinstance(factory.available_checkpoints(), list)

@@ -1,0 +1,226 @@
+"""Tests for eve_gym.wrappers.GuidedIncorporation: guided / average / override / select, counters, order."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
+from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
+from eve_gym.wrappers import (CandidateSampling, ChunkExecution, GuidedIncorporation, STACMonitor,
+                              VerifierEnsemble, nominal_chunk)
+
+H, N_ACT, A, K = 4, 2, 2, 6
+#: a recognisable reference inside the action bounds: row h is (0.1 h - 0.2, 0.3 - 0.1 h)
+REF = np.stack([0.1 * np.arange(H) - 0.2, 0.3 - 0.1 * np.arange(H)], axis=1).astype(np.float32)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+class RecordSteps(gym.Wrapper):
+    """Keeps the action of every per-step call (FakeChunkEnv echoes it into info["action"])."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.actions: list[torch.Tensor] = []
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.actions.append(out[4]["action"].clone())
+        return out
+
+    def executed(self, last: int = N_ACT) -> torch.Tensor:
+        """(B, last, A): the rows executed by the last chunk."""
+        return torch.stack(self.actions[-last:], dim=1)
+
+
+class RefVerifier:
+    """Answers ``reference`` (H, A) for every env, or abstains."""
+
+    uses_candidates = False
+
+    def __init__(self, reference: np.ndarray = REF, *, name: str = "ref", abstains: bool = False,
+                 mask: np.ndarray | None = None) -> None:
+        self.name, self.reference, self.abstains, self.mask = name, reference, abstains, mask
+
+    async def averify(self, inp):
+        if self.abstains:
+            return abstain(self.name, "abstain")
+        return VerifierOutput(self.name, self.reference.copy(), mask=self.mask, choice=0)
+
+
+def ctx(env, b, info):
+    return VerifierInput("", {}, {}, np.zeros(7), "fake", -np.ones(A), np.ones(A), meta={"env_idx": b})
+
+
+def make(method: str = "override", *, verifier=None, policy=None, num_envs: int = 1, n_obs_steps: int = 1,
+         **kw):
+    policy = policy or ScriptedPolicy(chunk_size=H, n_action_steps=N_ACT, n_obs_steps=n_obs_steps)
+    rec = RecordSteps(FakeChunkEnv(num_envs=num_envs))
+    env = ChunkExecution(rec, chunk_size=H, n_action_steps=N_ACT, action_offset=n_obs_steps - 1,
+                         n_obs_steps=n_obs_steps)
+    env = STACMonitor(CandidateSampling(env, policy, num_candidates=K), threshold=0.0, n_action_steps=N_ACT,
+                      triggers=("always",))
+    env = VerifierEnsemble(env, [verifier or RefVerifier()], context_fn=ctx)
+    return GuidedIncorporation(env, policy, method=method, **kw), rec, policy
+
+
+def inc(info: dict) -> dict:
+    return info["eve"]["incorporation"]
+
+
+def test_guided_incorporation_override_executes_exactly_the_reference():
+    env, rec, _ = make("override", num_envs=2)
+    _, info = env.reset(seed=0)
+    assert inc(info)["applied"].tolist() == [False, False]  # nothing executed yet
+    _, _, _, _, info = env.step(nominal_chunk(info))
+    torch.testing.assert_close(rec.executed(), torch.as_tensor(REF[:N_ACT]).expand(2, N_ACT, A), rtol=0, atol=0)
+    assert inc(info)["applied"].tolist() == [True, True]
+    torch.testing.assert_close(inc(info)["ref_distance"], torch.zeros(2))
+
+
+def test_guided_incorporation_override_respects_the_reference_mask():
+    mask = np.zeros((H, A), bool)
+    mask[:, 0] = True
+    env, rec, _ = make("override", verifier=RefVerifier(mask=mask))
+    _, info = env.reset(seed=0)
+    agent = nominal_chunk(info)
+    env.step(agent)
+    torch.testing.assert_close(rec.executed()[0, :, 0], torch.as_tensor(REF[:N_ACT, 0]), rtol=0, atol=0)
+    torch.testing.assert_close(rec.executed()[0, :, 1], agent[0, :N_ACT, 1].clamp(-1, 1), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("weight", [0.0, 0.25, 1.0])
+def test_guided_incorporation_average_blends_agent_and_reference(weight):
+    env, rec, _ = make("average", average_weight=weight)
+    _, info = env.reset(seed=0)
+    agent = nominal_chunk(info)
+    _, _, _, _, info = env.step(agent)
+    expected = ((1 - weight) * agent[:, :N_ACT] + weight * torch.as_tensor(REF[:N_ACT])).clamp(-1, 1)
+    torch.testing.assert_close(rec.executed(), expected, rtol=1e-6, atol=1e-6)
+    assert inc(info)["applied"].tolist() == [True]
+
+
+def test_guided_incorporation_select_executes_the_candidate_nearest_the_reference():
+    env, rec, _ = make("select")
+    _, info = env.reset(seed=0)
+    cands = info["eve"]["candidates"]["chunks"][0].clone()
+    env.step(nominal_chunk(info))
+    executed = rec.executed()[0]
+    matches = [k for k in range(K) if torch.equal(cands[k, :N_ACT].clamp(-1, 1), executed)]
+    assert len(matches) == 1
+    dists = (cands - torch.as_tensor(REF)).pow(2).mean((1, 2))
+    assert matches[0] == int(dists.argmin())
+
+
+def test_guided_incorporation_guided_scale_zero_reproduces_the_sample_path():
+    seed = 5
+    env, rec, policy = make("guided", guidance_scale=0.0)
+    _, info = env.reset(seed=seed)
+    hist = env.get_wrapper_attr("obs_history").clone()
+    env.step(nominal_chunk(info))
+    expected = policy.sample(hist, 1, generator=torch.Generator().manual_seed(seed + 7919))[:, 0]
+    torch.testing.assert_close(rec.executed(), expected[:, :N_ACT].clamp(-1, 1), rtol=0, atol=0)
+    # a different reference changes nothing at scale 0
+    env2, rec2, _ = make("guided", guidance_scale=0.0, verifier=RefVerifier(-REF))
+    _, info2 = env2.reset(seed=seed)
+    env2.step(nominal_chunk(info2))
+    torch.testing.assert_close(rec2.executed(), rec.executed(), rtol=0, atol=0)
+
+
+def test_guided_incorporation_guided_moves_toward_the_reference_as_the_scale_grows():
+    dists = []
+    for scale in (0.0, 1.0, 9.0):
+        env, _, _ = make("guided", guidance_scale=scale)
+        _, info = env.reset(seed=0)
+        _, _, _, _, info = env.step(nominal_chunk(info))
+        dists.append(float(inc(info)["ref_distance"][0]))
+    assert dists[0] > dists[1] > dists[2]
+
+
+def test_guided_incorporation_guided_needs_a_policy_with_guided_sample():
+    class SampleOnly:
+        metadata = ScriptedPolicy(chunk_size=H, n_action_steps=N_ACT).metadata
+
+        def sample(self, obs_history, num_samples, *, generator=None, noise=None):
+            return torch.zeros(obs_history.shape[0], num_samples, H, A)
+
+    with pytest.raises(TypeError, match="`method='guided'` needs a policy with a denoiser"):
+        make("guided", policy=SampleOnly())
+    env, _, _ = make("override", policy=SampleOnly())  # the other methods do not need it
+    assert env.method == "override"
+
+
+def test_guided_incorporation_counts_diverged_samples():
+    far = np.full((H, A), 2.0, np.float32)  # twice the action bound: normalised |a| = 2
+    env, _, _ = make("override", verifier=RefVerifier(far), divergence_threshold=1.5)
+    _, info = env.reset(seed=0)
+    _, _, _, _, info = env.step(nominal_chunk(info))
+    torch.testing.assert_close(inc(info)["max_abs"], torch.tensor([2.0]))
+    assert inc(info)["diverged"].tolist() == [True] and inc(info)["num_diverged"].tolist() == [1]
+    env, _, _ = make("override", verifier=RefVerifier(far), divergence_threshold=3.0)
+    _, info = env.reset(seed=0)
+    _, _, _, _, info = env.step(nominal_chunk(info))
+    assert inc(info)["diverged"].tolist() == [False] and inc(info)["num_diverged"].tolist() == [0]
+
+
+@pytest.mark.parametrize("method", ["guided", "average", "override", "select"])
+def test_guided_incorporation_without_a_reference_executes_the_agent_chunk(method):
+    env, rec, _ = make(method, verifier=RefVerifier(abstains=True))
+    _, info = env.reset(seed=0)
+    agent = 0.5 * torch.ones(1, H, A)
+    _, _, _, _, info = env.step(agent)
+    torch.testing.assert_close(rec.executed(), agent[:, :N_ACT], rtol=0, atol=0)
+    rec_ = inc(info)
+    assert rec_["applied"].tolist() == [False] and rec_["num_interventions"].tolist() == [0]
+    assert all(torch.isnan(rec_[k]).all() for k in ("ref_distance", "nominal_distance", "max_abs"))
+
+
+def test_guided_incorporation_num_interventions_counts_and_resets():
+    env, _, _ = make("override", num_envs=2)
+    _, info = env.reset(seed=0)
+    for _ in range(3):
+        _, _, _, _, info = env.step(nominal_chunk(info))
+    assert inc(info)["num_interventions"].tolist() == [3, 3]
+    assert inc(info)["num_interventions"].dtype == torch.long
+    _, info = env.reset(options={"env_idx": [1]})
+    assert inc(info)["num_interventions"].tolist() == [3, 0]
+    _, info = env.reset(seed=1)
+    assert inc(info)["num_interventions"].tolist() == [0, 0] and inc(info)["num_diverged"].tolist() == [0, 0]
+
+
+def test_guided_incorporation_partial_reset_keeps_the_other_envs_pending_reference():
+    env, rec, _ = make("override", num_envs=2)
+    _, info = env.reset(seed=0)
+    _, _, _, _, info = env.step(nominal_chunk(info))  # both envs get a reference for their next chunk
+    _, info = env.reset(options={"env_idx": [1]})  # env 1 starts over and is verified again
+    _, _, _, _, info = env.step(nominal_chunk(info))
+    assert inc(info)["applied"].tolist() == [True, True]
+    torch.testing.assert_close(rec.executed(), torch.as_tensor(REF[:N_ACT]).expand(2, N_ACT, A), rtol=0, atol=0)
+
+
+def test_guided_incorporation_without_verifier_ensemble_fails_at_construction():
+    policy = ScriptedPolicy(chunk_size=H, n_action_steps=N_ACT)
+    env = CandidateSampling(ChunkExecution(FakeChunkEnv(), chunk_size=H, n_action_steps=N_ACT), policy,
+                            num_candidates=K)
+    env = STACMonitor(env, threshold=0.0, n_action_steps=N_ACT)
+    with pytest.raises(TypeError, match="GuidedIncorporation must wrap a stack that contains VerifierEnsemble"):
+        GuidedIncorporation(env, policy, method="override")
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"method": "blend"}, "`method` must be one of .*, got 'blend'"),
+        ({"method": "guided", "guidance_scale": -1.0}, "`guidance_scale` must be >= 0, got -1.0"),
+        ({"method": "average", "average_weight": 1.5}, r"`average_weight` must be in \[0, 1\], got 1.5"),
+    ],
+)
+def test_guided_incorporation_rejects_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        make(**kwargs)
