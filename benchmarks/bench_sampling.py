@@ -56,21 +56,29 @@ def main() -> None:
 
     policy, what = load(args.checkpoint)
     cfg, k = policy.config, args.num_candidates
-    print(f"machine: {platform.machine()}, nproc={os.cpu_count()}, load avg {os.getloadavg()[0]:.2f}; "
-          f"torch {torch.__version__}")
-    print(f"policy: {what}; {cfg.policy_type}, {cfg.scheduler.upper()}-{cfg.num_inference_steps}, "
-          f"H={cfg.chunk_size}, A={cfg.action_dim}, "
-          f"{sum(p.numel() for p in policy.net.parameters()) / 1e6:.2f} M parameters")
+    print(
+        f"machine: {platform.machine()}, nproc={os.cpu_count()}, load avg {os.getloadavg()[0]:.2f}; "
+        f"torch {torch.__version__}"
+    )
+    print(
+        f"policy: {what}; {cfg.policy_type}, {cfg.scheduler.upper()}-{cfg.num_inference_steps}, "
+        f"H={cfg.chunk_size}, A={cfg.action_dim}, "
+        f"{sum(p.numel() for p in policy.net.parameters()) / 1e6:.2f} M parameters"
+    )
     obs = torch.randn(1, cfg.n_obs_steps, cfg.obs_dim_raw, generator=torch.Generator().manual_seed(0))
     old = torch.get_num_threads()
     try:
         for threads in args.threads:
             torch.set_num_threads(threads)
             g = torch.Generator().manual_seed(0)
-            batched = median_time(lambda: policy.sample(obs, k, generator=g), args.repeats)
-            looped = median_time(lambda: [policy.sample(obs, 1, generator=g) for _ in range(k)], args.repeats)
-            print(f"threads={threads}: K={k} in one call {batched * 1e3:8.1f} ms | {k} calls of K=1 "
-                  f"{looped * 1e3:8.1f} ms | loop / batched = {looped / batched:5.1f}x")
+            batched = median_time(lambda g=g: policy.sample(obs, k, generator=g), args.repeats)
+            looped = median_time(
+                lambda g=g: [policy.sample(obs, 1, generator=g) for _ in range(k)], args.repeats
+            )
+            print(
+                f"threads={threads}: K={k} in one call {batched * 1e3:8.1f} ms | {k} calls of K=1 "
+                f"{looped * 1e3:8.1f} ms | loop / batched = {looped / batched:5.1f}x"
+            )
     finally:
         torch.set_num_threads(old)
 

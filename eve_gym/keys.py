@@ -60,5 +60,5 @@ def claim(info: dict, key: str, value: dict, *, writer: str) -> None:
     eve = eve_info(info)
     if key in eve:
         raise RuntimeError(f"{writer}: info['eve'][{key!r}] was already written by an inner wrapper; "
-                           "each sub-key has one writer (pass a different `info_key`)")
+                           "each sub-key has one writer (is this wrapper in the stack twice?)")
     eve[key] = value

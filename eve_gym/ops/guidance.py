@@ -102,8 +102,9 @@ def guided_step_mask(num_steps: int, guidance_steps: int | None) -> list[bool]:
     """Which of ``num_steps`` denoising steps (in execution order) are guided.
 
     ``guidance_steps = None`` guides every step; ``n`` guides the *last* n steps (closest to the data),
-    our reading of the paper's "Guidance Steps" column: the first steps of a cosine schedule amplify
-    any deviation by up to ~30x per step and are left unguided.
+    our reading of the paper's "Guidance Steps" column: on the first steps of a cosine schedule the
+    guidance term is multiplied by 1/sqrt(alpha_t) (~30 at t = 99 of 100 DDPM steps), so strong
+    constant guidance there overshoots; they are left unguided.
 
     Example:
         >>> guided_step_mask(4, 2)

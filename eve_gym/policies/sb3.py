@@ -1,4 +1,5 @@
 """Adapts a Stable-Baselines3 Gaussian policy (PPO, A2C, SAC) to the ChunkPolicy protocol."""
+
 from __future__ import annotations
 
 from typing import Literal
@@ -61,11 +62,19 @@ class SB3ChunkPolicy:
         v0.1.0: added.
     """
 
-    def __init__(self, model: BaseAlgorithm, *, chunk_size: int = 16, n_action_steps: int = 8,
-                 mode: Literal["hold", "iid"] = "hold", control_mode: str, env_id: str,
-                 action_low: tuple[float, ...] | list[float] | None = None,
-                 action_high: tuple[float, ...] | list[float] | None = None,
-                 gripper_index: int | None = -1) -> None:
+    def __init__(
+        self,
+        model: BaseAlgorithm,
+        *,
+        chunk_size: int = 16,
+        n_action_steps: int = 8,
+        mode: Literal["hold", "iid"] = "hold",
+        control_mode: str,
+        env_id: str,
+        action_low: tuple[float, ...] | list[float] | None = None,
+        action_high: tuple[float, ...] | list[float] | None = None,
+        gripper_index: int | None = -1,
+    ) -> None:
         """Wraps a trained SB3 model.
 
         Args:
@@ -83,39 +92,67 @@ class SB3ChunkPolicy:
         if chunk_size < 1:
             raise ValueError(f"`chunk_size` must be >= 1, got {chunk_size}")
         if not 1 <= n_action_steps <= chunk_size:
-            raise ValueError(f"`n_action_steps` must be in [1, chunk_size={chunk_size}], got {n_action_steps}")
+            raise ValueError(
+                f"`n_action_steps` must be in [1, chunk_size={chunk_size}], got {n_action_steps}"
+            )
         if mode not in MODES:
             raise ValueError(f"`mode` must be one of {MODES}, got {mode!r}")
         if not isinstance(model, BaseAlgorithm):
             raise TypeError(f"`model` must be a stable_baselines3 BaseAlgorithm, got {type(model).__name__}")
         act_space, obs_space = model.action_space, model.observation_space
         if not isinstance(act_space, spaces.Box) or not isinstance(obs_space, spaces.Box):
-            raise TypeError(f"`model` needs Box observation and action spaces, got {type(obs_space).__name__} "
-                            f"and {type(act_space).__name__}")
-        if getattr(model.policy, "use_sde", False) or getattr(getattr(model.policy, "actor", None), "use_sde", False):
-            raise TypeError("gSDE policies (use_sde=True) are not supported: their noise is a sampled matrix "
-                            "drawn from torch's global RNG")
-        if not (hasattr(model.policy, "get_distribution") or hasattr(getattr(model.policy, "actor", None),
-                                                                      "get_action_dist_params")):
-            raise TypeError(f"{type(model).__name__} has a deterministic actor (no action distribution to sample)")
+            raise TypeError(
+                f"`model` needs Box observation and action spaces, got {type(obs_space).__name__} "
+                f"and {type(act_space).__name__}"
+            )
+        if getattr(model.policy, "use_sde", False) or getattr(
+            getattr(model.policy, "actor", None), "use_sde", False
+        ):
+            raise TypeError(
+                "gSDE policies (use_sde=True) are not supported: their noise is a sampled matrix "
+                "drawn from torch's global RNG"
+            )
+        if not (
+            hasattr(model.policy, "get_distribution")
+            or hasattr(getattr(model.policy, "actor", None), "get_action_dist_params")
+        ):
+            raise TypeError(
+                f"{type(model).__name__} has a deterministic actor (no action distribution to sample)"
+            )
         self.model, self.mode = model, mode
         self.obs_shape = tuple(obs_space.shape)
         a = int(np.prod(act_space.shape))
         low = tuple(float(x) for x in (act_space.low.ravel() if action_low is None else action_low))
         high = tuple(float(x) for x in (act_space.high.ravel() if action_high is None else action_high))
         if len(low) != a or len(high) != a:
-            raise ValueError(f"`action_low`/`action_high` must have {a} entries, got {len(low)} and {len(high)}")
+            raise ValueError(
+                f"`action_low`/`action_high` must have {a} entries, got {len(low)} and {len(high)}"
+            )
         self._space_low = torch.as_tensor(act_space.low.ravel(), dtype=torch.float32)
         self._space_high = torch.as_tensor(act_space.high.ravel(), dtype=torch.float32)
         self.metadata = PolicyMetadata(
-            chunk_size=chunk_size, n_action_steps=n_action_steps, n_obs_steps=1, action_offset=0,
-            action_dim=a, obs_dim=int(np.prod(self.obs_shape)), control_mode=control_mode, env_id=env_id,
-            action_low=low, action_high=high, gripper_index=gripper_index)
+            chunk_size=chunk_size,
+            n_action_steps=n_action_steps,
+            n_obs_steps=1,
+            action_offset=0,
+            action_dim=a,
+            obs_dim=int(np.prod(self.obs_shape)),
+            control_mode=control_mode,
+            env_id=env_id,
+            action_low=low,
+            action_high=high,
+            gripper_index=gripper_index,
+        )
 
     @torch.no_grad()
-    def sample(self, obs_history: torch.Tensor, num_samples: int = 1, *,
-               generator: torch.Generator | None = None,
-               noise: torch.Tensor | None = None) -> torch.Tensor:
+    def sample(
+        self,
+        obs_history: torch.Tensor,
+        num_samples: int = 1,
+        *,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """K chunks per env from one batched forward pass of the SB3 policy.
 
         Args:
@@ -157,15 +194,26 @@ class SB3ChunkPolicy:
         else:  # SACPolicy keeps its distribution on the actor
             mean, log_std, kwargs = policy.actor.get_action_dist_params(obs)
             dist = policy.actor.action_dist.proba_distribution(mean, log_std, **kwargs)
-        if not isinstance(dist, DiagGaussianDistribution):  # also rejects gSDE's StateDependentNoiseDistribution
-            raise TypeError(f"unsupported SB3 action distribution {type(dist).__name__}: need a "
-                            "(squashed) diagonal Gaussian")
+        if not isinstance(
+            dist, DiagGaussianDistribution
+        ):  # also rejects gSDE's StateDependentNoiseDistribution
+            raise TypeError(
+                f"unsupported SB3 action distribution {type(dist).__name__}: need a "
+                "(squashed) diagonal Gaussian"
+            )
         return dist
 
-    def _noise(self, shape: tuple[int, ...], noise: torch.Tensor | None, generator: torch.Generator | None,
-               device: torch.device) -> torch.Tensor:
+    def _noise(
+        self,
+        shape: tuple[int, ...],
+        noise: torch.Tensor | None,
+        generator: torch.Generator | None,
+        device: torch.device,
+    ) -> torch.Tensor:
         if noise is not None:
             if tuple(noise.shape) != shape:
                 raise ValueError(f"`noise` must have shape {shape}, got {tuple(noise.shape)}")
             return noise.float()
-        return torch.randn(shape, generator=generator, device=generator.device if generator is not None else device)
+        return torch.randn(
+            shape, generator=generator, device=generator.device if generator is not None else device
+        )

@@ -91,7 +91,8 @@ class CandidateSampling(gym.Wrapper):
         else:
             chunks = self.last_chunks.clone()
             if len(idx):
-                chunks[idx] = self.policy.sample(hist[idx], self.num_candidates, generator=self.generator).float()
+                new = self.policy.sample(hist[idx], self.num_candidates, generator=self.generator)
+                chunks[idx] = new.float()
         self.last_chunks = chunks
         claim(info, CANDIDATES, {"chunks": chunks, "nominal": torch.zeros(self.num_envs, dtype=torch.long)},
               writer="CandidateSampling")

@@ -32,7 +32,8 @@ class GuidedIncorporation(gym.Wrapper):
     * ``"select"``: execute the candidate nearest z (best-of-N).
 
     Every intervention records the guided sample's largest normalised magnitude and its distance to
-    z and to the nominal chunk; a sample with ``max_abs > divergence_threshold`` counts as diverged
+    z and to the nominal chunk; a sample with ``max_abs > divergence_threshold`` (normalised units; the demos span [-1, 1] and a
+    converging sample toward an out-of-range z reaches ~3.4) counts as diverged
     (divergence is silent once the env clips actions).
 
     Reads:
@@ -73,7 +74,7 @@ class GuidedIncorporation(gym.Wrapper):
 
     def __init__(self, env: gym.Env, policy, *, method: str = "guided", guidance_scale: float = 1.0,
                  guidance_steps: int | None = None, average_weight: float = 0.5,
-                 divergence_threshold: float = 3.0, seed: int = 0) -> None:
+                 divergence_threshold: float = 5.0, seed: int = 0) -> None:
         if method not in METHODS:
             raise ValueError(f"`method` must be one of {METHODS}, got {method!r}")
         if method == "guided" and not callable(getattr(policy, "guided_sample", None)):

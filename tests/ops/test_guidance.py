@@ -31,14 +31,19 @@ def _one_thread():
 
 def _ddim() -> DDIMScheduler:
     """The inference scheduler DiffusionPolicy builds from the default PolicyConfig."""
-    s = DDIMScheduler(num_train_timesteps=NUM_TRAIN_TIMESTEPS, beta_schedule="squaredcos_cap_v2",
-                      prediction_type="epsilon", clip_sample=False, set_alpha_to_one=True)
+    s = DDIMScheduler(
+        num_train_timesteps=NUM_TRAIN_TIMESTEPS,
+        beta_schedule="squaredcos_cap_v2",
+        prediction_type="epsilon",
+        clip_sample=False,
+        set_alpha_to_one=True,
+    )
     s.set_timesteps(NUM_INFERENCE_STEPS)
     return s
 
 
 def _alpha_pairs(s: DDIMScheduler) -> list[tuple[float, float]]:
-    """(alpha_bar_t, alpha_bar_prev) of every inference step, in execution order, as DDIM's step reads them."""
+    """(alpha_bar_t, alpha_bar_prev) of every inference step, in execution order, as DDIM reads them."""
     ratio = s.config.num_train_timesteps // s.num_inference_steps
     pairs = []
     for t in s.timesteps.tolist():
@@ -86,7 +91,9 @@ def test_guided_velocity_matches_formula():
 def test_guided_velocity_scale_zero_and_mask():
     v = torch.randn(2, 3, generator=torch.Generator().manual_seed(2))
     assert guided_velocity(v, torch.ones(2, 3), 0.5, torch.zeros(2, 3), 0.0) is v
-    out = guided_velocity(v, torch.ones(2, 3), 0.5, torch.zeros(2, 3), 3.0, torch.zeros(2, 3, dtype=torch.bool))
+    out = guided_velocity(
+        v, torch.ones(2, 3), 0.5, torch.zeros(2, 3), 3.0, torch.zeros(2, 3, dtype=torch.bool)
+    )
     assert torch.equal(out, v)
 
 
@@ -101,8 +108,20 @@ def test_guided_velocity_at_data_time_is_unguided():
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("tau", "expected"), [(0.2, 4.25), (0.8, 4.25), (0.5, 2.0), (0.0, 5.0), (1.0, 5.0),
-                                               (0.05, 5.0), (0.99, 5.0), (-0.1, 5.0), (1.5, 5.0)])
+@pytest.mark.parametrize(
+    ("tau", "expected"),
+    [
+        (0.2, 4.25),
+        (0.8, 4.25),
+        (0.5, 2.0),
+        (0.0, 5.0),
+        (1.0, 5.0),
+        (0.05, 5.0),
+        (0.99, 5.0),
+        (-0.1, 5.0),
+        (1.5, 5.0),
+    ],
+)
 def test_rtc_guidance_weight_values(tau, expected):
     assert rtc_guidance_weight(tau) == pytest.approx(expected)
 
@@ -137,8 +156,10 @@ def test_ddim_error_factor_matches_scheduler_step():
     z, d, eps = (torch.randn(1, 16, 4, generator=g, dtype=torch.float64) for _ in range(3))
     for w in (0.0, 1.0, 2.0, 5.0):
         for t, (ab, ab_prev) in zip(s.timesteps, _alpha_pairs(s)):
-            def step(x):
+
+            def step(x, w=w, t=t):
                 return s.step(guided_epsilon(eps, x, z, w), t, x, eta=0.0).prev_sample
+
             got = step(z + d) - step(z)
             torch.testing.assert_close(got, ddim_error_factor(ab, ab_prev, w) * d, rtol=1e-5, atol=1e-7)
 
@@ -177,14 +198,17 @@ def test_ddim_error_factor_first_steps_amplify():
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("n", "steps", "expected"), [
-    (4, None, [True] * 4),
-    (4, 2, [False, False, True, True]),
-    (4, 0, [False] * 4),
-    (4, 4, [True] * 4),
-    (4, 9, [True] * 4),
-    (1, 1, [True]),
-])
+@pytest.mark.parametrize(
+    ("n", "steps", "expected"),
+    [
+        (4, None, [True] * 4),
+        (4, 2, [False, False, True, True]),
+        (4, 0, [False] * 4),
+        (4, 4, [True] * 4),
+        (4, 9, [True] * 4),
+        (1, 1, [True]),
+    ],
+)
 def test_guided_step_mask(n, steps, expected):
     assert guided_step_mask(n, steps) == expected
 

@@ -31,8 +31,16 @@ def _one_thread():
 
 def make_policy(policy_type: str = "diffusion") -> GenerativeChunkPolicy:
     """A tiny policy with non-trivial normalisers and a kept subset of the observation."""
-    cfg = PolicyConfig(policy_type=policy_type, obs_dim_raw=D_RAW, obs_keep=[0, 2, 3, 5], action_dim=A,
-                       action_low=[-1.0, -0.5], action_high=[1.0, 0.5], down_dims=[8, 16], num_inference_steps=4)
+    cfg = PolicyConfig(
+        policy_type=policy_type,
+        obs_dim_raw=D_RAW,
+        obs_keep=[0, 2, 3, 5],
+        action_dim=A,
+        action_low=[-1.0, -0.5],
+        action_high=[1.0, 0.5],
+        down_dims=[8, 16],
+        num_inference_steps=4,
+    )
     torch.manual_seed(0)
     cls = DiffusionPolicy if policy_type == "diffusion" else FlowMatchingPolicy
     obs_n = MinMaxNormalizer(torch.tensor([-2.0, -1.0, 0.0, 0.5]), torch.tensor([2.0, 3.0, 1.0, 0.6]))
@@ -73,8 +81,10 @@ def test_save_load_round_trip_samples_bitwise(tmp_path, policy_type):
     g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
     assert torch.equal(policy.sample(obs, 3, generator=g1), loaded.sample(obs, 3, generator=g2))
     z = torch.zeros(2, 16, A)
-    assert torch.equal(policy.guided_sample(obs, z, guidance_scale=2.0, generator=torch.Generator().manual_seed(4)).actions,
-                       loaded.guided_sample(obs, z, guidance_scale=2.0, generator=torch.Generator().manual_seed(4)).actions)
+    assert torch.equal(
+        policy.guided_sample(obs, z, guidance_scale=2.0, generator=torch.Generator().manual_seed(4)).actions,
+        loaded.guided_sample(obs, z, guidance_scale=2.0, generator=torch.Generator().manual_seed(4)).actions,
+    )
 
 
 def test_round_trip_restores_normalizers(saved):
@@ -108,14 +118,19 @@ def test_missing_file_names_it(saved, name):
 
 def test_unknown_config_field_names_it(saved):
     _edit_config(saved, bogus_field=1)
-    with pytest.raises(CheckpointError, match=r"config\.json: unknown policy config fields: \['bogus_field'\]"):
+    with pytest.raises(
+        CheckpointError, match=r"config\.json: unknown policy config fields: \['bogus_field'\]"
+    ):
         GenerativeChunkPolicy.from_pretrained(saved)
 
 
 def test_wrong_shapes_name_the_mismatch(saved):
     _edit_config(saved, down_dims=[16, 32])
-    with pytest.raises(CheckpointError, match=r"does not match config\.json: shape mismatch .*file \(8, 2, 5\) "
-                                              r"vs config \(16, 2, 5\)"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"does not match config\.json: shape mismatch .*file \(8, 2, 5\) "
+        r"vs config \(16, 2, 5\)",
+    ):
         GenerativeChunkPolicy.from_pretrained(saved)
 
 
@@ -125,11 +140,14 @@ def test_extra_level_names_missing_keys(saved):
         GenerativeChunkPolicy.from_pretrained(saved)
 
 
-@pytest.mark.parametrize(("content", "match"), [
-    ("{not json", "is not valid JSON"),
-    (json.dumps({"chunk_size": 0}), "`chunk_size` must be >= 1, got 0"),
-    (json.dumps({"policy_type": "gan"}), "`policy_type` must be 'diffusion' or 'flow_matching'"),
-])
+@pytest.mark.parametrize(
+    ("content", "match"),
+    [
+        ("{not json", "is not valid JSON"),
+        (json.dumps({"chunk_size": 0}), "`chunk_size` must be >= 1, got 0"),
+        (json.dumps({"policy_type": "gan"}), "`policy_type` must be 'diffusion' or 'flow_matching'"),
+    ],
+)
 def test_bad_config_content(saved, content, match):
     (saved / "config.json").write_text(content)
     with pytest.raises(CheckpointError, match=match):
@@ -162,12 +180,39 @@ if SHIPPED:
     def test_shipped_checkpoint_loads_and_samples(name):
         policy = factory.load_policy(name)
         folder = factory.CHECKPOINT_DIR / name
-        assert (folder / "card.json").is_file(), f"{folder} has no card.json (training command, seeds, success)"
+        assert (folder / "card.json").is_file(), (
+            f"{folder} has no card.json (training command, seeds, success)"
+        )
         meta = policy.metadata
         assert meta.env_id == policy.config.env_id and meta.action_dim == len(meta.action_low)
         obs = torch.zeros(1, meta.n_obs_steps, policy.config.obs_dim_raw)
         out = policy.sample(obs, 2, generator=torch.Generator().manual_seed(0))
         assert out.shape == (1, 2, meta.chunk_size, meta.action_dim) and torch.isfinite(out).all()
+
+    @pytest.mark.parametrize("name", SHIPPED)
+    @pytest.mark.parametrize("guidance_steps", [6, None])
+    def test_shipped_checkpoint_guidance_converges_up_to_five(name, guidance_steps):
+        """The stable range pinned on random weights (test_diffusion.py) holds for the trained model.
+
+        Measured on PickCube-v1-diffusion (4 in-range observations, z = nominal + 0.3): distance 0.31
+        unguided, 0.20 / 0.14 / 0.070 at w = 1 / 2 / 5 over the last 6 steps; w = 10 is worse again
+        (0.27 last 6, 18 over all 10 steps: diverged).
+        """
+        policy = factory.load_policy(name)
+        cfg, norm = policy.config, policy.obs_normalizer
+        obs = torch.zeros(4, cfg.n_obs_steps, cfg.obs_dim_raw)
+        u = torch.rand(4, 1, len(policy.obs_keep), generator=torch.Generator().manual_seed(0))
+        obs[..., policy.obs_keep] = norm.low + (norm.high - norm.low) * u  # inside the training range
+        nominal = policy.sample(obs, 1, generator=torch.Generator().manual_seed(0))[:, 0]
+        z = torch.clamp(nominal + 0.3, torch.tensor(cfg.action_low), torch.tensor(cfg.action_high))
+        noise = torch.randn(4, cfg.chunk_size, cfg.action_dim, generator=torch.Generator().manual_seed(1))
+        dists = [
+            policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps, noise=noise)
+            .ref_distance.mean()
+            .item()
+            for w in (0.0, 1.0, 2.0, 5.0)
+        ]
+        assert all(b < a for a, b in zip(dists, dists[1:])), dists
 
     @pytest.mark.sim
     @pytest.mark.parametrize("name", SHIPPED)
@@ -185,7 +230,9 @@ else:
     def test_shipped_checkpoints_listed():
         """No checkpoint is shipped yet; EVE_REQUIRE_CHECKPOINTS=1 (release CI) turns that into a failure."""
         if os.environ.get("EVE_REQUIRE_CHECKPOINTS") == "1":
-            pytest.fail(f"EVE_REQUIRE_CHECKPOINTS=1 but no checkpoint folder with a config.json exists under "
-                        f"{factory.CHECKPOINT_DIR}; train one with `eve-train` and copy its best/ folder there")
+            pytest.fail(
+                f"EVE_REQUIRE_CHECKPOINTS=1 but no checkpoint folder with a config.json exists under "
+                f"{factory.CHECKPOINT_DIR}; train one with `eve-train` and copy its best/ folder there"
+            )
         assert factory.available_checkpoints() == []
         assert isinstance(factory.available_checkpoints(), list)

@@ -49,8 +49,10 @@ def write_h5(path: Path, episodes: list[dict[str, np.ndarray]]) -> Path:
 
 @pytest.fixture
 def demo_file(tmp_path: Path) -> Path:
-    return write_h5(tmp_path / "trajectory.state.pd_ee_delta_pos.cpu.h5",
-                    [episode(6, 0.0), episode(4, 100.0, success=False), episode(5, 200.0)])
+    return write_h5(
+        tmp_path / "trajectory.state.pd_ee_delta_pos.cpu.h5",
+        [episode(6, 0.0), episode(4, 100.0, success=False), episode(5, 200.0)],
+    )
 
 
 def test_window_count_shapes_and_dtypes(demo_file):
@@ -79,8 +81,8 @@ def test_windows_follow_diffusion_policy_convention(demo_file):
     data = load_demos([demo_file], n_obs_steps=2, chunk_size=4)
     ep = episode(6, 0.0)
     for t in range(1, 3):
-        np.testing.assert_array_equal(data.obs[t].numpy()[:, :GRASP], ep["obs"][t - 1:t + 1, :GRASP])
-        np.testing.assert_array_equal(data.actions[t].numpy(), ep["actions"][t - 1:t + 3])
+        np.testing.assert_array_equal(data.obs[t].numpy()[:, :GRASP], ep["obs"][t - 1 : t + 1, :GRASP])
+        np.testing.assert_array_equal(data.actions[t].numpy(), ep["actions"][t - 1 : t + 3])
 
 
 def test_start_padding_repeats_first_obs_and_action(demo_file):

@@ -14,7 +14,7 @@ from eve_gym.policies.base import GuidedSampleOutput
 from eve_gym.policies.configuration import PolicyConfig
 from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
-O, D_RAW, H, A = 2, 5, 16, 2
+N_OBS, D_RAW, H, A = 2, 5, 16, 2
 
 
 @pytest.fixture(autouse=True)
@@ -28,15 +28,22 @@ def _one_thread():
 
 def make_policy(scheduler: str = "ddim", seed: int = 0, **overrides) -> DiffusionPolicy:
     """A tiny untrained policy whose random weights are fixed by ``seed``."""
-    cfg = PolicyConfig(obs_dim_raw=D_RAW, action_dim=A, action_low=[-1.0] * A, action_high=[1.0] * A,
-                       down_dims=[8, 16], scheduler=scheduler, **overrides)
+    cfg = PolicyConfig(
+        obs_dim_raw=D_RAW,
+        action_dim=A,
+        action_low=[-1.0] * A,
+        action_high=[1.0] * A,
+        down_dims=[8, 16],
+        scheduler=scheduler,
+        **overrides,
+    )
     torch.manual_seed(seed)
     return DiffusionPolicy(cfg).eval()
 
 
 def inputs(b: int = 8):
     """Observations, a reference in [-0.25, 0.25] and initial noise, each from its own seed."""
-    obs = torch.randn(b, O, D_RAW, generator=torch.Generator().manual_seed(1))
+    obs = torch.randn(b, N_OBS, D_RAW, generator=torch.Generator().manual_seed(1))
     z = 0.5 * torch.rand(b, H, A, generator=torch.Generator().manual_seed(2)) - 0.25
     noise = torch.randn(b, H, A, generator=torch.Generator().manual_seed(3))
     return obs, z, noise
@@ -54,7 +61,7 @@ def gen(seed: int = 5) -> torch.Generator:
 @pytest.mark.parametrize("scheduler", ["ddim", "ddpm"])
 @pytest.mark.parametrize(("b", "k"), [(1, 1), (3, 4)])
 def test_sample_shape_and_dtype(scheduler, b, k):
-    out = make_policy(scheduler).sample(torch.randn(b, O, D_RAW), k, generator=gen())
+    out = make_policy(scheduler).sample(torch.randn(b, N_OBS, D_RAW), k, generator=gen())
     assert out.shape == (b, k, H, A)
     assert out.dtype == torch.float32
     assert torch.isfinite(out).all()
@@ -76,8 +83,10 @@ def test_sample_candidates_differ():
 def test_sample_noise_overrides_generator_for_ddim():
     policy, (obs, _, _) = make_policy(), inputs(2)
     noise = torch.randn(2, 3, H, A, generator=gen(11))
-    assert torch.equal(policy.sample(obs, 3, noise=noise, generator=gen(1)),
-                       policy.sample(obs, 3, noise=noise, generator=gen(2)))
+    assert torch.equal(
+        policy.sample(obs, 3, noise=noise, generator=gen(1)),
+        policy.sample(obs, 3, noise=noise, generator=gen(2)),
+    )
     assert torch.equal(policy.sample(obs, 3, noise=noise), policy.sample(obs, 3, generator=gen(11)))
 
 
@@ -88,17 +97,20 @@ def test_sample_batched_equals_loop_of_single_samples():
     batched = policy.sample(obs, 4, noise=noise)
     for b in range(3):
         for k in range(4):
-            single = policy.sample(obs[b:b + 1], 1, noise=noise[b:b + 1, k:k + 1])
+            single = policy.sample(obs[b : b + 1], 1, noise=noise[b : b + 1, k : k + 1])
             # NOTE: rtol 1e-6 because these random weights give |values| up to ~20 (float32 ulp ~2e-6).
             torch.testing.assert_close(batched[b, k], single[0, 0], rtol=1e-6, atol=1e-5)
 
 
-@pytest.mark.parametrize(("kwargs", "match"), [
-    ({"obs_history": torch.zeros(2, 3, D_RAW)}, r"`obs_history` must be \(B, 2, D\)"),
-    ({"noise": torch.zeros(2, 1, H, A)}, r"`noise` must have shape \(2, 4, 16, 2\)"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"obs_history": torch.zeros(2, 3, D_RAW)}, r"`obs_history` must be \(B, 2, D\)"),
+        ({"noise": torch.zeros(2, 1, H, A)}, r"`noise` must have shape \(2, 4, 16, 2\)"),
+    ],
+)
 def test_sample_rejects_bad_shapes(kwargs, match):
-    args = {"obs_history": torch.zeros(2, O, D_RAW), "num_samples": 4, **kwargs}
+    args = {"obs_history": torch.zeros(2, N_OBS, D_RAW), "num_samples": 4, **kwargs}
     with pytest.raises(ValueError, match=match):
         make_policy().sample(**args)
 
@@ -130,8 +142,13 @@ def test_guided_sample_batched_equals_loop(guidance_steps):
     policy, (obs, z, noise) = make_policy(), inputs(3)
     batched = policy.guided_sample(obs, z, guidance_scale=3.0, guidance_steps=guidance_steps, noise=noise)
     for b in range(3):
-        single = policy.guided_sample(obs[b:b + 1], z[b:b + 1], guidance_scale=3.0,
-                                      guidance_steps=guidance_steps, noise=noise[b:b + 1])
+        single = policy.guided_sample(
+            obs[b : b + 1],
+            z[b : b + 1],
+            guidance_scale=3.0,
+            guidance_steps=guidance_steps,
+            noise=noise[b : b + 1],
+        )
         torch.testing.assert_close(batched.actions[b], single.actions[0], rtol=1e-6, atol=1e-5)
 
 
@@ -155,9 +172,12 @@ def test_guided_scale_zero_is_unguided_bitwise_ddpm():
 def test_guided_no_guided_steps_or_all_false_mask_is_unguided_bitwise(scheduler):
     policy, (obs, z, noise) = make_policy(scheduler), inputs(4)
     unguided = policy.sample(obs, 1, noise=noise[:, None], generator=gen(3))[:, 0]
-    zero_steps = policy.guided_sample(obs, z, guidance_scale=5.0, guidance_steps=0, noise=noise, generator=gen(3))
-    no_mask = policy.guided_sample(obs, z, guidance_scale=5.0, mask=torch.zeros(4, H, A, dtype=torch.bool),
-                                   noise=noise, generator=gen(3))
+    zero_steps = policy.guided_sample(
+        obs, z, guidance_scale=5.0, guidance_steps=0, noise=noise, generator=gen(3)
+    )
+    no_mask = policy.guided_sample(
+        obs, z, guidance_scale=5.0, mask=torch.zeros(4, H, A, dtype=torch.bool), noise=noise, generator=gen(3)
+    )
     assert torch.equal(zero_steps.actions, unguided)
     assert torch.equal(no_mask.actions, unguided)
     assert torch.equal(no_mask.ref_distance, torch.zeros(4))
@@ -176,8 +196,12 @@ STABLE_SCALES = [0.0, 0.5, 1.0, 2.0, 3.0, 5.0]
 @pytest.mark.parametrize("guidance_steps", [3, 6, None])
 def test_guided_ddim_distance_shrinks_as_scale_grows(guidance_steps):
     policy, (obs, z, noise) = make_policy(), inputs()
-    dists = [policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps, noise=noise)
-             .ref_distance.mean().item() for w in STABLE_SCALES]
+    dists = [
+        policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps, noise=noise)
+        .ref_distance.mean()
+        .item()
+        for w in STABLE_SCALES
+    ]
     assert all(b < a for a, b in zip(dists, dists[1:])), dists
     assert dists[-1] < 0.1 * dists[0], dists
 
@@ -186,8 +210,12 @@ def test_guided_ddpm_distance_shrinks_as_scale_grows():
     """DDPM, last 6 steps, same generator seed (so the same per-step noise): unguided 9.26, w = 1 2.01,
     2 0.34, 5 0.105; it diverges sooner than DDIM (w = 10: 62, farther than unguided)."""
     policy, (obs, z, _) = make_policy("ddpm"), inputs()
-    dists = [policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=6, generator=gen())
-             .ref_distance.mean().item() for w in (0.0, 1.0, 2.0, 5.0)]
+    dists = [
+        policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=6, generator=gen())
+        .ref_distance.mean()
+        .item()
+        for w in (0.0, 1.0, 2.0, 5.0)
+    ]
     assert all(b < a for a, b in zip(dists, dists[1:])), dists
 
 
@@ -213,11 +241,14 @@ def test_guided_mask_distance_counts_masked_entries_only():
     assert (out.ref_distance < unguided.ref_distance).all()
 
 
-@pytest.mark.parametrize(("kwargs", "match"), [
-    ({"reference": torch.zeros(2, H, A)}, r"`reference` must be \(3, 16, 2\)"),
-    ({"guidance_scale": -1.0}, "`guidance_scale` must be >= 0, got -1.0"),
-    ({"guidance_steps": -2}, "`guidance_steps` must be >= 0"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"reference": torch.zeros(2, H, A)}, r"`reference` must be \(3, 16, 2\)"),
+        ({"guidance_scale": -1.0}, "`guidance_scale` must be >= 0, got -1.0"),
+        ({"guidance_steps": -2}, "`guidance_steps` must be >= 0"),
+    ],
+)
 def test_guided_sample_rejects_bad_arguments(kwargs, match):
     obs, z, _ = inputs(3)
     args = {"obs_history": obs, "reference": z, "guidance_scale": 1.0, **kwargs}
@@ -232,7 +263,7 @@ def test_guided_sample_rejects_bad_arguments(kwargs, match):
 
 def test_compute_loss_is_finite_scalar_and_seeded():
     policy = make_policy()
-    obs, actions = torch.randn(6, O, D_RAW), torch.rand(6, H, A) * 2 - 1
+    obs, actions = torch.randn(6, N_OBS, D_RAW), torch.rand(6, H, A) * 2 - 1
     loss = policy.compute_loss(obs, actions, generator=gen(1))
     assert loss.ndim == 0 and torch.isfinite(loss)
     assert torch.equal(loss, policy.compute_loss(obs, actions, generator=gen(1)))

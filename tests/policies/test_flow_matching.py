@@ -13,7 +13,7 @@ from torch import nn
 from eve_gym.policies.configuration import PolicyConfig
 from eve_gym.policies.flow_matching.modeling_flow_matching import TIME_SCALE, FlowMatchingPolicy
 
-O, D_RAW, H, A = 2, 5, 16, 2
+N_OBS, D_RAW, H, A = 2, 5, 16, 2
 
 
 @pytest.fixture(autouse=True)
@@ -26,8 +26,15 @@ def _one_thread():
 
 
 def make_policy(mode: str = "eve", seed: int = 0, **overrides) -> FlowMatchingPolicy:
-    cfg = PolicyConfig(policy_type="flow_matching", obs_dim_raw=D_RAW, action_dim=A,
-                       action_low=[-1.0] * A, action_high=[1.0] * A, down_dims=[8, 16], **overrides)
+    cfg = PolicyConfig(
+        policy_type="flow_matching",
+        obs_dim_raw=D_RAW,
+        action_dim=A,
+        action_low=[-1.0] * A,
+        action_high=[1.0] * A,
+        down_dims=[8, 16],
+        **overrides,
+    )
     torch.manual_seed(seed)
     policy = FlowMatchingPolicy(cfg).eval()
     policy.guidance_mode = mode
@@ -35,7 +42,7 @@ def make_policy(mode: str = "eve", seed: int = 0, **overrides) -> FlowMatchingPo
 
 
 def inputs(b: int = 8):
-    obs = torch.randn(b, O, D_RAW, generator=torch.Generator().manual_seed(1))
+    obs = torch.randn(b, N_OBS, D_RAW, generator=torch.Generator().manual_seed(1))
     z = 0.5 * torch.rand(b, H, A, generator=torch.Generator().manual_seed(2)) - 0.25
     noise = torch.randn(b, H, A, generator=torch.Generator().manual_seed(3))
     return obs, z, noise
@@ -64,7 +71,7 @@ class ConstantVelocity(nn.Module):
 
 @pytest.mark.parametrize(("b", "k"), [(1, 1), (3, 4)])
 def test_sample_shape_and_dtype(b, k):
-    out = make_policy().sample(torch.randn(b, O, D_RAW), k, generator=gen())
+    out = make_policy().sample(torch.randn(b, N_OBS, D_RAW), k, generator=gen())
     assert out.shape == (b, k, H, A) and out.dtype == torch.float32
     assert torch.isfinite(out).all()
 
@@ -83,7 +90,7 @@ def test_sample_batched_equals_loop_of_single_samples():
     batched = policy.sample(obs, 4, noise=noise)
     for b in range(3):
         for k in range(4):
-            single = policy.sample(obs[b:b + 1], 1, noise=noise[b:b + 1, k:k + 1])
+            single = policy.sample(obs[b : b + 1], 1, noise=noise[b : b + 1, k : k + 1])
             torch.testing.assert_close(batched[b, k], single[0, 0], rtol=1e-6, atol=1e-5)
 
 
@@ -93,7 +100,7 @@ def test_sample_time_runs_from_noise_to_data():
     policy = make_policy(num_inference_steps=4)
     policy.net = ConstantVelocity(0.25)
     noise = torch.randn(2, 3, H, A, generator=gen(1))
-    out = policy.sample(torch.zeros(2, O, D_RAW), 3, noise=noise)
+    out = policy.sample(torch.zeros(2, N_OBS, D_RAW), 3, noise=noise)
     torch.testing.assert_close(out, noise + 0.25)
     assert policy.net.times == pytest.approx([0.0, 0.25 * TIME_SCALE, 0.5 * TIME_SCALE, 0.75 * TIME_SCALE])
 
@@ -103,7 +110,7 @@ def test_guided_velocity_pulls_constant_flow_to_reference():
     policy = make_policy()
     policy.net = ConstantVelocity(0.0)
     _, z, noise = inputs(2)
-    out = policy.guided_sample(torch.zeros(2, O, D_RAW), z, guidance_scale=5.0, noise=noise)
+    out = policy.guided_sample(torch.zeros(2, N_OBS, D_RAW), z, guidance_scale=5.0, noise=noise)
     assert (out.ref_distance < 0.1 * (noise - z).pow(2).mean(dim=(1, 2)).sqrt()).all()
 
 
@@ -128,7 +135,9 @@ def test_guided_sample_batched_equals_loop(mode, atol):
     policy, (obs, z, noise) = make_policy(mode), inputs(3)
     batched = policy.guided_sample(obs, z, guidance_scale=1.0, noise=noise)
     for b in range(3):
-        single = policy.guided_sample(obs[b:b + 1], z[b:b + 1], guidance_scale=1.0, noise=noise[b:b + 1])
+        single = policy.guided_sample(
+            obs[b : b + 1], z[b : b + 1], guidance_scale=1.0, noise=noise[b : b + 1]
+        )
         torch.testing.assert_close(batched.actions[b], single.actions[0], rtol=1e-6, atol=atol)
 
 
@@ -136,9 +145,12 @@ def test_guided_sample_batched_equals_loop(mode, atol):
 def test_guided_scale_zero_steps_zero_or_empty_mask_is_unguided_bitwise(mode):
     policy, (obs, z, noise) = make_policy(mode), inputs(4)
     unguided = policy.sample(obs, 1, noise=noise[:, None])[:, 0]
-    runs = [dict(guidance_scale=0.0), dict(guidance_scale=0.0, guidance_steps=3),
-            dict(guidance_scale=3.0, guidance_steps=0),
-            dict(guidance_scale=3.0, mask=torch.zeros(4, H, A, dtype=torch.bool))]
+    runs = [
+        dict(guidance_scale=0.0),
+        dict(guidance_scale=0.0, guidance_steps=3),
+        dict(guidance_scale=3.0, guidance_steps=0),
+        dict(guidance_scale=3.0, mask=torch.zeros(4, H, A, dtype=torch.bool)),
+    ]
     for kwargs in runs:
         assert torch.equal(policy.guided_sample(obs, z, noise=noise, **kwargs).actions, unguided), kwargs
 
@@ -156,8 +168,12 @@ def test_guided_modes_differ():
 @pytest.mark.parametrize("guidance_steps", [3, 6, None])
 def test_guided_eve_distance_shrinks_as_scale_grows(guidance_steps):
     policy, (obs, z, noise) = make_policy("eve"), inputs()
-    dists = [policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps, noise=noise)
-             .ref_distance.mean().item() for w in (0.0, 0.5, 1.0, 2.0, 5.0, 10.0)]
+    dists = [
+        policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps, noise=noise)
+        .ref_distance.mean()
+        .item()
+        for w in (0.0, 0.5, 1.0, 2.0, 5.0, 10.0)
+    ]
     assert all(b < a for a, b in zip(dists, dists[1:])), dists
 
 
@@ -168,8 +184,12 @@ def test_guided_eve_distance_shrinks_as_scale_grows(guidance_steps):
 @pytest.mark.parametrize("guidance_steps", [3, 6, None])
 def test_guided_rtc_pulls_toward_reference(guidance_steps):
     policy, (obs, z, noise) = make_policy("rtc"), inputs()
-    dists = [policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps, noise=noise)
-             .ref_distance.mean().item() for w in (0.0, 0.5, 1.0)]
+    dists = [
+        policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps, noise=noise)
+        .ref_distance.mean()
+        .item()
+        for w in (0.0, 0.5, 1.0)
+    ]
     assert all(b < a for a, b in zip(dists, dists[1:])), dists
     assert dists[-1] < 0.25 * dists[0], dists
 
@@ -194,7 +214,7 @@ def test_guided_mask_pulls_masked_entries(mode, scale):
 
 def test_compute_loss_is_finite_scalar_and_seeded():
     policy = make_policy()
-    obs, actions = torch.randn(6, O, D_RAW), torch.rand(6, H, A) * 2 - 1
+    obs, actions = torch.randn(6, N_OBS, D_RAW), torch.rand(6, H, A) * 2 - 1
     loss = policy.compute_loss(obs, actions, generator=gen(1))
     assert loss.ndim == 0 and torch.isfinite(loss)
     assert torch.equal(loss, policy.compute_loss(obs, actions, generator=gen(1)))

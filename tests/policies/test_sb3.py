@@ -27,8 +27,10 @@ def _one_thread():
 @pytest.fixture(scope="module")
 def models() -> dict:
     torch.set_num_threads(1)
-    return {"ppo": PPO("MlpPolicy", ENV_ID, n_steps=64, batch_size=64, seed=0, device="cpu"),
-            "sac": SAC("MlpPolicy", ENV_ID, buffer_size=100, learning_starts=0, seed=0, device="cpu")}
+    return {
+        "ppo": PPO("MlpPolicy", ENV_ID, n_steps=64, batch_size=64, seed=0, device="cpu"),
+        "sac": SAC("MlpPolicy", ENV_ID, buffer_size=100, learning_starts=0, seed=0, device="cpu"),
+    }
 
 
 def make(models, algo: str = "ppo", **kwargs) -> SB3ChunkPolicy:
@@ -74,13 +76,17 @@ def test_samples_differ_across_candidates(models, algo):
 
 
 def test_sac_samples_within_action_bounds(models):
-    out = make(models, "sac", mode="iid").sample(obs(16), 32, noise=3 * torch.randn(16, 32, 8, A, generator=gen()))
+    out = make(models, "sac", mode="iid").sample(
+        obs(16), 32, noise=3 * torch.randn(16, 32, 8, A, generator=gen())
+    )
     assert out.abs().max() <= LIMIT
     assert out.abs().max() > 1.0  # rescaled from tanh's [-1, 1] to [-2, 2], not left in it
 
 
 def test_ppo_samples_clipped_to_action_bounds(models):
-    out = make(models, "ppo", mode="iid").sample(obs(), 8, noise=10 * torch.randn(3, 8, 8, A, generator=gen()))
+    out = make(models, "ppo", mode="iid").sample(
+        obs(), 8, noise=10 * torch.randn(3, 8, 8, A, generator=gen())
+    )
     assert out.abs().max() == LIMIT
 
 
@@ -90,7 +96,9 @@ def test_zero_noise_is_sb3_deterministic_action(models, algo):
     policy, o = make(models, algo), obs()
     out = policy.sample(o, 2, noise=torch.zeros(3, 2, 8, A))
     expected, _ = models[algo].predict(o[:, -1].numpy(), deterministic=True)
-    torch.testing.assert_close(out[:, 0, 0], torch.as_tensor(expected, dtype=torch.float32), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(
+        out[:, 0, 0], torch.as_tensor(expected, dtype=torch.float32), rtol=1e-5, atol=1e-6
+    )
     torch.testing.assert_close(out[:, 0], out[:, 1], rtol=1e-6, atol=1e-7)  # same mean in every candidate row
 
 
@@ -126,9 +134,19 @@ def test_only_newest_observation_is_used(models):
 
 def test_metadata(models):
     meta = make(models, "sac", chunk_size=16, n_action_steps=8, control_mode="pd_ee_delta_pos").metadata
-    assert meta == PolicyMetadata(chunk_size=16, n_action_steps=8, n_obs_steps=1, action_offset=0, action_dim=A,
-                                  obs_dim=D, control_mode="pd_ee_delta_pos", env_id=ENV_ID,
-                                  action_low=(-LIMIT,), action_high=(LIMIT,), gripper_index=-1)
+    assert meta == PolicyMetadata(
+        chunk_size=16,
+        n_action_steps=8,
+        n_obs_steps=1,
+        action_offset=0,
+        action_dim=A,
+        obs_dim=D,
+        control_mode="pd_ee_delta_pos",
+        env_id=ENV_ID,
+        action_low=(-LIMIT,),
+        action_high=(LIMIT,),
+        gripper_index=-1,
+    )
     custom = make(models, action_low=[-1.0], action_high=[1.0], gripper_index=None).metadata
     assert custom.action_low == (-1.0,) and custom.gripper_index is None
 
@@ -140,34 +158,46 @@ def test_no_guided_sample_so_guided_incorporation_rejects_it(models):
         GuidedIncorporation(FakeChunkEnv(), policy, method="guided")
 
 
-@pytest.mark.parametrize(("kwargs", "match"), [
-    ({"mode": "mean"}, "`mode` must be one of"),
-    ({"n_action_steps": 9}, r"`n_action_steps` must be in \[1, chunk_size=8\], got 9"),
-    ({"chunk_size": 0}, "`chunk_size` must be >= 1, got 0"),
-    ({"action_low": [-1.0, -1.0]}, "must have 1 entries"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"mode": "mean"}, "`mode` must be one of"),
+        ({"n_action_steps": 9}, r"`n_action_steps` must be in \[1, chunk_size=8\], got 9"),
+        ({"chunk_size": 0}, "`chunk_size` must be >= 1, got 0"),
+        ({"action_low": [-1.0, -1.0]}, "must have 1 entries"),
+    ],
+)
 def test_constructor_rejects_bad_arguments(models, kwargs, match):
     with pytest.raises(ValueError, match=match):
         make(models, **kwargs)
 
 
-@pytest.mark.parametrize(("kwargs", "match"), [
-    ({"num_samples": 0}, "`num_samples` must be >= 1, got 0"),
-    ({"noise": torch.zeros(3, 2, 8, A)}, r"`noise` must have shape \(3, 4, 8, 1\)"),
-    ({"obs_history": torch.zeros(3, D)}, r"`obs_history` must be \(B, O, D\)"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"num_samples": 0}, "`num_samples` must be >= 1, got 0"),
+        ({"noise": torch.zeros(3, 2, 8, A)}, r"`noise` must have shape \(3, 4, 8, 1\)"),
+        ({"obs_history": torch.zeros(3, D)}, r"`obs_history` must be \(B, O, D\)"),
+    ],
+)
 def test_sample_rejects_bad_arguments(models, kwargs, match):
     args = {"obs_history": obs(), "num_samples": 4, **kwargs}
     with pytest.raises(ValueError, match=match):
         make(models).sample(**args)
 
 
-@pytest.mark.parametrize(("build", "match"), [
-    (lambda: TD3("MlpPolicy", ENV_ID, buffer_size=100, device="cpu"), "deterministic actor"),
-    (lambda: PPO("MlpPolicy", ENV_ID, use_sde=True, n_steps=64, batch_size=64, device="cpu"), "gSDE"),
-    (lambda: PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=64, device="cpu"), "Box observation and action"),
-    (lambda: object(), "must be a stable_baselines3 BaseAlgorithm"),
-])
+@pytest.mark.parametrize(
+    ("build", "match"),
+    [
+        (lambda: TD3("MlpPolicy", ENV_ID, buffer_size=100, device="cpu"), "deterministic actor"),
+        (lambda: PPO("MlpPolicy", ENV_ID, use_sde=True, n_steps=64, batch_size=64, device="cpu"), "gSDE"),
+        (
+            lambda: PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=64, device="cpu"),
+            "Box observation and action",
+        ),
+        (lambda: object(), "must be a stable_baselines3 BaseAlgorithm"),
+    ],
+)
 def test_unsupported_models_rejected(build, match):
     with pytest.raises(TypeError, match=match):
         SB3ChunkPolicy(build(), control_mode="default", env_id=ENV_ID)

@@ -39,14 +39,17 @@ def distinct_chunk(b: int, h: int, a: int = 2) -> torch.Tensor:
 
 
 @pytest.mark.parametrize(("chunk_size", "n_action_steps", "action_offset"), [(4, 2, 0), (6, 3, 2), (5, 5, 0)])
-def test_chunk_execution_executes_exactly_rows_offset_to_offset_plus_n(chunk_size, n_action_steps, action_offset):
+def test_chunk_execution_executes_exactly_rows_offset_to_offset_plus_n(chunk_size, n_action_steps,
+                                                                        action_offset):
     rec = RecordSteps(FakeChunkEnv(num_envs=2))
-    env = ChunkExecution(rec, chunk_size=chunk_size, n_action_steps=n_action_steps, action_offset=action_offset)
+    env = ChunkExecution(rec, chunk_size=chunk_size, n_action_steps=n_action_steps,
+                         action_offset=action_offset)
     env.reset(seed=0)
     chunk = distinct_chunk(2, chunk_size)
     _, _, _, _, info = env.step(chunk)
     executed = torch.stack(rec.actions, dim=1)  # (B, n, A)
-    torch.testing.assert_close(executed, chunk[:, action_offset:action_offset + n_action_steps], rtol=0, atol=0)
+    rows = chunk[:, action_offset:action_offset + n_action_steps]
+    torch.testing.assert_close(executed, rows, rtol=0, atol=0)
     assert info["eve"]["chunk"]["steps"].tolist() == [n_action_steps] * 2
     assert info["eve"]["chunk"]["steps"].dtype == torch.long
 
@@ -143,7 +146,8 @@ def test_chunk_execution_accepts_an_unbatched_chunk_for_one_env():
         ({"chunk_size": 0, "n_action_steps": 1}, "`chunk_size` must be >= 1, got 0"),
         ({"chunk_size": 4, "n_action_steps": 0}, "`n_action_steps` must be >= 1, got 0"),
         ({"chunk_size": 4, "n_action_steps": 2, "n_obs_steps": 0}, "`n_obs_steps` must be >= 1, got 0"),
-        ({"chunk_size": 4, "n_action_steps": 3, "action_offset": 2}, "must be <= `chunk_size`, got 2 \\+ 3 > 4"),
+        ({"chunk_size": 4, "n_action_steps": 3, "action_offset": 2},
+         "must be <= `chunk_size`, got 2 \\+ 3 > 4"),
         ({"chunk_size": 4, "n_action_steps": 5}, "must be <= `chunk_size`"),
         ({"chunk_size": 4, "n_action_steps": 2, "action_offset": -1}, "`action_offset` must be >= 0, got -1"),
     ],

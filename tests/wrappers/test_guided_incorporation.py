@@ -9,8 +9,14 @@ import torch
 
 from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
-from eve_gym.wrappers import (CandidateSampling, ChunkExecution, GuidedIncorporation, STACMonitor,
-                              VerifierEnsemble, nominal_chunk)
+from eve_gym.wrappers import (
+    CandidateSampling,
+    ChunkExecution,
+    GuidedIncorporation,
+    STACMonitor,
+    VerifierEnsemble,
+    nominal_chunk,
+)
 
 H, N_ACT, A, K = 4, 2, 2, 6
 #: a recognisable reference inside the action bounds: row h is (0.1 h - 0.2, 0.3 - 0.1 h)
@@ -79,7 +85,8 @@ def test_guided_incorporation_override_executes_exactly_the_reference():
     _, info = env.reset(seed=0)
     assert inc(info)["applied"].tolist() == [False, False]  # nothing executed yet
     _, _, _, _, info = env.step(nominal_chunk(info))
-    torch.testing.assert_close(rec.executed(), torch.as_tensor(REF[:N_ACT]).expand(2, N_ACT, A), rtol=0, atol=0)
+    ref_rows = torch.as_tensor(REF[:N_ACT]).expand(2, N_ACT, A)
+    torch.testing.assert_close(rec.executed(), ref_rows, rtol=0, atol=0)
     assert inc(info)["applied"].tolist() == [True, True]
     torch.testing.assert_close(inc(info)["ref_distance"], torch.zeros(2))
 
@@ -201,7 +208,8 @@ def test_guided_incorporation_partial_reset_keeps_the_other_envs_pending_referen
     _, info = env.reset(options={"env_idx": [1]})  # env 1 starts over and is verified again
     _, _, _, _, info = env.step(nominal_chunk(info))
     assert inc(info)["applied"].tolist() == [True, True]
-    torch.testing.assert_close(rec.executed(), torch.as_tensor(REF[:N_ACT]).expand(2, N_ACT, A), rtol=0, atol=0)
+    ref_rows = torch.as_tensor(REF[:N_ACT]).expand(2, N_ACT, A)
+    torch.testing.assert_close(rec.executed(), ref_rows, rtol=0, atol=0)
 
 
 def test_guided_incorporation_without_verifier_ensemble_fails_at_construction():
@@ -209,7 +217,7 @@ def test_guided_incorporation_without_verifier_ensemble_fails_at_construction():
     env = CandidateSampling(ChunkExecution(FakeChunkEnv(), chunk_size=H, n_action_steps=N_ACT), policy,
                             num_candidates=K)
     env = STACMonitor(env, threshold=0.0, n_action_steps=N_ACT)
-    with pytest.raises(TypeError, match="GuidedIncorporation must wrap a stack that contains VerifierEnsemble"):
+    with pytest.raises(TypeError, match="GuidedIncorporation must wrap a stack that contains VerifierEns"):
         GuidedIncorporation(env, policy, method="override")
 
 

@@ -30,7 +30,8 @@ class FakeVerifier:
 
     def __init__(self, name: str, value: float = 0.0, *, mode: str = "answer", delay_s: float = 0.0,
                  mask: np.ndarray | None = None, shape: tuple[int, int] = (H, A)) -> None:
-        self.name, self.value, self.mode, self.delay_s, self.mask, self.shape = name, value, mode, delay_s, mask, shape
+        self.name, self.value, self.mode, self.delay_s = name, value, mode, delay_s
+        self.mask, self.shape = mask, shape
         self.asked: list[int] = []
 
     async def averify(self, inp: VerifierInput) -> VerifierOutput:
@@ -43,7 +44,8 @@ class FakeVerifier:
             return abstain(self.name, "abstain")
         if self.mode == "none":
             return None  # type: ignore[return-value]
-        return VerifierOutput(self.name, np.full(self.shape, self.value, np.float32), mask=self.mask, choice=0)
+        trajectory = np.full(self.shape, self.value, np.float32)
+        return VerifierOutput(self.name, trajectory, mask=self.mask, choice=0)
 
 
 def context(env, b: int, info: dict) -> VerifierInput:
@@ -139,7 +141,8 @@ def test_verifier_ensemble_a_raising_context_fn_is_an_abstention():
 
 @pytest.mark.parametrize("mode", ["none", "wrong_shape"])
 def test_verifier_ensemble_a_malformed_answer_is_an_abstention_not_a_crash(mode):
-    bad = FakeVerifier("bad", 1.0, mode="none") if mode == "none" else FakeVerifier("bad", 1.0, shape=(H + 1, A))
+    bad = FakeVerifier("bad", 1.0, mode="none") if mode == "none" else \
+        FakeVerifier("bad", 1.0, shape=(H + 1, A))
     env = make([bad])
     _, info = env.reset(seed=0)
     v = ver(info)
@@ -210,7 +213,8 @@ def test_verifier_ensemble_without_stac_monitor_fails_at_construction():
     [
         ([], {}, "`verifiers` must name at least one verifier"),
         ([FakeVerifier("a"), FakeVerifier("a")], {}, r"verifier names must be unique, got \['a', 'a'\]"),
-        ([FakeVerifier("a"), FakeVerifier("b")], {"weights": {"a": 1.0}}, r"`weights` has no entry for \['b'\]"),
+        ([FakeVerifier("a"), FakeVerifier("b")], {"weights": {"a": 1.0}},
+         r"`weights` has no entry for \['b'\]"),
         ([FakeVerifier("a")], {"timeout_s": 0}, "`timeout_s` must be > 0, got 0"),
     ],
 )
@@ -228,8 +232,9 @@ def vlm_context(make_input):
         tcp = np.array([0.0, 0.0, 0.2])
         steps = np.concatenate([cands, np.zeros(cands.shape[:2] + (1,), np.float32)], axis=-1) * 0.04
         paths = np.concatenate([np.tile(tcp, (len(cands), 1, 1)), tcp + np.cumsum(steps, axis=1)], axis=1)
-        return make_input(candidates=cands, paths=paths.astype(np.float32), action_low=-np.ones(A, np.float32),
-                          action_high=np.ones(A, np.float32), meta={"env_idx": b})
+        return make_input(candidates=cands, paths=paths.astype(np.float32),
+                          action_low=-np.ones(A, np.float32), action_high=np.ones(A, np.float32),
+                          meta={"env_idx": b})
 
     return ctx
 
