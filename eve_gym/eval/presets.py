@@ -20,7 +20,8 @@ ARMS: dict[str, ArmConfig] = {a.name: a for a in [
     dataclasses.replace(ENSEMBLE, name="average", incorporation="average"),
     dataclasses.replace(ENSEMBLE, name="select", incorporation="select"),
     dataclasses.replace(ENSEMBLE, name="always", triggers=("always",)),
-    dataclasses.replace(ENSEMBLE, name="fixed_rate", triggers=("fixed_rate",)),
+    # same order of calls as the per-step STAC ensemble (~2-3 interventions per 19 replans)
+    dataclasses.replace(ENSEMBLE, name="fixed_rate", triggers=("fixed_rate",), every=6),
     dataclasses.replace(ENSEMBLE, name="progress", triggers=("progress",)),
     dataclasses.replace(ENSEMBLE, name="stac_or_progress", triggers=("stac", "progress")),
     dataclasses.replace(ENSEMBLE, name="cumulative", mode="cumulative"),
@@ -29,7 +30,7 @@ ARMS: dict[str, ArmConfig] = {a.name: a for a in [
               num_paths=40),
 ]}
 
-SHIFTED = ("PickCube-v1@qpos0.2", "PushCube-v1@qpos0.2")
+SHIFTED = ("PickCube-v1@qpos0.1", "PushCube-v1@qpos0.1")
 
 PRESETS: dict[str, EvalConfig] = {
     # make demo: a few minutes on 2 cores
@@ -38,8 +39,9 @@ PRESETS: dict[str, EvalConfig] = {
     # Table-1-style comparison
     "table1": EvalConfig(tasks=SHIFTED, arms=(BASE, PIVOT, PRIMITIVE, ENSEMBLE), episodes=100, workers=2),
     # the first measured effect of steering and its controls (issue 7)
-    "steering": EvalConfig(tasks=SHIFTED, arms=(BASE, ENSEMBLE, ARMS["resample"], ARMS["fixed_rate"],
-                                                ARMS["always"], ARMS["ceiling"]), episodes=100, workers=2),
+    "steering": EvalConfig(tasks=SHIFTED, arms=(BASE, ENSEMBLE, ARMS["cumulative"], ARMS["resample"],
+                                                ARMS["fixed_rate"], ARMS["always"], ARMS["ceiling"]),
+                           episodes=100, workers=2),
     # base-policy success per task and shift variant (issue 6): base arm only, K = 8 to keep it cheap
     "shifts": EvalConfig(tasks=tuple(f"{t}{s}" for t in ("PickCube-v1", "PushCube-v1", "StackCube-v1")
                                      for s in ("", "@qpos0.1", "@qpos0.2", "@qpos0.3", "@anoise0.3", "@delay2")),

@@ -33,7 +33,6 @@ def test_verifier_input_from_a_real_env_renders_and_decodes():
     from eve_gym.envs import make_env
     from eve_gym.ops.projection import EE_DELTA_POS_GAIN, make_path_decoder
     from eve_gym.stack import make_steered, primitive_mapper_factory
-    from eve_gym.testing import ScriptedPolicy
     from eve_gym.policies.configuration import PolicyConfig
     from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
@@ -58,4 +57,3 @@ def test_verifier_input_from_a_real_env_renders_and_decodes():
         assert mask[1:9, :3].all() and not mask[0].any() and not mask[9:].any() and traj[1:9, 2].min() > 0
     finally:
         env.close()
-    del ScriptedPolicy
