@@ -38,7 +38,7 @@ def run(latency: float, envs: list[int], concurrency: int) -> None:
                 client = VLMClient([s.base_url for s in servers], "bench", max_concurrency=concurrency,
                                    image_size=56, timeout_s=30)
 
-                async def go():
+                async def go(client=client, n=n):
                     try:
                         return await _batch(client, n)
                     finally:

@@ -7,10 +7,21 @@ from collections.abc import Mapping, Sequence
 import gymnasium as gym
 import numpy as np
 
-from eve_gym.ops.projection import (EE_DELTA_POS_GAIN, JOINT_DELTA_POS_GAIN, PandaKinematics,
-                                    displacement_to_ee_actions, make_path_decoder)
-from eve_gym.wrappers import (CandidateSampling, ChunkExecution, EpisodeOutcome, GuidedIncorporation,
-                              STACMonitor, VerifierEnsemble)
+from eve_gym.ops.projection import (
+    EE_DELTA_POS_GAIN,
+    JOINT_DELTA_POS_GAIN,
+    PandaKinematics,
+    displacement_to_ee_actions,
+    make_path_decoder,
+)
+from eve_gym.wrappers import (
+    CandidateSampling,
+    ChunkExecution,
+    EpisodeOutcome,
+    GuidedIncorporation,
+    STACMonitor,
+    VerifierEnsemble,
+)
 
 __all__ = ["make_steered", "primitive_mapper_factory"]
 

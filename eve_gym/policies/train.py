@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import shlex
 import sys
 import time
@@ -129,8 +128,12 @@ def train(cfg: TrainConfig) -> Path:
     resume = out / "resume.pt"
     if resume.exists():
         ck = torch.load(resume, weights_only=False)
-        model.load_state_dict(ck["model"]); opt.load_state_dict(ck["opt"]); sched.load_state_dict(ck["sched"])
-        ema.load_state_dict(ck["ema"]); gen.set_state(ck["gen"]); state = ck["state"]
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        sched.load_state_dict(ck["sched"])
+        ema.load_state_dict(ck["ema"])
+        gen.set_state(ck["gen"])
+        state = ck["state"]
         logger.info("resumed at iteration %d", state["iteration"])
     ema_model = _build(cfg, facts, data)
     t0 = time.time() - state["wall_s"]
@@ -141,7 +144,9 @@ def train(cfg: TrainConfig) -> Path:
         loss = model.compute_loss(data.obs[idx], data.actions[idx], generator=gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        opt.step(); sched.step(); ema.step(model.net.parameters())
+        opt.step()
+        sched.step()
+        ema.step(model.net.parameters())
         if it % 50 == 0:
             bar.set_postfix(loss=f"{loss.item():.4f}", best=state["best"])
         done = it + 1

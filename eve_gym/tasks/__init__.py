@@ -3,8 +3,10 @@
 Importing this package registers the offline articulated tasks ``OpenDrawer-v1`` and
 ``CloseDrawer-v1`` (built from primitive shapes, no asset download).
 """
-from eve_gym.tasks import drawer  # noqa: F401  (registers OpenDrawer-v1, CloseDrawer-v1)
+from eve_gym.tasks import (
+    drawer,  # noqa: F401  (registers OpenDrawer-v1, CloseDrawer-v1)
+    external,  # noqa: F401,E402  (MS-HAB and SimplerEnv adapters)
+)
 from eve_gym.tasks.adapters import TASKS, TaskAdapter, get_task, register_task
-from eve_gym.tasks import external  # noqa: F401,E402  (MS-HAB and SimplerEnv adapters)
 
 __all__ = ["TASKS", "TaskAdapter", "get_task", "register_task"]

@@ -129,10 +129,9 @@ def verify_once(args: VerifyArgs) -> list[dict]:
                          "latency_s": o.latency_s, "endpoint": o.endpoint, "error": o.error, "prompt": o.prompt,
                          "raw_reply": o.raw_reply,
                          "trajectory": None if o.trajectory is None else np.asarray(o.trajectory).round(4).tolist()})
+    state = {k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else v) for k, v in inp.state.items()}
     (out / "messages.json").write_text(json.dumps({"task": args.task, "step": args.step, "seed": args.seed,
-                                                   "state": {k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else v)
-                                                             for k, v in inp.state.items()},
-                                                   "messages": messages}, indent=2, default=str))
+                                                   "state": state, "messages": messages}, indent=2, default=str))
     env.close()
     return messages
 

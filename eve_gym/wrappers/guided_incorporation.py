@@ -32,8 +32,9 @@ class GuidedIncorporation(gym.Wrapper):
     * ``"select"``: execute the candidate nearest z (best-of-N).
 
     Every intervention records the guided sample's largest normalised magnitude and its distance to
-    z and to the nominal chunk; a sample with ``max_abs > divergence_threshold`` (normalised units; the demos span [-1, 1] and a
-    converging sample toward an out-of-range z reaches ~3.4) counts as diverged
+    z and to the nominal chunk; a sample with ``max_abs > divergence_threshold`` (normalised units;
+    the demos span [-1, 1] and a sample converging to an out-of-range z reaches ~3.4) counts as
+    diverged
     (divergence is silent once the env clips actions).
 
     Reads:

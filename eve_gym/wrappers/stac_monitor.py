@@ -9,8 +9,7 @@ import torch
 
 from eve_gym.keys import CANDIDATES, STAC, claim
 from eve_gym.ops.mmd import stac_score
-from eve_gym.ops.triggers import (any_of, cumulative_trigger, fixed_rate_trigger, per_step_trigger,
-                                  progress_stalled)
+from eve_gym.ops.triggers import any_of, cumulative_trigger, fixed_rate_trigger, per_step_trigger, progress_stalled
 from eve_gym.wrappers._util import reset_index, set_timing
 
 __all__ = ["STACMonitor"]

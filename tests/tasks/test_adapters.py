@@ -32,9 +32,9 @@ def test_every_offline_task_has_an_instruction_and_explicit_horizon():
 def test_verifier_input_from_a_real_env_renders_and_decodes():
     from eve_gym.envs import make_env
     from eve_gym.ops.projection import EE_DELTA_POS_GAIN, make_path_decoder
-    from eve_gym.stack import make_steered, primitive_mapper_factory
     from eve_gym.policies.configuration import PolicyConfig
     from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from eve_gym.stack import make_steered, primitive_mapper_factory
 
     torch.set_num_threads(1)
     keep = [i for i in range(42) if not 9 <= i < 18]

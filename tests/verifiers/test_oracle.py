@@ -81,7 +81,8 @@ def test_oracle_error_rate_one_answers_at_random():
     assert len(picks) > 2
 
 
-@pytest.mark.parametrize("kwargs, match", [({"mode": "vlm"}, "mode"), ({"mode": "pivot", "error_rate": 2.0}, "error_rate")])
+@pytest.mark.parametrize("kwargs, match", [({"mode": "vlm"}, "mode"),
+                                           ({"mode": "pivot", "error_rate": 2.0}, "error_rate")])
 def test_oracle_rejects_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         OracleVerifier(target_fn=lambda s: None, **kwargs)
