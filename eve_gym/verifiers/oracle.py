@@ -152,7 +152,7 @@ class OracleVerifier:
         costs = pivot_costs(inp.paths[drawn], grips, np.asarray(target), want, phase, inp.state)
         options = np.append(costs, np.inf)  # "none" is offered but never best without an error
         k = self._pick(options)
-        colours = path_colours(n)
+        colours = path_colours(n) if n <= 7 else [f"candidate {int(i)}" for i in drawn]
         reason = f"oracle: phase {phase}, path costs (m) " + ", ".join(
             f"{c}={v:.3f}" for c, v in zip(colours, costs))
         if k == n:
