@@ -137,6 +137,13 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True) -> di
     if not (cfg.resume and Path(cfg.out, "manifest.json").is_file()):
         run.write_manifest(build_manifest(dataclasses.asdict(cfg), argv=argv or sys.argv,
                                           seeds=[cfg.seed + i for i in episodes]))
+    else:  # a resumed (or extended) run: keep the original manifest and log this invocation beside it
+        manifest = run.read_manifest()
+        manifest.setdefault("resumed", []).append(
+            {"argv": list(argv or sys.argv), "time": dt.datetime.now(dt.timezone.utc).isoformat(),
+             "arms": [a.name for a in cfg.arms], "episodes": cfg.episodes, "tasks": list(cfg.tasks),
+             "config": dataclasses.asdict(cfg)})
+        run.write_manifest(manifest)
     done = run.done_keys() if cfg.resume else set()
     jobs = []
     for task in cfg.tasks:

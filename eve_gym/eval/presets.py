@@ -25,10 +25,21 @@ ARMS: dict[str, ArmConfig] = {a.name: a for a in [
     dataclasses.replace(ENSEMBLE, name="progress", triggers=("progress",)),
     dataclasses.replace(ENSEMBLE, name="stac_or_progress", triggers=("stac", "progress")),
     dataclasses.replace(ENSEMBLE, name="cumulative", mode="cumulative"),
+    *[dataclasses.replace(ENSEMBLE, name=f"w{w:g}", guidance_scale=w) for w in (0.5, 1, 5, 10)],
+    *[dataclasses.replace(PIVOT, name=f"paths{n}", num_paths=n) for n in (3, 7)],
+    *[dataclasses.replace(ENSEMBLE, name=f"pivot{p:g}", weights=(p, 1 - p)) for p in (0.1, 0.5, 0.7)],
+    *[dataclasses.replace(ENSEMBLE, name=f"err{e:g}", oracle_error_rate=e) for e in (0.25, 0.5, 1.0)],
+    dataclasses.replace(ENSEMBLE, name="steps_all", guidance_steps=None),
+    dataclasses.replace(ENSEMBLE, name="steps2", guidance_steps=2),
     # oracle best-of-K ceiling: the oracle scores all K candidates at every replan, the best is executed
     ArmConfig("ceiling", verifiers=("pivot",), weights=(1.0, 0.0), incorporation="select", triggers=("always",),
               num_paths=40),
 ]}
+
+# The same ablations in the "verify at every replan" regime, where interventions are frequent enough to
+# tell incorporators, verifiers and controls apart (with the calibrated per-step trigger they are rare).
+for _name in ("resample", "pivot", "primitive", "average", "override", "select", "w0.5", "w5", "err0.5", "err1"):
+    ARMS[f"always_{_name}"] = dataclasses.replace(ARMS[_name], name=f"always_{_name}", triggers=("always",))
 
 SHIFTED = ("PickCube-v1@qpos0.1", "PushCube-v1@qpos0.1")
 
