@@ -409,7 +409,9 @@ def write_report(
             stem = run.out_dir / "sankey" / f"{_safe_name(task)}__{_safe_name(base_arm)}_to_{_safe_name(arm)}"
             stem.parent.mkdir(parents=True, exist_ok=True)
             title = f"{task}: {base_arm} → {arm} (n = {sum(counts.values())} paired episodes)"
-            sankey.write_sankey_html(counts, stem.with_suffix(".html"), title, from_arm=base_arm, to_arm=arm)
-            sankey.write_sankey_png(counts, stem.with_suffix(".png"), title, from_arm=base_arm, to_arm=arm)
+            # NOTE: not stem.with_suffix(): task names such as "PickCube-v1@qpos0.2" contain dots
+            html, png = stem.parent / f"{stem.name}.html", stem.parent / f"{stem.name}.png"
+            sankey.write_sankey_html(counts, html, title, from_arm=base_arm, to_arm=arm)
+            sankey.write_sankey_png(counts, png, title, from_arm=base_arm, to_arm=arm)
     logger.info("wrote the report of %d records to %s", len(records), run.out_dir)
     return summary

@@ -338,3 +338,14 @@ def test_write_report_with_given_records_skips_tasks_without_base(tmp_path):
         "T__base_to_eve.html",
         "T__base_to_eve.png",
     ]
+
+
+def test_write_report_keeps_dotted_task_names_in_sankey_file_names(tmp_path):
+    run = RunDirectory(tmp_path)
+    run.write_manifest({"config": {}})
+    for arm, ok in (("base", False), ("eve", True)):
+        run.append(make_record(arm=arm, task="PickCube-v1@qpos0.2", episode_id=0, seed=0, success_once=ok,
+                               failure_label="straightforward_success" if ok else "cant_grasp_failure"))
+    write_report(tmp_path)
+    names = sorted(p.name for p in (tmp_path / "sankey").iterdir())
+    assert names == ["PickCube-v1_qpos0.2__base_to_eve.html", "PickCube-v1_qpos0.2__base_to_eve.png"]
