@@ -9,10 +9,9 @@
     -> GuidedIncorporation   the next step's chunk is steered toward z (guided / average / override / select)
 
 Each wrapper checks at construction that the wrappers it reads from are inside it.
-:func:`eve_gym.make_steered` builds this stack. :class:`BatchedEnv` adapts a plain Gymnasium env
+:func:`eve_gym.make_steered` builds this stack. :class:`eve_gym.batched.BatchedEnv` (not a wrapper: an adapter) adapts a plain Gymnasium env
 with a Box action space, or a Gymnasium vector env, to the batched torch interface the wrappers use.
 """
-from eve_gym.wrappers.batched_env import BatchedEnv
 from eve_gym.wrappers.candidate_sampling import CandidateSampling, nominal_chunk
 from eve_gym.wrappers.chunk_execution import ChunkExecution
 from eve_gym.wrappers.episode_outcome import EpisodeOutcome
@@ -20,5 +19,5 @@ from eve_gym.wrappers.guided_incorporation import GuidedIncorporation
 from eve_gym.wrappers.stac_monitor import STACMonitor
 from eve_gym.wrappers.verifier_ensemble import VerifierEnsemble
 
-__all__ = ["BatchedEnv", "CandidateSampling", "ChunkExecution", "EpisodeOutcome", "GuidedIncorporation", "STACMonitor",
+__all__ = ["CandidateSampling", "ChunkExecution", "EpisodeOutcome", "GuidedIncorporation", "STACMonitor",
            "VerifierEnsemble", "nominal_chunk"]

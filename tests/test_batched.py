@@ -7,7 +7,8 @@ import torch
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 from eve_gym.policies.base import PolicyMetadata
-from eve_gym.wrappers import BatchedEnv, CandidateSampling, ChunkExecution, STACMonitor, nominal_chunk
+from eve_gym.batched import BatchedEnv
+from eve_gym.wrappers import CandidateSampling, ChunkExecution, STACMonitor, nominal_chunk
 
 
 class NoisyPolicy:
