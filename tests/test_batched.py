@@ -6,8 +6,8 @@ import pytest
 import torch
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
-from eve_gym.policies.base import PolicyMetadata
 from eve_gym.batched import BatchedEnv
+from eve_gym.policies.base import PolicyMetadata
 from eve_gym.wrappers import CandidateSampling, ChunkExecution, STACMonitor, nominal_chunk
 
 
