@@ -9,8 +9,9 @@
     -> GuidedIncorporation   the next step's chunk is steered toward z (guided / average / override / select)
 
 Each wrapper checks at construction that the wrappers it reads from are inside it.
-:func:`eve_gym.make_steered` builds this stack. :class:`eve_gym.batched.BatchedEnv` (not a wrapper: an adapter) adapts a plain Gymnasium env
-with a Box action space, or a Gymnasium vector env, to the batched torch interface the wrappers use.
+:func:`eve_gym.make_steered` builds this stack. :class:`eve_gym.batched.BatchedEnv` (an adapter,
+not a wrapper) presents a plain Gymnasium env with a Box action space, or a Gymnasium vector env,
+with the batched torch interface the wrappers use.
 """
 from eve_gym.wrappers.candidate_sampling import CandidateSampling, nominal_chunk
 from eve_gym.wrappers.chunk_execution import ChunkExecution
