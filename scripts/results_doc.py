@@ -1,0 +1,57 @@
+"""Assembles docs/results.md from committed run summaries (docs/results/*), so that every number in it
+comes from a file a command wrote. Usage: python scripts/results_doc.py > docs/results.md
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+RES = ROOT / "docs" / "results"
+sys.path.insert(0, str(ROOT))
+
+
+def command(manifest: dict) -> list[str]:
+    cmds = [" ".join(manifest.get("argv") or [manifest.get("command", "?")])]
+    cmds += [" ".join(r["argv"]) for r in manifest.get("resumed", [])]
+    return cmds
+
+
+def run_section(folder: Path, title: str, note: str = "") -> str:
+    man = json.loads((folder / "manifest.json").read_text())
+    seeds = man.get("seeds") or []
+    out = [f"### {title}", ""]
+    if note:
+        out += [note, ""]
+    out += ["Commands (in this order, same output folder; `--resume` adds arms on the same seeds):", "", "```bash"]
+    out += command(man)
+    out += ["```", "", f"Seeds {seeds[0]}..{seeds[-1]} (episode i uses seed {seeds[0]} + i), git commit "
+            f"`{str(man.get('git_commit'))[:10]}`.", "", "```", (folder / "summary.txt").read_text().rstrip(), "```", ""]
+    return "\n".join(out)
+
+
+def calibration_section(path: Path) -> str:
+    from eve_gym.eval.calibrate import format_report
+
+    cal = json.loads(path.read_text())
+    return "\n".join([f"### STAC calibration: {cal['task']}", "", "```bash", cal["command"], "```", "",
+                      f"Calibration seeds {cal['config']['calib_seed']}.., held-out seeds {cal['config']['eval_seed']}.., "
+                      f"K = {cal['num_candidates']}.", "", "```", format_report(cal), "```", ""])
+
+
+if __name__ == "__main__":
+    from eve_gym.policies.cards import checkpoint_table
+
+    parts = [(RES / "header.md").read_text().rstrip(), "", "## Shipped base policies", "",
+             "`python -m eve_gym.policies.cards` (each row's numbers come from that checkpoint's card, written "
+             "by `eve-train` at the end of training):", "", checkpoint_table(), ""]
+    parts += ["## Intervention triggers", ""]
+    for cal in sorted(RES.glob("calibration_*.json")):
+        parts.append(calibration_section(cal))
+    for spec in json.loads((RES / "sections.json").read_text()):
+        folder = RES / spec["folder"]
+        if (folder / "summary.txt").is_file():
+            parts += [f"## {spec['heading']}", ""] if spec.get("heading") else []
+            parts.append(run_section(folder, spec["title"], spec.get("note", "")))
+    print("\n".join(parts))
