@@ -76,7 +76,8 @@ PRESETS: dict[str, EvalConfig] = {
     "cost": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["always"], ARMS["fixed_rate"]),
                        episodes=100, workers=2),
     # CI smoke: one task, two arms, two short episodes
-    "smoke": EvalConfig(tasks=("PickCube-v1@qpos0.2",), arms=(BASE, ENSEMBLE), episodes=2, num_candidates=8,
+    # (verify at every replan, so that a 1-episode run exercises every stage)
+    "smoke": EvalConfig(tasks=("PickCube-v1@qpos0.2",), arms=(BASE, ARMS["always"]), episodes=2, num_candidates=8,
                         workers=1),
 }
 

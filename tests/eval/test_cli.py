@@ -35,13 +35,13 @@ def test_cli_smoke_subprocess_prints_table(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "eve_gym.eval.cli", "--preset", "smoke", "--episodes", "1",
                            "--out", str(out)], capture_output=True, text=True, timeout=900, stdin=subprocess.DEVNULL)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "Wilson 95%" in proc.stdout and "ensemble" in proc.stdout
+    assert "Wilson 95%" in proc.stdout and "always" in proc.stdout
     for name in ("manifest.json", "episodes.jsonl", "summary.json", "summary.txt"):
         assert (out / name).is_file(), name
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["config"]["episodes"] == 1 and "git_commit" in manifest
     calls = list((out / "verifier_calls").rglob("verifier_calls.jsonl"))
-    assert calls and calls[0].read_text().strip(), "the ensemble arm's verifier calls were not recorded"
+    assert calls and calls[0].read_text().strip(), "the steered arm's verifier calls were not recorded"
 
 
 def test_resume_skips_exactly_the_recorded_episodes(tmp_path):
