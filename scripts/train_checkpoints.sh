@@ -13,7 +13,7 @@ queue_a() {
 }
 queue_b() {
   $T --env-id StackCube-v1 --iterations 10000 --eval-every 2500 --eval-episodes 10 --max-episode-steps 250 --out runs/train/StackCube-v1-diffusion
-  $T --env-id PickCube-v1 --control-mode pd_joint_delta_pos --iterations 5000 --eval-every 1250 --eval-episodes 10 --max-episode-steps 150 --out runs/train/PickCube-v1-joint-diffusion
+  $T --env-id PickCube-v1 --control-mode pd_joint_delta_pos --iterations 2500 --eval-every 1250 --eval-episodes 10 --max-episode-steps 150 --out runs/train/PickCube-v1-joint-diffusion
 }
 mkdir -p runs/train
 queue_a > runs/train/queue_a.log 2>&1 &
