@@ -33,6 +33,7 @@ from eve_gym.verifiers.client import VLMRequestError
 from eve_gym.verifiers.parsing import parse_json_reply
 
 __all__ = [
+    "aclose_clients",
     "Exchange",
     "ParseStatus",
     "PrimitiveMapper",
@@ -249,6 +250,15 @@ async def ask_json(
     return Exchange(data, status, fields)
 
 
+async def aclose_clients(verifiers) -> None:
+    """Closes the ``client`` of each verifier that has one with ``aclose`` (VLM clients hold
+    connections bound to the running event loop; call this before the loop ends)."""
+    for v in verifiers:
+        client = getattr(v, "client", None)
+        if client is not None and hasattr(client, "aclose"):
+            await client.aclose()
+
+
 def verify(verifier: Verifier, inp: VerifierInput) -> VerifierOutput:
     """Run `verifier.averify(inp)` to completion in a fresh event loop (sync callers, scripts).
 
@@ -261,9 +271,7 @@ def verify(verifier: Verifier, inp: VerifierInput) -> VerifierOutput:
         try:
             return await verifier.averify(inp)
         finally:
-            client = getattr(verifier, "client", None)
-            if client is not None and hasattr(client, "aclose"):
-                await client.aclose()
+            await aclose_clients([verifier])
 
     try:
         asyncio.get_running_loop()

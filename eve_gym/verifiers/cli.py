@@ -82,6 +82,7 @@ def verify_once(args: VerifyArgs) -> list[dict]:
     from eve_gym.stack import make_steered, primitive_mapper_factory
     from eve_gym.tasks.adapters import get_task
     from eve_gym.tasks.shifts import apply_shift, env_kwargs
+    from eve_gym.verifiers.base import aclose_clients
     from eve_gym.verifiers.pivot import render_pivot_image, select_diverse
     from eve_gym.wrappers import nominal_chunk
 
@@ -108,10 +109,7 @@ def verify_once(args: VerifyArgs) -> list[dict]:
         try:
             return await asyncio.gather(*[v.averify(inp) for v in verifiers])
         finally:
-            for v in verifiers:
-                c = getattr(v, "client", None)
-                if c is not None and hasattr(c, "aclose"):
-                    await c.aclose()
+            await aclose_clients(verifiers)
 
     outputs = asyncio.run(ask())
     out = Path(args.out)

@@ -12,7 +12,7 @@ import torch
 
 from eve_gym.keys import CANDIDATES, STAC, VERIFIERS, claim
 from eve_gym.ops.aggregation import aggregate
-from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
+from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, aclose_clients
 from eve_gym.wrappers._util import reset_index, set_timing
 
 __all__ = ["VerifierEnsemble"]
@@ -184,10 +184,7 @@ class VerifierEnsemble(gym.Wrapper):
                     asyncio.gather(*[one(v, inputs[e], inputs.get(f"err{e}")) for v in self.verifiers])
                     for e in envs]))
             finally:
-                for v in self.verifiers:
-                    client = getattr(v, "client", None)
-                    if client is not None and hasattr(client, "aclose"):
-                        await client.aclose()
+                await aclose_clients(self.verifiers)
 
         outs = asyncio.run(run())
         results = {e: list(o) for e, o in zip(envs, outs)}
