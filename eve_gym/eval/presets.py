@@ -45,7 +45,8 @@ SHIFTED = ("PickCube-v1@qpos0.1", "PushCube-v1@qpos0.1")
 
 PRESETS: dict[str, EvalConfig] = {
     # make demo: a few minutes on 2 cores
-    "demo": EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(BASE, ENSEMBLE), episodes=12, workers=2,
+    # (the oracle ensemble verifying at every replan: where steering is measured to help, docs/results.md)
+    "demo": EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(BASE, ARMS["always"]), episodes=16, workers=2,
                        videos=1),
     # Table-1-style comparison
     "table1": EvalConfig(tasks=SHIFTED, arms=(BASE, PIVOT, PRIMITIVE, ENSEMBLE), episodes=100, workers=2),
