@@ -16,7 +16,7 @@ test: setup
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 lint: setup
-	$(VENV)/bin/ruff check eve_gym tests benchmarks
+	$(VENV)/bin/ruff check eve_gym tests benchmarks scripts
 
 bench: setup
 	$(PY) benchmarks/run_all.py

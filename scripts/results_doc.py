@@ -26,8 +26,9 @@ def run_section(folder: Path, title: str, note: str = "") -> str:
         out += [note, ""]
     out += ["Commands (in this order, same output folder; `--resume` adds arms on the same seeds):", "", "```bash"]
     out += command(man)
+    table = (folder / "summary.txt").read_text().rstrip()
     out += ["```", "", f"Seeds {seeds[0]}..{seeds[-1]} (episode i uses seed {seeds[0]} + i), git commit "
-            f"`{str(man.get('git_commit'))[:10]}`.", "", "```", (folder / "summary.txt").read_text().rstrip(), "```", ""]
+            f"`{str(man.get('git_commit'))[:10]}`.", "", "```", table, "```", ""]
     return "\n".join(out)
 
 
@@ -35,9 +36,10 @@ def calibration_section(path: Path) -> str:
     from eve_gym.eval.calibrate import format_report
 
     cal = json.loads(path.read_text())
-    return "\n".join([f"### STAC calibration: {cal['task']}", "", "```bash", cal["command"], "```", "",
-                      f"Calibration seeds {cal['config']['calib_seed']}.., held-out seeds {cal['config']['eval_seed']}.., "
-                      f"K = {cal['num_candidates']}.", "", "```", format_report(cal), "```", ""])
+    seeds = (f"Calibration seeds {cal['config']['calib_seed']}.., held-out seeds {cal['config']['eval_seed']}.., "
+             f"K = {cal['num_candidates']}.")
+    return "\n".join([f"### STAC calibration: {cal['task']}", "", "```bash", cal["command"], "```", "", seeds, "",
+                      "```", format_report(cal), "```", ""])
 
 
 if __name__ == "__main__":
