@@ -23,7 +23,7 @@ from eve_gym.wrappers import (
     VerifierEnsemble,
 )
 
-__all__ = ["make_steered", "primitive_mapper_factory"]
+__all__ = ["make_context_fn", "make_steered", "primitive_mapper_factory"]
 
 logger = logging.getLogger(__name__)
 
@@ -55,6 +55,24 @@ def primitive_mapper_factory(policy, kinematics: PandaKinematics | None = None):
             return traj, mask
         return mapper
     return factory
+
+
+def make_context_fn(policy, task):
+    """``context_fn(unwrapped_env, env_idx, info, step=None) -> VerifierInput`` for ``task`` and ``policy``.
+
+    Builds the path decoder (calibrated gain; Panda FK for joint control) and the primitive mapper once.
+    """
+    meta = policy.metadata
+    kin = PandaKinematics() if meta.control_mode == "pd_joint_delta_pos" else None
+    gain = JOINT_DELTA_POS_GAIN if kin is not None else EE_DELTA_POS_GAIN
+    decoder = make_path_decoder(meta.control_mode, gain=gain, kinematics=kin)
+    factory = primitive_mapper_factory(policy, kin)
+
+    def context_fn(unwrapped, b, info, step=None):
+        return task.verifier_input(unwrapped, b, info, policy=policy, decoder=decoder, mapper_factory=factory,
+                                   step=step)
+
+    return context_fn
 
 
 def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, num_candidates: int = 40,
@@ -94,14 +112,6 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
                       action_dims=action_dims, triggers=triggers, every=every, progress_fn=progress_fn)
     if not verifiers:
         return env
-    kin = PandaKinematics() if meta.control_mode == "pd_joint_delta_pos" else None
-    gain = JOINT_DELTA_POS_GAIN if kin is not None else EE_DELTA_POS_GAIN
-    decoder = make_path_decoder(meta.control_mode, gain=gain, kinematics=kin)
-    factory = primitive_mapper_factory(policy, kin)
-
-    def context_fn(unwrapped, b, info):
-        return task.verifier_input(unwrapped, b, info, policy=policy, decoder=decoder, mapper_factory=factory)
-
-    env = VerifierEnsemble(env, verifiers, context_fn=context_fn, weights=weights, audit=audit)
+    env = VerifierEnsemble(env, verifiers, context_fn=make_context_fn(policy, task), weights=weights, audit=audit)
     return GuidedIncorporation(env, policy, method=incorporation, guidance_scale=guidance_scale,
                                guidance_steps=guidance_steps, average_weight=average_weight, seed=seed)

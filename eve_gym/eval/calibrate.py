@@ -53,17 +53,13 @@ class CalibrateConfig:
 
 def rollout_scores(task_name: str, policy, *, episodes: int, seed: int, num_candidates: int) -> list[dict]:
     """Unsteered rollouts; per episode: success, per-replan STAC scores and task progress."""
-    from eve_gym.envs import make_env
     from eve_gym.stack import make_steered
-    from eve_gym.tasks.adapters import get_task
-    from eve_gym.tasks.shifts import apply_shift, env_kwargs
+    from eve_gym.tasks.adapters import make_task_env
     from eve_gym.wrappers import nominal_chunk
 
-    task, shift = get_task(task_name)
-    env = make_env(task.env_id, control_mode=policy.metadata.control_mode, max_episode_steps=task.horizon,
-                   render_mode=None, **env_kwargs(shift))
-    env = make_steered(apply_shift(env, shift), policy, task=task, num_candidates=num_candidates,
-                       triggers=("never",), track_events=False, seed=seed)
+    task, env = make_task_env(task_name, policy.metadata.control_mode, render_mode=None)
+    env = make_steered(env, policy, task=task, num_candidates=num_candidates, triggers=("never",),
+                       track_events=False, seed=seed)
     out = []
     from tqdm import tqdm
 

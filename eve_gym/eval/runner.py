@@ -15,7 +15,7 @@ import torch
 from eve_gym.eval.config import ArmConfig, EvalConfig
 from eve_gym.eval.records import make_record
 
-__all__ = ["ArmRuntime", "build_arm", "run_episode", "load_threshold"]
+__all__ = ["ArmRuntime", "run_episode", "load_threshold"]
 
 logger = logging.getLogger(__name__)
 
@@ -69,20 +69,16 @@ class ArmRuntime:
     """An env + policy + stack for one (task, arm), reused across episodes in a worker."""
 
     def __init__(self, task_name: str, arm: ArmConfig, cfg: EvalConfig, out_dir: str | None) -> None:
-        from eve_gym.envs import make_env
         from eve_gym.policies.factory import default_checkpoint, load_policy
         from eve_gym.stack import make_steered
-        from eve_gym.tasks.adapters import get_task
-        from eve_gym.tasks.shifts import apply_shift, env_kwargs
+        from eve_gym.tasks.adapters import get_task, make_task_env
 
-        self.task, shift = get_task(task_name)
-        self.policy = load_policy(cfg.policy or default_checkpoint(self.task.env_id))
+        task, _ = get_task(task_name)
+        self.policy = load_policy(cfg.policy or default_checkpoint(task.env_id))
         meta = self.policy.metadata
-        if meta.env_id != self.task.env_id:
-            logger.warning("policy trained on %s evaluated on %s", meta.env_id, self.task.env_id)
-        env = make_env(self.task.env_id, control_mode=meta.control_mode, max_episode_steps=self.task.horizon,
-                       sensor_size=cfg.verifier.sensor_size, **self.task.env_kwargs, **env_kwargs(shift))
-        env = apply_shift(env, shift)
+        if meta.env_id != task.env_id:
+            logger.warning("policy trained on %s evaluated on %s", meta.env_id, task.env_id)
+        self.task, env = make_task_env(task_name, meta.control_mode, sensor_size=cfg.verifier.sensor_size)
         self.threshold, self.threshold_source = load_threshold(self.policy, arm.mode, cfg.stac_threshold,
                                                                cfg.num_candidates)
         vs, weights = _verifiers(arm, cfg, self.task, cfg.seed)
@@ -192,7 +188,3 @@ def _write_video(frames: list[np.ndarray], path: str) -> None:
         imageio.mimsave(path, [f[:h, :w] for f in frames], fps=4, macro_block_size=1)
     except Exception:  # noqa: BLE001 - a video is a by-product: log, keep the results
         logger.exception("could not write video %s", path)
-
-
-def build_arm(task_name: str, arm: ArmConfig, cfg: EvalConfig, out_dir: str | None) -> ArmRuntime:
-    return ArmRuntime(task_name, arm, cfg, out_dir)

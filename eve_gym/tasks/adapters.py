@@ -21,7 +21,7 @@ import torch
 
 from eve_gym.verifiers.base import VerifierInput
 
-__all__ = ["TaskAdapter", "TASKS", "get_task", "register_task"]
+__all__ = ["TaskAdapter", "TASKS", "get_task", "make_task_env", "register_task"]
 
 logger = logging.getLogger(__name__)
 
@@ -217,3 +217,16 @@ def get_task(name: str) -> tuple[TaskAdapter, dict]:
     if env_id not in TASKS:
         raise KeyError(f"unknown task {env_id!r}; known: {sorted(TASKS)}")
     return TASKS[env_id], parse_shift(shift_name)
+
+
+def make_task_env(name: str, control_mode: str, **kwargs) -> tuple[TaskAdapter, Any]:
+    """Builds ``"<env id>[@<shift>]"`` for a controller: the task's horizon and kwargs, the shift's
+    kwargs and wrappers. ``kwargs`` go to :func:`eve_gym.envs.make_env` (``render_mode``,
+    ``sensor_size``, ...). Returns ``(task, env)``."""
+    from eve_gym.envs import make_env
+    from eve_gym.tasks.shifts import apply_shift, env_kwargs
+
+    task, shift = get_task(name)
+    env = make_env(task.env_id, control_mode=control_mode, max_episode_steps=task.horizon,
+                   **{**task.env_kwargs, **env_kwargs(shift), **kwargs})
+    return task, apply_shift(env, shift)

@@ -76,33 +76,24 @@ def _build_verifiers(args: VerifyArgs, task):
 def verify_once(args: VerifyArgs) -> list[dict]:
     import cv2
 
-    from eve_gym.envs import make_env
-    from eve_gym.ops.projection import EE_DELTA_POS_GAIN, JOINT_DELTA_POS_GAIN, PandaKinematics, make_path_decoder
     from eve_gym.policies.factory import default_checkpoint, load_policy
-    from eve_gym.stack import make_steered, primitive_mapper_factory
-    from eve_gym.tasks.adapters import get_task
-    from eve_gym.tasks.shifts import apply_shift, env_kwargs
+    from eve_gym.stack import make_context_fn, make_steered
+    from eve_gym.tasks.adapters import get_task, make_task_env
     from eve_gym.verifiers.base import aclose_clients
     from eve_gym.verifiers.pivot import render_pivot_image, select_diverse
     from eve_gym.wrappers import nominal_chunk
 
-    task, shift = get_task(args.task)
+    task, _ = get_task(args.task)
     policy = load_policy(args.policy or default_checkpoint(task.env_id))
-    meta = policy.metadata
-    env = make_env(task.env_id, control_mode=meta.control_mode, max_episode_steps=task.horizon,
-                   sensor_size=args.sensor_size, **env_kwargs(shift))
-    env = make_steered(apply_shift(env, shift), policy, task=task, num_candidates=args.num_candidates,
+    task, env = make_task_env(args.task, policy.metadata.control_mode, sensor_size=args.sensor_size)
+    env = make_steered(env, policy, task=task, num_candidates=args.num_candidates,
                        triggers=("never",), track_events=False, seed=args.seed)
     _, info = env.reset(seed=args.seed)
     for _ in range(args.step):
         _, _, term, trunc, info = env.step(nominal_chunk(info))
         if bool(term.any() or trunc.any()):
             break
-    kin = PandaKinematics() if meta.control_mode == "pd_joint_delta_pos" else None
-    decoder = make_path_decoder(meta.control_mode, gain=JOINT_DELTA_POS_GAIN if kin else EE_DELTA_POS_GAIN,
-                                kinematics=kin)
-    inp = task.verifier_input(env.unwrapped, 0, info, policy=policy, decoder=decoder,
-                              mapper_factory=primitive_mapper_factory(policy, kin), step=args.step)
+    inp = make_context_fn(policy, task)(env.unwrapped, 0, info, step=args.step)
     verifiers = _build_verifiers(args, task)
 
     async def ask():
