@@ -96,3 +96,14 @@ def make_input() -> Callable[..., VerifierInput]:
         return VerifierInput(**fields)
 
     return _make
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Batched sampling with more torch threads than free cores is ~10x slower; keep every test at one."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

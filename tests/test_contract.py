@@ -47,9 +47,6 @@ FAMILY: dict[str, dict[str, str]] = {
 WRAPPER_CLASSES = [getattr(wrappers, n) for n in wrappers.__all__ if inspect.isclass(getattr(wrappers, n))]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
 
 
 def _family(t: torch.Tensor) -> str:

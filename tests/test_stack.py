@@ -27,9 +27,6 @@ K, REPLANS = 8, 3
 ENV_ID = "PickCube-v1"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
 
 
 class RecordSteps(gym.Wrapper):

@@ -20,13 +20,6 @@ from eve_gym.ops.guidance import (
 NUM_TRAIN_TIMESTEPS, NUM_INFERENCE_STEPS = 100, 10  # the project's PolicyConfig defaults
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Other jobs share this machine's cores; keep torch to one thread."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def _ddim() -> DDIMScheduler:

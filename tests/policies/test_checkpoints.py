@@ -20,13 +20,6 @@ D_RAW, A = 6, 2
 SHIPPED = factory.available_checkpoints()  # collected once, so the parametrized ids are the names
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Other jobs share this machine's cores; keep torch to one thread."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def make_policy(policy_type: str = "diffusion") -> GenerativeChunkPolicy:

@@ -18,13 +18,6 @@ from eve_gym.policies.dataset import DemoDataset, load_demos
 D, A, GRASP = 5, 3, 4  # the is_grasped flag sits at obs index 4; the gripper is action index -1
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Other jobs share this machine's cores; keep torch to one thread."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def episode(t_len: int, offset: float, success: bool = True) -> dict[str, np.ndarray]:

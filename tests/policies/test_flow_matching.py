@@ -16,13 +16,6 @@ from eve_gym.policies.flow_matching.modeling_flow_matching import TIME_SCALE, Fl
 N_OBS, D_RAW, H, A = 2, 5, 16, 2
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Other jobs share this machine's cores; keep torch to one thread."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def make_policy(mode: str = "eve", seed: int = 0, **overrides) -> FlowMatchingPolicy:

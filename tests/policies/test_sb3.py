@@ -14,13 +14,6 @@ from eve_gym.wrappers.guided_incorporation import GuidedIncorporation
 ENV_ID, D, A, LIMIT = "Pendulum-v1", 3, 1, 2.0
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Other jobs share this machine's cores; keep torch to one thread."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 # NOTE: module-scoped because building the models dominates; the tests only read them.

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from eve_gym.tasks import TASKS, get_task
 from eve_gym.tasks.shifts import parse_shift
@@ -36,7 +35,6 @@ def test_verifier_input_from_a_real_env_renders_and_decodes():
     from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
     from eve_gym.stack import make_steered, primitive_mapper_factory
 
-    torch.set_num_threads(1)
     keep = [i for i in range(42) if not 9 <= i < 18]
     policy = DiffusionPolicy(PolicyConfig(obs_dim_raw=42, obs_keep=keep, down_dims=[8, 16], num_inference_steps=2))
     task = TASKS["PickCube-v1"]

@@ -9,11 +9,6 @@ from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
 from eve_gym.wrappers import CandidateSampling, ChunkExecution, nominal_chunk
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
-
-
 class SpyPolicy(ScriptedPolicy):
     """ScriptedPolicy that records every `sample` call: (batch size, num_samples, generator)."""
 

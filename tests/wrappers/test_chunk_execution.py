@@ -10,11 +10,6 @@ from eve_gym.testing import FakeChunkEnv
 from eve_gym.wrappers import ChunkExecution
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
-
-
 class RecordSteps(gym.Wrapper):
     """Keeps what every per-step call received and returned (FakeChunkEnv echoes info["action"])."""
 

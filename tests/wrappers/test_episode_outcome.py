@@ -12,11 +12,6 @@ from eve_gym.testing import FakeChunkEnv
 from eve_gym.wrappers import EpisodeOutcome
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
-
-
 class ScriptedSuccessEnv(gym.Env):
     """A batched env whose per-step success / termination / reward come from a script (T, B)."""
 

@@ -23,9 +23,6 @@ H, N_ACT, A, K = 4, 2, 2, 6
 REF = np.stack([0.1 * np.arange(H) - 0.2, 0.3 - 0.1 * np.arange(H)], axis=1).astype(np.float32)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
 
 
 class RecordSteps(gym.Wrapper):

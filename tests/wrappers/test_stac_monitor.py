@@ -14,9 +14,6 @@ from eve_gym.wrappers import CandidateSampling, ChunkExecution, STACMonitor, nom
 H, N_ACT, K = 4, 2, 8
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
 
 
 class ErraticPolicy(ScriptedPolicy):

@@ -18,9 +18,6 @@ from eve_gym.wrappers import CandidateSampling, ChunkExecution, STACMonitor, Ver
 H, N_ACT, A, K = 4, 2, 2, 6
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
 
 
 class FakeVerifier:
