@@ -29,6 +29,10 @@ ARMS: dict[str, ArmConfig] = {a.name: a for a in [
     *[dataclasses.replace(PIVOT, name=f"paths{n}", num_paths=n) for n in (3, 7)],
     *[dataclasses.replace(ENSEMBLE, name=f"pivot{p:g}", weights=(p, 1 - p)) for p in (0.1, 0.5, 0.7)],
     *[dataclasses.replace(ENSEMBLE, name=f"err{e:g}", oracle_error_rate=e) for e in (0.25, 0.5, 1.0)],
+    # trigger-threshold ablation: the calibrated threshold times 0.5 / 0.75, per-step and cumulative
+    *[dataclasses.replace(ENSEMBLE, name=f"thr{t:g}", threshold_scale=t) for t in (0.5, 0.75)],
+    *[dataclasses.replace(ENSEMBLE, name=f"cumulative_thr{t:g}", mode="cumulative", threshold_scale=t)
+      for t in (0.5, 0.75)],
     dataclasses.replace(ENSEMBLE, name="steps_all", guidance_steps=None),
     dataclasses.replace(ENSEMBLE, name="steps2", guidance_steps=2),
     # oracle best-of-K ceiling: the oracle scores all K candidates at every replan, the best is executed
@@ -38,7 +42,8 @@ ARMS: dict[str, ArmConfig] = {a.name: a for a in [
 
 # The same ablations in the "verify at every replan" regime, where interventions are frequent enough to
 # tell incorporators, verifiers and controls apart (with the calibrated per-step trigger they are rare).
-for _name in ("resample", "pivot", "primitive", "average", "override", "select", "w0.5", "w5", "err0.5", "err1"):
+for _name in ("resample", "pivot", "primitive", "average", "override", "select", "w0.5", "w5", "err0.5", "err1",
+              "paths3", "paths7", "pivot0.1", "pivot0.5", "pivot0.7", "err0.25"):
     ARMS[f"always_{_name}"] = dataclasses.replace(ARMS[_name], name=f"always_{_name}", triggers=("always",))
 
 SHIFTED = ("PickCube-v1@qpos0.1", "PushCube-v1@qpos0.1")
@@ -68,9 +73,14 @@ PRESETS: dict[str, EvalConfig] = {
     "weights": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[
         dataclasses.replace(ENSEMBLE, name=f"pivot{p:g}", weights=(p, 1 - p)) for p in (0.1, 0.3, 0.5, 0.7)]),
         episodes=100, workers=2),
-    "triggers": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["cumulative"], ARMS["progress"],
-                                                    ARMS["stac_or_progress"], ARMS["fixed_rate"]),
+    "triggers": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["thr0.75"], ARMS["thr0.5"], ARMS["cumulative"],
+                                                    ARMS["cumulative_thr0.75"], ARMS["cumulative_thr0.5"],
+                                                    ARMS["progress"], ARMS["stac_or_progress"], ARMS["fixed_rate"]),
                            episodes=100, workers=2),
+    # base success and the oracle best-of-K ceiling per shift kind and level (issue 6)
+    "ceilings": EvalConfig(tasks=tuple(f"PickCube-v1@{s}" for s in (
+        "qpos0.1", "qpos0.2", "qpos0.3", "anoise0.3", "delay2", "table0.05", "size1.5", "mass20", "goal0.1")),
+        arms=(BASE, ARMS["ceiling"]), episodes=30, workers=2),
     "oracle_error": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[
         dataclasses.replace(ENSEMBLE, name=f"err{e:g}", oracle_error_rate=e) for e in (0.0, 0.25, 0.5, 1.0)]),
         episodes=100, workers=2),

@@ -30,6 +30,12 @@ def _np(x) -> np.ndarray:
     return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
 
 
+def _half_size(env) -> float:
+    """The task object's half edge length (``size<s>`` shifts change it; 0.02 m by default)."""
+    h = getattr(env, "cube_half_size", 0.02)
+    return float(np.asarray(_np(h) if torch.is_tensor(h) else h).ravel()[0])
+
+
 def _pos(actor, b: int) -> np.ndarray:
     return _np(actor.pose.p[b]).astype(np.float64)
 
@@ -80,7 +86,7 @@ class TaskAdapter:
         s = {"tcp": _np(env.agent.tcp.pose.p[b]).astype(np.float64), "obj": _pos(tgt, b),
              "gripper_open": bool(qpos[-1] > 0.03),
              "obj_quat": _np(tgt.pose.q[b]), "goal": self.goal_pos(env, b),
-             "is_grasped": bool(_np(env.agent.is_grasping(tgt))[b]), "half_size": 0.02,
+             "is_grasped": bool(_np(env.agent.is_grasping(tgt))[b]), "half_size": _half_size(env),
              "task": self.env_id}
         if self.extra_state is not None:
             s.update(self.extra_state(env, b))
@@ -224,9 +230,10 @@ def make_task_env(name: str, control_mode: str, **kwargs) -> tuple[TaskAdapter, 
     kwargs and wrappers. ``kwargs`` go to :func:`eve_gym.envs.make_env` (``render_mode``,
     ``sensor_size``, ...). Returns ``(task, env)``."""
     from eve_gym.envs import make_env
-    from eve_gym.tasks.shifts import apply_shift, env_kwargs
+    from eve_gym.tasks.shifts import apply_shift, env_kwargs, sized_env_id
 
     task, shift = get_task(name)
-    env = make_env(task.env_id, control_mode=control_mode, max_episode_steps=task.horizon,
+    env_id = sized_env_id(task.env_id, shift["object_scale"]) if "object_scale" in shift else task.env_id
+    env = make_env(env_id, control_mode=control_mode, max_episode_steps=task.horizon,
                    **{**task.env_kwargs, **env_kwargs(shift), **kwargs})
-    return task, apply_shift(env, shift)
+    return task, apply_shift(env, shift, task)
