@@ -10,6 +10,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 RES = ROOT / "docs" / "results"
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
 
 
 def command(manifest: dict) -> list[str]:
@@ -51,7 +52,21 @@ if __name__ == "__main__":
     parts += ["## Intervention triggers", ""]
     for cal in sorted(RES.glob("calibration_*.json")):
         parts.append(calibration_section(cal))
+    from tables import arm_table, shift_table
+
     for spec in json.loads((RES / "sections.json").read_text()):
+        if "table" in spec:  # a table across run folders (scripts/tables.py)
+            t = spec["table"]
+            folders = [RES / f for f in t["folders"] if (RES / f / "summary.json").is_file()]
+            if not folders:
+                continue
+            render = shift_table(folders, t["arms"]) if t["kind"] == "shifts" else arm_table(folders, t["arms"])
+            cmd = (f"python scripts/tables.py {t['kind']} " + " ".join(f"docs/results/{f}" for f in t["folders"])
+                   + " --arms " + " ".join(t["arms"]))
+            parts += [f"## {spec['heading']}", ""] if spec.get("heading") else []
+            parts += [f"### {spec['title']}", "", spec.get("note", ""), "", f"`{cmd}` (from the run sections below):",
+                      "", render, ""]
+            continue
         folder = RES / spec["folder"]
         if (folder / "summary.txt").is_file():
             parts += [f"## {spec['heading']}", ""] if spec.get("heading") else []

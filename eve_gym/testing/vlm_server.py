@@ -51,7 +51,7 @@ from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
-__all__ = ["BEHAVIOURS", "Reply", "ScriptedVLMServer", "payload_from_schema"]
+__all__ = ["BEHAVIOURS", "OUTCOMES", "Reply", "ScriptedVLMServer", "payload_from_schema"]
 
 logger = logging.getLogger(__name__)
 
@@ -66,6 +66,19 @@ BEHAVIOURS = (
     "http400",
     "hang",
     "response_format_400",
+)
+#: what a VLM verifier reports for each scripted behaviour, ``(behaviour, parse_status, abstained)``
+#: (with a client timeout shorter than the server's hang and one retry): the contract that every
+#: VLM verifier's tests pin.
+OUTCOMES = (
+    ("valid", "ok", False),
+    ("fenced", "ok", False),
+    ("prose", "ok", False),
+    ("trailing_comma", "repaired", False),
+    ("malformed", "failed", True),
+    ("invalid_choice", "failed", True),
+    ("http500", "error", True),
+    ("hang", "error", True),
 )
 DEFAULT_PAYLOAD = {"reasoning": "scripted reply", "chosen_trajectory": "none"}
 

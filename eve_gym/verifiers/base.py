@@ -23,7 +23,8 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import logging
-from collections.abc import Callable
+import time
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
 
@@ -257,6 +258,14 @@ async def aclose_clients(verifiers) -> None:
         client = getattr(v, "client", None)
         if client is not None and hasattr(client, "aclose"):
             await client.aclose()
+
+
+async def timed(call: Awaitable[VerifierOutput]) -> VerifierOutput:
+    """Awaits one verifier call and stores its wall time in ``latency_s`` (every verifier's `averify`)."""
+    start = time.perf_counter()
+    out = await call
+    out.latency_s = time.perf_counter() - start
+    return out
 
 
 def verify(verifier: Verifier, inp: VerifierInput) -> VerifierOutput:

@@ -20,13 +20,12 @@ panda ``pd_ee_delta_pos`` controller cannot rotate, so yaw alignment does not ap
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
 
-from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
+from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, timed
 from eve_gym.verifiers.pivot import path_colours, select_diverse
 from eve_gym.verifiers.primitive import PRIMITIVES, primitive_displacement
 
@@ -124,15 +123,15 @@ class OracleVerifier:
         self.uses_candidates = mode == "pivot"
 
     async def averify(self, inp: VerifierInput) -> VerifierOutput:
-        t0 = time.perf_counter()
+        return await timed(self._verify(inp))
+
+    async def _verify(self, inp: VerifierInput) -> VerifierOutput:
         try:
             target, want, phase = self.target_fn(inp.state)
-            out = self._pivot(inp, target, want, phase) if self.mode == "pivot" else \
+            return self._pivot(inp, target, want, phase) if self.mode == "pivot" else \
                 self._primitive(inp, target, want)
         except (KeyError, ValueError, TypeError) as e:
-            out = abstain(self.name, "error", error=f"oracle could not score: {type(e).__name__}: {e}")
-        out.latency_s = time.perf_counter() - t0
-        return out
+            return abstain(self.name, "error", error=f"oracle could not score: {type(e).__name__}: {e}")
 
     def _pick(self, costs: np.ndarray) -> int:
         """Index of the chosen option (the last option is 'none' where offered)."""

@@ -39,7 +39,6 @@ Change logs:
 from __future__ import annotations
 
 import json
-import time
 from importlib import resources
 from string import Template
 from typing import Any, Literal
@@ -47,7 +46,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, ask_json
+from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, ask_json, timed
 from eve_gym.verifiers.parsing import validate_choice
 from eve_gym.verifiers.pivot import project_points
 
@@ -315,10 +314,7 @@ class PrimitiveVerifier:
 
     async def averify(self, inp: VerifierInput) -> VerifierOutput:
         """Pick a primitive with the VLM; see the class docstring. Never raises for server/parse problems."""
-        start = time.perf_counter()
-        out = await self._verify(inp)
-        out.latency_s = time.perf_counter() - start
-        return out
+        return await timed(self._verify(inp))
 
     async def _verify(self, inp: VerifierInput) -> VerifierOutput:
         problem = self._check(inp)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eve_gym.testing import Reply
+from eve_gym.testing.vlm_server import OUTCOMES, Reply
 from eve_gym.verifiers.base import verify
 from eve_gym.verifiers.client import VLMClient
 from eve_gym.verifiers.primitive import (
@@ -132,19 +132,7 @@ def test_primitive_verifier_abstains_on_missing_inputs(make_input, overrides, er
 
 
 @pytest.mark.vlm
-@pytest.mark.parametrize(
-    ("behaviour", "status", "abstained"),
-    [
-        ("valid", "ok", False),
-        ("fenced", "ok", False),
-        ("prose", "ok", False),
-        ("trailing_comma", "repaired", False),
-        ("malformed", "failed", True),
-        ("invalid_choice", "failed", True),
-        ("http500", "error", True),
-        ("hang", "error", True),
-    ],
-)
+@pytest.mark.parametrize(("behaviour", "status", "abstained"), OUTCOMES)
 def test_primitive_verifier_outcomes(make_server, make_input, behaviour, status, abstained) -> None:
     payload = {"reasoning": "too far right", "chosen_trajectory": "nudge left", "gripper_state": "open"}
     server = make_server(replies=Reply(behaviour, payload=payload), hang_s=10.0)

@@ -1,0 +1,93 @@
+"""Markdown tables across eve-eval run folders, from their ``summary.json``.
+
+    python scripts/tables.py shifts FOLDER... [--arms base ceiling]   # rows: task and shift variant
+    python scripts/tables.py arms FOLDER... --arms base pivot ...     # rows: arm; columns: task
+
+``shifts``: when a task and arm appear in several folders, the one with the most episodes is shown;
+a non-base arm's cell also gives the base arm's k/n on the same episodes of the same run (its paired
+reference). ``arms``: each cell is k/n, rate, the paired difference to ``base`` and its exact McNemar p.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def collect(folders: list[Path]) -> dict[tuple[str, str], dict]:
+    """(task, arm) -> that arm's summary row (success, paired, cost), the largest n across ``folders``."""
+    best: dict[tuple[str, str], dict] = {}
+    for folder in folders:
+        summary = json.loads((Path(folder) / "summary.json").read_text())
+        for task, arms in summary["per_task"].items():
+            for arm, row in arms.items():
+                n = row["success"]["n"]
+                if n and ((task, arm) not in best or n > best[(task, arm)]["success"]["n"]):
+                    base = arms.get("base", {}).get("success")
+                    best[(task, arm)] = {**row, "paired_base": base if arm != "base" else None}
+    return best
+
+
+def _rate(s: dict) -> str:
+    return f"{s['k']}/{s['n']} = {s['rate']:.2f} [{s['ci_low']:.2f}, {s['ci_high']:.2f}]"
+
+
+def shift_table(folders: list[Path], arms: list[str]) -> str:
+    best = collect(folders)
+
+    def cell(row: dict | None) -> str:
+        if not row:
+            return "not run"
+        out = _rate(row["success"])
+        if row.get("paired_base"):
+            out += f" (base {row['paired_base']['k']}/{row['paired_base']['n']})"
+        return out
+
+    def order(t: str):
+        env_id, _, shift = t.partition("@")
+        return env_id, shift != "", shift
+
+    lines = ["| task | shift | " + " | ".join(arms) + " |", "|---|---|" + "---|" * len(arms)]
+    for t in sorted({t for t, _ in best}, key=order):
+        env_id, _, shift = t.partition("@")
+        lines.append(f"| {env_id} | {shift or 'nominal'} | " + " | ".join(cell(best.get((t, a))) for a in arms) + " |")
+    return "\n".join(lines)
+
+
+def arm_table(folders: list[Path], arms: list[str], tasks: list[str] | None = None) -> str:
+    best = collect(folders)
+    tasks = tasks or sorted({t for t, _ in best})
+
+    def cell(row: dict | None) -> str:
+        if not row:
+            return "not run"
+        out = _rate(row["success"])
+        p = row.get("paired")
+        if p:
+            out += f"; {p['diff']:+.2f}, p = {p['p_value']:.2g} ({p['rescued']}/{p['lost']}, {p['n_pairs']} pairs)"
+        out += f"; {row['cost']['interventions']:.1f} interv/ep"
+        return out
+
+    lines = ["| arm | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+    for a in arms:
+        if not any((t, a) in best for t in tasks):
+            continue  # an arm that no folder ran
+        lines.append(f"| `{a}` | " + " | ".join(cell(best.get((t, a))) for t in tasks) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("kind", choices=["shifts", "arms"])
+    ap.add_argument("folders", nargs="+", type=Path)
+    ap.add_argument("--arms", nargs="+", default=["base"])
+    ap.add_argument("--tasks", nargs="+", default=None)
+    args = ap.parse_args()
+    if args.kind == "shifts":
+        print(shift_table(args.folders, args.arms))
+    else:
+        print(arm_table(args.folders, args.arms, args.tasks))
+
+
+if __name__ == "__main__":
+    main()
