@@ -43,7 +43,7 @@ ARMS: dict[str, ArmConfig] = {a.name: a for a in [
 # The same ablations in the "verify at every replan" regime, where interventions are frequent enough to
 # tell incorporators, verifiers and controls apart (with the calibrated per-step trigger they are rare).
 for _name in ("resample", "pivot", "primitive", "average", "override", "select", "w0.5", "w5", "err0.5", "err1",
-              "paths3", "paths7", "pivot0.1", "pivot0.5", "pivot0.7", "err0.25"):
+              "paths3", "paths7", "pivot0.1", "pivot0.5", "pivot0.7", "err0.25", "w1", "w10"):
     ARMS[f"always_{_name}"] = dataclasses.replace(ARMS[_name], name=f"always_{_name}", triggers=("always",))
 
 SHIFTED = ("PickCube-v1@qpos0.1", "PushCube-v1@qpos0.1")
