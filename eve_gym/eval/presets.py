@@ -53,37 +53,41 @@ PRESETS: dict[str, EvalConfig] = {
     # (the oracle ensemble verifying at every replan: where steering is measured to help, docs/results.md)
     "demo": EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(BASE, ARMS["always"]), episodes=16, workers=2,
                        videos=1),
-    # Table-1-style comparison
-    "table1": EvalConfig(tasks=SHIFTED, arms=(BASE, PIVOT, PRIMITIVE, ENSEMBLE), episodes=100, workers=2),
+    # Table-1-style comparison: each verifier with the calibrated STAC trigger, and verifying at every replan
+    "table1": EvalConfig(tasks=SHIFTED, arms=(BASE, PIVOT, PRIMITIVE, ENSEMBLE, ARMS["always_pivot"],
+                                              ARMS["always_primitive"], ARMS["always"]), episodes=100, workers=2),
     # the first measured effect of steering and its controls (issue 7)
     "steering": EvalConfig(tasks=SHIFTED, arms=(BASE, ENSEMBLE, ARMS["cumulative"], ARMS["resample"],
                                                 ARMS["fixed_rate"], ARMS["always"], ARMS["ceiling"]),
                            episodes=100, workers=2),
     # base-policy success per task and shift variant (issue 6): base arm only, K = 8 to keep it cheap
-    "shifts": EvalConfig(tasks=tuple(f"{t}{s}" for t in ("PickCube-v1", "PushCube-v1", "StackCube-v1")
-                                     for s in ("", "@qpos0.1", "@qpos0.2", "@qpos0.3", "@anoise0.3", "@delay2")),
+    # (size<s> and goal<d> do not apply to StackCube: its cube sizes are literals and its goal is a cube)
+    "shifts": EvalConfig(tasks=tuple(f"{t}{s}" for t in ("PickCube-v1", "PushCube-v1", "StackCube-v1") for s in (
+        "", "@qpos0.1", "@qpos0.2", "@qpos0.3", "@anoise0.3", "@delay2", "@table0.05", "@table-0.05", "@size0.6",
+        "@size1.5", "@mass5", "@mass10", "@fric0.02", "@goal0.1", "@cam0.05")
+        if not (t == "StackCube-v1" and s[1:5] in ("size", "goal"))),
                          arms=(BASE,), episodes=50, num_candidates=8, workers=2),
-    "incorporators": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["average"], ARMS["override"],
-                                                         ARMS["select"]), episodes=100, workers=2),
-    "guidance": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[
-        dataclasses.replace(ENSEMBLE, name=f"w{w:g}", guidance_scale=w) for w in (0.5, 1, 2, 5, 10)]),
-        episodes=100, workers=2),
-    "paths": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[
-        dataclasses.replace(PIVOT, name=f"paths{n}", num_paths=n) for n in (3, 5, 7)]), episodes=100, workers=2),
-    "weights": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[
-        dataclasses.replace(ENSEMBLE, name=f"pivot{p:g}", weights=(p, 1 - p)) for p in (0.1, 0.3, 0.5, 0.7)]),
-        episodes=100, workers=2),
+    # ablations of the steering machinery, in the verify-every-replan regime (with the calibrated
+    # trigger interventions are too rare, ~0.8 per episode, to tell the variants apart)
+    "incorporators": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[ARMS[f"always{a}"] for a in (
+        "", "_average", "_override", "_select", "_resample")]), episodes=100, workers=2),
+    "guidance": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[ARMS[f"always{a}"] for a in (
+        "_w0.5", "_w1", "", "_w5", "_w10")]), episodes=100, workers=2),
+    "paths": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[ARMS[f"always_{a}"] for a in (
+        "paths3", "pivot", "paths7")]), episodes=100, workers=2),
+    "weights": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[ARMS[f"always{a}"] for a in (
+        "_pivot0.1", "", "_pivot0.5", "_pivot0.7")]), episodes=100, workers=2),
+    "oracle_error": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[ARMS[f"always{a}"] for a in (
+        "", "_err0.25", "_err0.5", "_err1")]), episodes=100, workers=2),
+    # trigger threshold and mode, and the other detectors (calibrated thresholds from the checkpoint)
     "triggers": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["thr0.75"], ARMS["thr0.5"], ARMS["cumulative"],
                                                     ARMS["cumulative_thr0.75"], ARMS["cumulative_thr0.5"],
                                                     ARMS["progress"], ARMS["stac_or_progress"], ARMS["fixed_rate"]),
                            episodes=100, workers=2),
     # base success and the oracle best-of-K ceiling per shift kind and level (issue 6)
     "ceilings": EvalConfig(tasks=tuple(f"PickCube-v1@{s}" for s in (
-        "qpos0.1", "qpos0.2", "qpos0.3", "anoise0.3", "delay2", "table0.05", "size1.5", "mass20", "goal0.1")),
+        "qpos0.2", "qpos0.3", "anoise0.3", "delay2", "table-0.05", "size1.5", "mass10")),
         arms=(BASE, ARMS["ceiling"]), episodes=30, workers=2),
-    "oracle_error": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[
-        dataclasses.replace(ENSEMBLE, name=f"err{e:g}", oracle_error_rate=e) for e in (0.0, 0.25, 0.5, 1.0)]),
-        episodes=100, workers=2),
     "cost": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["always"], ARMS["fixed_rate"]),
                        episodes=100, workers=2),
     # CI smoke: one task, two arms, two short episodes
