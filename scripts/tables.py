@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 
@@ -43,9 +44,11 @@ def shift_table(folders: list[Path], arms: list[str]) -> str:
             out += f" (base {row['paired_base']['k']}/{row['paired_base']['n']})"
         return out
 
-    def order(t: str):
+    def order(t: str):  # task; nominal first; then shift kind and level (numerically)
         env_id, _, shift = t.partition("@")
-        return env_id, shift != "", shift
+        m = re.match(r"^([a-z]+)(-?[0-9.]+)", shift)
+        return (env_id, shift != "", m.group(1), float(m.group(2)), shift) if m else (env_id, shift != "", shift, 0.0,
+                                                                                      shift)
 
     lines = ["| task | shift | " + " | ".join(arms) + " |", "|---|---|" + "---|" * len(arms)]
     for t in sorted({t for t, _ in best}, key=order):
