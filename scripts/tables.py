@@ -3,9 +3,9 @@
     python scripts/tables.py shifts FOLDER... [--arms base ceiling]   # rows: task and shift variant
     python scripts/tables.py arms FOLDER... --arms base pivot ...     # rows: arm; columns: task
 
-``shifts``: when a task and arm appear in several folders, the one with the most episodes is shown;
-a non-base arm's cell also gives the base arm's k/n on the same episodes of the same run (its paired
-reference). ``arms``: each cell is k/n, rate, the paired difference to ``base`` and its exact McNemar p.
+When a task and arm appear in several folders, the first folder named wins (name the base-arm sweep
+first). ``shifts``: a non-base arm's cell also gives the base arm's k/n on the same episodes of the
+same run (its paired reference). ``arms``: each cell is k/n, rate, the paired difference to ``base`` and its exact McNemar p.
 """
 from __future__ import annotations
 
@@ -16,14 +16,14 @@ from pathlib import Path
 
 
 def collect(folders: list[Path]) -> dict[tuple[str, str], dict]:
-    """(task, arm) -> that arm's summary row (success, paired, cost), the largest n across ``folders``."""
+    """(task, arm) -> that arm's summary row (success, paired, cost) from the first of ``folders`` that has it."""
     best: dict[tuple[str, str], dict] = {}
     for folder in folders:
         summary = json.loads((Path(folder) / "summary.json").read_text())
         for task, arms in summary["per_task"].items():
             for arm, row in arms.items():
                 n = row["success"]["n"]
-                if n and ((task, arm) not in best or n > best[(task, arm)]["success"]["n"]):
+                if n and (task, arm) not in best:
                     base = arms.get("base", {}).get("success")
                     best[(task, arm)] = {**row, "paired_base": base if arm != "base" else None}
     return best
