@@ -5,7 +5,8 @@
 
 When a task and arm appear in several folders, the first folder named wins (name the base-arm sweep
 first). ``shifts``: a non-base arm's cell also gives the base arm's k/n on the same episodes of the
-same run (its paired reference). ``arms``: each cell is k/n, rate, the paired difference to ``base`` and its exact McNemar p.
+same run (its paired reference). ``arms``: each cell is k/n, rate, the paired difference to
+``base`` and its exact McNemar p.
 """
 from __future__ import annotations
 
