@@ -52,7 +52,9 @@ if __name__ == "__main__":
     parts += ["## Intervention triggers", ""]
     for cal in sorted(RES.glob("calibration_*.json")):
         parts.append(calibration_section(cal))
-    from tables import arm_table, shift_table
+    from tables import arm_table, grid_table, shift_table
+
+    renderers = {"shifts": shift_table, "grid": grid_table, "arms": arm_table}
 
     for spec in json.loads((RES / "sections.json").read_text()):
         if "table" in spec:  # a table across run folders (scripts/tables.py)
@@ -60,7 +62,7 @@ if __name__ == "__main__":
             folders = [RES / f for f in t["folders"] if (RES / f / "summary.json").is_file()]
             if not folders:
                 continue
-            render = shift_table(folders, t["arms"]) if t["kind"] == "shifts" else arm_table(folders, t["arms"])
+            render = renderers[t["kind"]](folders, t["arms"])
             cmd = (f"python scripts/tables.py {t['kind']} " + " ".join(f"docs/results/{f}" for f in t["folders"])
                    + " --arms " + " ".join(t["arms"]))
             parts += [f"## {spec['heading']}", ""] if spec.get("heading") else []

@@ -2,6 +2,7 @@
 
     python scripts/tables.py shifts FOLDER... [--arms base ceiling]   # rows: task and shift variant
     python scripts/tables.py arms FOLDER... --arms base pivot ...     # rows: arm; columns: task
+    python scripts/tables.py grid FOLDER... [--arms base ceiling]     # rows: shift; columns: env and arm
 
 When a task and arm appear in several folders, the first folder named wins (name the base-arm sweep
 first). ``shifts``: a non-base arm's cell also gives the base arm's k/n on the same episodes of the
@@ -47,14 +48,40 @@ def shift_table(folders: list[Path], arms: list[str]) -> str:
 
     def order(t: str):  # task; nominal first; then shift kind and level (numerically)
         env_id, _, shift = t.partition("@")
-        m = re.match(r"^([a-z]+)(-?[0-9.]+)", shift)
-        return (env_id, shift != "", m.group(1), float(m.group(2)), shift) if m else (env_id, shift != "", shift, 0.0,
-                                                                                      shift)
+        return env_id, *_shift_order(shift)
 
     lines = ["| task | shift | " + " | ".join(arms) + " |", "|---|---|" + "---|" * len(arms)]
     for t in sorted({t for t, _ in best}, key=order):
         env_id, _, shift = t.partition("@")
         lines.append(f"| {env_id} | {shift or 'nominal'} | " + " | ".join(cell(best.get((t, a))) for a in arms) + " |")
+    return "\n".join(lines)
+
+
+def _shift_order(shift: str):
+    m = re.match(r"^([a-z]+)(-?[0-9.]+)", shift)
+    return (shift != "", m.group(1), float(m.group(2)), shift) if m else (shift != "", shift, 0.0, shift)
+
+
+def grid_table(folders: list[Path], arms: list[str]) -> str:
+    """Compact: one row per shift variant, one column per (env, arm) that has data; cells k/n = rate."""
+    best = collect(folders)
+    envs = sorted({t.partition("@")[0] for t, _ in best})
+    cols = [(e, a) for e in envs for a in arms if any(t.partition("@")[0] == e and b == a for t, b in best)]
+    shifts = sorted({t.partition("@")[2] for t, _ in best}, key=_shift_order)
+
+    def cell(env: str, arm: str, shift: str) -> str:
+        row = best.get((f"{env}@{shift}" if shift else env, arm))
+        if not row:
+            return "—"
+        s = row["success"]
+        out = f"{s['k']}/{s['n']} = {s['rate']:.2f}"
+        if row.get("paired_base"):
+            out += f" (base {row['paired_base']['k']}/{row['paired_base']['n']})"
+        return out
+
+    lines = ["| shift | " + " | ".join(f"{e} {a}" for e, a in cols) + " |", "|---|" + "---|" * len(cols)]
+    for sh in shifts:
+        lines.append(f"| {sh or 'nominal'} | " + " | ".join(cell(e, a, sh) for e, a in cols) + " |")
     return "\n".join(lines)
 
 
@@ -82,13 +109,15 @@ def arm_table(folders: list[Path], arms: list[str], tasks: list[str] | None = No
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("kind", choices=["shifts", "arms"])
+    ap.add_argument("kind", choices=["shifts", "arms", "grid"])
     ap.add_argument("folders", nargs="+", type=Path)
     ap.add_argument("--arms", nargs="+", default=["base"])
     ap.add_argument("--tasks", nargs="+", default=None)
     args = ap.parse_args()
     if args.kind == "shifts":
         print(shift_table(args.folders, args.arms))
+    elif args.kind == "grid":
+        print(grid_table(args.folders, args.arms))
     else:
         print(arm_table(args.folders, args.arms, args.tasks))
 
