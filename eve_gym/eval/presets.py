@@ -32,7 +32,7 @@ ARMS: dict[str, ArmConfig] = {a.name: a for a in [
     # trigger-threshold ablation: the calibrated threshold times 0.5 / 0.75, per-step and cumulative
     *[dataclasses.replace(ENSEMBLE, name=f"thr{t:g}", threshold_scale=t) for t in (0.5, 0.75)],
     *[dataclasses.replace(ENSEMBLE, name=f"cumulative_thr{t:g}", mode="cumulative", threshold_scale=t)
-      for t in (0.5, 0.75)],
+      for t in (0.25, 0.5, 0.75)],
     dataclasses.replace(ENSEMBLE, name="steps_all", guidance_steps=None),
     dataclasses.replace(ENSEMBLE, name="steps2", guidance_steps=2),
     # oracle best-of-K ceiling: the oracle scores all K candidates at every replan, the best is executed
@@ -82,6 +82,7 @@ PRESETS: dict[str, EvalConfig] = {
     # trigger threshold and mode, and the other detectors (calibrated thresholds from the checkpoint)
     "triggers": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["thr0.75"], ARMS["thr0.5"], ARMS["cumulative"],
                                                     ARMS["cumulative_thr0.75"], ARMS["cumulative_thr0.5"],
+                                                    ARMS["cumulative_thr0.25"],
                                                     ARMS["progress"], ARMS["stac_or_progress"], ARMS["fixed_rate"]),
                            episodes=100, workers=2),
     # base success and the oracle best-of-K ceiling per shift kind and level (issue 6)
