@@ -31,8 +31,8 @@ def _np(x) -> np.ndarray:
 
 
 def _half_size(env) -> float:
-    """The task object's half edge length (``size<s>`` shifts change it; 0.02 m by default)."""
-    h = getattr(env, "cube_half_size", 0.02)
+    """The task object's half edge length or radius (``size<s>`` shifts change it; 0.02 m by default)."""
+    h = getattr(env, "cube_half_size", getattr(env, "radius", 0.02))
     return float(np.asarray(_np(h) if torch.is_tensor(h) else h).ravel()[0])
 
 
@@ -181,6 +181,17 @@ def _push_oracle(sign: float):
     return oracle
 
 
+def _place_sphere_oracle(state: dict):
+    # the bin actor's origin is its floor block's centre; the ball rests one radius and one floor
+    # half-thickness above it (PlaceSphere's success test)
+    top = state["goal"] + np.array([0, 0, state["half_size"] + state["bin_floor"]])
+    return _pick_then(state, top, release=True)
+
+
+def _place_sphere_extra(env, b: int) -> dict:
+    return {"bin_floor": float(env.block_half_size[0])}
+
+
 def _stack_extra(env, b: int) -> dict:
     return {"cubeB": _pos(env.cubeB, b)}
 
@@ -197,6 +208,9 @@ register_task(TaskAdapter("PickCube-v1", "pick up the red cube and move it to th
                           "cube", "goal_site", oracle=_pick_cube_oracle))
 register_task(TaskAdapter("StackCube-v1", "pick up the red cube and stack it on top of the green cube", "place",
                           250, "cubeA", "cubeB", oracle=_stack_cube_oracle, extra_state=_stack_extra))
+register_task(TaskAdapter("PlaceSphere-v1", "pick up the blue ball and place it in the small bin", "place", 150,
+                          "obj", "bin", goal_radius=0.03, oracle=_place_sphere_oracle,
+                          extra_state=_place_sphere_extra))
 register_task(TaskAdapter("PushCube-v1", "push the cube into the red and white target region", "place", 100,
                           "obj", "goal_region", goal_radius=0.1, oracle=_push_oracle(1.0)))
 register_task(TaskAdapter("PullCube-v1", "pull the cube back into the red and white target region", "place", 100,
