@@ -123,7 +123,8 @@ class SceneShift(gym.Wrapper):
     already sees the shifted scene.
 
     Args:
-        env: a ManiSkill3 env (B = 1 or more; each sub-scene gets its own draw).
+        env: a ManiSkill3 env (B = 1 or more: goal offsets are drawn per sub-scene, the camera
+            jitter once per reset).
         target: attribute of the unwrapped env holding the manipulated object (``"cube"``).
         goal: attribute of the goal marker, or None.
         camera: the sensor to jitter.
