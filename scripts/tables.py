@@ -35,16 +35,19 @@ def _rate(s: dict) -> str:
     return f"{s['k']}/{s['n']} = {s['rate']:.2f} [{s['ci_low']:.2f}, {s['ci_high']:.2f}]"
 
 
+def _success_cell(row: dict | None, *, missing: str, interval: bool = True) -> str:
+    """k/n = rate (with the Wilson interval), then the paired base's k/n for a non-base arm."""
+    if not row:
+        return missing
+    s = row["success"]
+    out = _rate(s) if interval else f"{s['k']}/{s['n']} = {s['rate']:.2f}"
+    if row.get("paired_base"):
+        out += f" (base {row['paired_base']['k']}/{row['paired_base']['n']})"
+    return out
+
+
 def shift_table(folders: list[Path], arms: list[str]) -> str:
     best = collect(folders)
-
-    def cell(row: dict | None) -> str:
-        if not row:
-            return "not run"
-        out = _rate(row["success"])
-        if row.get("paired_base"):
-            out += f" (base {row['paired_base']['k']}/{row['paired_base']['n']})"
-        return out
 
     def order(t: str):  # task; nominal first; then shift kind and level (numerically)
         env_id, _, shift = t.partition("@")
@@ -53,7 +56,8 @@ def shift_table(folders: list[Path], arms: list[str]) -> str:
     lines = ["| task | shift | " + " | ".join(arms) + " |", "|---|---|" + "---|" * len(arms)]
     for t in sorted({t for t, _ in best}, key=order):
         env_id, _, shift = t.partition("@")
-        lines.append(f"| {env_id} | {shift or 'nominal'} | " + " | ".join(cell(best.get((t, a))) for a in arms) + " |")
+        cells = [_success_cell(best.get((t, a)), missing="not run") for a in arms]
+        lines.append(f"| {env_id} | {shift or 'nominal'} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -70,14 +74,7 @@ def grid_table(folders: list[Path], arms: list[str]) -> str:
     shifts = sorted({t.partition("@")[2] for t, _ in best}, key=_shift_order)
 
     def cell(env: str, arm: str, shift: str) -> str:
-        row = best.get((f"{env}@{shift}" if shift else env, arm))
-        if not row:
-            return "—"
-        s = row["success"]
-        out = f"{s['k']}/{s['n']} = {s['rate']:.2f}"
-        if row.get("paired_base"):
-            out += f" (base {row['paired_base']['k']}/{row['paired_base']['n']})"
-        return out
+        return _success_cell(best.get((f"{env}@{shift}" if shift else env, arm)), missing="—", interval=False)
 
     lines = ["| shift | " + " | ".join(f"{e} {a}" for e, a in cols) + " |", "|---|" + "---|" * len(cols)]
     for sh in shifts:

@@ -33,7 +33,7 @@ def _np(x) -> np.ndarray:
 def _half_size(env) -> float:
     """The task object's half edge length or radius (``size<s>`` shifts change it; 0.02 m by default)."""
     h = getattr(env, "cube_half_size", getattr(env, "radius", 0.02))
-    return float(np.asarray(_np(h) if torch.is_tensor(h) else h).ravel()[0])
+    return float(_np(h).ravel()[0])
 
 
 def _pos(actor, b: int) -> np.ndarray:
