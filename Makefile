@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test lint bench
+.PHONY: setup demo test test-fast lint bench
 setup:
 	bash scripts/setup.sh
 
@@ -14,6 +14,10 @@ demo: setup
 ## The whole test suite (sim, vlm and slow markers included).
 test: setup
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+## The fast subset: no simulator, no slow tests (seconds, for the edit-test loop).
+test-fast: setup
+	$(PY) -m pytest -m "not sim and not slow" $(PYTEST_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check eve_gym tests benchmarks scripts

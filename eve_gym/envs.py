@@ -62,6 +62,12 @@ def _no_asset_prompt(env_id: str):
         builtins.input = real_input
 
 
+def _default_render_backend() -> str:
+    import torch
+
+    return "gpu" if torch.cuda.is_available() else "cpu"
+
+
 def make_env(env_id: str, *, control_mode: str | None = None, obs_mode: str = "state",
              max_episode_steps: int | None = None, render_mode: str | None = "rgb_array",
              sensor_size: int | None = None, **kwargs: Any) -> gym.Env:
@@ -89,6 +95,9 @@ def make_env(env_id: str, *, control_mode: str | None = None, obs_mode: str = "s
         kwargs["control_mode"] = control_mode
     if max_episode_steps is not None:
         kwargs["max_episode_steps"] = max_episode_steps
+    # Without a CUDA device ManiSkill falls back to the CPU renderer anyway, but warns at every build
+    # (which breaks every progress bar); asking for the CPU renderer up front is the same renderer, quietly.
+    kwargs.setdefault("render_backend", _default_render_backend())
     try:
         with _no_asset_prompt(env_id):
             return gym.make(env_id, obs_mode=obs_mode, sim_backend="cpu", render_mode=render_mode, **kwargs)
