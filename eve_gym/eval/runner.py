@@ -28,8 +28,12 @@ def load_threshold(policy, mode: str, override: float | None, num_candidates: in
         return float(override), "command line"
     folder = getattr(policy, "checkpoint_dir", None)
     path = Path(folder) / "calibration.json" if folder else None
-    if path is not None and path.is_file():
+    # a RemoteChunkPolicy carries the calibration.json its server sent in the metadata
+    cal = getattr(policy, "calibration", None)
+    if cal is None and path is not None and path.is_file():
         cal = json.loads(path.read_text())
+    if cal is not None:
+        path = path if path is not None else f"{getattr(policy, 'url', 'policy')} metadata"
         if int(cal.get("num_candidates", num_candidates)) != num_candidates:
             logger.warning("calibration at K=%s used with K=%s: the MMD floor (~2/K) differs",
                            cal.get("num_candidates"), num_candidates)
@@ -69,6 +73,7 @@ class ArmRuntime:
     """An env + policy + stack for one (task, arm), reused across episodes in a worker."""
 
     def __init__(self, task_name: str, arm: ArmConfig, cfg: EvalConfig, out_dir: str | None) -> None:
+        from eve_gym.eval.calibrate import arm_trigger_options
         from eve_gym.policies.factory import default_checkpoint, load_policy
         from eve_gym.stack import make_steered
         from eve_gym.tasks.adapters import get_task, make_task_env
@@ -78,7 +83,9 @@ class ArmRuntime:
         meta = self.policy.metadata
         if meta.env_id != task.env_id:
             logger.warning("policy trained on %s evaluated on %s", meta.env_id, task.env_id)
-        self.task, env = make_task_env(task_name, meta.control_mode, sensor_size=cfg.verifier.sensor_size)
+        horizon = getattr(cfg, "max_episode_steps", None)
+        self.task, env = make_task_env(task_name, meta.control_mode, sensor_size=cfg.verifier.sensor_size,
+                                       **({"max_episode_steps": horizon} if horizon else {}))
         self.threshold, self.threshold_source = load_threshold(self.policy, arm.mode, cfg.stac_threshold,
                                                                cfg.num_candidates)
         vs, weights = _verifiers(arm, cfg, self.task, cfg.seed)
@@ -90,6 +97,7 @@ class ArmRuntime:
         self.env = make_steered(env, self.policy, verifiers=vs, task=self.task, num_candidates=cfg.num_candidates,
                                 threshold=self.threshold * arm.threshold_scale, mode=arm.mode, triggers=arm.triggers,
                                 every=arm.every, weights=weights, incorporation=arm.incorporation,
+                                trigger_options=arm_trigger_options(arm, self.policy, cfg.num_candidates),
                                 guidance_scale=arm.guidance_scale, guidance_steps=arm.guidance_steps,
                                 audit=audit, seed=cfg.seed)
         self.arm, self.task_name, self.cfg = arm, task_name, cfg

@@ -24,11 +24,18 @@ def default_checkpoint(env_id: str) -> str:
 
 
 def load_policy(name_or_path: str):
-    """A shipped checkpoint by name (``"PickCube-v1-diffusion"``) or a checkpoint folder by path.
+    """A shipped checkpoint by name (``"PickCube-v1-diffusion"``), a checkpoint folder by path, or a
+    policy server by url (``"ws://host:port"``: a :class:`~eve_gym.policies.remote.RemoteChunkPolicy`,
+    see ``docs/remote_policy.md``; options as a query string, ``ws://host:port?timeout_s=5``).
 
     Raises:
         eve_gym.policies.modeling.CheckpointError: missing files or shapes that do not match.
+        eve_gym.policies.remote.RemotePolicyError: the server cannot be reached.
     """
+    if str(name_or_path).startswith(("ws://", "wss://")):
+        from eve_gym.policies.remote import RemoteChunkPolicy
+
+        return RemoteChunkPolicy(str(name_or_path))
     from eve_gym.policies.modeling import CheckpointError, GenerativeChunkPolicy
 
     path = Path(name_or_path)

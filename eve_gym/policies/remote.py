@@ -1,0 +1,326 @@
+"""RemoteChunkPolicy: a ChunkPolicy served by another process or machine (``eve-serve-policy`` or any
+server speaking the protocol of ``docs/remote_policy.md``)."""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from urllib.parse import parse_qsl, urlsplit, urlunsplit
+
+import numpy as np
+import torch
+
+from eve_gym.policies import wire
+from eve_gym.policies.base import GuidedSampleOutput, PolicyMetadata
+
+__all__ = ["RemoteChunkPolicy", "RemotePolicyError"]
+
+logger = logging.getLogger(__name__)
+
+#: query parameters of a ``ws://`` url that set RemoteChunkPolicy's keyword arguments.
+URL_OPTIONS = {"timeout_s": float, "connect_timeout_s": float, "max_retries": int, "backoff_s": float}
+
+
+class RemotePolicyError(RuntimeError):
+    """The policy server could not answer: unreachable, timed out or dropped past the retries, or it
+    answered with an error. Raised, never hung: the evaluation runner records it as an episode error."""
+
+
+class RemoteChunkPolicy:
+    """A :class:`~eve_gym.policies.base.ChunkPolicy` whose ``sample`` / ``guided_sample`` run on a
+    websocket policy server.
+
+    One request per call: ``sample(obs_history, K)`` sends ``{"observation/state": (B, O, D),
+    "eve/method": "sample", "eve/num_samples": K}`` and gets (B, K, H, A) back. The caller's
+    ``torch.Generator`` travels with the request (its state, ``"eve/generator_state"``) and comes back
+    advanced, so the candidates equal the in-process policy's for the same seed and a retried request
+    returns the same chunks. A server that offers only ``"eve/seed"`` gets a seed drawn from the
+    generator (reproducible between remote runs, not against in-process). A server that implements only
+    openpi's plain ``infer`` gets B x K calls of ``{"observation/state": (O, D), "eve/seed": s}``
+    (candidates differ by the server's noise); it has no ``guided_sample`` (the attribute is absent, so
+    GuidedIncorporation asks for a denoiser-free incorporator: select / override / average).
+
+    Failures are counted in :attr:`stats` and logged: a request that times out or whose connection
+    drops is retried on a new connection up to ``max_retries`` times (exponential backoff from
+    ``backoff_s``); a server that comes back with a new ``"eve/server_id"`` counts as a restart (it must
+    serve the same policy metadata). Past the retries, or on an error reply, :class:`RemotePolicyError`
+    is raised, so the worst case of one call is bounded by
+    ``(max_retries + 1) * (connect_timeout_s + timeout_s) + backoff``.
+
+    ``url`` may carry these options as a query string, e.g.
+    ``ws://127.0.0.1:8765?timeout_s=5&max_retries=1`` (what ``load_policy`` / ``eve-eval --policy``
+    pass on).
+
+    Attributes:
+        metadata: the server's PolicyMetadata.
+        server_metadata: the whole metadata map the server sent on connect.
+        calibration: the checkpoint's calibration.json as sent by the server (STAC thresholds), or None.
+        checkpoint_dir: None (the checkpoint is on the server); ``card``: the server's card or {}.
+        stats: counters ``requests``, ``retries``, ``timeouts``, ``disconnects``, ``connect_failures``,
+            ``reconnects``, ``server_restarts``, ``server_errors``.
+
+    Example:
+        >>> from eve_gym.policies.serve import PolicyServer
+        >>> from eve_gym.testing import ScriptedPolicy
+        >>> with PolicyServer(ScriptedPolicy(chunk_size=4, n_action_steps=2)) as server:
+        ...     policy = RemoteChunkPolicy(server.url)
+        ...     chunks = policy.sample(torch.zeros(3, 1, 2), 5, generator=torch.Generator().manual_seed(0))
+        ...     policy.close()
+        >>> tuple(chunks.shape), policy.metadata.chunk_size, policy.stats["requests"]
+        ((3, 5, 4, 2), 4, 1)
+
+    Change logs:
+        v0.1.0: added.
+    """
+
+    def __init__(self, url: str, *, timeout_s: float = 60.0, connect_timeout_s: float = 10.0,
+                 max_retries: int = 3, backoff_s: float = 0.5, metadata: PolicyMetadata | None = None) -> None:
+        parts = urlsplit(url)
+        if parts.scheme not in ("ws", "wss") or not parts.hostname:
+            raise ValueError(f"`url` must be ws://host:port or wss://host:port, got {url!r}")
+        opts = {"timeout_s": timeout_s, "connect_timeout_s": connect_timeout_s, "max_retries": max_retries,
+                "backoff_s": backoff_s}
+        for key, value in parse_qsl(parts.query):
+            if key not in URL_OPTIONS:
+                raise ValueError(f"`url` option {key!r} is unknown; known: {sorted(URL_OPTIONS)}")
+            try:
+                opts[key] = URL_OPTIONS[key](value)
+            except ValueError:
+                raise ValueError(f"`url` option {key}={value!r} is not a {URL_OPTIONS[key].__name__}") from None
+        for key in ("timeout_s", "connect_timeout_s"):
+            if not opts[key] > 0:
+                raise ValueError(f"`{key}` must be > 0, got {opts[key]}")
+        if opts["max_retries"] < 0 or opts["backoff_s"] < 0:
+            raise ValueError(f"`max_retries` and `backoff_s` must be >= 0, got {opts['max_retries']}, "
+                             f"{opts['backoff_s']}")
+        self.url = urlunsplit((parts.scheme, parts.netloc, parts.path, "", ""))
+        self.timeout_s, self.connect_timeout_s = float(opts["timeout_s"]), float(opts["connect_timeout_s"])
+        self.max_retries, self.backoff_s = int(opts["max_retries"]), float(opts["backoff_s"])
+        self.stats = {k: 0 for k in ("requests", "retries", "timeouts", "disconnects", "connect_failures",
+                                     "reconnects", "server_restarts", "server_errors")}
+        self._ws = None
+        self._lock = threading.RLock()
+        self._server_id: str | None = None
+        self.server_metadata: dict = {}
+        self._with_retries(lambda: None, "connecting")
+        meta = self.server_metadata.get(wire.META_METADATA)
+        if metadata is None and not isinstance(meta, dict):
+            raise RemotePolicyError(f"{self.url} sent no {wire.META_METADATA!r} in its metadata (not an "
+                                    "eve-serve-policy server?): pass `metadata=` (a PolicyMetadata)")
+        try:
+            self.metadata = metadata or PolicyMetadata(**{k: tuple(v) if isinstance(v, list) else v
+                                                          for k, v in meta.items()})
+        except TypeError as e:
+            raise RemotePolicyError(f"{self.url}: bad {wire.META_METADATA!r} {meta!r}: {e}") from None
+        self.methods = tuple(self.server_metadata.get(wire.META_METHODS, ("infer",)))
+        self.rng = tuple(self.server_metadata.get(wire.META_RNG, ()))
+        self.calibration = self.server_metadata.get(wire.META_CALIBRATION)
+        self.card = self.server_metadata.get(wire.META_CARD) or {}
+        self.checkpoint_dir = None
+
+    # ------------------------------------------------------------------ ChunkPolicy
+    def sample(self, obs_history: torch.Tensor, num_samples: int, *,
+               generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, K, H, A) float32 chunks from the server (one request; B x K plain infers without "sample")."""
+        if num_samples < 1:
+            raise ValueError(f"`num_samples` must be >= 1, got {num_samples}")
+        hist = _np(obs_history)
+        if hist.ndim != 3:
+            raise ValueError(f"`obs_history` must be (B, O, D), got {tuple(hist.shape)}")
+        if "sample" not in self.methods:
+            if noise is not None:
+                raise ValueError(f"`noise` needs a server with 'sample'; {self.url} offers {list(self.methods)}")
+            return self._sample_by_infer(hist, num_samples, generator).to(obs_history.device)
+        req = {wire.OBS_STATE: hist, wire.METHOD: "sample", wire.NUM_SAMPLES: int(num_samples)}
+        if noise is not None:
+            req[wire.NOISE] = _np(noise)
+        reply = self._call(req, generator)
+        out = self._actions(reply, (hist.shape[0], num_samples, self.metadata.chunk_size, self.metadata.action_dim))
+        return out.to(obs_history.device)
+
+    @property
+    def guided_sample(self):
+        """``guided_sample(obs_history, reference, *, guidance_scale, guidance_steps=None, mask=None,
+        generator=None, noise=None) -> GuidedSampleOutput``; absent (AttributeError) when the server
+        does not offer it."""
+        if "guided_sample" not in self.methods:
+            raise AttributeError(f"the policy server {self.url} offers no guided_sample (methods "
+                                 f"{list(self.methods)}): use a denoiser-free incorporator (select, "
+                                 "override, average)")
+        return self._guided_sample
+
+    def _guided_sample(self, obs_history: torch.Tensor, reference: torch.Tensor, *, guidance_scale: float,
+                       guidance_steps: int | None = None, mask: torch.Tensor | None = None,
+                       generator: torch.Generator | None = None,
+                       noise: torch.Tensor | None = None) -> GuidedSampleOutput:
+        hist, ref = _np(obs_history), _np(reference)
+        b, h, a = hist.shape[0], self.metadata.chunk_size, self.metadata.action_dim
+        if ref.shape != (b, h, a):
+            raise ValueError(f"`reference` must be ({b}, {h}, {a}), got {tuple(ref.shape)}")
+        if guidance_scale < 0:
+            raise ValueError(f"`guidance_scale` must be >= 0, got {guidance_scale}")
+        req = {wire.OBS_STATE: hist, wire.METHOD: "guided_sample", wire.REFERENCE: ref,
+               wire.GUIDANCE_SCALE: float(guidance_scale),
+               wire.GUIDANCE_STEPS: None if guidance_steps is None else int(guidance_steps)}
+        if mask is not None:
+            req[wire.MASK] = mask.detach().cpu().bool().numpy()
+        if noise is not None:
+            req[wire.NOISE] = _np(noise)
+        reply = self._call(req, generator)
+        dev = obs_history.device
+        return GuidedSampleOutput(actions=self._actions(reply, (b, h, a)).to(dev),
+                                  max_abs=self._actions(reply, (b,), wire.MAX_ABS).to(dev),
+                                  ref_distance=self._actions(reply, (b,), wire.REF_DISTANCE).to(dev))
+
+    def _sample_by_infer(self, hist: np.ndarray, k: int, generator: torch.Generator | None) -> torch.Tensor:
+        shape = (self.metadata.chunk_size, self.metadata.action_dim)
+        rows = []
+        for b in range(hist.shape[0]):
+            for _ in range(k):
+                req = {wire.OBS_STATE: hist[b]}
+                if generator is not None:
+                    req[wire.SEED] = _draw_seed(generator)
+                rows.append(self._actions(self._request(req), shape))
+        return torch.stack(rows).reshape(hist.shape[0], k, *shape)
+
+    # ------------------------------------------------------------------ transport
+    def _call(self, req: dict, generator: torch.Generator | None) -> dict:
+        """Adds the random state of ``generator`` to ``req``, sends it, advances ``generator`` to match."""
+        if generator is not None and wire.RNG_GENERATOR_STATE in self.rng:
+            req[wire.GENERATOR_STATE] = generator.get_state().numpy()
+            reply = self._request(req)
+            state = reply.get(wire.GENERATOR_STATE)
+            if not isinstance(state, np.ndarray) or state.dtype != np.uint8:
+                raise RemotePolicyError(f"{self.url} did not return {wire.GENERATOR_STATE!r}: the candidate "
+                                        "stream would no longer be reproducible")
+            generator.set_state(torch.from_numpy(np.array(state)))
+            return reply
+        if generator is not None:
+            req[wire.SEED] = _draw_seed(generator)
+        return self._request(req)
+
+    def _actions(self, reply: dict, shape: tuple[int, ...], key: str = wire.ACTIONS) -> torch.Tensor:
+        x = reply.get(key)
+        if not isinstance(x, np.ndarray) or tuple(x.shape) != tuple(shape):
+            got = tuple(x.shape) if isinstance(x, np.ndarray) else type(x).__name__
+            raise RemotePolicyError(f"{self.url} replied {key!r} {got}, expected an array of shape {shape}")
+        return torch.from_numpy(np.array(x, dtype=np.float32))
+
+    def _request(self, req: dict) -> dict:
+        data = wire.packb(req)
+        self.stats["requests"] += 1
+
+        def once():
+            self._ws.send(data)
+            return self._ws.recv(timeout=self.timeout_s)
+
+        reply = self._with_retries(once, "waiting for a reply")
+        if isinstance(reply, str):
+            self.stats["server_errors"] += 1
+            raise RemotePolicyError(f"{self.url} answered with an error: {reply[:2000]}")
+        try:
+            out = wire.unpackb(reply)
+        except Exception as e:  # noqa: BLE001 - a garbled reply is the server's error
+            raise RemotePolicyError(f"{self.url} sent an undecodable reply: {type(e).__name__}: {e}") from None
+        if not isinstance(out, dict):
+            raise RemotePolicyError(f"{self.url} replied with a {type(out).__name__}, not a map")
+        return out
+
+    def _with_retries(self, fn, what: str):
+        """Runs ``fn`` on an open connection, reconnecting after a timeout or a drop, at most
+        ``max_retries`` more times."""
+        from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+
+        with self._lock:
+            attempt = 0
+            while True:
+                stage = "connecting"
+                try:
+                    if self._ws is None:
+                        self._connect()
+                    stage = what
+                    return fn()
+                except InvalidURI as e:
+                    raise RemotePolicyError(f"{self.url}: {e}") from None
+                except TimeoutError:
+                    connecting = stage == "connecting"
+                    self.stats["connect_failures" if connecting else "timeouts"] += 1
+                    err = f"timed out {stage} ({self.connect_timeout_s if connecting else self.timeout_s} s)"
+                except ConnectionClosed as e:
+                    self.stats["disconnects"] += 1
+                    err = f"connection dropped {stage}: {e}"
+                except (OSError, InvalidHandshake, EOFError) as e:
+                    self.stats["connect_failures" if stage == "connecting" else "disconnects"] += 1
+                    err = f"{type(e).__name__} {stage}: {e}"
+                self._drop()
+                if attempt >= self.max_retries:
+                    raise RemotePolicyError(f"{self.url}: {err}; gave up after {attempt + 1} attempts "
+                                            f"({self.describe_stats()})")
+                attempt += 1
+                self.stats["retries"] += 1
+                logger.warning("%s: %s; retry %d/%d", self.url, err, attempt, self.max_retries)
+                time.sleep(self.backoff_s * 2 ** (attempt - 1))
+
+    def _connect(self) -> None:
+        from websockets.sync.client import connect
+
+        ws = connect(self.url, compression=None, max_size=None, open_timeout=self.connect_timeout_s,
+                     close_timeout=1.0)
+        try:
+            first = ws.recv(timeout=self.connect_timeout_s)
+        except BaseException:
+            ws.close()
+            raise
+        meta = wire.unpackb(first) if isinstance(first, bytes) else None
+        if not isinstance(meta, dict):
+            ws.close()
+            raise RemotePolicyError(f"{self.url} sent no metadata map on connect (got {type(first).__name__})")
+        sid = meta.get(wire.META_SERVER_ID)
+        if self._server_id is not None or self.server_metadata:
+            self.stats["reconnects"] += 1
+            if sid != self._server_id:
+                self.stats["server_restarts"] += 1
+                logger.warning("%s: the policy server restarted (server id %s -> %s)", self.url, self._server_id, sid)
+            if meta.get(wire.META_METADATA) != self.server_metadata.get(wire.META_METADATA):
+                ws.close()
+                raise RemotePolicyError(f"{self.url} now serves a different policy: {meta.get(wire.META_POLICY)!r} "
+                                        f"with metadata {meta.get(wire.META_METADATA)}")
+        self._ws, self._server_id, self.server_metadata = ws, sid, meta
+
+    def _drop(self) -> None:
+        if self._ws is not None:
+            try:
+                self._ws.close()
+            except Exception:  # noqa: BLE001 - the connection is gone either way
+                pass
+        self._ws = None
+
+    # ------------------------------------------------------------------ bookkeeping
+    def describe_stats(self) -> str:
+        return ", ".join(f"{k} {v}" for k, v in self.stats.items())
+
+    def close(self) -> None:
+        """Closes the connection; logs the counters if anything went wrong."""
+        with self._lock:
+            self._drop()
+        if any(v for k, v in self.stats.items() if k != "requests"):
+            logger.warning("%s: %s", self.url, self.describe_stats())
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        try:
+            self._drop()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def __repr__(self) -> str:
+        return f"RemoteChunkPolicy({self.url!r}, policy={self.server_metadata.get(wire.META_POLICY)!r})"
+
+
+def _np(x) -> np.ndarray:
+    a = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    return a.astype(np.float32, copy=False) if a.dtype.kind == "f" else a
+
+
+def _draw_seed(generator: torch.Generator) -> int:
+    """A seed for one request, drawn from (and advancing) the caller's generator."""
+    return int(torch.randint(0, 2**31 - 1, (1,), generator=generator))

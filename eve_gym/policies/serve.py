@@ -1,0 +1,317 @@
+"""``eve-serve-policy``: serves any ChunkPolicy over a websocket speaking openpi's policy-server protocol.
+
+Examples::
+
+    eve-serve-policy --policy PickCube-v1-diffusion --port 8765
+    eve-eval --preset smoke --policy ws://127.0.0.1:8765
+
+The protocol (``docs/remote_policy.md``, field names in :mod:`eve_gym.policies.wire`): on connect the
+server sends one binary msgpack map, its metadata; then it answers each binary request with one binary
+reply. A request without ``"eve/method"`` is openpi's plain ``infer``: ``{"observation/state": (O, D)}``
+-> ``{"actions": (H, A)}``, so openpi's ``WebsocketClientPolicy`` gets a chunk unchanged. EVE's
+extension adds ``"eve/method": "sample"`` (K candidates in one call) and ``"guided_sample"`` (guidance
+toward a reference), with the caller's random state in the request. A bad request is answered with a
+text frame (openpi's error convention) and the connection stays open.
+"""
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import http
+import json
+import logging
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from eve_gym.policies import wire
+
+__all__ = ["PolicyServer", "ServeArgs", "main"]
+
+logger = logging.getLogger(__name__)
+
+
+class RequestError(ValueError):
+    """A request the protocol does not allow (names the field and the value)."""
+
+
+def _array(req: dict, key: str, ndim: tuple[int, ...], kind: str = "f") -> np.ndarray:
+    if key not in req:
+        raise RequestError(f"request has no {key!r}")
+    x = req[key]
+    if not isinstance(x, np.ndarray):
+        raise RequestError(f"{key!r} must be a numpy array, got {type(x).__name__}")
+    if x.ndim not in ndim:
+        raise RequestError(f"{key!r} must have {' or '.join(map(str, ndim))} dims, got shape {x.shape}")
+    if kind == "f" and x.dtype.kind not in "fiu":
+        raise RequestError(f"{key!r} must be a float array, got dtype {x.dtype}")
+    if kind == "b" and x.dtype.kind != "b":
+        raise RequestError(f"{key!r} must be a bool array, got dtype {x.dtype}")
+    return x
+
+
+def _int(req: dict, key: str, low: int, default: int | None = None) -> int | None:
+    v = req.get(key, default)
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < low:
+        raise RequestError(f"{key!r} must be an int >= {low}, got {v!r}")
+    return int(v)
+
+
+class PolicyServer:
+    """Serves one ChunkPolicy to any number of websocket clients; requests run one at a time.
+
+    The policy call runs in a worker thread (the event loop keeps answering pings) under a lock, so
+    concurrent clients are served in turn. Requests that carry no random state draw from the
+    server's own generator (seeded by ``seed``), so plain ``infer`` calls differ from one another.
+
+    Example:
+        >>> from eve_gym.testing import ScriptedPolicy
+        >>> server = PolicyServer(ScriptedPolicy(chunk_size=4, n_action_steps=2), name="scripted")
+        >>> reply = server.handle({"observation/state": np.zeros((1, 2), np.float32)})
+        >>> reply["actions"].shape, server.metadata["eve/methods"]
+        ((4, 2), ['infer', 'sample', 'guided_sample'])
+
+    Change logs:
+        v0.1.0: added.
+    """
+
+    def __init__(self, policy, *, name: str = "", host: str = "127.0.0.1", port: int = 0, seed: int = 0,
+                 calibration: dict | None = None) -> None:
+        if not callable(getattr(policy, "sample", None)):
+            raise TypeError(f"`policy` must implement ChunkPolicy.sample, got {type(policy).__name__}")
+        self.policy, self.host, self.port = policy, host, int(port)
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self.num_requests = 0
+        self.num_errors = 0
+        folder = getattr(policy, "checkpoint_dir", None)
+        if calibration is None and folder and (Path(folder) / "calibration.json").is_file():
+            calibration = json.loads((Path(folder) / "calibration.json").read_text())
+        methods = ["infer", "sample"] + (["guided_sample"] if callable(getattr(policy, "guided_sample", None)) else [])
+        self.metadata: dict[str, Any] = {
+            wire.META_PROTOCOL: wire.PROTOCOL_VERSION,
+            wire.META_SERVER_ID: uuid.uuid4().hex,
+            wire.META_POLICY: name or str(folder or type(policy).__name__),
+            wire.META_METADATA: dataclasses.asdict(policy.metadata),
+            wire.META_METHODS: methods,
+            wire.META_RNG: [wire.RNG_GENERATOR_STATE, wire.RNG_SEED],
+        }
+        if calibration is not None:
+            self.metadata[wire.META_CALIBRATION] = calibration
+        if getattr(policy, "card", None):
+            self.metadata[wire.META_CARD] = policy.card
+        self._lock = threading.Lock()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._startup_error: BaseException | None = None
+
+    # ------------------------------------------------------------------ protocol
+    def handle(self, req: dict) -> dict:
+        """Answers one decoded request (see the module docstring); raises :class:`RequestError`."""
+        if not isinstance(req, dict):
+            raise RequestError(f"a request must be a msgpack map, got {type(req).__name__}")
+        method = req.get(wire.METHOD)
+        if method not in (None, "sample", "guided_sample"):
+            raise RequestError(f"{wire.METHOD!r} must be absent, 'sample' or 'guided_sample', got {method!r}")
+        if method == "guided_sample" and "guided_sample" not in self.metadata[wire.META_METHODS]:
+            raise RequestError(f"{wire.METHOD!r}='guided_sample': this policy has no denoiser to guide")
+        state = _array(req, wire.OBS_STATE, (2, 3) if method is None else (3,))
+        hist = torch.from_numpy(np.array(state, dtype=np.float32))
+        unbatched = hist.ndim == 2
+        if unbatched:
+            hist = hist[None]
+        generator = self._generator(req)
+        noise = None
+        if wire.NOISE in req:
+            noise = torch.from_numpy(np.array(_array(req, wire.NOISE, (3, 4)), dtype=np.float32))
+        reply: dict[str, Any] = {}
+        if method is None:
+            actions = self.policy.sample(hist, 1, generator=generator)[:, 0]
+            reply[wire.ACTIONS] = _np(actions[0] if unbatched else actions)
+        elif method == "sample":
+            k = _int(req, wire.NUM_SAMPLES, 1)
+            if k is None:
+                raise RequestError(f"{wire.METHOD!r}='sample' needs {wire.NUM_SAMPLES!r}")
+            reply[wire.ACTIONS] = _np(self.policy.sample(hist, k, generator=generator, noise=noise))
+        else:
+            ref = torch.from_numpy(np.array(_array(req, wire.REFERENCE, (3,)), dtype=np.float32))
+            mask = torch.from_numpy(np.array(_array(req, wire.MASK, (3,), "b"))) if wire.MASK in req else None
+            scale = req.get(wire.GUIDANCE_SCALE)
+            if isinstance(scale, bool) or not isinstance(scale, (int, float, np.floating, np.integer)):
+                raise RequestError(f"{wire.GUIDANCE_SCALE!r} must be a number, got {scale!r}")
+            out = self.policy.guided_sample(hist, ref, guidance_scale=float(scale),
+                                            guidance_steps=_int(req, wire.GUIDANCE_STEPS, 1), mask=mask,
+                                            generator=generator, noise=noise)
+            reply[wire.ACTIONS] = _np(out.actions)
+            reply[wire.MAX_ABS] = _np(out.max_abs)
+            reply[wire.REF_DISTANCE] = _np(out.ref_distance)
+        if wire.GENERATOR_STATE in req:
+            reply[wire.GENERATOR_STATE] = generator.get_state().numpy()
+        return reply
+
+    def _generator(self, req: dict) -> torch.Generator:
+        if wire.GENERATOR_STATE in req:
+            state = _array(req, wire.GENERATOR_STATE, (1,), kind="u")
+            if state.dtype != np.uint8:
+                raise RequestError(f"{wire.GENERATOR_STATE!r} must be uint8, got dtype {state.dtype}")
+            g = torch.Generator()
+            try:
+                g.set_state(torch.from_numpy(np.array(state)))
+            except RuntimeError as e:
+                raise RequestError(f"{wire.GENERATOR_STATE!r} is not a torch CPU generator state: {e}") from None
+            return g
+        if wire.SEED in req:
+            return torch.Generator().manual_seed(_int(req, wire.SEED, 0))
+        return self.generator
+
+    def _answer(self, message: bytes | str) -> bytes | str:
+        """One frame in, one frame out: a binary reply, or a text frame with the error."""
+        t0 = time.monotonic()
+        try:
+            if isinstance(message, str):
+                raise RequestError("requests must be binary msgpack frames, got a text frame")
+            try:
+                req = wire.unpackb(message)
+            except Exception as e:  # noqa: BLE001 - any undecodable frame is the client's error
+                raise RequestError(f"undecodable msgpack request: {type(e).__name__}: {e}") from None
+            with self._lock:
+                self.num_requests += 1
+                reply = self.handle(req)
+            reply[wire.SERVER_TIMING] = {"infer_ms": (time.monotonic() - t0) * 1000.0}
+            return wire.packb(reply)
+        except Exception as e:  # noqa: BLE001 - an error is a text frame; the server keeps serving
+            self.num_errors += 1
+            if not isinstance(e, (RequestError, ValueError, TypeError)):
+                logger.exception("request failed")
+            return f"eve-serve-policy: {type(e).__name__}: {e}"
+
+    # ------------------------------------------------------------------ serving
+    async def _handler(self, ws) -> None:
+        import websockets
+
+        logger.info("connection from %s", ws.remote_address)
+        try:
+            await ws.send(wire.packb(self.metadata))
+            async for message in ws:
+                await ws.send(await asyncio.to_thread(self._answer, message))
+        except websockets.ConnectionClosed:
+            pass
+        logger.info("connection from %s closed", ws.remote_address)
+
+    async def serve(self) -> None:
+        """Serves until :meth:`close` (or the task is cancelled)."""
+        from websockets.asyncio.server import serve
+
+        self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
+        async with serve(self._handler, self.host, self.port, compression=None, max_size=None,
+                         process_request=_health_check) as server:
+            self.port = server.sockets[0].getsockname()[1]
+            self._ready.set()
+            await self._stop.wait()
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    def serve_forever(self) -> None:
+        asyncio.run(self.serve())
+
+    def start(self, timeout_s: float = 30.0) -> PolicyServer:
+        """Serves from a background thread; returns once the port is bound (``self.port``)."""
+        def run() -> None:
+            try:
+                asyncio.run(self.serve())
+            except BaseException as e:  # noqa: BLE001 - reported to start()
+                self._startup_error = e
+                self._ready.set()
+
+        self._thread = threading.Thread(target=run, name="eve-serve-policy", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s) or self._startup_error is not None:
+            raise RuntimeError(f"eve-serve-policy did not start on {self.host}:{self.port}: {self._startup_error}")
+        return self
+
+    def close(self) -> None:
+        """Stops serving and closes every connection (a background server's thread is joined)."""
+        if self._loop is not None and self._stop is not None and not self._loop.is_closed():
+            self._loop.call_soon_threadsafe(self._stop.set)
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+
+    def __enter__(self) -> PolicyServer:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _np(x: torch.Tensor) -> np.ndarray:
+    """float32 (or the tensor's own non-float dtype) numpy copy of ``x`` on the CPU."""
+    a = x.detach().cpu().numpy()
+    return a.astype(np.float32, copy=False) if a.dtype.kind == "f" else a
+
+
+def _health_check(connection, request):
+    if request.path == "/healthz":
+        return connection.respond(http.HTTPStatus.OK, "OK\n")
+    return None
+
+
+@dataclass
+class ServeArgs:
+    """Command line of eve-serve-policy."""
+
+    policy: str
+    """A shipped checkpoint name (``PickCube-v1-diffusion``) or a checkpoint folder."""
+    port: int = 8765
+    """TCP port; 0 picks a free one (printed on start)."""
+    host: str = "127.0.0.1"
+    """Interface to bind; 127.0.0.1 serves this machine only (the protocol has no authentication)."""
+    seed: int = 0
+    """Seed of the server's generator, used by requests that carry no random state."""
+    torch_threads: int = 1
+    """torch.set_num_threads: bitwise equality with an in-process run needs the same thread count."""
+
+
+def main(argv: list[str] | None = None) -> None:
+    import tyro
+
+    from eve_gym.policies.factory import load_policy
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("websockets").setLevel(logging.WARNING)
+    args = tyro.cli(ServeArgs, args=argv, description=__doc__)
+    if args.torch_threads < 1:
+        raise SystemExit(f"eve-serve-policy: --torch-threads must be >= 1, got {args.torch_threads}")
+    if args.policy.startswith(("ws://", "wss://")):
+        raise SystemExit(f"eve-serve-policy: --policy must be a checkpoint, not a server url: {args.policy!r}")
+    torch.set_num_threads(args.torch_threads)
+    server = PolicyServer(load_policy(args.policy), name=args.policy, host=args.host, port=args.port,
+                          seed=args.seed)
+
+    async def run() -> None:
+        task = asyncio.create_task(server.serve())
+        while not server._ready.is_set() and not task.done():
+            await asyncio.sleep(0.01)
+        if not task.done():
+            cal = "with" if wire.META_CALIBRATION in server.metadata else "without"
+            print(f"eve-serve-policy: serving {args.policy} on {server.url} ({cal} calibration.json)", flush=True)
+        await task
+
+    try:
+        asyncio.run(run())
+    except KeyboardInterrupt:
+        pass
+
+
+if __name__ == "__main__":
+    main()
