@@ -38,6 +38,13 @@ SRC
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq -t "${codename}-backports" mesa-vulkan-drivers >/dev/null
 fi
 
+# Debian's chromium: tests/eval/test_html_report.py renders report.html in it (headless).
+if ! command -v chromium >/dev/null 2>&1; then
+  echo "[setup] installing chromium (headless browser for the report test)"
+  $SUDO apt-get update -qq  # NOTE: the block above runs apt-get update only when Mesa is missing
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium >/dev/null
+fi
+
 if [ ! -x "$VENV/bin/python" ]; then
   echo "[setup] creating $VENV"
   $PY -m venv "$VENV"

@@ -8,6 +8,7 @@ Examples::
     eve-eval --preset table1 --verifier.backend vlm --verifier.vlm-base-url http://127.0.0.1:8000/v1
     eve-eval --preset table1 --shard-id 0 --num-shards 2 --out outputs/s0   # on two machines, then:
     eve-eval merge outputs/s0 outputs/s1 --out outputs/merged
+    eve-eval report outputs/merged   # (re)write report.html of a folder, finished or still running
 """
 from __future__ import annotations
 
@@ -180,10 +181,15 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True) -> di
         _RUNTIMES.clear()
     bar.close()
     summary = write_report(cfg.out)
+    from eve_gym.eval.html_report import try_write_html_report
+
+    page = try_write_html_report(cfg.out)
     if progress:
         print(format_table(summary))
         print(f"\noutputs: {Path(cfg.out).resolve()} (manifest.json, episodes.jsonl, summary.json, "
               "summary.txt, sankey/, videos/, verifier_calls/)")
+        if page is not None:
+            print(f"report: {page.resolve()}")
     return summary
 
 
@@ -198,6 +204,11 @@ def _merge(argv: list[str]) -> None:
     stats = merge_runs(a.inputs, a.out)
     print(f"merged {stats}")
     print(format_table(write_report(a.out)))
+    from eve_gym.eval.html_report import try_write_html_report
+
+    page = try_write_html_report(a.out)
+    if page is not None:
+        print(f"report: {page.resolve()}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -207,6 +218,11 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if argv and argv[0] == "merge":
         _merge(argv[1:])
+        return
+    if argv and argv[0] == "report":
+        from eve_gym.eval.html_report import main as report_main
+
+        report_main(argv[1:])
         return
     args = tyro.cli(EvalArgs, args=argv, description=__doc__)
     run_eval(resolve(args), argv=["eve-eval", *argv])

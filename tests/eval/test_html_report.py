@@ -1,0 +1,302 @@
+"""report.html: what the page holds for a run on disk, and the page of a real run in headless Chromium."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eve_gym.eval.html_report import ASSETS_DIR, REPORT_NAME, main, write_html_report
+from eve_gym.eval.records import RunDirectory, make_record, merge_runs
+
+
+def _data(page: Path) -> dict:
+    text = page.read_text(encoding="utf-8")
+    m = re.search(r'<script type="application/json" id="eve-data">(.*?)</script>', text, re.S)
+    assert m, "the page has no inlined episode data"
+    return json.loads(m.group(1))
+
+
+def _calls(out: Path, name) -> dict:
+    text = (out / ASSETS_DIR / "calls" / f"{name}.js").read_text(encoding="utf-8")
+    m = re.fullmatch(r"EVE\.calls\((?:\d+|'[^']+'),(.*)\);\n", text, re.S)
+    assert m, text[:200]
+    return json.loads(m.group(1))
+
+
+def _run(tmp_path: Path, name: str, *, workers: int = 1, episodes: int = 3, arms=("base", "eve")) -> RunDirectory:
+    run = RunDirectory(tmp_path / name)
+    run.write_manifest({"config": {"tasks": ["T@s"], "arms": [{"name": a} for a in arms], "episodes": episodes,
+                                   "workers": workers}, "command": "eve-eval test"})
+    return run
+
+
+def _audit(run: RunDirectory, arm: str, choices: list[int], *, episode_ids: list[int] | None = None) -> None:
+    """Real AuditLog lines (with images) for arm `arm` of task "T@s"."""
+    from eve_gym.verifiers.audit import AuditLog
+    from eve_gym.verifiers.base import VerifierOutput
+
+    log = AuditLog(run.out_dir / "verifier_calls" / f"T_s__{arm}")
+    for k, choice in enumerate(choices):
+        meta = {"env_idx": 0, "step": None} if episode_ids is None else {"env_idx": 0, "episode_id": episode_ids[k]}
+        log.record(VerifierOutput("pivot", np.zeros((4, 2)), choice=choice, choice_label=f"c{choice}",
+                                  parse_status="ok", prompt=f"prompt {k % 2}", raw_reply=f"reply {choice}",
+                                  image_sent=np.full((8, 8, 3), 40 * k, np.uint8)), meta)
+
+
+def test_html_report_marks_rescued_and_lost_and_holds_the_paired_table(tmp_path):
+    run = _run(tmp_path, "r", episodes=3)
+    for arm, oks in (("base", (0, 1, 0)), ("eve", (1, 0, 0))):
+        for i, ok in enumerate(oks):
+            run.append(make_record(arm=arm, task="T@s", episode_id=i, seed=100 + i, success_once=bool(ok),
+                                   failure_label="straightforward_success" if ok else "cant_grasp_failure"))
+    page = write_html_report(run.out_dir)
+    assert page == run.out_dir / REPORT_NAME
+    data = _data(page)
+    marks = {r["id"]: r["mark"] for r in data["groups"]["T@s|eve"]["rows"]}
+    assert marks == {0: "rescued", 1: "lost", 2: ""}
+    assert all(r["mark"] == "" for r in data["groups"]["T@s|base"]["rows"])
+    assert [r["seed"] for r in data["groups"]["T@s|eve"]["rows"]] == [100, 101, 102]
+    text = page.read_text()
+    assert "[0.061, 0.792]" in text  # Wilson 95% of 1/3, from the report's summarize()
+    assert "cant_grasp_failure" in text and "3 episodes recorded of 6" not in text
+    assert "<svg" not in text  # one steered arm: no cost-benefit figure
+    assert "http://" not in text and "https://" not in text  # nothing from a network
+
+
+def test_html_report_matches_calls_to_episodes_by_order_and_links_images(tmp_path):
+    run = _run(tmp_path, "r", episodes=3)
+    for i, n in enumerate((2, 0, 3)):
+        run.append(make_record(arm="base", task="T@s", episode_id=i, seed=i))
+        run.append(make_record(arm="eve", task="T@s", episode_id=i, seed=i, verifier_calls=n, interventions=n))
+    _audit(run, "eve", [0, 1, 2, 3, 4])
+    (run.out_dir / "videos").mkdir()
+    (run.out_dir / "videos" / "T_s__eve__ep2.mp4").write_bytes(b"\0")
+    data = _data(write_html_report(run.out_dir))
+    rows = {r["id"]: r for r in data["groups"]["T@s|eve"]["rows"]}
+    assert rows[1]["cf"] is None and rows[0]["ncf"] == 2 and rows[2]["ncf"] == 3
+    assert rows[2]["video"] == "videos/T_s__eve__ep2.mp4" and rows[0]["video"] is None
+    ep0, ep2 = _calls(run.out_dir, rows[0]["cf"]), _calls(run.out_dir, rows[2]["cf"])
+    assert [c["choice"] for c in ep0["calls"]] == [0, 1] and [c["choice"] for c in ep2["calls"]] == [2, 3, 4]
+    assert ep2["prompts"] == ["prompt 0", "prompt 1"] and [c["prompt"] for c in ep2["calls"]] == [0, 1, 0]
+    image = ep2["calls"][0]["image"]
+    assert image == "verifier_calls/T_s__eve/verifier_images/000002_pivot.png"
+    assert (run.out_dir / image).is_file()
+    assert data["loose"] == []
+
+
+@pytest.mark.parametrize("case", ["workers", "missing_call", "by_id"])
+def test_html_report_never_guesses_which_episode_a_call_belongs_to(tmp_path, case):
+    run = _run(tmp_path, "r", episodes=2, workers=2 if case in ("workers", "by_id") else 1)
+    for i in range(2):
+        run.append(make_record(arm="base", task="T@s", episode_id=i, seed=i))
+        run.append(make_record(arm="eve", task="T@s", episode_id=i, seed=i, verifier_calls=2))
+    if case == "by_id":  # calls that name their episode are matched on it, whatever the order
+        _audit(run, "eve", [0, 1, 2, 3], episode_ids=[1, 0, 1, 0])
+    else:
+        _audit(run, "eve", [0, 1, 2] if case == "missing_call" else [0, 1, 2, 3])
+    data = _data(write_html_report(run.out_dir))
+    rows = {r["id"]: r for r in data["groups"]["T@s|eve"]["rows"]}
+    if case == "by_id":
+        assert [c["choice"] for c in _calls(run.out_dir, rows[1]["cf"])["calls"]] == [0, 2]
+        assert data["loose"] == []
+        return
+    assert rows[0]["cf"] is None and rows[1]["cf"] is None
+    (loose,) = data["loose"]
+    assert loose["n"] == (3 if case == "missing_call" else 4)
+    assert ("2 worker processes" if case == "workers" else "3 calls on disk, 4 in the episode records") in loose["note"]
+    assert len(_calls(run.out_dir, loose["file"])["calls"]) == loose["n"]
+
+
+def test_html_report_of_a_run_in_progress(tmp_path):
+    run = _run(tmp_path, "r", episodes=5)
+    run.append(make_record(arm="base", task="T@s", episode_id=0, seed=0))
+    run.append(make_record(arm="eve", task="T@s", episode_id=0, seed=0, verifier_calls=1))
+    _audit(run, "eve", [0, 1, 2])  # episode 1 of eve is running: its 2 calls are on disk, its record is not
+    page = write_html_report(run.out_dir)
+    data = _data(page)
+    assert "2 episodes recorded of 10 (run in progress or incomplete)" in page.read_text()
+    assert "no Sankey image yet" in page.read_text()
+    (row,) = data["groups"]["T@s|eve"]["rows"]
+    assert [c["choice"] for c in _calls(run.out_dir, row["cf"])["calls"]] == [0]
+    assert data["loose"][0]["n"] == 2 and "in progress" in data["loose"][0]["note"]
+
+
+def test_html_report_of_a_merged_run_links_the_shards_files(tmp_path):
+    shards = []
+    for k in range(2):
+        run = _run(tmp_path, f"s{k}", episodes=2)
+        run.append(make_record(arm="eve", task="T@s", episode_id=k, seed=k, verifier_calls=1))
+        _audit(run, "eve", [10 + k])
+        shards.append(run.out_dir)
+    merge_runs(shards, tmp_path / "merged")
+    out = tmp_path / "merged"
+    data = _data(write_html_report(out))
+    rows = {r["id"]: r for r in data["groups"]["T@s|eve"]["rows"]}
+    for k in range(2):
+        payload = _calls(out, rows[k]["cf"])
+        assert [c["choice"] for c in payload["calls"]] == [10 + k]
+        image = payload["calls"][0]["image"]
+        assert image.startswith(f"../s{k}/verifier_calls/") and (out / image).is_file()
+
+
+def test_html_report_cost_benefit_figure_with_several_verifying_arms(tmp_path):
+    run = _run(tmp_path, "r", episodes=2, arms=("base", "a", "b"))
+    for arm, calls in (("base", 0), ("a", 2), ("b", 8)):
+        for i in range(2):
+            run.append(make_record(arm=arm, task="T@s", episode_id=i, seed=i, verifier_calls=calls,
+                                   success_once=calls > 4 or i == 0))
+    text = write_html_report(run.out_dir).read_text()
+    (svg,) = re.findall(r'<svg class="costbenefit".*?</svg>', text, re.S)
+    assert svg.count("<circle") == 3
+    assert "b: 2/2 = 1.000" in svg and "8.00 calls/ep" in svg
+
+
+def test_html_report_of_1000_episodes_stays_small_and_paginated(tmp_path):
+    run = _run(tmp_path, "r", episodes=1200)
+    lines = []
+    for arm in ("base", "eve"):
+        for i in range(1200):
+            r = make_record(arm=arm, task="T@s", episode_id=i, seed=i, success_once=bool(i % 3),
+                            verifier_calls=0, events=["contact", "grasped"], failure_label="drop_failure")
+            lines.append(json.dumps(r))
+    run.episodes_path.write_text("\n".join(lines) + "\n")
+    page = write_html_report(run.out_dir, page_size=40)
+    data = _data(page)
+    assert data["pageSize"] == 40 and len(data["groups"]["T@s|eve"]["rows"]) == 1200
+    # NOTE: the page holds the rows, not the DOM: report.js renders pageSize rows per table
+    assert page.stat().st_size < 400 * 2400 + 100_000
+
+
+def test_html_report_escapes_what_it_inlines(tmp_path):
+    run = _run(tmp_path, "r", episodes=1, arms=("base",))
+    run.append(make_record(arm="base", task="T@s", episode_id=0, seed=0, failure_label="</script><b>x",
+                           error="boom </script>"))
+    text = write_html_report(run.out_dir).read_text()
+    assert "</script><b>x" not in text
+    assert _data(run.out_dir / REPORT_NAME)["groups"]["T@s|base"]["rows"][0]["label"] == "error"
+
+
+def test_eve_eval_report_command(tmp_path, capsys):
+    from eve_gym.eval.cli import main as cli_main
+
+    run = _run(tmp_path, "r", episodes=1, arms=("base",))
+    run.append(make_record(arm="base", task="T@s", episode_id=0, seed=0))
+    cli_main(["report", str(run.out_dir)])
+    assert f"report: {(run.out_dir / REPORT_NAME).resolve()}" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        main([str(tmp_path / "nothing")])
+    assert e.value.code == 2
+    assert "is not an evaluation folder" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------- the page in a real browser
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--hide-scrollbars", "--enable-logging=stderr", "--v=0"]
+
+# Injected at the top of a copy of the page: every JS error, console.error and failed resource is
+# written into the DOM; at the end, whether each image decoded and whether the video's metadata loaded.
+HARNESS = """<script>
+window.__errs = [];
+addEventListener("error", (e) => {
+  __errs.push(e.message || ("failed to load " + (e.target.src || e.target.href)));
+}, true);
+addEventListener("unhandledrejection", (e) => { __errs.push("unhandled rejection " + e.reason); });
+for (const k of ["error", "warn"]) {
+  const f = console[k];
+  console[k] = (...a) => { __errs.push(k + ": " + a.join(" ")); f(...a); };
+}
+addEventListener("load", () => setTimeout(() => {
+  const v = document.querySelector("video");
+  const out = document.createElement("pre"); out.id = "__harness";
+  out.textContent = JSON.stringify({errors: __errs, video: v ? v.readyState : null,
+    images: [...document.querySelectorAll("#detail img")]
+      .map((i) => [i.getAttribute("src"), i.complete && i.naturalWidth > 0])});
+  document.body.append(out);
+}, 1500));
+</script>"""
+
+
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+def _render(browser: str, page: Path, fragment: str, tmp_path: Path, mode: list[str]) -> subprocess.CompletedProcess:
+    return subprocess.run([browser, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'chromium-profile'}",
+                           "--virtual-time-budget=8000", *mode, page.as_uri() + fragment],
+                          capture_output=True, text=True, timeout=180, stdin=subprocess.DEVNULL, cwd=tmp_path)
+
+
+@pytest.mark.sim
+@pytest.mark.vlm
+@pytest.mark.slow
+def test_report_of_a_real_run_renders_in_headless_chromium(tmp_path):
+    browser = _chromium()
+    if browser is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail("chromium is missing in CI: scripts/setup.sh installs Debian's chromium package")
+        pytest.skip("LOUD SKIP: chromium is not installed (apt-get install -y chromium; scripts/setup.sh does it), "
+                    "so report.html is NOT checked in a browser here")
+    from eve_gym.eval.cli import run_eval
+    from eve_gym.eval.config import EvalConfig, VerifierBackendConfig
+    from eve_gym.eval.presets import ARMS
+    from eve_gym.testing import ScriptedVLMServer
+
+    out = tmp_path / "run"
+    with ScriptedVLMServer(replies=["valid", "trailing_comma", "malformed"], cycle=True) as server:
+        cfg = EvalConfig(tasks=("PickCube-v1@qpos0.2",), arms=(ARMS["base"], ARMS["always"]), episodes=1,
+                         num_candidates=4, workers=1, videos=1, out=str(out),
+                         verifier=VerifierBackendConfig(backend="vlm", vlm_base_url=(server.base_url,),
+                                                        vlm_model="test-model", sensor_size=128, image_size=224))
+        run_eval(cfg, argv=["test"], progress=False)
+    page = out / REPORT_NAME
+    assert page.is_file(), "run_eval did not write report.html"
+    probe = out / "report_probe.html"  # beside the page, so that its relative links resolve alike
+    probe.write_text(page.read_text(encoding="utf-8").replace("<head>", "<head>" + HARNESS, 1), encoding="utf-8")
+    fragment = "#ep=" + "PickCube-v1%40qpos0.2%7Calways%7C0"  # opens the steered episode's details
+    # NOTE: a tall window, so that every lazily loaded image of the episode panel is in view and loads
+    dom = _render(browser, probe, fragment, tmp_path, ["--window-size=1400,40000", "--dump-dom"])
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    html = dom.stdout
+    console = [line for line in dom.stderr.splitlines() if ":CONSOLE" in line]
+    assert not console, console
+    harness = json.loads(re.search(r'<pre id="__harness">(.*?)</pre>', html, re.S).group(1)
+                         .replace("&quot;", '"').replace("&lt;", "<").replace("&gt;", ">").replace("&amp;", "&"))
+    assert harness["errors"] == [], harness["errors"]
+    assert 'data-ready="1"' in html
+    # the paired table, the Sankey, the episode tables, the opened episode with its video and calls
+    assert '<table class="paired">' in html and "Wilson 95%" in html
+    assert re.search(r'<img loading="lazy" alt="Sankey base to always" src="sankey/[^"]+\.png">', html)
+    assert html.count('<table class="episodes"') == 2
+    assert re.search(r'<video [^>]*src="videos/PickCube-v1_qpos0\.2__always__ep0\.mp4"', html)
+    assert harness["video"] is not None and harness["video"] >= 1, "the episode video did not load"
+    n_calls = len(re.findall(r'<div class="call" data-verifier="(pivot|primitive)">', html))
+    assert n_calls >= 2 and n_calls == len(harness["images"])
+    assert all(ok for _, ok in harness["images"]), harness["images"]
+    assert all(src.startswith("verifier_calls/") for src, _ in harness["images"])
+    assert {"ok", "repaired", "failed"} <= set(re.findall(r'<td class="status (\w+)">', html))
+    assert "candidate " in html and "abstained" in html and '<pre class="prompt">' in html
+    shot = tmp_path / "report.png"
+    proc = _render(browser, page, fragment, tmp_path, ["--window-size=1400,1100", f"--screenshot={shot}"])
+    assert proc.returncode == 0 and shot.is_file() and shot.stat().st_size > 10_000, proc.stderr[-2000:]
+    print(f"report screenshot (test artefact): {shot}")
+
+
+def test_run_eval_report_failure_does_not_end_the_run(tmp_path, monkeypatch, caplog):
+    import eve_gym.eval.html_report as hr
+
+    run = _run(tmp_path, "r", episodes=1, arms=("base",))
+    run.append(make_record(arm="base", task="T@s", episode_id=0, seed=0))
+    monkeypatch.setattr(hr, "_asset", lambda name: (_ for _ in ()).throw(OSError("disk full")))
+    assert hr.try_write_html_report(run.out_dir) is None
+    assert "could not write report.html" in caplog.text
