@@ -1,6 +1,7 @@
 """Nested, frozen configuration of an evaluation run (tyro turns every field into a flag)."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -17,7 +18,8 @@ class ArmConfig:
         weights: per-verifier weights (``pivot``, ``primitive``) for the aggregation.
         incorporation: "guided", "average", "override" or "select".
         guidance_scale, guidance_steps: guided incorporation (scale 0 = plain re-sampling control).
-        triggers: detectors composed with any-of: "stac", "progress", "fixed_rate", "always", "never".
+        triggers: detectors composed with any-of: "stac", "progress", "fixed_rate", "always", "never",
+            "random", "first_n", "budget", "dispersion" (see eve_gym.wrappers.STACMonitor).
         mode: STAC threshold on the "cumulative" score or the "per_step" score.
         every: replans between fixed-rate triggers.
         num_paths: candidates drawn for the Pivot verifier (3, 5 or 7; the oracle may score all K,
@@ -38,6 +40,18 @@ class ArmConfig:
     oracle_error_rate: float = 0.0
     threshold_scale: float = 1.0
     """Multiplies the calibrated threshold (trigger-threshold ablation)."""
+    random_p: float = 0.5
+    """"random" trigger: Bernoulli probability per replan (the matched-budget control)."""
+    first_n: int = 6
+    """"first_n" trigger: verify at the first n replans of an episode (front-loading)."""
+    budget: int = 6
+    """"budget" trigger: at most this many calls per episode."""
+    budget_quantile: float = 0.75
+    """"budget" trigger: fire when the score >= this quantile of the episode's scores so far."""
+    budget_score: Literal["stac", "dispersion"] = "stac"
+    """"budget" trigger: which per-replan score it ranks."""
+    dispersion_scale: float = 1.0
+    """"dispersion" trigger: multiplies the calibrated dispersion threshold (calibration.json)."""
 
     def __post_init__(self) -> None:
         bad = [v for v in self.verifiers if v not in ("pivot", "primitive")]
@@ -45,6 +59,23 @@ class ArmConfig:
             raise ValueError(f"`verifiers` must be a subset of ('pivot', 'primitive'), got {self.verifiers}")
         if not 1 <= self.num_paths <= 64:
             raise ValueError(f"`num_paths` must be in 1..64 (the VLM Pivot draws at most 7), got {self.num_paths}")
+        if len(self.weights) != 2 or not all(math.isfinite(w) and w >= 0 for w in self.weights):
+            raise ValueError(f"arm {self.name!r}: `weights` must be two finite numbers >= 0 (pivot, primitive), "
+                             f"got {self.weights}")
+        used = dict(zip(("pivot", "primitive"), self.weights))
+        if self.verifiers and sum(used[v] for v in self.verifiers) <= 0:
+            raise ValueError(f"arm {self.name!r}: `weights` {self.weights} give zero weight to its verifiers "
+                             f"{self.verifiers} (weights are (pivot, primitive))")
+        if self.guidance_steps is not None and self.guidance_steps < 1:
+            raise ValueError(f"arm {self.name!r}: `guidance_steps` must be >= 1 or None, got {self.guidance_steps}")
+        if not math.isfinite(self.guidance_scale) or self.guidance_scale < 0:
+            raise ValueError(f"arm {self.name!r}: `guidance_scale` must be finite and >= 0, got {self.guidance_scale}")
+        if self.every < 1:
+            raise ValueError(f"arm {self.name!r}: `every` must be >= 1, got {self.every}")
+        if not 0.0 <= self.oracle_error_rate <= 1.0:
+            raise ValueError(f"arm {self.name!r}: `oracle_error_rate` must be in [0, 1], got {self.oracle_error_rate}")
+        if not math.isfinite(self.threshold_scale) or self.threshold_scale <= 0:
+            raise ValueError(f"arm {self.name!r}: `threshold_scale` must be > 0, got {self.threshold_scale}")
 
 
 @dataclass(frozen=True)
@@ -62,6 +93,22 @@ class VerifierBackendConfig:
     """Client-side image size sent to the VLM (a multiple of 28 for Qwen-VL)."""
     sensor_size: int = 256
     """Render resolution of the verifier camera."""
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("oracle", "vlm"):
+            raise ValueError(f"`verifiers` must be 'oracle' or 'vlm', got {self.backend!r}")
+        if not self.vlm_base_url or not all(u.startswith(("http://", "https://")) for u in self.vlm_base_url):
+            raise ValueError(f"`vlm_base_url` must be http(s):// URLs, got {list(self.vlm_base_url)}")
+        if not self.vlm_model:
+            raise ValueError("`vlm_model` must be a model name, got ''")
+        if not self.vlm_timeout_s > 0:
+            raise ValueError(f"`vlm_timeout_s` must be > 0, got {self.vlm_timeout_s}")
+        if self.vlm_max_concurrency < 1:
+            raise ValueError(f"`vlm_max_concurrency` must be >= 1, got {self.vlm_max_concurrency}")
+        if self.image_size < 28 or self.image_size % 28:
+            raise ValueError(f"`image_size` must be a positive multiple of 28 (Qwen-VL patches), got {self.image_size}")
+        if self.sensor_size < 16:
+            raise ValueError(f"`sensor_size` must be >= 16 pixels, got {self.sensor_size}")
 
 
 @dataclass(frozen=True)
@@ -96,6 +143,12 @@ class EvalConfig:
     """Threads per worker; more than the free cores makes batched sampling ~10x slower."""
     reconfigure: bool = True
     """Reconfigure the scene every episode (ManiSkill's evaluation protocol)."""
+    max_episode_steps: int | None = None
+    """Episode horizon in env steps; None = the task's horizon (``TaskAdapter.horizon``). Short runs, tests."""
+    overwrite: bool = False
+    """Replace the results already in ``out`` (without it, or ``resume``, such a folder is refused)."""
+    max_consecutive_errors: int = 10
+    """Stop the run after this many episodes in a row ended with an error (a broken env, not bad luck)."""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -109,3 +162,19 @@ class EvalConfig:
             raise ValueError(f"`shard_id` must be in [0, num_shards), got {self.shard_id} of {self.num_shards}")
         if self.workers < 1:
             raise ValueError(f"`workers` must be >= 1, got {self.workers}")
+        if self.num_candidates < 2:
+            raise ValueError(f"`num_candidates` must be >= 2 (STAC compares candidate sets), got {self.num_candidates}")
+        if self.videos < 0:
+            raise ValueError(f"`videos` must be >= 0, got {self.videos}")
+        if self.seed < 0:
+            raise ValueError(f"`seed` must be >= 0, got {self.seed}")
+        if self.torch_threads < 1:
+            raise ValueError(f"`torch_threads` must be >= 1, got {self.torch_threads}")
+        if self.max_consecutive_errors < 1:
+            raise ValueError(f"`max_consecutive_errors` must be >= 1, got {self.max_consecutive_errors}")
+        if self.stac_threshold is not None and not (math.isfinite(self.stac_threshold) and self.stac_threshold >= 0):
+            raise ValueError(f"`stac_threshold` must be finite and >= 0, got {self.stac_threshold}")
+        if self.resume and self.overwrite:
+            raise ValueError("`resume` and `overwrite` exclude each other: pick one")
+        if not self.tasks:
+            raise ValueError("`tasks` must name at least one task")

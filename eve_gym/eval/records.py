@@ -36,15 +36,21 @@ Episode record fields (one JSON object per line; every arm uses the same schema)
   ``verify_s``, ``incorporate_s``, ``env_s`` and ``total_s``.
 * ``wall_s`` (float): wall-clock seconds of the episode, as measured by the runner.
 * ``error`` (str | null): the exception text when the episode crashed, else null. A crashed
-  episode keeps its record and counts as a failure.
+  episode keeps its record but is not counted in k/n (nothing was measured); the report counts it
+  under ``errors``.
+* ``faults`` (dict[str, int], optional): counted faults of the episode that did not end it:
+  verifier abstentions by kind (``timeout``, ``connection``, ``http_5xx``, ``empty``,
+  ``malformed``, ``oversized``, ``invalid_choice``, ...; see
+  :func:`eve_gym.verifiers.client.fault_kind`) and non-finite policy chunks replaced by a safe
+  one (``nonfinite_candidates``, ``nonfinite_guided``).
 * ``extra`` (dict, optional): anything else (e.g. video path); not interpreted here.
 
 The identity of a record is ``(arm, task, episode_id)`` (:func:`record_key`); resume skips the
 keys already present and merging de-duplicates on them.
 
-NOTE: NaN (e.g. ``stac_max`` of an episode that never replanned) is written as the bare token
-``NaN`` (``json.dumps(allow_nan=True)``), which Python's ``json`` reads back as ``float("nan")``.
-This is not strict JSON: readers in other languages need a NaN-tolerant parser.
+Every file is strict JSON: a NaN or infinite float (e.g. ``stac_max`` of an episode that never
+replanned) is written as ``null``; :meth:`RunDirectory.read_records` turns a ``null`` float field
+back into ``float("nan")``.
 
 Example:
     >>> import tempfile
@@ -154,6 +160,7 @@ _EpisodeRecordBase = TypedDict(
 class EpisodeRecord(_EpisodeRecordBase, total=False):
     """One line of ``episodes.jsonl``; the fields are documented in the module docstring."""
 
+    faults: dict[str, int]
     extra: dict[str, Any]
 
 
@@ -227,7 +234,7 @@ def make_record(*, arm: str, task: str, episode_id: int, seed: int, **fields: An
         "wall_s": 0.0,
         "error": None,
     }
-    unknown = set(fields) - set(RECORD_FIELDS) - {"extra"}
+    unknown = set(fields) - set(RECORD_FIELDS) - {"extra", "faults"}
     if unknown:
         raise ValueError(f"unknown record fields {sorted(unknown)}; known: {list(RECORD_FIELDS)}")
     record.update(fields)
@@ -259,7 +266,7 @@ def validate_record(record: dict[str, Any]) -> None:
     for name in _FLOAT_FIELDS:
         if isinstance(record[name], (bool, np.bool_)) or not isinstance(
             record[name], (int, float, np.number)
-        ):
+        ):  # NOTE: a null read back from disk is turned into NaN before this check (_read_jsonl)
             raise ValueError(f"record field `{name}` must be a float, got {record[name]!r}")
     for name in _BOOL_FIELDS:
         if not isinstance(record[name], (bool, np.bool_)):
@@ -271,6 +278,12 @@ def validate_record(record: dict[str, Any]) -> None:
         raise ValueError(f"record field `events` must be a list of str, got {record['events']!r}")
     if record["error"] is not None and not isinstance(record["error"], str):
         raise ValueError(f"record field `error` must be a str or None, got {record['error']!r}")
+    faults = record.get("faults", {})
+    if not isinstance(faults, dict) or not all(
+        isinstance(k, str) and isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 0
+        for k, v in faults.items()
+    ):
+        raise ValueError(f"record field `faults` must map str to counts >= 0, got {faults!r}")
     latency = record["latency"]
     if not isinstance(latency, dict) or any(name not in latency for name in LATENCY_FIELDS):
         raise ValueError(
@@ -299,8 +312,24 @@ def _json_default(value: Any) -> Any:
     raise TypeError(f"cannot write {type(value).__name__} to JSON: {value!r}")
 
 
+def _finite(obj: Any) -> Any:
+    """``obj`` with every NaN / infinite float replaced by None (strict JSON has no NaN)."""
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite(obj.tolist())
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return _finite(dataclasses.asdict(obj))
+    return obj
+
+
 def _dumps(obj: Any, **kwargs: Any) -> str:
-    return json.dumps(obj, allow_nan=True, default=_json_default, **kwargs)
+    """Strict JSON (``allow_nan=False``): non-finite floats become ``null``."""
+    return json.dumps(_finite(obj), allow_nan=False, default=_json_default, **kwargs)
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -359,7 +388,7 @@ class RunDirectory:
         return self.out_dir / SUMMARY_NAME
 
     def write_manifest(self, manifest: dict[str, Any]) -> Path:
-        """Writes ``manifest.json`` atomically (indented JSON, NaN allowed) and returns its path."""
+        """Writes ``manifest.json`` atomically (indented strict JSON) and returns its path."""
         _atomic_write_text(self.manifest_path, _dumps(manifest, indent=2, sort_keys=False) + "\n")
         return self.manifest_path
 
@@ -388,22 +417,37 @@ class RunDirectory:
             f.flush()
             os.fsync(f.fileno())
 
-    def _drop_partial_tail(self) -> None:
-        """Cuts a last line without its newline (a crash mid-write) so new lines start cleanly."""
+    def _drop_partial_tail(self) -> int:
+        """Cuts a last line without its newline (a crash mid-write) so new lines start cleanly.
+
+        Returns the number of bytes dropped (0 when the file ends with a complete line).
+        """
         path = self.episodes_path
         if not path.exists() or path.stat().st_size == 0:
-            return
+            return 0
         with open(path, "rb+") as f:
             data = f.read()
             if data.endswith(b"\n"):
-                return
+                return 0
             keep = data.rfind(b"\n") + 1
             logger.warning(
-                "%s: dropping a truncated last line of %d bytes before appending", path, len(data) - keep
+                "%s: repaired a half-written last line: dropped %d bytes (that episode will be rerun)",
+                path,
+                len(data) - keep,
             )
             f.truncate(keep)
             f.flush()
             os.fsync(f.fileno())
+            return len(data) - keep
+
+    def repair(self) -> int:
+        """Drops a half-written last line of ``episodes.jsonl`` (logged); returns the bytes dropped.
+
+        Called before resuming, so the episode whose line was cut is run again, not lost.
+        """
+        dropped = self._drop_partial_tail()
+        self._tail_checked = True
+        return dropped
 
     def read_records(self) -> list[EpisodeRecord]:
         """All records of ``episodes.jsonl`` in file order; [] if there is none.
@@ -423,7 +467,7 @@ class RunDirectory:
         return {record_key(r) for r in self.read_records()}
 
     def write_summary(self, summary: dict[str, Any]) -> Path:
-        """Writes ``summary.json`` atomically (indented JSON, NaN allowed) and returns its path."""
+        """Writes ``summary.json`` atomically (indented strict JSON, NaN as null) and returns its path."""
         _atomic_write_text(self.summary_path, _dumps(summary, indent=2) + "\n")
         return self.summary_path
 
@@ -438,6 +482,11 @@ def _read_jsonl(path: Path) -> list[EpisodeRecord]:
     for i, line in enumerate(lines):
         if not line.strip():
             continue
+        if i == len(lines) - 1:
+            # NOTE: no newline after it: the write was cut, even if the cut text happens to parse;
+            # it is dropped before the next append, so it must not count as recorded.
+            logger.warning("%s: skipping a half-written last line %d (no newline)", path, i + 1)
+            continue
         try:
             record = json.loads(line)
         except json.JSONDecodeError as exc:
@@ -445,6 +494,9 @@ def _read_jsonl(path: Path) -> list[EpisodeRecord]:
                 logger.warning("%s: skipping a truncated last line %d (%s)", path, i + 1, exc)
                 continue
             raise ValueError(f"{path}: line {i + 1} is not valid JSON ({exc})") from exc
+        for name in _FLOAT_FIELDS:
+            if isinstance(record, dict) and name in record and record[name] is None:
+                record[name] = float("nan")  # strict JSON wrote NaN as null
         if not isinstance(record, dict):
             raise ValueError(f"{path}: line {i + 1} is not a JSON object")
         try:
@@ -611,7 +663,9 @@ def merge_runs(in_dirs: Sequence[str | os.PathLike[str]], out_dir: str | os.Path
         run = RunDirectory(in_dir)
         records = run.read_records()
         sources.append(
-            {"path": str(Path(in_dir).resolve()), "records": len(records), "manifest": run.read_manifest()}
+            # NOTE: relative to the merged folder: no absolute path of this machine in the outputs
+            {"path": os.path.relpath(Path(in_dir).resolve(), Path(out_dir).resolve()), "records": len(records),
+             "manifest": run.read_manifest()}
         )
         for record in records:
             key = record_key(record)

@@ -6,24 +6,28 @@ writes both and the Sankey diagrams of :mod:`eve_gym.eval.sankey`.
 
 Conventions:
 
-* Success is ``success_once``; a crashed episode (``error`` set) is a failure whatever it says.
+* Success is ``success_once``. A crashed episode (``error`` set) measured nothing: it is left out
+  of k/n and of the paired statistics (the pair is dropped; costs keep it), and counted under
+  ``errors``; an arm whose every episode crashed has ``n = 0`` (``eve-eval`` then exits non-zero).
 * An episode's outcome label is its ``failure_label``, or ``"error"`` when it crashed.
 * Steered arms are paired with the base arm on ``episode_id`` (the same seed in both arms);
   episodes without a partner in the other arm are left out of the paired statistics.
 * Records repeated under one ``(arm, task, episode_id)`` are counted once (the first; a warning
   is logged): use :func:`eve_gym.eval.records.merge_runs` to de-duplicate runs explicitly.
 
-``summary.json`` layout (floats may be NaN, written as the bare token ``NaN``)::
+``summary.json`` layout (strict JSON: an undefined float is ``null``)::
 
     {"base_arm": str, "confidence": 0.95, "num_records": int, "tasks": [str], "arms": [str],
      "per_task": {task: {arm: {
         "success":  {k, n, rate, ci_low, ci_high, success_at_end_rate, mean_length, errors},
+        "first_error": str | null,  "faults": {kind: count} (summed record ``faults``),
         "paired":   {diff, p_value, rescued, lost, n_pairs, base_rate, rate} | null (base arm),
         "failure_modes": {label: count},
         "cost": {triggers, interventions, verifier_calls, abstentions, fallbacks, diverged
                  (means per episode), wall_s (mean), total_s_p50, total_s_p90,
                  latency_mean: {sample_s, ..., total_s}},
-        "trigger_quality": {auroc_stac_max, auroc_stac_cum, n_stac_max, n_stac_cum, errors}}}}}
+        "trigger_quality": {auroc_stac_max, auroc_stac_cum, n_stac_max, n_stac_cum, errors}}}},
+     "faults": {kind: count} (over the whole run)}
 
 Example:
     >>> from eve_gym.eval.records import make_record
@@ -86,7 +90,7 @@ COST_FIELDS: tuple[str, ...] = (
 
 
 def is_success(record: EpisodeRecord | dict[str, Any]) -> bool:
-    """``success_once``, and False for a crashed episode."""
+    """``success_once``, and False for a crashed episode (which the counts leave out anyway)."""
     return bool(record["success_once"]) and not record.get("error")
 
 
@@ -149,18 +153,32 @@ def _mean(values: Sequence[float]) -> float:
     return float(np.mean(values)) if len(values) else float("nan")
 
 
-def _success_stats(eps: list[EpisodeRecord], confidence: float) -> dict[str, Any]:
+def _ran(eps: list[EpisodeRecord]) -> list[EpisodeRecord]:
+    """The episodes that ran to their end (no ``error``): the only ones that measured anything."""
+    return [r for r in eps if not r.get("error")]
+
+
+def _faults(eps: Iterable[EpisodeRecord]) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for r in eps:
+        for kind, n in (r.get("faults") or {}).items():
+            total[kind] = total.get(kind, 0) + int(n)
+    return dict(sorted(total.items()))
+
+
+def _success_stats(all_eps: list[EpisodeRecord], confidence: float) -> dict[str, Any]:
+    eps = _ran(all_eps)
     stats: dict[str, Any] = dict(summarize_arm([is_success(r) for r in eps], confidence))
     stats["success_at_end_rate"] = _mean(
         [float(bool(r["success_at_end"]) and not r.get("error")) for r in eps]
     )
     stats["mean_length"] = _mean([float(r["length"]) for r in eps])
-    stats["errors"] = sum(1 for r in eps if r.get("error"))
+    stats["errors"] = len(all_eps) - len(eps)
     return stats
 
 
 def _paired_stats(base: dict[int, EpisodeRecord], arm: dict[int, EpisodeRecord]) -> dict[str, Any]:
-    ids = [i for i in arm if i in base]
+    ids = [i for i in arm if i in base and not arm[i].get("error") and not base[i].get("error")]
     mismatched = [i for i in ids if int(base[i]["seed"]) != int(arm[i]["seed"])]
     if mismatched:
         logger.warning("paired episodes %s have different seeds in the two arms", mismatched[:10])
@@ -226,7 +244,7 @@ def _trigger_quality(eps: list[EpisodeRecord]) -> dict[str, Any]:
 def summarize(
     records: Iterable[EpisodeRecord], *, base_arm: str = "base", confidence: float = 0.95
 ) -> dict[str, Any]:
-    """Aggregates per task and arm (layout in the module docstring); JSON-serialisable, NaN allowed.
+    """Aggregates per task and arm (layout in the module docstring); JSON-serialisable (NaN = undefined).
 
     Args:
         records: episode records of any number of tasks and arms.
@@ -250,10 +268,12 @@ def summarize(
             eps = list(by_id.values())
             per_task[task][arm] = {
                 "success": _success_stats(eps, confidence),
+                "first_error": next((str(r["error"]) for r in eps if r.get("error")), None),
                 "paired": _paired_stats(base, by_id) if base is not None and arm != base_arm else None,
                 "failure_modes": _failure_modes(eps),
-                "cost": _cost(eps),
+                "cost": _cost(eps),  # NOTE: what the run spent, crashed episodes included
                 "trigger_quality": _trigger_quality(eps),
+                "faults": _faults(eps),
             }
     return {
         "base_arm": base_arm,
@@ -262,6 +282,7 @@ def summarize(
         "tasks": list(grouped),
         "arms": arms,
         "per_task": per_task,
+        "faults": _faults(r for by_arm in grouped.values() for by_id in by_arm.values() for r in by_id.values()),
     }
 
 
@@ -324,7 +345,7 @@ def format_table(summary: dict[str, Any]) -> str:
                 [
                     task,
                     arm,
-                    f"{s['k']}/{s['n']}",
+                    f"{s['k']}/{s['n']}" + (f" (+{s['errors']} errored)" if s.get("errors") else ""),
                     _f(s["rate"], ".3f"),
                     f"[{s['ci_low']:.3f}, {s['ci_high']:.3f}]",
                     _f(p["diff"], "+.3f") if p else "—",
@@ -358,7 +379,7 @@ def failure_mode_table(summary: dict[str, Any]) -> str:
         rows = [
             [label, *(str(entries[arm]["failure_modes"].get(label, 0)) for arm in arms)] for label in labels
         ]
-        rows.append(["total", *(str(entries[arm]["success"]["n"]) for arm in arms)])
+        rows.append(["total", *(str(sum(entries[arm]["failure_modes"].values())) for arm in arms)])
         blocks.append(
             "\n".join([f"task: {task}", *_render(["label", *arms], rows, right=set(range(1, len(arms) + 1)))])
         )

@@ -14,7 +14,12 @@ Failure policy (each ends in `VLMRequestError`, which verifiers turn into an abs
     - HTTP 4xx: not retried (the request itself is wrong);
     - timeout (no complete answer within `timeout_s`): not retried, so a hung server costs one
       `timeout_s` per call, not `(1 + max_retries)` of them;
-    - a 200 whose body is not a chat completion: not retried.
+    - a 200 whose body is not a chat completion ("bad_response"), whose content is empty
+      ("empty") or longer than `max_reply_chars` ("oversized"): not retried.
+
+Every abstention has one fault kind (`fault_kind`): timeout, connection, http_5xx, http_4xx,
+bad_response, empty, oversized (client side), malformed, invalid_choice (the verifier's parse),
+or error (anything else); `eve-eval` counts them per episode and in `summary.json`.
 
 Routing: among several endpoints the request goes to the one with the fewest requests in flight
 from this client; ties are broken round-robin. `max_concurrency` caps in-flight requests over all
@@ -57,11 +62,51 @@ import cv2
 import httpx
 import numpy as np
 
-__all__ = ["ChatResult", "VLMClient", "VLMRequestError", "encode_image", "resize_for_vlm"]
+__all__ = ["API_KEY_ENV", "FAULT_KINDS", "ChatResult", "VLMClient", "VLMRequestError", "api_key_headers",
+           "encode_image", "fault_kind", "resize_for_vlm"]
 
 logger = logging.getLogger(__name__)
 
 PATCH = 28
+
+API_KEY_ENV = "EVE_VLM_API_KEY"
+"""The environment variable the VLM API key is read from (never a flag, a config field or a file)."""
+
+
+def api_key_headers(env: str = API_KEY_ENV) -> dict[str, str]:
+    """``{"Authorization": "Bearer <key>"}`` from the environment variable ``env``, ``{}`` when unset."""
+    key = os.environ.get(env)
+    return {"Authorization": f"Bearer {key}"} if key else {}
+
+
+FAULT_KINDS = ("timeout", "connection", "http_5xx", "http_4xx", "bad_response", "empty", "oversized",
+               "malformed", "invalid_choice", "error")
+"""Every kind `fault_kind` can return."""
+
+
+def fault_kind(output: Any) -> str | None:
+    """The fault behind an abstaining `VerifierOutput`; None for an answer or a deliberate "none".
+
+    Example:
+        >>> from eve_gym.verifiers.base import VerifierOutput
+        >>> fault_kind(VerifierOutput("pivot", None, parse_status="error", error="http: HTTP 503 from x: busy"))
+        'http_5xx'
+        >>> fault_kind(VerifierOutput("pivot", None, parse_status="failed", error="invalid choice 'uv'"))
+        'invalid_choice'
+        >>> fault_kind(VerifierOutput("pivot", None, parse_status="abstain")) is None
+        True
+    """
+    status, error = getattr(output, "parse_status", "ok"), str(getattr(output, "error", None) or "")
+    if status == "error":
+        kind = error.partition(":")[0]
+        if kind == "http":
+            return "http_5xx" if " 5" in error[:12] or "HTTP 5" in error else "http_4xx"
+        if kind in ("timeout", "connection", "bad_response", "empty", "oversized"):
+            return kind
+        return "timeout" if error.startswith("timed out") else "error"
+    if status == "failed":
+        return "invalid_choice" if error.startswith(("invalid choice", "invalid action")) else "malformed"
+    return None
 
 
 @dataclass
@@ -154,6 +199,7 @@ class VLMClient:
         use_response_format: bool = True,
         backoff_s: float = 0.5,
         image_format: Literal["png", "jpeg"] = "png",
+        max_reply_chars: int = 65536,
     ) -> None:
         """Create a client (no connection is opened until the first request).
 
@@ -170,6 +216,8 @@ class VLMClient:
             use_response_format: request schema-constrained JSON; set False for servers without it.
             backoff_s: first retry delay, doubled per retry.
             image_format: "png" (lossless overlays) or "jpeg" (smaller requests).
+            max_reply_chars: longer reply bodies are refused unread ("oversized"): a runaway reply
+                must not be parsed or stored in the audit log.
         """
         urls = [base_urls] if isinstance(base_urls, str) else list(base_urls)
         if not urls:
@@ -182,6 +230,8 @@ class VLMClient:
             raise ValueError(f"`max_concurrency` must be >= 1, got {max_concurrency}")
         if image_size is not None and (image_size < PATCH or image_size % PATCH):
             raise ValueError(f"`image_size` must be a positive multiple of {PATCH}, got {image_size}")
+        if max_reply_chars < 1:
+            raise ValueError(f"`max_reply_chars` must be >= 1, got {max_reply_chars}")
         if image_format not in ("png", "jpeg"):
             raise ValueError(f"`image_format` must be 'png' or 'jpeg', got {image_format!r}")
         self.base_urls = [u.rstrip("/") for u in urls]
@@ -194,6 +244,7 @@ class VLMClient:
         self.image_size, self.image_format = image_size, image_format
         self.temperature, self.max_tokens, self.backoff_s = temperature, max_tokens, backoff_s
         self.use_response_format = use_response_format
+        self.max_reply_chars = int(max_reply_chars)
         self.in_flight = [0] * len(self.base_urls)
         self._rr = 0
         self._states: dict[asyncio.AbstractEventLoop, _LoopState] = {}
@@ -233,8 +284,7 @@ class VLMClient:
         return min(order, key=lambda i: self.in_flight[i])
 
     def _headers(self) -> dict[str, str]:
-        key = os.environ.get(self.api_key_env)
-        return {"Authorization": f"Bearer {key}"} if key else {}
+        return api_key_headers(self.api_key_env)
 
     def _body(self, prompt: str, image_urls: list[str], json_schema: dict[str, Any] | None) -> dict[str, Any]:
         content: list[dict[str, Any]] = [{"type": "image_url", "image_url": {"url": u}} for u in image_urls]
@@ -309,6 +359,11 @@ class VLMClient:
             raise VLMRequestError("connection", type(exc).__name__, endpoint=url, attempts=attempts) from None
         finally:
             self.in_flight[idx] -= 1
+        if len(resp.content) > self.max_reply_chars + 4096:  # the JSON envelope around the content
+            raise VLMRequestError(
+                "oversized", f"reply of {len(resp.content)} bytes > {self.max_reply_chars}", endpoint=url,
+                attempts=attempts, status=resp.status_code,
+            )
         if resp.status_code != 200:
             detail = resp.text[:300].replace("\n", " ")
             msg = f"HTTP {resp.status_code} from {url}: {detail}"
@@ -319,6 +374,12 @@ class VLMClient:
             raise VLMRequestError(
                 "bad_response", "not a chat completion", endpoint=url, attempts=attempts
             ) from None
-        if content is None:
-            return ""
-        return content if isinstance(content, str) else json.dumps(content)
+        text = content if isinstance(content, str) or content is None else json.dumps(content)
+        if not text or not text.strip():
+            raise VLMRequestError("empty", "the reply has no content", endpoint=url, attempts=attempts)
+        if len(text) > self.max_reply_chars:
+            raise VLMRequestError(
+                "oversized", f"reply of {len(text)} characters > {self.max_reply_chars}", endpoint=url,
+                attempts=attempts,
+            )
+        return text

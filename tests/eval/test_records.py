@@ -118,7 +118,12 @@ def test_append_then_read_round_trips_nan_and_numpy(tmp_path):
     assert math.isnan(back["stac_max"])
     assert back["extra"] == {"video": str(tmp_path / "v.mp4")}
     text = run.episodes_path.read_text()
-    assert text.count("\n") == 1 and "NaN" in text
+    assert text.count("\n") == 1 and "NaN" not in text and '"stac_max": null' in text  # strict JSON
+
+    def no_constants(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    json.loads(text, parse_constant=no_constants)
 
 
 def test_append_is_one_line_each_and_fsynced(tmp_path, monkeypatch):
@@ -156,7 +161,7 @@ def test_read_records_skips_truncated_last_line(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="eve_gym.eval.records"):
         back = run.read_records()
     assert [record_key(r) for r in back] == [record_key(r) for r in records]
-    assert "truncated last line" in caplog.text
+    assert "half-written last line" in caplog.text
 
 
 def test_append_after_crash_drops_partial_line(tmp_path):
@@ -240,14 +245,14 @@ def test_write_manifest_is_atomic_and_leaves_no_temp(tmp_path):
     run.write_manifest({"a": 1})
     run.write_manifest({"a": 2, "nan": float("nan")})
     assert sorted(os.listdir(tmp_path)) == [MANIFEST_NAME]
-    assert math.isnan(run.read_manifest()["nan"]) and run.read_manifest()["a"] == 2
+    assert run.read_manifest()["nan"] is None and run.read_manifest()["a"] == 2  # strict JSON: NaN -> null
 
 
 def test_write_summary_round_trips(tmp_path):
     run = RunDirectory(tmp_path)
     run.write_summary({"auroc": float("nan"), "k": 3})
     back = json.loads(run.summary_path.read_text())
-    assert back["k"] == 3 and math.isnan(back["auroc"])
+    assert back["k"] == 3 and back["auroc"] is None  # strict JSON: NaN -> null
 
 
 @pytest.mark.parametrize("num_shards", [1, 2, 3, 7])
@@ -293,7 +298,8 @@ def test_merge_of_shards_equals_unsharded(tmp_path):
     expected = sorted(records, key=lambda r: (r["task"], r["arm"], r["episode_id"]))
     assert json.dumps(merged, allow_nan=True) == json.dumps(expected, allow_nan=True)
     manifest = RunDirectory(tmp_path / "merged").read_manifest()
-    assert [src["path"] for src in manifest["merged_from"]] == [str(sh.out_dir.resolve()) for sh in shards]
+    # relative to the merged folder: no absolute path of this machine in the outputs
+    assert [src["path"] for src in manifest["merged_from"]] == [f"../shard{s}" for s in range(3)]
     assert manifest["merged_from"][0]["manifest"] == {"run": str(tmp_path / "shard0")}
     assert manifest["merge_stats"] == stats
 

@@ -125,11 +125,12 @@ def test_summarize_success_counts_and_wilson(summary):
     base = summary["per_task"]["T"]["base"]["success"]
     eve = summary["per_task"]["T"]["eve"]["success"]
     assert (base["k"], base["n"], base["rate"]) == (3, 10, 0.3)
-    assert (eve["k"], eve["n"], eve["rate"]) == (6, 10, 0.6)  # the crashed "success" is a failure
+    # the crashed episode 9 measured nothing: it is not in k/n (neither a success nor a failure)
+    assert (eve["k"], eve["n"], eve["rate"]) == (6, 9, 6 / 9)
     assert (base["ci_low"], base["ci_high"]) == wilson_interval(3, 10)
-    assert (eve["ci_low"], eve["ci_high"]) == wilson_interval(6, 10)
+    assert (eve["ci_low"], eve["ci_high"]) == wilson_interval(6, 9)
     assert base["success_at_end_rate"] == pytest.approx(0.2)
-    assert eve["success_at_end_rate"] == pytest.approx(0.6)
+    assert eve["success_at_end_rate"] == pytest.approx(6 / 9)
     assert base["mean_length"] == pytest.approx(55.0) and eve["mean_length"] == 20.0
     assert base["errors"] == 0 and eve["errors"] == 1
 
@@ -139,9 +140,10 @@ def test_summarize_paired_mcnemar(summary):
     paired = summary["per_task"]["T"]["eve"]["paired"]
     # rescued: episodes 3-6 (base failed, eve succeeded); lost: episode 2. Under H0 rescued ~ B(5, 1/2):
     # p = 2 * P(X >= 4) = 2 * (5 + 1) / 32 = 0.375.
-    assert (paired["rescued"], paired["lost"], paired["n_pairs"]) == (4, 1, 10)
+    # the pair of the crashed episode 9 is dropped
+    assert (paired["rescued"], paired["lost"], paired["n_pairs"]) == (4, 1, 9)
     assert paired["p_value"] == pytest.approx(0.375, abs=1e-12)
-    assert paired["diff"] == pytest.approx(0.3)
+    assert paired["diff"] == pytest.approx(6 / 9 - 3 / 9)
     assert paired["seed_mismatches"] == 0
 
 
@@ -230,9 +232,9 @@ def test_summarize_counts_duplicates_once(caplog):
 def test_format_table_contains_numbers_and_warning(summary):
     table = format_table(summary)
     lines = table.splitlines()
-    for piece in ("3/10", "6/10", "0.300", "0.600", "+0.300", "0.3750", "4/1", "0.90", "4.00", "4.5"):
+    for piece in ("3/10", "6/9 (+1 errored)", "0.300", "0.667", "+0.333", "0.3750", "4/1", "0.90", "4.00", "4.5"):
         assert piece in table, piece
-    low, high = wilson_interval(6, 10)
+    low, high = wilson_interval(6, 9)
     assert f"[{low:.3f}, {high:.3f}]" in table
     assert lines[-1].startswith("WARNING") and "under-powered: n < 75 per arm" in lines[-1]
     assert len({len(line) for line in lines[:-1]}) == 1  # every table line has the same width
@@ -323,7 +325,7 @@ def test_write_report_from_run_directory(tmp_path):
     on_disk = json.loads(run.summary_path.read_text())
     assert json.dumps(on_disk, allow_nan=True) == json.dumps(summary, allow_nan=True)
     text = (run.out_dir / "summary.txt").read_text()
-    assert "6/10" in text and "under-powered" in text and "task: T" in text
+    assert "6/9" in text and "under-powered" in text and "task: T" in text
     html = run.out_dir / "sankey" / "T__base_to_eve.html"
     png = run.out_dir / "sankey" / "T__base_to_eve.png"
     assert html.stat().st_size > 100_000

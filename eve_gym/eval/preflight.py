@@ -1,0 +1,214 @@
+"""Checks an evaluation config before any env is built: every bad input becomes a one-line error.
+
+``eve-eval`` runs :func:`preflight` after parsing its flags; each problem raises
+:class:`ConfigError` with one line that names the field (as its flag) and the bad value, and
+the command exits with status 2 before an env, a worker or a file exists. Checked, in order:
+
+1. tasks and shifts (``--tasks``): known env ids, shift tokens that parse and apply to the task;
+2. the output folder (``--out``): one that already holds results is refused unless
+   ``--resume`` or ``--overwrite`` (which removes those results first);
+3. the policy (``--policy``, or each task's shipped default) loads, and its calibration file
+   (when an arm uses the calibrated STAC threshold) was made for this policy, its task and this K;
+4. a VLM arm's endpoints (``--vlm-base-url``) answer ``GET /v1/models`` and serve ``--vlm-model``.
+
+Counts, weights and sizes are checked by the config dataclasses themselves (``__post_init__``).
+
+Example:
+    >>> from eve_gym.eval.config import EvalConfig
+    >>> check_tasks(EvalConfig(tasks=("NoSuchTask-v1",)))
+    Traceback (most recent call last):
+    ...
+    eve_gym.eval.preflight.ConfigError: --tasks: unknown task 'NoSuchTask-v1' (env id 'NoSuchTask-v1'); known: ...
+"""
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+from typing import Any
+
+__all__ = ["ConfigError", "RESULT_FILES", "check_output", "check_policies", "check_tasks", "check_vlm",
+           "preflight", "summary_errors", "uses_calibrated_threshold"]
+
+logger = logging.getLogger(__name__)
+
+#: files and folders of a run directory that hold results (``--overwrite`` removes exactly these)
+RESULT_FILES = ("manifest.json", "episodes.jsonl", "summary.json", "summary.txt", "sankey", "videos",
+                "verifier_calls")
+
+
+class ConfigError(ValueError):
+    """A bad input, with a one-line message naming the flag and the value."""
+
+
+def check_tasks(cfg) -> None:
+    """Every task id is registered and its shift parses and applies to it."""
+    from eve_gym.tasks.adapters import TASKS, get_task
+
+    for name in cfg.tasks:
+        env_id = name.partition("@")[0]
+        try:
+            task, shift = get_task(name)
+        except KeyError:
+            raise ConfigError(f"--tasks: unknown task {name!r} (env id {env_id!r}); known: {sorted(TASKS)}") from None
+        except ValueError as e:
+            raise ConfigError(f"--tasks: bad shift in {name!r}: {e}") from None
+        if "object_scale" in shift:
+            from eve_gym.tasks.shifts import sized_env_id
+
+            try:
+                sized_env_id(task.env_id, shift["object_scale"])
+            except (ValueError, KeyError) as e:
+                raise ConfigError(f"--tasks: {name!r}: {e}") from None
+        if "goal_offset" in shift and task.env_id == "StackCube-v1":
+            raise ConfigError(f"--tasks: {name!r}: goal<d> does not apply to StackCube-v1 (its goal is a cube)")
+
+
+def _has_results(out: Path) -> list[str]:
+    return [n for n in RESULT_FILES if (out / n).exists()] if out.is_dir() else []
+
+
+def check_output(cfg) -> None:
+    """Refuses an ``out`` that already holds results unless resuming; ``overwrite`` clears them."""
+    if cfg.out is None:
+        return
+    out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out: {cfg.out!r} exists and is not a folder")
+    found = _has_results(out)
+    if not found:
+        if cfg.resume:
+            logger.warning("--resume: %s holds no results yet; starting a new run", cfg.out)
+        return
+    if cfg.resume:
+        return
+    if not cfg.overwrite:
+        raise ConfigError(f"--out: {cfg.out!r} already holds results ({', '.join(found)}); "
+                          "pass --resume to continue that run or --overwrite to replace it")
+    for n in found:
+        p = out / n
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
+    logger.warning("--overwrite: removed %s from %s", ", ".join(found), cfg.out)
+
+
+def uses_calibrated_threshold(cfg) -> bool:
+    """Whether any arm triggers on STAC with the checkpoint's calibrated threshold."""
+    return cfg.stac_threshold is None and any("stac" in a.triggers for a in cfg.arms)
+
+
+def _policy_names(cfg) -> dict[str, list[str]]:
+    """policy name -> the tasks evaluated with it."""
+    from eve_gym.policies.factory import default_checkpoint
+    from eve_gym.tasks.adapters import get_task
+
+    names: dict[str, list[str]] = {}
+    for t in cfg.tasks:
+        env_id = get_task(t)[0].env_id
+        if cfg.policy is not None:
+            name = cfg.policy
+        else:
+            try:
+                name = default_checkpoint(env_id)
+            except KeyError as e:
+                raise ConfigError(f"--tasks: {t!r}: {e.args[0]}; name one with --policy") from None
+        names.setdefault(name, []).append(t)
+    return names
+
+
+def _check_calibration(policy, name: str, cfg) -> None:
+    folder = getattr(policy, "checkpoint_dir", None)
+    path = Path(folder) / "calibration.json" if folder else None
+    if path is None or not path.is_file():
+        return
+    shown = f"{Path(folder).name}/calibration.json"
+    try:
+        cal = json.loads(path.read_text())
+        k = int(cal.get("num_candidates", cfg.num_candidates))
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"--policy {name!r}: {shown} does not parse ({e})") from None
+    if k != cfg.num_candidates:
+        raise ConfigError(f"--num-candidates {cfg.num_candidates}: the STAC threshold in {shown} was calibrated "
+                          f"with K={k}; pass --num-candidates {k}, an explicit --stac-threshold, or recalibrate")
+    made_for = cal.get("policy")
+    if made_for is not None and Path(str(made_for)).name != Path(folder).name:
+        raise ConfigError(f"--policy {name!r}: {shown} was made for policy {Path(str(made_for)).name!r}, "
+                          "not this one; recalibrate or pass --stac-threshold")
+    meta = getattr(policy, "metadata", None)
+    env_id = getattr(meta, "env_id", None)
+    if cal.get("task") is not None and env_id is not None and cal["task"] != env_id:
+        raise ConfigError(f"--policy {name!r}: {shown} was calibrated on {cal['task']!r}, but the policy "
+                          f"was trained on {env_id!r}; recalibrate or pass --stac-threshold")
+
+
+def check_policies(cfg) -> None:
+    """Each policy the run needs loads; its calibration matches when the run uses it."""
+    from eve_gym.policies.factory import load_policy
+
+    for name, tasks in _policy_names(cfg).items():
+        try:
+            policy = load_policy(name)
+        except Exception as e:  # noqa: BLE001 - any load failure is a bad --policy
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise ConfigError(f"--policy {name!r} cannot be loaded (for {', '.join(tasks)}): {msg}") from None
+        try:
+            if uses_calibrated_threshold(cfg):
+                _check_calibration(policy, name, cfg)
+        finally:
+            close = getattr(policy, "close", None)
+            if callable(close):
+                close()
+
+
+def _needs_vlm(cfg) -> bool:
+    return cfg.verifier.backend == "vlm" and any(a.verifiers for a in cfg.arms)
+
+
+def check_vlm(cfg, *, timeout_s: float = 10.0) -> None:
+    """Each ``vlm_base_url`` answers ``GET /models`` and lists ``vlm_model`` (only when a VLM arm runs)."""
+    if not _needs_vlm(cfg):
+        return
+    import httpx
+
+    from eve_gym.verifiers.client import api_key_headers
+
+    v = cfg.verifier
+    for url in v.vlm_base_url:
+        root = url.rstrip("/")
+        try:
+            resp = httpx.get(f"{root}/models", headers=api_key_headers(), timeout=min(timeout_s, v.vlm_timeout_s))
+        except httpx.HTTPError as e:
+            raise ConfigError(f"--vlm-base-url {url}: unreachable ({type(e).__name__}); start the server "
+                              "(docs/vllm.md) or fix the URL") from None
+        if resp.status_code != 200:
+            raise ConfigError(f"--vlm-base-url {url}: GET /models answered HTTP {resp.status_code}"
+                              + (" (check EVE_VLM_API_KEY)" if resp.status_code in (401, 403) else ""))
+        try:
+            served = [str(m["id"]) for m in resp.json()["data"]]
+        except (ValueError, KeyError, TypeError):
+            raise ConfigError(f"--vlm-base-url {url}: GET /models is not an OpenAI model list") from None
+        if v.vlm_model not in served:
+            raise ConfigError(f"--vlm-model {v.vlm_model!r} is not served by {url}; served: {served}")
+
+
+def preflight(cfg, *, check_network: bool = True, load_policies: bool = True) -> None:
+    """All checks of the module docstring, cheapest first; raises :class:`ConfigError` on the first problem."""
+    check_tasks(cfg)
+    check_output(cfg)
+    if load_policies:
+        check_policies(cfg)
+    if check_network:
+        check_vlm(cfg)
+
+
+def summary_errors(summary: dict[str, Any]) -> list[str]:
+    """One line per (task, arm) whose every episode errored (nothing there was measured)."""
+    lines = []
+    for task, arms in summary.get("per_task", {}).items():
+        for arm, entry in arms.items():
+            s = entry["success"]
+            if s.get("errors", 0) and s["n"] == 0:
+                first = (entry.get("first_error") or "").splitlines()[:1]
+                lines.append(f"every episode of arm {arm!r} on {task} errored ({s['errors']} episodes)"
+                             + (f": {first[0]}" if first else ""))
+    return lines
