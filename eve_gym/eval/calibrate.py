@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["CalibrateConfig", "calibrate", "main", "rollout_scores"]
+__all__ = ["CalibrateConfig", "arm_trigger_options", "calibrate", "load_calibration", "main", "rollout_scores"]
 
 logger = logging.getLogger(__name__)
 
@@ -49,6 +49,46 @@ class CalibrateConfig:
     out: str = "outputs/calibration"
     write_checkpoint: bool = False
     torch_threads: int = 1
+
+
+def load_calibration(policy) -> tuple[dict | None, str]:
+    """The calibration dict of ``policy`` and where it came from (``None, reason`` if there is none).
+
+    A remote policy carries it as ``policy.calibration``; a local checkpoint has ``calibration.json``
+    in its folder.
+    """
+    cal = getattr(policy, "calibration", None)
+    if isinstance(cal, dict):
+        return cal, f"{getattr(policy, 'url', 'policy')} metadata"
+    folder = getattr(policy, "checkpoint_dir", None)
+    path = Path(folder) / "calibration.json" if folder else None
+    if path is not None and path.is_file():
+        return json.loads(path.read_text()), str(path)
+    return None, "no calibration.json beside the checkpoint"
+
+
+def arm_trigger_options(arm, policy, num_candidates: int) -> dict:
+    """STACMonitor keyword arguments for an :class:`~eve_gym.eval.config.ArmConfig`'s triggers.
+
+    The "dispersion" trigger's threshold is the calibrated ``thresholds["dispersion"]`` of the
+    policy's calibration times ``arm.dispersion_scale``.
+
+    Raises:
+        ValueError: when the arm uses "dispersion" and the calibration has no dispersion threshold
+            (one line naming the file and the command that adds it).
+    """
+    opts = {"random_p": arm.random_p, "first_n": arm.first_n, "budget": arm.budget,
+            "budget_quantile": arm.budget_quantile, "budget_score": arm.budget_score}
+    if "dispersion" in arm.triggers:
+        cal, source = load_calibration(policy)
+        thr = (cal or {}).get("thresholds", {}).get("dispersion")
+        if thr is None:
+            raise ValueError(f"arm {arm.name!r}: the 'dispersion' trigger needs thresholds['dispersion'] in the "
+                             f"calibration ({source}); run `eve-calibrate --task <task> --write-checkpoint`")
+        if int(cal.get("num_candidates", num_candidates)) != num_candidates:
+            logger.warning("dispersion calibrated at K=%s used with K=%s", cal.get("num_candidates"), num_candidates)
+        opts["dispersion_threshold"] = float(thr) * arm.dispersion_scale
+    return opts
 
 
 def rollout_scores(task_name: str, policy, *, episodes: int, seed: int, num_candidates: int) -> list[dict]:
@@ -147,7 +187,9 @@ def calibrate(cfg: CalibrateConfig) -> dict:
     cum = [float(np.nansum(e["scores"])) for e in ok]
     mx = [float(np.nanmax(e["scores"])) if len(e["scores"]) else 0.0 for e in ok]
     thr = {"cumulative": calibrate_threshold(cum, cfg.quantile), "per_step": calibrate_threshold(mx, cfg.quantile)}
-    result = {"task": cfg.task, "policy": getattr(policy, "checkpoint_dir", cfg.policy),
+    # the checkpoint's folder name, never an absolute path of this machine
+    ckpt = getattr(policy, "checkpoint_dir", None)
+    result = {"task": cfg.task, "policy": Path(ckpt).name if ckpt else cfg.policy,
               "num_candidates": cfg.num_candidates, "quantile": cfg.quantile, "thresholds": thr,
               "gamma": None, "action_dims": "all but the gripper",
               "calibration": {"episodes": len(calib), "successes": len(ok), "seed": cfg.calib_seed,
