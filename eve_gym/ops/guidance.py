@@ -20,6 +20,7 @@ __all__ = [
     "rtc_guidance_weight",
     "ddim_error_factor",
     "guided_step_mask",
+    "stochastic_flow_step",
 ]
 
 
@@ -116,3 +117,29 @@ def guided_step_mask(num_steps: int, guidance_steps: int | None) -> list[bool]:
         raise ValueError(f"`guidance_steps` must be >= 0 or None, got {guidance_steps}")
     n = min(guidance_steps, num_steps)
     return [False] * (num_steps - n) + [True] * n
+
+
+def stochastic_flow_step(sample: torch.Tensor, v: torch.Tensor, tau: float, tau_next: float,
+                         fresh: torch.Tensor, mix: float) -> torch.Tensor:
+    """One flow step from ``tau`` to ``tau_next`` with part of the noise estimate re-drawn.
+
+    With x_tau = (1 - tau) eps + tau a and v = a - eps, the clean and noise estimates are
+    a_hat = x + (1 - tau) v and eps_hat = x - tau v. The noise estimate is re-drawn as
+    eps' = sqrt(1 - mix^2) eps_hat + mix * fresh (``fresh ~ N(0, I)``, unit variance kept) and
+    the step lands on x' = (1 - tau_next) eps' + tau_next a_hat. ``mix = 0`` is exactly the Euler
+    step x + (tau_next - tau) v; ``mix = 1`` re-noises a_hat with fresh noise. Given the true clean
+    action (a_hat = a, eps_hat = eps), x' is exactly on the interpolant at ``tau_next`` for any mix:
+    the flow analogue of DDIM's eta, a different path through the same field.
+
+    Example:
+        >>> x, v = torch.tensor([0.5]), torch.tensor([1.0])
+        >>> stochastic_flow_step(x, v, 0.2, 0.3, torch.tensor([9.0]), 0.0)
+        tensor([0.6000])
+    """
+    if not 0.0 <= mix <= 1.0:
+        raise ValueError(f"`mix` must be in [0, 1], got {mix}")
+    clean = sample + (1 - tau) * v
+    noise = sample - tau * v
+    if mix > 0:
+        noise = math.sqrt(1 - mix * mix) * noise + mix * fresh
+    return (1 - tau_next) * noise + tau_next * clean

@@ -2,8 +2,11 @@
 normalisation, checkpoint I/O and the ChunkPolicy metadata."""
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -14,7 +17,7 @@ from eve_gym.policies.configuration import PolicyConfig, load_config
 from eve_gym.policies.normalize import MinMaxNormalizer
 from eve_gym.policies.unet1d import ConditionalUnet1D
 
-__all__ = ["GenerativeChunkPolicy", "CheckpointError"]
+__all__ = ["GenerativeChunkPolicy", "CheckpointError", "SamplingOptions"]
 
 logger = logging.getLogger(__name__)
 
@@ -23,11 +26,59 @@ class CheckpointError(ValueError):
     """A checkpoint folder is missing files or does not match its config."""
 
 
+@dataclass(frozen=True)
+class SamplingOptions:
+    """Stochastic options of ``sample`` (the defaults are the shipped, deterministic sampler).
+
+    Attributes:
+        temperature: the initial noise of the exploring candidates is ``temperature * N(0, I)``
+            (> 1 spreads the candidates; both families).
+        mix: flow matching only: at each of the first ``mix_steps`` Euler steps the exploring
+            candidates' noise estimate ``A_tau - tau v`` is re-drawn as ``sqrt(1 - mix^2) eps_hat +
+            mix xi`` with fresh ``xi ~ N(0, I)`` before stepping to the next time (``mix = 0`` is
+            exactly the Euler step; given the true clean action the step lands exactly on the
+            interpolant at the next time, as DDIM with eta > 0 does). In [0, 1].
+        mix_steps: how many of the first Euler steps are stochastic.
+        keep_nominal: candidate 0 (the executed nominal chunk) keeps the shipped sampler bitwise,
+            so a base arm is unchanged; only candidates 1..K-1 explore.
+    """
+
+    temperature: float = 1.0
+    mix: float = 0.0
+    mix_steps: int = 0
+    keep_nominal: bool = True
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.temperature) and self.temperature > 0):
+            raise ValueError(f"`temperature` must be finite and > 0, got {self.temperature}")
+        if not 0.0 <= self.mix <= 1.0:
+            raise ValueError(f"`mix` must be in [0, 1], got {self.mix}")
+        if self.mix_steps < 0 or self.mix_steps != int(self.mix_steps):
+            raise ValueError(f"`mix_steps` must be an integer >= 0, got {self.mix_steps}")
+
+    @property
+    def is_default(self) -> bool:
+        return self.temperature == 1.0 and (self.mix == 0.0 or self.mix_steps == 0)
+
+
+def child_generator(generator: torch.Generator | None) -> torch.Generator | None:
+    """A generator seeded from ``generator``'s state, without drawing from it (None -> None).
+
+    The stochastic sampling options draw their extra noise from it, so the parent's stream, and with
+    it every later replan's initial noise, is the one the shipped sampler sees.
+    """
+    if generator is None:
+        return None
+    digest = hashlib.blake2b(generator.get_state().numpy().tobytes(), digest_size=8).digest()
+    return torch.Generator(device=generator.device).manual_seed(int.from_bytes(digest, "little") >> 1)
+
+
 class GenerativeChunkPolicy(nn.Module):
     """Base class: a UNet denoiser over normalised chunks, conditioned on O flat observations.
 
-    Subclasses implement ``_integrate(cond, x, guidance)`` (the written-out denoising loop) and
-    ``compute_loss(obs, actions, generator)``.
+    Subclasses implement ``_integrate(cond, x, guidance, generator, stochastic=None)`` (the
+    written-out denoising loop; ``stochastic`` is ``(mix, mix_steps, rows (N,) bool, generator)`` of
+    :class:`SamplingOptions`, or None) and ``compute_loss(obs, actions, generator)``.
     """
 
     def __init__(self, config: PolicyConfig, obs_normalizer: MinMaxNormalizer | None = None,
@@ -48,6 +99,37 @@ class GenerativeChunkPolicy(nn.Module):
             obs_dim=d, control_mode=config.control_mode, env_id=config.env_id,
             action_low=tuple(config.action_low), action_high=tuple(config.action_high),
             gripper_index=config.gripper_index)
+        self.sampling = SamplingOptions()
+
+    def set_sampling(self, **options) -> SamplingOptions:
+        """Sets the stochastic sampling options of ``sample`` (:class:`SamplingOptions` fields);
+        unnamed fields keep their current value. Returns the options now in force.
+
+        Example:
+            >>> cfg = PolicyConfig(obs_dim_raw=5, action_dim=2, action_low=[-1, -1], action_high=[1, 1],
+            ...                    down_dims=[8, 16])
+            >>> GenerativeChunkPolicy(cfg).set_sampling(temperature=1.5).temperature
+            1.5
+        """
+        import dataclasses
+
+        known = {f.name for f in dataclasses.fields(SamplingOptions)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ValueError(f"unknown sampling options {unknown}; known: {sorted(known)}")
+        if "mix_steps" in options:
+            options["mix_steps"] = _as_int("mix_steps", options["mix_steps"])
+        if "keep_nominal" in options:
+            options["keep_nominal"] = bool(options["keep_nominal"])
+        new = dataclasses.replace(self.sampling, **options)
+        if new.mix > 0 and new.mix_steps > 0 and not self.supports_mix:
+            raise ValueError(f"`mix` is a flow-matching option; {type(self).__name__} supports only "
+                             f"`temperature`, got mix={new.mix}")
+        self.sampling = new
+        return self.sampling
+
+    supports_mix: bool = False
+    """Whether ``_integrate`` implements :attr:`SamplingOptions.mix`."""
 
     # ------------------------------------------------------------------ conditioning
     def encode_obs(self, obs_history: torch.Tensor) -> torch.Tensor:
@@ -77,16 +159,30 @@ class GenerativeChunkPolicy(nn.Module):
             obs_history: (B, O, D_raw) float.
             num_samples: K.
             generator: seeds the initial noise (and DDPM's per-step noise).
-            noise: (B, K, H, A) initial noise; overrides ``generator`` for the start.
+            noise: (B, K, H, A) initial noise; overrides ``generator`` for the start (the
+                ``temperature`` of :attr:`sampling` still scales it).
 
         Returns:
             (B, K, H, A) float32 chunks in env action units (not clipped).
         """
         b, k = obs_history.shape[0], num_samples
         h, a = self.config.chunk_size, self.config.action_dim
-        x = self._noise((b, k, h, a), noise, generator).reshape(b * k, h, a)
+        x = self._noise((b, k, h, a), noise, generator)
+        opts, explore = self.sampling, None
+        if not opts.is_default:
+            explore = torch.ones((b, k), dtype=torch.bool, device=x.device)
+            if opts.keep_nominal:
+                explore[:, 0] = False
+            if opts.temperature != 1.0:
+                x = torch.where(explore[..., None, None], x * opts.temperature, x)
+            explore = explore.reshape(b * k)
+        x = x.reshape(b * k, h, a)
         cond = self.encode_obs(obs_history).repeat_interleave(k, dim=0)
-        x = self._integrate(cond, x, None, generator)
+        if explore is not None and opts.mix > 0 and opts.mix_steps > 0:
+            x = self._integrate(cond, x, None, generator,
+                                stochastic=(opts.mix, opts.mix_steps, explore, child_generator(generator)))
+        else:
+            x = self._integrate(cond, x, None, generator)
         return self.action_normalizer.unnormalize(x).reshape(b, k, h, a)
 
     @torch.no_grad()
@@ -123,7 +219,7 @@ class GenerativeChunkPolicy(nn.Module):
             dist = ((actions - reference).pow(2) * m).sum(dim=(1, 2)).div(m.sum(dim=(1, 2)).clamp_min(1)).sqrt()
         return GuidedSampleOutput(actions=actions, max_abs=x.abs().amax(dim=(1, 2)), ref_distance=dist)
 
-    def _integrate(self, cond, x, guidance, generator):  # pragma: no cover - abstract
+    def _integrate(self, cond, x, guidance, generator, stochastic=None):  # pragma: no cover - abstract
         raise NotImplementedError
 
     def compute_loss(self, obs_history: torch.Tensor, actions: torch.Tensor,
@@ -180,6 +276,12 @@ class GenerativeChunkPolicy(nn.Module):
         model.card = json.loads(card.read_text()) if card.is_file() else {}
         model.checkpoint_dir = str(folder)
         return model
+
+
+def _as_int(name: str, value) -> int:
+    if isinstance(value, bool) or float(value) != int(value):
+        raise ValueError(f"`{name}` must be an integer, got {value!r}")
+    return int(value)
 
 
 def _policy_class(policy_type: str) -> type[GenerativeChunkPolicy]:

@@ -15,6 +15,7 @@ from eve_gym.ops.guidance import (
     guided_step_mask,
     guided_velocity,
     rtc_guidance_weight,
+    stochastic_flow_step,
 )
 
 NUM_TRAIN_TIMESTEPS, NUM_INFERENCE_STEPS = 100, 10  # the project's PolicyConfig defaults
@@ -209,3 +210,110 @@ def test_guided_step_mask(n, steps, expected):
 def test_guided_step_mask_rejects_negative():
     with pytest.raises(ValueError, match="`guidance_steps` must be >= 0"):
         guided_step_mask(10, -1)
+
+
+# --------------------------------------------------------------------------------------------
+# flow guidance vs DDIM guidance at the same scale, on exact fields of a Gaussian action density
+# --------------------------------------------------------------------------------------------
+# Actions a ~ N(0, SIGMA^2 I) in normalised units (the shipped policies' candidate spread is of this
+# order), reference z = 1 everywhere: both fields are exact (no network), and both policies' own guided
+# samplers run on them (10 steps, the last 6 guided: the arms' default). "moved" = mean(sample) / z.
+# Measured (N = 4096 chunk entries): DDIM w = 2 0.34, w = 5 0.54, w = 10 diverges (mean 2.2, std 1.2);
+# flow (EVE rule) gamma = 2 0.10, 5 0.24, 7.5 0.35, 10 0.45, and it stays finite. So at the same
+# scale flow guidance moves samples about a third as far; gamma ~ 7.5 matches DDIM's w = 2. Note also
+# that guided DDIM at w = 2 collapses the samples' spread (std 1e-4), guided flow keeps it (0.059).
+SIGMA, ROWS = 0.1, 256
+
+
+class _GaussianEps(torch.nn.Module):
+    """E[eps | x_t] for a ~ N(0, SIGMA^2): sqrt(1 - ab) x / (ab SIGMA^2 + 1 - ab)."""
+
+    def __init__(self, alphas_cumprod: torch.Tensor) -> None:
+        super().__init__()
+        self.ab = alphas_cumprod
+
+    def forward(self, x, t, cond):
+        ab = self.ab[t.long()].reshape(-1, 1, 1).to(x.dtype)
+        return (1 - ab).sqrt() * x / (ab * SIGMA**2 + 1 - ab)
+
+
+class _GaussianVelocity(torch.nn.Module):
+    """E[a - eps | x_tau] for a ~ N(0, SIGMA^2): (tau SIGMA^2 - (1 - tau)) x / ((1 - tau)^2 + tau^2 SIGMA^2)."""
+
+    def forward(self, x, t, cond):
+        tau = (t / 1000.0).reshape(-1, 1, 1).to(x.dtype)
+        return (tau * SIGMA**2 - (1 - tau)) * x / ((1 - tau) ** 2 + tau**2 * SIGMA**2)
+
+
+def _moved(policy_type: str, scale: float, guidance_steps: int | None = 6) -> tuple[float, float]:
+    """(mean, std) of guided samples on the exact field, reference z = 1, in units of z."""
+    from eve_gym.policies.configuration import PolicyConfig
+    from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from eve_gym.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
+
+    cfg = PolicyConfig(policy_type=policy_type, obs_dim_raw=3, action_dim=4, down_dims=[8, 16])
+    policy = (DiffusionPolicy if policy_type == "diffusion" else FlowMatchingPolicy)(cfg).eval()
+    policy.net = (_GaussianEps(policy.infer_scheduler.alphas_cumprod) if policy_type == "diffusion"
+                  else _GaussianVelocity())
+    z = torch.ones(ROWS, cfg.chunk_size, cfg.action_dim)
+    out = policy.guided_sample(torch.zeros(ROWS, 2, 3), z, guidance_scale=scale, guidance_steps=guidance_steps,
+                               generator=torch.Generator().manual_seed(0))
+    return float(out.actions.mean()), float(out.actions.std())
+
+
+def test_exact_fields_sample_the_gaussian_unguided():
+    """Unguided, both samplers give the density's mean; 10 steps under-disperse a narrow density
+    alike (std 0.064 DDIM, 0.062 flow, of SIGMA = 0.1)."""
+    for kind in ("diffusion", "flow_matching"):
+        mean, std = _moved(kind, 0.0)
+        assert abs(mean) < 0.01 and 0.5 * SIGMA < std < 1.1 * SIGMA, (kind, mean, std)
+
+
+def test_flow_guidance_moves_about_a_third_as_far_as_ddim_at_the_same_scale():
+    ddim, flow = _moved("diffusion", 2.0)[0], _moved("flow_matching", 2.0)[0]
+    assert 0.25 < ddim < 0.45 and 0.05 < flow < 0.15, (ddim, flow)
+    assert flow < 0.5 * ddim
+
+
+def test_flow_guidance_scale_7p5_matches_ddim_scale_2():
+    """The scale mapping the flow arms need (docs/diagnosis.md): gamma = 7.5 ~ DDIM w = 2."""
+    ddim, flow = _moved("diffusion", 2.0)[0], _moved("flow_matching", 7.5)[0]
+    assert flow == pytest.approx(ddim, rel=0.15), (ddim, flow)
+
+
+def test_ddim_guidance_diverges_at_scale_10_where_flow_stays_bounded():
+    ddim_mean, ddim_std = _moved("diffusion", 10.0)
+    flow_mean, flow_std = _moved("flow_matching", 10.0)
+    assert ddim_std > 0.3 and ddim_mean > 1.0, (ddim_mean, ddim_std)  # overshoots z: diverged
+    assert 0.3 < flow_mean < 0.6 and flow_std < SIGMA, (flow_mean, flow_std)
+
+
+# --------------------------------------------------------------------------------------------
+# stochastic_flow_step
+# --------------------------------------------------------------------------------------------
+
+
+def test_stochastic_flow_step_without_mix_is_the_euler_step():
+    g = torch.Generator().manual_seed(4)
+    x, v, fresh = (torch.randn(3, 5, generator=g) for _ in range(3))
+    torch.testing.assert_close(stochastic_flow_step(x, v, 0.3, 0.4, fresh, 0.0), x + 0.1 * v)
+
+
+@pytest.mark.parametrize("mix", [0.3, 1.0])
+def test_stochastic_flow_step_lands_on_the_interpolant_given_the_clean_action(mix):
+    """With the exact field of one action a (v = (a - x) / (1 - tau)), x_tau = (1 - tau) eps + tau a
+    steps to (1 - tau') eps' + tau' a with eps' ~ N(0, 1), for any mix."""
+    g = torch.Generator().manual_seed(5)
+    a, tau, tau_next = 0.7, 0.3, 0.5
+    eps, fresh = torch.randn(20000, generator=g), torch.randn(20000, generator=g)
+    x = (1 - tau) * eps + tau * a
+    out = stochastic_flow_step(x, (a - x) / (1 - tau), tau, tau_next, fresh, mix)
+    eps_next = (out - tau_next * a) / (1 - tau_next)
+    assert abs(float(eps_next.mean())) < 0.03 and float(eps_next.std()) == pytest.approx(1.0, abs=0.03)
+    assert float(torch.corrcoef(torch.stack([eps_next, eps]))[0, 1]) == pytest.approx(math.sqrt(1 - mix**2),
+                                                                                        abs=0.03)
+
+
+def test_stochastic_flow_step_rejects_mix_outside_unit_interval():
+    with pytest.raises(ValueError, match="`mix` must be in"):
+        stochastic_flow_step(torch.zeros(1), torch.zeros(1), 0.0, 0.1, torch.zeros(1), 1.5)

@@ -211,3 +211,90 @@ def test_compute_loss_is_finite_scalar_and_seeded():
     loss = policy.compute_loss(obs, actions, generator=gen(1))
     assert loss.ndim == 0 and torch.isfinite(loss)
     assert torch.equal(loss, policy.compute_loss(obs, actions, generator=gen(1)))
+
+
+# --------------------------------------------------------------------------------------------
+# stochastic sampling options (off by default)
+# --------------------------------------------------------------------------------------------
+
+
+def test_sampling_options_default_to_the_shipped_sampler():
+    policy, (obs, _, _) = make_policy(), inputs(2)
+    assert policy.sampling.is_default
+    shipped = policy.sample(obs, 4, generator=gen(3))
+    policy.set_sampling(temperature=1.0, mix=0.0, mix_steps=4)
+    assert policy.sampling.is_default
+    assert torch.equal(policy.sample(obs, 4, generator=gen(3)), shipped)
+
+
+@pytest.mark.parametrize("keep_nominal", [True, False])
+def test_temperature_scales_the_initial_noise_of_exploring_candidates(keep_nominal):
+    """With v = 0 the sample is its initial noise: candidates 1.. start from T * noise."""
+    policy = make_policy()
+    policy.net = ConstantVelocity(0.0)
+    policy.set_sampling(temperature=2.5, keep_nominal=keep_nominal)
+    noise = torch.randn(2, 4, H, A, generator=gen(1))
+    out = policy.sample(torch.zeros(2, N_OBS, D_RAW), 4, noise=noise)
+    torch.testing.assert_close(out[:, 1:], 2.5 * noise[:, 1:])
+    torch.testing.assert_close(out[:, 0], noise[:, 0] if keep_nominal else 2.5 * noise[:, 0])
+
+
+def test_mix_keeps_the_nominal_candidate_and_the_generator_stream():
+    """Mixing re-draws noise for candidates 1.. from a child generator: candidate 0 and every later
+    draw of the sampler's generator are the shipped ones (a base arm is unchanged), and it replays."""
+    policy, (obs, _, _) = make_policy(), inputs(3)
+    g = gen(11)
+    shipped, shipped_next = policy.sample(obs, 5, generator=g), torch.randn(4, generator=g)
+    policy.set_sampling(mix=0.6, mix_steps=4)
+    g = gen(11)
+    mixed, mixed_next = policy.sample(obs, 5, generator=g), torch.randn(4, generator=g)
+    assert torch.equal(mixed[:, 0], shipped[:, 0])
+    assert torch.equal(mixed_next, shipped_next)
+    assert (mixed[:, 1:] - shipped[:, 1:]).abs().amax() > 1e-2
+    assert torch.equal(policy.sample(obs, 5, generator=gen(11)), mixed)
+
+
+def test_sampling_options_cannot_spread_a_collapsed_field():
+    """A field that sends every noise to one chunk c (v = (c - A) / (1 - tau), a point mass) gives K
+    copies of c whatever the temperature or mixing: the options act on the noise, so they widen only
+    a field that keeps information from it (why a measured spread, not the option, is the result)."""
+    policy = make_policy(num_inference_steps=4)
+
+    class PointMass(nn.Module):
+        def forward(self, x, t, cond):
+            return (0.3 - x) / (1 - t[:, None, None] / TIME_SCALE)
+
+    policy.net = PointMass()
+    obs = torch.zeros(1, N_OBS, D_RAW)
+    for options in ({}, {"temperature": 3.0}, {"mix": 1.0, "mix_steps": 3}):
+        policy.set_sampling(**options)
+        torch.testing.assert_close(policy.sample(obs, 8, generator=gen(2)), torch.full((1, 8, H, A), 0.3))
+
+
+def test_set_sampling_rejects_bad_options():
+    policy = make_policy()
+    with pytest.raises(ValueError, match="unknown sampling options"):
+        policy.set_sampling(temprature=2.0)
+    with pytest.raises(ValueError, match="temperature"):
+        policy.set_sampling(temperature=0.0)
+    with pytest.raises(ValueError, match="mix"):
+        policy.set_sampling(mix=1.5)
+    with pytest.raises(ValueError, match="mix_steps"):
+        policy.set_sampling(mix_steps=1.5)
+    assert policy.sampling.is_default
+
+
+def test_diffusion_takes_temperature_but_refuses_mix():
+    from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    cfg = PolicyConfig(obs_dim_raw=D_RAW, action_dim=A, action_low=[-1.0] * A, action_high=[1.0] * A,
+                       down_dims=[8, 16], num_inference_steps=3)
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(cfg).eval()
+    obs = torch.zeros(1, N_OBS, D_RAW)
+    shipped = policy.sample(obs, 4, generator=gen(4))
+    policy.set_sampling(temperature=2.0)
+    warm = policy.sample(obs, 4, generator=gen(4))
+    assert torch.equal(warm[:, 0], shipped[:, 0]) and not torch.allclose(warm[:, 1:], shipped[:, 1:])
+    with pytest.raises(ValueError, match="flow-matching option"):
+        policy.set_sampling(mix=0.5, mix_steps=2)

@@ -10,13 +10,18 @@ Guidance (``guidance_mode``):
     A1 = A_tau + (1 - tau) v (``eve_gym.ops.guidance.guided_velocity``);
   * ``"rtc"``: Real-Time Chunking's rule, the vector-Jacobian product of A1 wrt A_tau applied to
     (A_ref - A1), weighted by min(w(tau), beta_max) and multiplied by ``guidance_scale``.
+
+Stochastic sampling (off by default, ``policy.set_sampling``; see ``SamplingOptions``): an initial
+noise ``temperature`` and, at the first ``mix_steps`` Euler steps, a re-drawn noise estimate
+(``eve_gym.ops.guidance.stochastic_flow_step``), for candidates 1..K-1 only unless
+``keep_nominal=False``.
 """
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
 
-from eve_gym.ops.guidance import guided_step_mask, guided_velocity, rtc_guidance_weight
+from eve_gym.ops.guidance import guided_step_mask, guided_velocity, rtc_guidance_weight, stochastic_flow_step
 from eve_gym.policies.configuration import PolicyConfig
 from eve_gym.policies.modeling import GenerativeChunkPolicy
 
@@ -37,11 +42,12 @@ class FlowMatchingPolicy(GenerativeChunkPolicy):
 
     guidance_mode: str = "eve"
     rtc_beta_max: float = 5.0
+    supports_mix = True
 
     def __init__(self, config: PolicyConfig, *args, **kwargs) -> None:
         super().__init__(config, *args, **kwargs)
 
-    def _integrate(self, cond, x, guidance, generator):
+    def _integrate(self, cond, x, guidance, generator, stochastic=None):
         n = self.config.num_inference_steps
         guided = guided_step_mask(n, guidance[2] if guidance else None)
         dt = 1.0 / n
@@ -55,7 +61,13 @@ class FlowMatchingPolicy(GenerativeChunkPolicy):
                 if guidance is not None and guided[i]:
                     z, scale, _, mask = guidance
                     v = guided_velocity(v, x, tau, z, scale, mask)
-            x = x + dt * v
+            if stochastic is not None and i < stochastic[1]:
+                mix, _, rows, gen = stochastic
+                xi = torch.randn(x.shape, generator=gen, device=x.device)
+                step = stochastic_flow_step(x, v, tau, tau + dt, xi, mix)
+                x = torch.where(rows[:, None, None], step, x + dt * v)
+            else:
+                x = x + dt * v
         return x
 
     def _rtc_velocity(self, cond, x, tau, t_in, guidance):
