@@ -15,9 +15,9 @@ output of ``eve-eval merge``) and writes, under it:
   (``videos/``), and, per replan, each verifier call: the image as sent, the prompt, the reply, the
   parse status and the chosen candidate. The episode rows are inlined once as JSON; the plain
   JavaScript and CSS of ``report_assets/`` are inlined too, so the page needs no network.
-* ``report_files/calls/<n>.js``: the verifier calls of one episode, loaded only when that episode is
-  opened (a ``<script>`` tag, so it works from ``file://`` as well as over HTTP); images are
-  ``<img loading="lazy">`` links into ``verifier_calls/``. A 1,000-episode run stays fast: the page
+* ``report_files/calls/<n>.js``: the verifier calls of a few episodes (about 400 kB a file), loaded
+  only when one of them is opened (a ``<script>`` tag, so it works from ``file://`` as well as over
+  HTTP); images are ``<img loading="lazy">`` links into ``verifier_calls/``. A 1,000-episode run stays fast: the page
   holds a few hundred bytes per episode and renders 25 rows per table page.
 
 Every link is relative, so the folder can be copied or served as it is. A merged folder links the
@@ -72,10 +72,13 @@ REPORT_NAME = "report.html"
 ASSETS_DIR = "report_files"
 CALLS_DIR = "verifier_calls"
 CALLS_FILE = "verifier_calls.jsonl"
+CHUNK_BYTES = 400_000
+"""About this many bytes of verifier calls per ``report_files/calls/<n>.js`` (one file per episode would
+mean thousands of files for a big run)."""
 
 # Fields of a verifier call shown on the page (the rest of an audit line is bookkeeping).
 _CALL_FIELDS = ("index", "verifier", "choice", "choice_label", "abstained", "parse_status", "latency_s",
-                "endpoint", "error", "reasoning", "raw_reply")
+                "endpoint", "error", "reasoning", "raw_reply", "legibility")
 
 
 def _arm_folder(task: str, arm: str) -> str:
@@ -325,8 +328,11 @@ def _provenance(manifest: Mapping[str, Any] | None, n_records: int, expected: in
             m = src.get("manifest") or {}
             rows.append(["merged from", f"<code>{_e(src.get('path'))}</code> ({_e(src.get('records'))} records; "
                                         f"<code>{_e(m.get('command', '?'))}</code>)"])
-    for r in manifest.get("resumed") or []:
-        rows.append(["resumed", f"<code>{_e(' '.join(map(str, r.get('argv', []))))}</code> at {_e(r.get('time'))}"])
+    resumed = [f"<li><code>{_e(' '.join(map(str, r.get('argv', []))))}</code> at {_e(r.get('time'))}</li>"
+               for r in manifest.get("resumed") or [] if isinstance(r, dict)]
+    if resumed:
+        rows.append(["resumed", f"<details><summary>{len(resumed)} times</summary><ul>{''.join(resumed)}</ul>"
+                                "</details>"])
     status = f"{n_records} episodes recorded"
     if expected is not None:
         status += f" of {expected}" + (" (run in progress or incomplete)" if n_records < expected else "")
@@ -340,8 +346,20 @@ def _asset(name: str) -> str:
 
 def _json_for_script(obj: Any) -> str:
     """JSON safe inside ``<script>`` (no ``</``), NaN and inf as null."""
-    text = json.dumps(_finite(obj), ensure_ascii=False, separators=(",", ":"), allow_nan=False)
+    try:
+        text = json.dumps(obj, ensure_ascii=False, separators=(",", ":"), allow_nan=False)
+    except ValueError:  # NOTE: a NaN or inf somewhere; walking the object only then keeps big runs fast
+        text = json.dumps(_finite(obj), ensure_ascii=False, separators=(",", ":"), allow_nan=False)
     return text.replace("</", "<\\/").replace("\u2028", "\\u2028").replace("\u2029", "\\u2029")
+
+
+def _fin(value: Any) -> float | None:
+    """A finite float, or None (NaN, inf, missing)."""
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return None
+    return value if math.isfinite(value) else None
 
 
 def _finite(obj: Any) -> Any:
@@ -355,7 +373,7 @@ def _finite(obj: Any) -> Any:
 
 
 def _episode_rows(records: list[EpisodeRecord], base_arm: str, assets: Mapping[tuple[str, str, int], dict],
-                  call_files: Mapping[tuple[str, str, int], int]) -> dict[str, dict[str, Any]]:
+                  call_files: Mapping[tuple[str, str, int], list]) -> dict[str, dict[str, Any]]:
     """``{"<task>|<arm>": {"task", "arm", "rows": [...]}}``; a row is one episode (keys in report.js)."""
     base = {(r["task"], int(r["episode_id"])): r for r in records if r["arm"] == base_arm}
     groups: dict[str, dict[str, Any]] = {}
@@ -376,8 +394,8 @@ def _episode_rows(records: list[EpisodeRecord], base_arm: str, assets: Mapping[t
             "id": int(r["episode_id"]), "seed": int(r["seed"]), "ok": ok, "end": bool(r["success_at_end"]),
             "label": outcome_label(r), "len": int(r["length"]), "trig": int(r["triggers"]),
             "int": int(r["interventions"]), "calls": int(r["verifier_calls"]), "abst": int(r["abstentions"]),
-            "fb": int(r["fallbacks"]), "div": int(r["diverged"]), "lat": float(lat.get("total_s", 0.0)),
-            "vlat": float(lat.get("verify_s", 0.0)), "stac": float(r["stac_max"]), "mark": mark,
+            "fb": int(r["fallbacks"]), "div": int(r["diverged"]), "lat": _fin(lat.get("total_s")),
+            "vlat": _fin(lat.get("verify_s")), "stac": _fin(r["stac_max"]), "mark": mark,
             "ev": list(r["events"]), "err": r.get("error"), "video": a.get("video"),
             "cf": call_files.get(key), "ncf": len(a["calls"]) if a.get("calls") is not None else None})
     return groups
@@ -399,6 +417,27 @@ def _call_payload(calls: list[dict[str, Any]]) -> dict[str, Any]:
         item["step"] = meta.get("step") if isinstance(meta, dict) else None
         out.append(item)
     return {"prompts": prompts, "calls": out}
+
+
+def _write_call_chunks(folder: Path, payloads: list[tuple[Any, list[dict[str, Any]]]]) -> dict[Any, list]:
+    """Writes the calls as ``<folder>/<n>.js`` files of about ``CHUNK_BYTES`` each (few files for a big run).
+
+    File n holds ``EVE.calls(n, {"<k>": payload, ...});``. Returns ``{key: [n, "<k>"]}``.
+    """
+    where: dict[Any, list] = {}
+    chunks: list[list[str]] = []
+    size = 0
+    for i, (key, calls) in enumerate(payloads):
+        text = _json_for_script(_call_payload(calls))
+        if not chunks or size + len(text) > CHUNK_BYTES:
+            chunks.append([])
+            size = 0
+        chunks[-1].append(f'"{i}":{text}')
+        size += len(text)
+        where[key] = [len(chunks) - 1, str(i)]
+    for n, parts in enumerate(chunks):
+        (folder / f"{n}.js").write_text(f"EVE.calls({n},{{{','.join(parts)}}});\n", encoding="utf-8")
+    return where
 
 
 def write_html_report(out_dir: str | os.PathLike[str], records: Iterable[EpisodeRecord] | None = None, *,
@@ -431,18 +470,14 @@ def write_html_report(out_dir: str | os.PathLike[str], records: Iterable[Episode
     tmp = Path(tempfile.mkdtemp(prefix=f".{ASSETS_DIR}.", dir=out))
     os.chmod(tmp, 0o755)  # NOTE: mkdtemp makes it 0700; the folder may be served as it is
     (tmp / "calls").mkdir()
-    call_files: dict[tuple[str, str, int], int] = {}
-    for n, (key, a) in enumerate((k, a) for k, a in assets.items() if a.get("calls")):
-        call_files[key] = n
-        (tmp / "calls" / f"{n}.js").write_text(
-            f"EVE.calls({n},{_json_for_script(_call_payload(a['calls']))});\n", encoding="utf-8")
-    for m, group in enumerate(loose):
-        (tmp / "calls" / f"loose{m}.js").write_text(
-            f"EVE.calls('loose{m}',{_json_for_script(_call_payload(group['calls']))});\n", encoding="utf-8")
+    payloads = [(key, a["calls"]) for key, a in assets.items() if a.get("calls")]
+    payloads += [(f"loose{m}", g["calls"]) for m, g in enumerate(loose)]
+    where = _write_call_chunks(tmp / "calls", payloads)
+    call_files = {key: ref for key, ref in where.items() if isinstance(key, tuple)}
     data = {"groups": _episode_rows(records, base_arm, assets, call_files), "base": base_arm,
             "pageSize": int(page_size), "assets": ASSETS_DIR,
             "loose": [{"task": g["task"], "arm": g["arm"], "note": g["note"], "n": len(g["calls"]),
-                       "file": f"loose{m}"} for m, g in enumerate(loose)]}
+                       "cf": where[f"loose{m}"]} for m, g in enumerate(loose)]}
 
     title = f"eve_gym report: {', '.join(summary['tasks']) or 'no episodes yet'}"
     sections = []

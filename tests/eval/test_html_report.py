@@ -22,11 +22,13 @@ def _data(page: Path) -> dict:
     return json.loads(m.group(1))
 
 
-def _calls(out: Path, name) -> dict:
-    text = (out / ASSETS_DIR / "calls" / f"{name}.js").read_text(encoding="utf-8")
-    m = re.fullmatch(r"EVE\.calls\((?:\d+|'[^']+'),(.*)\);\n", text, re.S)
+def _calls(out: Path, ref) -> dict:
+    """The calls payload that report.js would load for ``ref = [file n, key]``."""
+    n, key = ref
+    text = (out / ASSETS_DIR / "calls" / f"{n}.js").read_text(encoding="utf-8")
+    m = re.fullmatch(rf"EVE\.calls\({n},(.*)\);\n", text, re.S)
     assert m, text[:200]
-    return json.loads(m.group(1))
+    return json.loads(m.group(1))[key]
 
 
 def _run(tmp_path: Path, name: str, *, workers: int = 1, episodes: int = 3, arms=("base", "eve")) -> RunDirectory:
@@ -88,6 +90,21 @@ def test_html_report_matches_calls_to_episodes_by_order_and_links_images(tmp_pat
     assert image == "verifier_calls/T_s__eve/verifier_images/000002_pivot.png"
     assert (run.out_dir / image).is_file()
     assert data["loose"] == []
+    assert rows[0]["cf"][0] == rows[2]["cf"][0] == 0  # small payloads share one file
+
+
+def test_html_report_splits_calls_into_files_of_bounded_size(tmp_path, monkeypatch):
+    import eve_gym.eval.html_report as hr
+
+    monkeypatch.setattr(hr, "CHUNK_BYTES", 1)
+    run = _run(tmp_path, "r", episodes=3)
+    for i in range(3):
+        run.append(make_record(arm="eve", task="T@s", episode_id=i, seed=i, verifier_calls=1))
+    _audit(run, "eve", [5, 6, 7])
+    rows = _data(write_html_report(run.out_dir))["groups"]["T@s|eve"]["rows"]
+    assert [r["cf"][0] for r in rows] == [0, 1, 2]
+    assert [_calls(run.out_dir, r["cf"])["calls"][0]["choice"] for r in rows] == [5, 6, 7]
+    assert sorted(p.name for p in (run.out_dir / ASSETS_DIR / "calls").iterdir()) == ["0.js", "1.js", "2.js"]
 
 
 @pytest.mark.parametrize("case", ["workers", "missing_call", "by_id"])
@@ -110,7 +127,7 @@ def test_html_report_never_guesses_which_episode_a_call_belongs_to(tmp_path, cas
     (loose,) = data["loose"]
     assert loose["n"] == (3 if case == "missing_call" else 4)
     assert ("2 worker processes" if case == "workers" else "3 calls on disk, 4 in the episode records") in loose["note"]
-    assert len(_calls(run.out_dir, loose["file"])["calls"]) == loose["n"]
+    assert len(_calls(run.out_dir, loose["cf"])["calls"]) == loose["n"]
 
 
 def test_html_report_of_a_run_in_progress(tmp_path):
@@ -240,7 +257,7 @@ def _render(browser: str, page: Path, fragment: str, tmp_path: Path, mode: list[
 @pytest.mark.sim
 @pytest.mark.vlm
 @pytest.mark.slow
-def test_report_of_a_real_run_renders_in_headless_chromium(tmp_path):
+def test_report_of_a_real_run_renders_in_headless_chromium(tmp_path, capsys):
     browser = _chromium()
     if browser is None:
         if os.environ.get("CI") == "true":
@@ -258,9 +275,10 @@ def test_report_of_a_real_run_renders_in_headless_chromium(tmp_path):
                          num_candidates=4, workers=1, videos=1, out=str(out),
                          verifier=VerifierBackendConfig(backend="vlm", vlm_base_url=(server.base_url,),
                                                         vlm_model="test-model", sensor_size=128, image_size=224))
-        run_eval(cfg, argv=["test"], progress=False)
+        run_eval(cfg, argv=["test"], progress=True)
     page = out / REPORT_NAME
     assert page.is_file(), "run_eval did not write report.html"
+    assert f"report: {page.resolve()}" in capsys.readouterr().out  # what `make demo` ends with
     probe = out / "report_probe.html"  # beside the page, so that its relative links resolve alike
     probe.write_text(page.read_text(encoding="utf-8").replace("<head>", "<head>" + HARNESS, 1), encoding="utf-8")
     fragment = "#ep=" + "PickCube-v1%40qpos0.2%7Calways%7C0"  # opens the steered episode's details

@@ -1,6 +1,7 @@
 // eve_gym report.html: sortable, paginated episode tables and lazily loaded episode details.
 // Data: the JSON in <script id="eve-data"> (written by eve_gym/eval/html_report.py); the verifier
-// calls of episode n come from <assets>/calls/<n>.js, which calls EVE.calls(n, payload).
+// calls of an episode with cf = [n, key] come from <assets>/calls/<n>.js, which calls
+// EVE.calls(n, {key: payload, ...}).
 "use strict";
 (function () {
   const DATA = JSON.parse(document.getElementById("eve-data").textContent);
@@ -94,9 +95,12 @@
 
   const epHash = (group, row) => "#ep=" + encodeURIComponent(`${group.task}|${group.arm}|${row.id}`);
 
-  function loadCalls(file, render) {
-    if (loaded[file]) { render(loaded[file]); return; }
-    (waiting[file] = waiting[file] || []).push(render);
+  function loadCalls(ref, render) {
+    // ref = [file n, key]: file n holds the calls of a few episodes
+    const [file, key] = ref;
+    const done = (chunk) => render(chunk ? chunk[key] || null : null);
+    if (loaded[file]) { done(loaded[file]); return; }
+    (waiting[file] = waiting[file] || []).push(done);
     if (waiting[file].length > 1) return;
     const script = el("script", { src: `${DATA.assets}/calls/${file}.js` });
     script.onerror = () => {
@@ -132,7 +136,9 @@
             .map(([k, v]) => el("tr", {}, el("th", { text: k }), el("td", { class: k === "parse status" ? "status " + v : "", text: String(v) }))))),
         el("details", {}, el("summary", { text: "prompt" }),
           el("pre", { class: "prompt", text: c.prompt === undefined || c.prompt === null ? "(none)" : prompts[c.prompt] })),
-        el("details", { open: true }, el("summary", { text: "reply" }), el("pre", { class: "reply", text: c.raw_reply || "(empty)" }))));
+        el("details", { open: true }, el("summary", { text: "reply" }), el("pre", { class: "reply", text: c.raw_reply || "(empty)" })),
+        c.legibility ? el("details", {}, el("summary", { text: "legibility of the image" }),
+          el("pre", { class: "legibility", text: JSON.stringify(c.legibility, null, 1) })) : ""));
   }
 
   function callsView(payload, container) {
@@ -200,7 +206,7 @@
   if (DATA.loose.length) loose.append(el("h3", { text: "unmatched verifier calls" }));
   for (const g of DATA.loose) {
     const box = el("div", { class: "calls" });
-    loose.append(el("details", { class: "loose", ontoggle: (e) => { if (e.target.open && !box.childElementCount) loadCalls(g.file, (p) => callsView(p, box)); } },
+    loose.append(el("details", { class: "loose", ontoggle: (e) => { if (e.target.open && !box.childElementCount) loadCalls(g.cf, (p) => callsView(p, box)); } },
       el("summary", { text: `${g.task} · ${g.arm}: ${g.n} calls (${g.note})` }), box));
   }
   window.addEventListener("hashchange", onHash);
