@@ -1,26 +1,36 @@
 """``eve-train``: train a diffusion or flow-matching chunk policy on ManiSkill3 demos.
 
 AdamW + cosine schedule with warm-up, EMA weights (power 0.75), periodic closed-loop success
-evaluation of the EMA model, seeded, resumable from ``<out>/resume.pt`` (a run may outlive one
-working session: rerun the same command). Writes ``<out>/best/`` (config.json, model.safetensors,
+evaluation of the EMA model, seeded, resumable (a run may outlive one working session: rerun the
+same command). The resume state is never a pickle: its tensors (weights, EMA, optimizer moments,
+the sampling generator) are in ``<out>/resume-<iteration>.safetensors`` and the rest in
+``<out>/resume.json``, which names that file and its SHA-256 and is replaced atomically last, so a
+training killed at any moment resumes from its last complete checkpoint. A legacy ``resume.pt``
+is refused, not unpickled. Writes ``<out>/best/`` (config.json, model.safetensors,
 card.json, README.md), the checkpoint with the best periodic success, evaluated at the end on
 ``final_eval_episodes`` held-out seeds with a Wilson 95% interval.
 """
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
+import math
+import os
 import shlex
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 
-__all__ = ["TrainConfig", "train", "main"]
+__all__ = ["RESUME_NAME", "ResumeError", "TrainConfig", "load_resume", "main", "save_resume", "train"]
+
+RESUME_NAME = "resume.json"
 
 logger = logging.getLogger(__name__)
 
@@ -61,6 +71,135 @@ class TrainConfig:
     seed: int = 0
     num_threads: int = 2
     out: str = "runs/train/PickCube-v1-diffusion"
+
+
+class ResumeError(ValueError):
+    """A resume state that cannot be used; the message names the file."""
+
+
+def _pack(obj: Any, key: str, tensors: dict[str, torch.Tensor]) -> Any:
+    """JSON-able structure of ``obj``; its tensors go to ``tensors`` under path-like keys."""
+    if isinstance(obj, torch.Tensor):
+        tensors[key] = obj.detach().cpu().contiguous().clone()
+        return {"__tensor__": key}
+    if isinstance(obj, dict):
+        return {"__dict__": [[k, _pack(v, f"{key}.{k}", tensors)] for k, v in obj.items()]}
+    if isinstance(obj, tuple):
+        return {"__tuple__": [_pack(v, f"{key}.{i}", tensors) for i, v in enumerate(obj)]}
+    if isinstance(obj, list):
+        return [_pack(v, f"{key}.{i}", tensors) for i, v in enumerate(obj)]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return {"__float__": repr(obj)}
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise TypeError(f"resume state: cannot store {type(obj).__name__} at {key}")
+
+
+def _unpack(obj: Any, tensors: dict[str, torch.Tensor]) -> Any:
+    if isinstance(obj, list):
+        return [_unpack(v, tensors) for v in obj]
+    if isinstance(obj, dict):
+        if "__tensor__" in obj:
+            return tensors[obj["__tensor__"]]
+        if "__dict__" in obj:
+            return {k: _unpack(v, tensors) for k, v in obj["__dict__"]}
+        if "__tuple__" in obj:
+            return tuple(_unpack(v, tensors) for v in obj["__tuple__"])
+        if "__float__" in obj:
+            return float(obj["__float__"])
+    return obj
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _atomic_bytes(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_resume(out: str | os.PathLike[str], objects: dict[str, Any], meta: dict[str, Any]) -> Path:
+    """Writes a resume checkpoint of ``objects`` (name -> state dict) with ``meta`` (JSON); returns resume.json.
+
+    Order: ``resume-<iteration>.safetensors`` atomically, then ``resume.json`` (naming it, with its
+    SHA-256) atomically, then older ``resume-*.safetensors`` are removed. A kill at any point leaves
+    a ``resume.json`` that names a complete tensor file.
+    """
+    from safetensors.torch import save_file
+
+    out = Path(out)
+    tensors: dict[str, torch.Tensor] = {}
+    structure = {name: _pack(state, name, tensors) for name, state in objects.items()}
+    name = f"resume-{int(meta.get('iteration', 0)):08d}.safetensors"
+    _atomic_bytes(out / name, lambda tmp: save_file(tensors, tmp))
+    doc = {"format": 1, "tensors": name, "sha256": _sha256(out / name), "meta": _pack(meta, "meta", {}),
+           "state": structure}
+    text = json.dumps(doc, indent=1, allow_nan=False)
+    _atomic_bytes(out / RESUME_NAME, lambda tmp: Path(tmp).write_text(text))
+    for old in out.glob("resume-*.safetensors"):
+        if old.name != name:
+            old.unlink(missing_ok=True)
+    return out / RESUME_NAME
+
+
+def load_resume(out: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[str, Any]] | None:
+    """``(objects, meta)`` of the last complete checkpoint in ``out``; None when there is none.
+
+    Raises:
+        ResumeError: naming the file: a legacy pickle ``resume.pt``, an unreadable ``resume.json``, a
+            tensor file that is missing, truncated or not the one ``resume.json`` was written with.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    out = Path(out)
+    path = out / RESUME_NAME
+    if not path.is_file():
+        if (out / "resume.pt").exists():
+            raise ResumeError(f"{out / 'resume.pt'} is a pickle from an older eve-train; it is never loaded "
+                              "(loading a pickle runs its code): delete it to train from scratch")
+        return None
+    try:
+        doc = json.loads(path.read_text())
+        tensor_file = out / doc["tensors"]
+        expected = doc["sha256"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise ResumeError(f"{path} is not a resume state ({e})") from None
+    if not tensor_file.is_file():
+        raise ResumeError(f"{path} names {tensor_file.name}, which is missing")
+    if _sha256(tensor_file) != expected:
+        raise ResumeError(f"{tensor_file} does not match the SHA-256 recorded in {path} (truncated or replaced)")
+    try:
+        tensors = load_file(str(tensor_file))
+    except (SafetensorError, OSError) as e:
+        raise ResumeError(f"{tensor_file} is unreadable: {e}") from None
+    try:
+        objects = {k: _unpack(v, tensors) for k, v in doc["state"].items()}
+    except KeyError as e:
+        raise ResumeError(f"{tensor_file} lacks tensor {e} named in {path}") from None
+    return objects, _unpack(doc["meta"], {})
+
+
+def _check_resume_matches(meta: dict, expect: dict, path: Path) -> None:
+    """The resumed run's model facts (dims, policy type, sizes) equal this run's."""
+    bad = {k: (meta.get("model", {}).get(k), v) for k, v in expect.items() if meta.get("model", {}).get(k) != v}
+    if bad:
+        detail = ", ".join(f"{k}: saved {a!r} vs now {b!r}" for k, (a, b) in bad.items())
+        raise ResumeError(f"{path} was written for another model ({detail}); use another --out or delete it")
 
 
 def _env_facts(cfg: TrainConfig) -> dict:
@@ -125,16 +264,24 @@ def train(cfg: TrainConfig) -> Path:
     ema = EMAModel(model.net.parameters(), power=cfg.ema_power, use_ema_warmup=True)
     gen = torch.Generator().manual_seed(cfg.seed)
     state = {"iteration": 0, "history": [], "best": -1.0, "wall_s": 0.0}
-    resume = out / "resume.pt"
-    if resume.exists():
-        ck = torch.load(resume, weights_only=False)
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["opt"])
-        sched.load_state_dict(ck["sched"])
-        ema.load_state_dict(ck["ema"])
-        gen.set_state(ck["gen"])
-        state = ck["state"]
-        logger.info("resumed at iteration %d", state["iteration"])
+    facts_now = {"policy_type": cfg.policy_type, "env_id": cfg.env_id, "control_mode": cfg.control_mode,
+                 "action_dim": model.config.action_dim, "obs_dim": model.config.obs_dim,
+                 "chunk_size": cfg.chunk_size, "n_obs_steps": cfg.n_obs_steps, "down_dims": list(cfg.down_dims)}
+    resumed = load_resume(out)
+    if resumed is not None:
+        ck, meta = resumed
+        _check_resume_matches(meta, facts_now, out / RESUME_NAME)
+        try:
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["opt"])
+            sched.load_state_dict(ck["sched"])
+            ema.load_state_dict(ck["ema"])
+            gen.set_state(ck["gen"])
+        except (RuntimeError, KeyError, ValueError) as e:
+            raise ResumeError(f"{out / RESUME_NAME}: the saved state does not fit this model: "
+                              f"{str(e).splitlines()[0]}") from None
+        state = meta["state"]
+        logger.info("resumed at iteration %d from %s", state["iteration"], out / RESUME_NAME)
     ema_model = _build(cfg, facts, data)
     t0 = time.time() - state["wall_s"]
     bar = tqdm(range(state["iteration"], cfg.iterations), initial=state["iteration"], total=cfg.iterations,
@@ -165,8 +312,9 @@ def train(cfg: TrainConfig) -> Path:
                 ema_model.save_pretrained(out / "best")
             state["iteration"] = done
             state["wall_s"] = time.time() - t0
-            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                        "ema": ema.state_dict(), "gen": gen.get_state(), "state": state}, resume)
+            save_resume(out, {"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                              "ema": ema.state_dict(), "gen": gen.get_state()},
+                        {"iteration": done, "state": state, "model": facts_now})
     return _final_card(cfg, out, data.num_episodes, state)
 
 
