@@ -80,7 +80,8 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
                  every: int = 4, gamma: float | str | None = None, action_dims: Sequence[int] | None = None,
                  weights: Mapping[str, float] | None = None, incorporation: str = "guided",
                  guidance_scale: float = 1.0, guidance_steps: int | None = None, average_weight: float = 0.5,
-                 track_events: bool = True, audit=None, seed: int = 0) -> gym.Env:
+                 track_events: bool = True, audit=None, seed: int = 0,
+                 trigger_options: Mapping[str, object] | None = None) -> gym.Env:
     """Wraps ``env`` (a batched ManiSkill3 env) and ``policy`` (a ChunkPolicy) into the EVE stack.
 
     Order, innermost first: EpisodeOutcome -> ChunkExecution -> CandidateSampling -> STACMonitor
@@ -88,7 +89,9 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
     monitor (the unsteered arm: same candidates, same scores, nothing changed). ``task`` (a
     :class:`~eve_gym.tasks.adapters.TaskAdapter`) supplies the verifier inputs, the MS-HAB signals
     and the progress trigger; by default it is looked up from the env id. Every wrapper is usable on
-    its own; each checks that what it reads is inside it.
+    its own; each checks that what it reads is inside it. ``trigger_options`` are passed to
+    :class:`~eve_gym.wrappers.STACMonitor` (``random_p``, ``first_n``, ``budget``, ``budget_quantile``,
+    ``budget_score``, ``dispersion_threshold``); its random trigger is seeded from ``seed``.
 
     Returns:
         The outermost wrapper: ``reset`` / ``step(chunk (B, H, A))`` with ``info["eve"]`` filled.
@@ -109,7 +112,8 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
     if action_dims is None and meta.gripper_index is not None:
         action_dims = [i for i in range(meta.action_dim) if i != meta.gripper_index % meta.action_dim]
     env = STACMonitor(env, threshold=threshold, n_action_steps=meta.n_action_steps, mode=mode, gamma=gamma,
-                      action_dims=action_dims, triggers=triggers, every=every, progress_fn=progress_fn)
+                      action_dims=action_dims, triggers=triggers, every=every, progress_fn=progress_fn,
+                      action_offset=meta.action_offset, seed=seed, **dict(trigger_options or {}))
     if not verifiers:
         return env
     env = VerifierEnsemble(env, verifiers, context_fn=make_context_fn(policy, task), weights=weights, audit=audit)

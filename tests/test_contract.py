@@ -36,7 +36,7 @@ FAMILY: dict[str, dict[str, str]] = {
                    "cumulative_force": "float", "labels": "list", "events": "list"},
     keys.CANDIDATES: {"chunks": "float", "nominal": "long"},
     keys.STAC: {"score": "float", "_score": "bool", "cumulative": "float", "triggered": "bool",
-                "num_triggers": "long", "max_score": "float"},
+                "num_triggers": "long", "max_score": "float", "dispersion": "float"},
     keys.VERIFIERS: {"choice": "long", "reference": "float", "mask": "bool", "_reference": "bool",
                      "fallback": "bool", "num_calls": "long", "num_abstentions": "long",
                      "num_fallbacks": "long"},

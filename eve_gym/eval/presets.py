@@ -11,6 +11,20 @@ BASE = ArmConfig("base", triggers=("never",))
 PIVOT = ArmConfig("pivot", verifiers=("pivot",), weights=(1.0, 0.0))
 PRIMITIVE = ArmConfig("primitive", verifiers=("primitive",), weights=(0.0, 1.0))
 ENSEMBLE = ArmConfig("ensemble", verifiers=("pivot", "primitive"))
+#: the EVE paper's Algorithm 1 as measured here, every field pinned so that it stays the same arm when
+#: the defaults (or the ``ensemble`` arm) change: the oracle ensemble (pivot 0.3, primitive 0.7), guided
+#: incorporation (scale 2, last 6 steps), asked when this replan's STAC score >= the calibrated per-step
+#: threshold (the 0.95 quantile of successful nominal episodes' maximum per-replan score)
+ALG1 = ArmConfig("alg1", verifiers=("pivot", "primitive"), weights=(0.3, 0.7), incorporation="guided",
+                 guidance_scale=2.0, guidance_steps=6, triggers=("stac",), mode="per_step", every=2, num_paths=5,
+                 oracle_error_rate=0.0, threshold_scale=1.0)
+
+#: the when-to-ask frontier (issue 13): blind schedules at several budgets and the informed triggers
+RANDOM_P = (0.2, 0.35, 0.5, 0.65, 0.8)
+FIRST_N = (4, 6, 8)
+BUDGETS = (4, 6, 8)
+FIXED_EVERY = (2, 3)
+DISPERSION_SCALES = (1.0, 0.75, 0.5)
 
 #: arms selectable by name with --arms
 ARMS: dict[str, ArmConfig] = {a.name: a for a in [
@@ -33,6 +47,16 @@ ARMS: dict[str, ArmConfig] = {a.name: a for a in [
     *[dataclasses.replace(ENSEMBLE, name=f"thr{t:g}", threshold_scale=t) for t in (0.5, 0.75)],
     *[dataclasses.replace(ENSEMBLE, name=f"cumulative_thr{t:g}", mode="cumulative", threshold_scale=t)
       for t in (0.25, 0.5, 0.75)],
+    # when to ask (issue 13): the blind controls, front-loading, a per-episode budget, chunk dispersion
+    ALG1,
+    *[dataclasses.replace(ENSEMBLE, name=f"random{p:g}", triggers=("random",), random_p=p) for p in RANDOM_P],
+    *[dataclasses.replace(ENSEMBLE, name=f"first{n}", triggers=("first_n",), first_n=n) for n in FIRST_N],
+    *[dataclasses.replace(ENSEMBLE, name=f"fixed_rate{e}", triggers=("fixed_rate",), every=e) for e in FIXED_EVERY],
+    *[dataclasses.replace(ENSEMBLE, name=f"budget{m}", triggers=("budget",), budget=m) for m in BUDGETS],
+    *[dataclasses.replace(ENSEMBLE, name=f"budget{m}_disp", triggers=("budget",), budget=m, budget_score="dispersion")
+      for m in BUDGETS],
+    *[dataclasses.replace(ENSEMBLE, name="dispersion" if d == 1 else f"dispersion{d:g}", triggers=("dispersion",),
+                          dispersion_scale=d) for d in DISPERSION_SCALES],
     dataclasses.replace(ENSEMBLE, name="steps_all", guidance_steps=None),
     dataclasses.replace(ENSEMBLE, name="steps2", guidance_steps=2),
     # oracle best-of-K ceiling: the oracle scores all K candidates at every replan, the best is executed
@@ -89,6 +113,17 @@ PRESETS: dict[str, EvalConfig] = {
     "ceilings": EvalConfig(tasks=tuple(f"PickCube-v1@{s}" for s in (
         "qpos0.2", "qpos0.3", "anoise0.3", "delay2", "table-0.05", "size1.5", "mass10")),
         arms=(BASE, ARMS["ceiling"]), episodes=30, workers=2),
+    # the cost-benefit frontier of when to ask (issue 13): success against verifier calls per episode, one
+    # point per trigger; the random arms are the matched-budget controls (random0.65 ~ cumulative_thr0.25's calls)
+    "frontier": EvalConfig(tasks=SHIFTED, arms=(BASE, ARMS["always"], ALG1, ARMS["thr0.5"], ARMS["cumulative"],
+                                                *[ARMS[f"cumulative_thr{t:g}"] for t in (0.75, 0.5, 0.25)],
+                                                *[ARMS[f"random{p:g}"] for p in RANDOM_P],
+                                                *[ARMS[f"fixed_rate{e}"] for e in FIXED_EVERY],
+                                                *[ARMS[f"first{n}"] for n in FIRST_N],
+                                                *[ARMS[f"budget{m}"] for m in BUDGETS],
+                                                ARMS["budget6_disp"], ARMS["dispersion"], ARMS["dispersion0.5"],
+                                                ARMS["progress"]),
+                           episodes=100, workers=2),
     "cost": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["always"], ARMS["fixed_rate"]),
                        episodes=100, workers=2),
     # CI smoke: one task, two arms, two short episodes

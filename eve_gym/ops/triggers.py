@@ -5,7 +5,12 @@ STACMonitor wrapper calls at every replan. STAC's headline detector (agiachris/s
 ``ep_iid_cum`` in sentinel/bc/ood_detection/metric_utils.py) alarms when the within-episode
 cumulative score reaches a threshold set at the 0.95 empirical quantile of the final cumulative
 scores of successful calibration episodes; the EVE paper's Algorithm 1 reads as a per-step test.
-:func:`calibrate_threshold` and :func:`detection_metrics` run at the eval boundary, on numpy.
+Besides STAC: blind schedules (:func:`fixed_rate_trigger`, :func:`first_n_trigger`, and
+:func:`random_trigger`, the matched-budget control every informed trigger must beat), a budgeted
+rank rule (:func:`budget_trigger`) and FIPER-style within-replan action-chunk dispersion
+(:func:`chunk_dispersion`, no wait for the next replan). :func:`calibrate_threshold`,
+:func:`conformal_threshold`, :func:`alarm_rate_threshold` and :func:`detection_metrics` run at the
+eval boundary, on numpy.
 """
 
 from __future__ import annotations
@@ -16,14 +21,20 @@ import numpy as np
 import torch
 
 __all__ = [
+    "alarm_rate_threshold",
     "any_of",
+    "budget_trigger",
     "calibrate_threshold",
+    "chunk_dispersion",
+    "conformal_threshold",
     "cumulative_trigger",
     "detection_metrics",
     "detection_time",
+    "first_n_trigger",
     "fixed_rate_trigger",
     "per_step_trigger",
     "progress_stalled",
+    "random_trigger",
 ]
 
 
@@ -134,6 +145,150 @@ def fixed_rate_trigger(replan_index: torch.Tensor, every: int, *, offset: int = 
     return (shifted >= 0) & (shifted % every == 0)
 
 
+def first_n_trigger(replan_index: torch.Tensor, n: int) -> torch.Tensor:
+    """Front-loading: fires at the first ``n`` replans of an episode (``replan_index < n``).
+
+    Shifted failures are mostly decided early (a missed grasp), so this blind schedule spends its
+    calls where they can still change the outcome.
+
+    Args:
+        replan_index: (B,) long, the 0-based index of this replan (0 = the reset's chunk).
+        n: how many replans fire, >= 0 (0 never fires).
+
+    Returns:
+        (B,) bool.
+
+    Raises:
+        ValueError: if ``n`` is not an int >= 0.
+
+    Example:
+        >>> import torch
+        >>> first_n_trigger(torch.arange(5), n=2)
+        tensor([ True,  True, False, False, False])
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f"`n` must be an int >= 0, got {n!r}")
+    return torch.as_tensor(replan_index) < n
+
+
+def random_trigger(p: float, num_envs: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """The matched-budget control: an independent Bernoulli(``p``) draw per env and replan.
+
+    Draws exactly ``num_envs`` uniforms from ``generator`` and fires where ``u < p``, so two arms
+    that share the generator's state fire on nested sets of replans (``p1 < p2`` implies every
+    replan that fires at ``p1`` fires at ``p2``): common random numbers across the budget sweep.
+
+    Args:
+        p: firing probability per replan, in [0, 1].
+        num_envs: B.
+        generator: the source of the uniforms (reseed it per episode for a replayable schedule).
+
+    Returns:
+        (B,) bool.
+
+    Raises:
+        ValueError: if ``p`` is outside [0, 1].
+
+    Example:
+        >>> import torch
+        >>> g = torch.Generator().manual_seed(0)
+        >>> random_trigger(0.5, 4, g).tolist()
+        [True, False, True, True]
+        >>> random_trigger(1.0, 2).tolist(), random_trigger(0.0, 2).tolist()
+        ([True, True], [False, False])
+    """
+    if not 0.0 <= float(p) <= 1.0:
+        raise ValueError(f"`p` must be in [0, 1], got {p}")
+    return torch.rand(num_envs, generator=generator) < p
+
+
+def budget_trigger(score: torch.Tensor, history: torch.Tensor, used: torch.Tensor, budget: int,
+                   quantile: float = 0.75) -> torch.Tensor:
+    """At most ``budget`` calls per episode, spent on the replans whose score ranks highest so far.
+
+    Rule (online, no calibration): fire where budget remains (``used < budget``), this replan's
+    score is finite, and it is at least the ``quantile``-quantile (``torch.nanquantile``, linear
+    interpolation) of this episode's scores so far, the current one included. ``quantile=1.0``
+    fires only on a new running maximum (ties count); lower values fire more readily. The first
+    finite score of an episode always fires (it is its own maximum), so some budget goes early.
+
+    Args:
+        score: (B,) float, this replan's score; NaN never fires.
+        history: (B, T) float, this episode's scores up to and including this replan, oldest
+            first; NaN entries (no score yet, or padding) are ignored.
+        used: (B,) long, calls this trigger already spent in the episode.
+        budget: M, the most calls per episode, >= 0.
+        quantile: in [0, 1].
+
+    Returns:
+        (B,) bool.
+
+    Raises:
+        ValueError: on a ``budget`` < 0, a ``quantile`` outside [0, 1] or a non-2-D ``history``.
+
+    Example:
+        >>> import torch
+        >>> hist = torch.tensor([[0.1, 0.3, 0.2], [0.1, 0.3, 0.5], [0.1, 0.3, 0.5]])
+        >>> budget_trigger(hist[:, -1], hist, torch.tensor([0, 0, 2]), budget=2, quantile=1.0)
+        tensor([False,  True, False])
+    """
+    if isinstance(budget, bool) or not isinstance(budget, int) or budget < 0:
+        raise ValueError(f"`budget` must be an int >= 0, got {budget!r}")
+    if not 0.0 <= float(quantile) <= 1.0:
+        raise ValueError(f"`quantile` must be in [0, 1], got {quantile}")
+    hist = torch.as_tensor(history, dtype=torch.float32)
+    if hist.ndim != 2:
+        raise ValueError(f"`history` must be (B, T), got {tuple(hist.shape)}")
+    s = torch.as_tensor(score, dtype=torch.float32)
+    if hist.shape[1] == 0:
+        return torch.zeros(s.shape, dtype=torch.bool)
+    # an all-NaN row gives a NaN quantile, and NaN compares False
+    q = torch.nanquantile(hist, float(quantile), dim=1)
+    return torch.isfinite(s) & (torch.as_tensor(used) < budget) & (s >= q - 1e-12 * q.abs())
+
+
+def chunk_dispersion(chunks: torch.Tensor, *, rows: slice | None = None,
+                     action_dims: Sequence[int] | None = None) -> torch.Tensor:
+    """FIPER-style dispersion of the K candidates of ONE replan: the trace of their covariance.
+
+    Each candidate's rows ``rows`` (the ones about to be executed) and dims ``action_dims`` (all
+    but the gripper, as for STAC) are flattened to a vector; the score is the sum over features of
+    the unbiased variance across the K candidates, which equals half their mean pairwise squared
+    distance. It needs no previous replan, so it can alarm at the reset's chunk. It is a plain
+    second moment, not FIPER's multi-modality-aware entropy: two tight modes far apart score high.
+
+    Args:
+        chunks: (B, K, H, A) float candidates.
+        rows: which chunk rows to compare, e.g. ``slice(offset, offset + n_action_steps)``;
+            None = all H rows.
+        action_dims: which action dims to keep; None = all.
+
+    Returns:
+        (B,) float, >= 0; NaN where K < 2 (no spread is measurable from one sample).
+
+    Raises:
+        ValueError: if ``chunks`` is not 4-D.
+
+    Example:
+        >>> import torch
+        >>> c = torch.zeros(1, 2, 3, 2)
+        >>> c[0, 1] = 1.0  # two candidates 1 apart in every entry: 6 features of variance 0.5
+        >>> chunk_dispersion(c), chunk_dispersion(c, rows=slice(0, 1), action_dims=[0])
+        (tensor([3.]), tensor([0.5000]))
+    """
+    x = torch.as_tensor(chunks)
+    if x.ndim != 4:
+        raise ValueError(f"`chunks` must be (B, K, H, A), got {tuple(x.shape)}")
+    if rows is not None:
+        x = x[:, :, rows]
+    if action_dims is not None:
+        x = x[..., list(action_dims)]
+    x = x.reshape(x.shape[0], x.shape[1], -1).double()
+    if x.shape[1] < 2:
+        return torch.full((x.shape[0],), float("nan"))
+    return x.var(dim=1, unbiased=True).sum(dim=-1).float()
+
+
 def any_of(*masks: torch.Tensor) -> torch.Tensor:
     """Element-wise OR of one or more trigger masks of broadcastable shapes.
 
@@ -192,6 +347,86 @@ def calibrate_threshold(
     if not 0.0 <= quantile <= 1.0:
         raise ValueError(f"`quantile` must be in [0, 1], got {quantile}")
     return float(np.quantile(scores, quantile))
+
+
+def conformal_threshold(
+    calibration_scores: Sequence[float] | np.ndarray | torch.Tensor, alpha: float = 0.05
+) -> float:
+    """Split-conformal threshold: the ``ceil((n + 1)(1 - alpha))``-th smallest of n scores.
+
+    With n exchangeable scores of successful nominal episodes, a new successful episode's score
+    exceeds this threshold with probability at most ``alpha`` (FIPER's calibration). Where
+    ``ceil((n + 1)(1 - alpha)) > n`` there are too few episodes for that guarantee and the
+    threshold is ``inf`` (never alarms): a visible "not enough data", not a made-up number.
+
+    Args:
+        calibration_scores: (n,) float, n >= 1 finite values (one per successful episode).
+        alpha: the allowed false-alarm rate on successes, in (0, 1).
+
+    Returns:
+        The threshold, a python float (``inf`` when n is too small for ``alpha``).
+
+    Raises:
+        ValueError: on an empty or non-finite input or ``alpha`` outside (0, 1).
+
+    Example:
+        >>> conformal_threshold([0.5, 0.1, 0.4, 0.2, 0.3], alpha=0.2)  # ceil(6 * 0.8) = 5th smallest
+        0.5
+        >>> conformal_threshold([0.5, 0.1, 0.4, 0.2, 0.3], alpha=0.1)  # ceil(6 * 0.9) = 6 > 5
+        inf
+    """
+    scores = _finite_1d(calibration_scores, "calibration_scores")
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"`alpha` must be in (0, 1), got {alpha}")
+    n = scores.size
+    k = int(np.ceil((n + 1) * (1.0 - alpha) - 1e-9))
+    return float("inf") if k > n else float(np.sort(scores)[k - 1])
+
+
+def alarm_rate_threshold(
+    replan_scores: Sequence[float] | np.ndarray | torch.Tensor, rate: float
+) -> float:
+    """The threshold at which a fraction ``rate`` of the given per-replan scores alarm (``>=``).
+
+    Pass every replan's score (or cumulative score) of the successful nominal rollouts: a per-step
+    rule with this threshold then asks the verifiers at about ``rate`` of the replans of a nominal
+    episode, a budget set in calls rather than in a quantile of episode maxima. This is the
+    ``1 - rate`` empirical quantile (numpy's linear interpolation); NaN entries are dropped.
+
+    Args:
+        replan_scores: (N,) float, N >= 1 finite values after dropping NaN.
+        rate: the target fraction of alarming replans, in [0, 1].
+
+    Returns:
+        The threshold, a python float.
+
+    Raises:
+        ValueError: if nothing finite remains or ``rate`` is outside [0, 1].
+
+    Example:
+        >>> alarm_rate_threshold([0.0, 0.1, 0.2, 0.3, 0.4], rate=0.25)
+        0.3
+    """
+    if isinstance(replan_scores, torch.Tensor):
+        replan_scores = replan_scores.detach().cpu().numpy()
+    values = np.asarray(replan_scores, dtype=np.float64).reshape(-1)
+    values = values[~np.isnan(values)]
+    values = _finite_1d(values, "replan_scores")
+    if not 0.0 <= rate <= 1.0:
+        raise ValueError(f"`rate` must be in [0, 1], got {rate}")
+    return float(np.quantile(values, 1.0 - rate))
+
+
+def _finite_1d(values, name: str) -> np.ndarray:
+    """A flat float64 array of ``values``; raises on an empty or non-finite input."""
+    if isinstance(values, torch.Tensor):
+        values = values.detach().cpu().numpy()
+    array = np.asarray(values, dtype=np.float64).reshape(-1)
+    if array.size == 0:
+        raise ValueError(f"`{name}` must hold at least one value, got none")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"`{name}` must be finite, got NaN or inf")
+    return array
 
 
 def _as_bool_1d(values: Sequence[bool] | np.ndarray | torch.Tensor, name: str) -> np.ndarray:

@@ -5,16 +5,30 @@ import time
 from collections.abc import Callable, Sequence
 
 import gymnasium as gym
+import numpy as np
 import torch
 
 from eve_gym.keys import CANDIDATES, STAC, claim
 from eve_gym.ops.mmd import stac_score
-from eve_gym.ops.triggers import any_of, cumulative_trigger, fixed_rate_trigger, per_step_trigger, progress_stalled
+from eve_gym.ops.triggers import (
+    any_of,
+    budget_trigger,
+    chunk_dispersion,
+    cumulative_trigger,
+    first_n_trigger,
+    fixed_rate_trigger,
+    per_step_trigger,
+    progress_stalled,
+    random_trigger,
+)
 from eve_gym.wrappers._util import reset_index, set_timing
 
 __all__ = ["STACMonitor"]
 
-TRIGGERS = ("stac", "progress", "fixed_rate", "always", "never")
+TRIGGERS = ("stac", "progress", "fixed_rate", "always", "never", "random", "first_n", "budget", "dispersion")
+BUDGET_SCORES = ("stac", "dispersion")
+#: mixed into the episode seed so the random trigger's stream is not the candidate sampler's
+_RANDOM_SALT = 0x7219_6E67
 
 
 class STACMonitor(gym.Wrapper):
@@ -31,10 +45,24 @@ class STACMonitor(gym.Wrapper):
 
     ``triggers`` composes detectors with any-of: ``"stac"`` (the above), ``"progress"`` (no task
     progress over ``progress_window`` replans: ``progress_fn(env) -> (B,)`` higher = better; catches
-    quiet stalls that MMD misses), ``"fixed_rate"`` (every ``every`` replans, the control),
-    ``"always"`` (verify at every replan, RoboMonkey-style) and ``"never"`` (score only). Scores are
-    computed whatever the triggers, so the unsteered arm still records them for AUROC. Thresholds
-    calibrated at one K do not transfer to another K (the estimator's floor is ~2/K).
+    quiet stalls that MMD misses), ``"fixed_rate"`` (every ``every`` replans from replan ``every``,
+    the control), ``"always"`` (verify at every replan, RoboMonkey-style), ``"never"`` (score only),
+    ``"random"`` (Bernoulli(``random_p``) per replan, the matched-budget control; its generator is
+    reseeded by ``reset(seed=...)`` from the episode seed, so a schedule replays and arms that differ
+    only in ``random_p`` fire on nested replans), ``"first_n"`` (the first ``first_n`` replans,
+    front-loading), ``"budget"`` (at most ``budget`` calls per episode, fired when this replan's
+    ``budget_score`` -- ``"stac"`` or ``"dispersion"`` -- is at least the ``budget_quantile``
+    quantile of the episode's scores so far: :func:`eve_gym.ops.triggers.budget_trigger`) and
+    ``"dispersion"`` (FIPER-style spread of the K candidates within this replan >=
+    ``dispersion_threshold``; no wait for the next replan). "random", "first_n", "always" and
+    "dispersion" can fire at the reset's chunk (replan 0); "stac", "fixed_rate" and "budget" with
+    the STAC score cannot. Scores are computed whatever the triggers, so the unsteered arm still
+    records them for AUROC. Thresholds calibrated at one K do not transfer to another K (the MMD
+    floor is ~2/K; the dispersion estimate is unbiased but noisier at small K).
+
+    The dispersion score is :func:`eve_gym.ops.triggers.chunk_dispersion` (trace of the candidates'
+    covariance) over the rows about to be executed, ``[action_offset, action_offset +
+    n_action_steps)``, and the same ``action_dims`` as STAC.
 
     A reset scores nothing (no env step separates its candidates from the previous ones). A partial
     reset (``options["env_idx"]``) changes only the reset rows: the other envs keep their sums,
@@ -45,7 +73,8 @@ class STACMonitor(gym.Wrapper):
     Writes:
         info["eve"]["stac"]: ``score`` (B,) float (NaN on the first replan), ``_score`` (B,) bool,
         ``cumulative`` (B,) float, ``max_score`` (B,) float, ``triggered`` (B,) bool,
-        ``num_triggers`` (B,) long. info["eve"]["timing"]["stac_s"].
+        ``num_triggers`` (B,) long, ``dispersion`` (B,) float (NaN where K < 2).
+        info["eve"]["timing"]["stac_s"].
     Spaces:
         unchanged.
 
@@ -63,13 +92,17 @@ class STACMonitor(gym.Wrapper):
     Change logs:
         v0.1.0: added.
         v0.1.0: a partial reset no longer scores, triggers or shifts the progress window of the other envs.
+        v0.2.0: "random", "first_n", "budget" and "dispersion" triggers; ``dispersion`` score in info.
     """
 
     def __init__(self, env: gym.Env, *, threshold: float, n_action_steps: int,
                  mode: str = "cumulative", gamma: float | str | None = None,
                  action_dims: Sequence[int] | None = None, triggers: Sequence[str] = ("stac",),
                  every: int = 4, progress_fn: Callable | None = None, progress_window: int = 3,
-                 progress_min_delta: float = 0.005) -> None:
+                 progress_min_delta: float = 0.005, random_p: float = 0.5, first_n: int = 6,
+                 budget: int = 6, budget_quantile: float = 0.75, budget_score: str = "stac",
+                 dispersion_threshold: float | None = None, action_offset: int | None = None,
+                 seed: int = 0) -> None:
         if threshold < 0:
             raise ValueError(f"`threshold` must be >= 0, got {threshold}")
         if mode not in ("cumulative", "per_step"):
@@ -81,13 +114,36 @@ class STACMonitor(gym.Wrapper):
             raise ValueError("the 'progress' trigger needs `progress_fn(env) -> (B,) progress`")
         if every < 1:
             raise ValueError(f"`every` must be >= 1, got {every}")
+        if not 0.0 <= random_p <= 1.0:
+            raise ValueError(f"`random_p` must be in [0, 1], got {random_p}")
+        if isinstance(first_n, bool) or not isinstance(first_n, int) or first_n < 0:
+            raise ValueError(f"`first_n` must be an int >= 0, got {first_n!r}")
+        if isinstance(budget, bool) or not isinstance(budget, int) or budget < 0:
+            raise ValueError(f"`budget` must be an int >= 0, got {budget!r}")
+        if not 0.0 <= budget_quantile <= 1.0:
+            raise ValueError(f"`budget_quantile` must be in [0, 1], got {budget_quantile}")
+        if budget_score not in BUDGET_SCORES:
+            raise ValueError(f"`budget_score` must be one of {BUDGET_SCORES}, got {budget_score!r}")
+        if "dispersion" in triggers and (dispersion_threshold is None or not dispersion_threshold >= 0):
+            raise ValueError("the 'dispersion' trigger needs `dispersion_threshold` >= 0 (calibrate it with "
+                             f"eve-calibrate), got {dispersion_threshold!r}")
         if not env.has_wrapper_attr("num_candidates"):
             raise TypeError("STACMonitor must wrap a stack that contains CandidateSampling")
+        if "dispersion" in triggers and int(env.get_wrapper_attr("num_candidates")) < 2:
+            raise ValueError("the 'dispersion' trigger needs `num_candidates` >= 2, got "
+                             f"{env.get_wrapper_attr('num_candidates')}")
         super().__init__(env)
         self.threshold, self.n_action_steps, self.mode = float(threshold), n_action_steps, mode
         self.gamma, self.action_dims, self.triggers = gamma, action_dims, tuple(triggers)
         self.every, self.progress_fn = every, progress_fn
         self.progress_window, self.progress_min_delta = progress_window, progress_min_delta
+        self.random_p, self.first_n, self.budget = float(random_p), first_n, budget
+        self.budget_quantile, self.budget_score = float(budget_quantile), budget_score
+        self.dispersion_threshold = None if dispersion_threshold is None else float(dispersion_threshold)
+        if action_offset is None:
+            action_offset = int(env.get_wrapper_attr("action_offset")) if env.has_wrapper_attr("action_offset") else 0
+        self.action_offset = action_offset
+        self.generator = torch.Generator().manual_seed(self._random_seed(seed))
         b = self.num_envs = int(getattr(env.unwrapped, "num_envs", 1))
         self.prev: torch.Tensor | None = None
         self.cumulative = torch.zeros(b)
@@ -96,23 +152,40 @@ class STACMonitor(gym.Wrapper):
         self.replan = torch.zeros(b, dtype=torch.long)
         self.has_prev = torch.zeros(b, dtype=torch.bool)
         self.progress: list[torch.Tensor] = []
+        self.budget_used = torch.zeros(b, dtype=torch.long)
+        self.budget_history: list[torch.Tensor] = []
+
+    @staticmethod
+    def _random_seed(seed: int) -> int:
+        """The random trigger's seed for episode seed ``seed`` (independent of the candidates' stream)."""
+        return int(np.random.SeedSequence([int(seed) % 2**63, _RANDOM_SALT]).generate_state(1, np.uint64)[0]
+                   % 2**63)
 
     def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self.generator.manual_seed(self._random_seed(seed))
         obs, info = self.env.reset(seed=seed, options=options)
         idx = reset_index(options, self.num_envs)
         self.cumulative[idx] = 0.0
         self.max_score[idx] = float("nan")
         self.num_triggers[idx] = 0
+        self.budget_used[idx] = 0
         self.replan[idx] = 0
         self.has_prev[idx] = False
-        if len(idx) == self.num_envs:
-            self.progress = []
-        elif self.progress:
-            hist = torch.stack(self.progress, 1)
-            hist[idx] = float("nan")
-            self.progress = list(hist.unbind(1))
+        full = len(idx) == self.num_envs
+        self.progress = [] if full else self._blank_rows(self.progress, idx)
+        self.budget_history = [] if full else self._blank_rows(self.budget_history, idx)
         self._update(info, first=True, reset_idx=idx)
         return obs, info
+
+    @staticmethod
+    def _blank_rows(history: list[torch.Tensor], idx: torch.Tensor) -> list[torch.Tensor]:
+        """``history`` (a list of (B,) per replan) with rows ``idx`` set to NaN (a partial reset)."""
+        if not history:
+            return history
+        hist = torch.stack(history, 1)
+        hist[idx] = float("nan")
+        return list(hist.unbind(1))
 
     def step(self, action):
         obs, reward, term, trunc, info = self.env.step(action)
@@ -140,6 +213,9 @@ class STACMonitor(gym.Wrapper):
         self.max_score = torch.where(valid, torch.fmax(self.max_score, score), self.max_score)
         self.prev = curr.detach().clone()
         self.has_prev[:] = True
+        dims = list(self.action_dims) if self.action_dims is not None else None
+        rows = slice(self.action_offset, self.action_offset + self.n_action_steps)
+        dispersion = chunk_dispersion(curr.float(), rows=rows, action_dims=dims).reshape(b)
         masks = []
         if "stac" in self.triggers:
             m = (cumulative_trigger(self.cumulative, self.threshold) if self.mode == "cumulative"
@@ -160,9 +236,32 @@ class STACMonitor(gym.Wrapper):
             masks.append(torch.ones(b, dtype=torch.bool))
         if "never" in self.triggers:
             masks.append(torch.zeros(b, dtype=torch.bool))
+        if "random" in self.triggers:
+            # one draw per env at every replan (the reset's included), so the schedule depends only
+            # on (episode seed, replan index), whatever the other triggers do
+            masks.append(random_trigger(self.random_p, b, self.generator))
+        if "first_n" in self.triggers:
+            masks.append(first_n_trigger(self.replan, self.first_n))
+        if "dispersion" in self.triggers:
+            masks.append(per_step_trigger(dispersion, self.dispersion_threshold))
+        budget_mask = None
+        if "budget" in self.triggers:
+            s = score if self.budget_score == "stac" else dispersion
+            s = torch.where(active, s, torch.full_like(s, float("nan")))
+            if first and self.budget_history and not bool(active.all()):
+                # partial reset: the reset rows' first score replaces their blanked last entry
+                self.budget_history[-1] = torch.where(active, s, self.budget_history[-1])
+            else:
+                self.budget_history.append(s)
+            budget_mask = budget_trigger(s, torch.stack(self.budget_history, 1), self.budget_used, self.budget,
+                                         self.budget_quantile) & active
+            masks.append(budget_mask)
         triggered = any_of(*masks) & active
+        if budget_mask is not None:
+            self.budget_used += budget_mask.long()
         self.num_triggers += triggered.long()
         claim(info, STAC, {"score": score, "_score": valid, "cumulative": self.cumulative.clone(),
                            "max_score": self.max_score.clone(), "triggered": triggered,
-                           "num_triggers": self.num_triggers.clone()}, writer="STACMonitor")
+                           "num_triggers": self.num_triggers.clone(), "dispersion": dispersion},
+              writer="STACMonitor")
         set_timing(info, "stac_s", time.perf_counter() - t0)

@@ -33,3 +33,64 @@ def test_paired_presets_meet_the_75_episode_minimum():
 def test_unknown_preset_names_the_known_ones():
     with pytest.raises(KeyError, match="table1"):
         get_preset("tabel1")
+
+
+def test_frontier_preset_has_the_controls_and_the_budget_sweeps():
+    cfg = get_preset("frontier")
+    names = [a.name for a in cfg.arms]
+    assert cfg.tasks == ("PickCube-v1@qpos0.1", "PushCube-v1@qpos0.1") and cfg.episodes == 100 and cfg.workers == 2
+    for n in ("base", "always", "alg1", "cumulative_thr0.25", "random0.2", "random0.35", "random0.5", "random0.65",
+              "first4", "first6", "first8", "budget4", "budget6", "budget8", "fixed_rate2", "fixed_rate3",
+              "dispersion"):
+        assert n in names, n
+    by = {a.name: a for a in cfg.arms}
+    assert by["random0.65"].triggers == ("random",) and by["random0.65"].random_p == 0.65
+    assert by["first6"].triggers == ("first_n",) and by["first6"].first_n == 6
+    assert by["budget8"].triggers == ("budget",) and by["budget8"].budget == 8
+    assert by["fixed_rate3"].triggers == ("fixed_rate",) and by["fixed_rate3"].every == 3
+    # every steered arm differs from the every-replan ensemble only in when it asks
+    trigger_fields = {"name", "triggers", "mode", "every", "threshold_scale", "random_p", "first_n", "budget",
+                      "budget_quantile", "budget_score", "dispersion_scale"}
+    ref = {k: v for k, v in vars(ARMS["always"]).items() if k not in trigger_fields}
+    for a in cfg.arms[1:]:
+        assert {k: v for k, v in vars(a).items() if k not in trigger_fields} == ref, a.name
+
+
+def test_alg1_is_the_papers_per_step_calibrated_ensemble_with_every_field_pinned():
+    a = ARMS["alg1"]
+    assert (a.verifiers, a.weights, a.incorporation, a.guidance_scale, a.guidance_steps) == (
+        ("pivot", "primitive"), (0.3, 0.7), "guided", 2.0, 6)
+    assert (a.triggers, a.mode, a.threshold_scale, a.num_paths, a.oracle_error_rate) == (
+        ("stac",), "per_step", 1.0, 5, 0.0)
+
+
+class _Policy:
+    def __init__(self, folder):
+        self.checkpoint_dir = str(folder)
+
+
+def test_arm_trigger_options_scales_the_calibrated_dispersion_threshold(tmp_path):
+    import json
+
+    from eve_gym.eval.calibrate import arm_trigger_options
+
+    (tmp_path / "calibration.json").write_text(json.dumps(
+        {"num_candidates": 40, "thresholds": {"per_step": 0.02, "cumulative": 0.08, "dispersion": 0.3}}))
+    opts = arm_trigger_options(ARMS["dispersion0.5"], _Policy(tmp_path), 40)
+    assert opts["dispersion_threshold"] == 0.15
+    opts = arm_trigger_options(ARMS["random0.35"], _Policy(tmp_path), 40)
+    assert opts["random_p"] == 0.35 and "dispersion_threshold" not in opts
+    assert arm_trigger_options(ARMS["budget4"], _Policy(tmp_path), 40)["budget"] == 4
+
+
+def test_arm_trigger_options_without_a_dispersion_calibration_names_the_fix(tmp_path):
+    import json
+
+    from eve_gym.eval.calibrate import arm_trigger_options
+
+    (tmp_path / "calibration.json").write_text(json.dumps({"thresholds": {"per_step": 0.02, "cumulative": 0.08}}))
+    with pytest.raises(ValueError, match=r"arm 'dispersion': the 'dispersion' trigger needs thresholds\['dispersion'\]"
+                                         r".*eve-calibrate"):
+        arm_trigger_options(ARMS["dispersion"], _Policy(tmp_path), 40)
+    with pytest.raises(ValueError, match="no calibration.json beside the checkpoint"):
+        arm_trigger_options(ARMS["dispersion"], _Policy(tmp_path / "missing"), 40)

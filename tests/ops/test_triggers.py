@@ -9,14 +9,20 @@ import pytest
 import torch
 
 from eve_gym.ops.triggers import (
+    alarm_rate_threshold,
     any_of,
+    budget_trigger,
     calibrate_threshold,
+    chunk_dispersion,
+    conformal_threshold,
     cumulative_trigger,
     detection_metrics,
     detection_time,
+    first_n_trigger,
     fixed_rate_trigger,
     per_step_trigger,
     progress_stalled,
+    random_trigger,
 )
 
 NAN = float("nan")
@@ -153,3 +159,127 @@ def test_detection_time_first_alarm_or_minus_one():
     assert got.dtype == torch.long and got.tolist() == [2, -1, 0]
     got_np = detection_time(np.array(triggered))
     assert got_np.dtype == np.int64 and got_np.tolist() == [2, -1, 0]
+
+
+# ---------------------------------------------------------------- when-to-ask triggers (issue 13)
+
+
+def test_first_n_trigger_fires_on_the_first_n_replans_only():
+    assert first_n_trigger(torch.arange(6), 3).tolist() == [True, True, True, False, False, False]
+    assert not first_n_trigger(torch.arange(4), 0).any()
+    assert first_n_trigger(torch.tensor([7, 1]), 2).tolist() == [False, True]  # per env
+
+
+@pytest.mark.parametrize("n", [-1, 1.5, True])
+def test_first_n_trigger_bad_n_raises(n):
+    with pytest.raises(ValueError, match="`n` must be an int >= 0"):
+        first_n_trigger(torch.arange(3), n)
+
+
+def test_random_trigger_replays_from_the_seed_and_nests_across_p():
+    draws = {p: torch.stack([random_trigger(p, 3, g) for _ in range(400)]) for p in (0.2, 0.5, 0.8)
+             for g in [torch.Generator().manual_seed(11)]}
+    again = torch.stack([random_trigger(0.5, 3, g) for g in [torch.Generator().manual_seed(11)] for _ in range(400)])
+    assert torch.equal(draws[0.5], again)
+    other = torch.stack([random_trigger(0.5, 3, g) for g in [torch.Generator().manual_seed(12)] for _ in range(400)])
+    assert not torch.equal(draws[0.5], other)
+    # same uniforms, so a replan that fires at p = 0.2 fires at 0.5 and at 0.8
+    assert bool((draws[0.2] <= draws[0.5]).all() and (draws[0.5] <= draws[0.8]).all())
+    for p, d in draws.items():  # 1200 Bernoulli draws: 4 standard errors is < 0.05
+        assert abs(d.float().mean().item() - p) < 0.05, (p, d.float().mean().item())
+
+
+def test_random_trigger_extremes_and_bad_p():
+    assert random_trigger(1.0, 5).all() and not random_trigger(0.0, 5).any()
+    with pytest.raises(ValueError, match=r"`p` must be in \[0, 1\], got 1.5"):
+        random_trigger(1.5, 2)
+
+
+def test_budget_trigger_fires_on_running_records_until_the_budget_is_spent():
+    scores = torch.tensor([0.3, 0.1, 0.5, 0.4, 0.9, 1.0])
+    used, fired = torch.zeros(1, dtype=torch.long), []
+    for t in range(len(scores)):
+        f = budget_trigger(scores[t:t + 1], scores[None, :t + 1], used, budget=3, quantile=1.0)
+        used += f.long()
+        fired.append(bool(f[0]))
+    # records at 0.3, 0.5, 0.9; 1.0 is a record too but the budget of 3 is spent
+    assert fired == [True, False, True, False, True, False]
+
+
+def test_budget_trigger_quantile_nan_and_per_env_budget():
+    hist = torch.tensor([[NAN, 0.2, 0.4, 0.3], [NAN, NAN, NAN, NAN], [NAN, 0.2, 0.4, 0.3]])
+    used = torch.tensor([0, 0, 5])
+    # the 0.5-quantile of (0.2, 0.4, 0.3) is 0.3: a current 0.3 ties and fires; NaN never fires
+    assert budget_trigger(hist[:, -1], hist, used, budget=5, quantile=0.5).tolist() == [True, False, False]
+    assert budget_trigger(hist[:, -1], hist, used, budget=5, quantile=1.0).tolist() == [False, False, False]
+    assert budget_trigger(torch.tensor([1.0]), torch.zeros(1, 0), torch.tensor([0]), budget=2).tolist() == [False]
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [({"budget": -1}, "`budget` must be an int >= 0"),
+                                               ({"budget": 2, "quantile": 1.5}, "`quantile` must be in"),
+                                               ({"budget": 2, "history": torch.zeros(3)}, "`history` must be")])
+def test_budget_trigger_bad_inputs_raise(kwargs, match):
+    kw = {"score": torch.zeros(1), "history": torch.zeros(1, 2), "used": torch.zeros(1, dtype=torch.long), **kwargs}
+    with pytest.raises(ValueError, match=match):
+        budget_trigger(**kw)
+
+
+def test_chunk_dispersion_is_half_the_mean_pairwise_squared_distance():
+    g = torch.Generator().manual_seed(0)
+    chunks = torch.randn(3, 6, 5, 4, generator=g)
+    rows, dims = slice(1, 3), [0, 2, 3]
+    got = chunk_dispersion(chunks, rows=rows, action_dims=dims)
+    x = chunks[:, :, rows][..., dims].reshape(3, 6, -1).double()
+    d2 = (x[:, :, None] - x[:, None]).pow(2).sum(-1)  # (B, K, K), zero diagonal
+    expected = d2.sum((1, 2)) / (6 * 5) / 2
+    torch.testing.assert_close(got, expected.float(), rtol=1e-5, atol=1e-6)
+    # the excluded rows and dims do not matter; identical candidates have no spread
+    moved = chunks.clone()
+    moved[:, :, 4] += 100.0
+    moved[..., 1] += 100.0
+    torch.testing.assert_close(chunk_dispersion(moved, rows=rows, action_dims=dims), got)
+    assert chunk_dispersion(chunks[:, :1].expand(3, 6, 5, 4)).abs().max().item() < 1e-12
+
+
+def test_chunk_dispersion_one_candidate_is_nan_and_bad_shape_raises():
+    assert torch.isnan(chunk_dispersion(torch.zeros(2, 1, 3, 2))).all()
+    with pytest.raises(ValueError, match=r"`chunks` must be \(B, K, H, A\)"):
+        chunk_dispersion(torch.zeros(2, 3, 2))
+
+
+def test_conformal_threshold_is_the_ceil_n_plus_1_rank():
+    scores = np.arange(1, 20, dtype=float)[::-1]  # 19 scores 1..19, unsorted
+    assert conformal_threshold(scores, 0.1) == 18.0  # ceil(20 * 0.9) = 18th smallest
+    assert conformal_threshold(scores, 0.05) == 19.0  # ceil(20 * 0.95) = 19
+    assert conformal_threshold(scores, 0.01) == math.inf  # ceil(20 * 0.99) = 20 > 19
+    # more conservative than the plain quantile it replaces
+    assert conformal_threshold(scores, 0.1) >= calibrate_threshold(scores, 0.9)
+
+
+def test_conformal_threshold_bounds_the_false_alarm_rate_on_exchangeable_scores():
+    rng = np.random.default_rng(0)
+    rates = []
+    for _ in range(300):
+        calib, new = rng.exponential(size=30), rng.exponential(size=200)
+        rates.append(np.mean(new > conformal_threshold(calib, 0.2)))
+    assert np.mean(rates) <= 0.2  # guaranteed in expectation; about 0.19 here
+
+
+@pytest.mark.parametrize(("scores", "alpha", "match"), [([], 0.1, "at least one value"),
+                                                        ([1.0, NAN], 0.1, "must be finite"),
+                                                        ([1.0], 0.0, "`alpha` must be in")])
+def test_conformal_threshold_bad_inputs_raise(scores, alpha, match):
+    with pytest.raises(ValueError, match=match):
+        conformal_threshold(scores, alpha)
+
+
+def test_alarm_rate_threshold_alarms_at_the_target_rate():
+    rng = np.random.default_rng(1)
+    scores = rng.normal(size=5000)
+    for rate in (0.05, 0.25, 0.5):
+        thr = alarm_rate_threshold(np.append(scores, [NAN, NAN]), rate)  # NaN (no score yet) dropped
+        assert abs(np.mean(scores >= thr) - rate) < 0.002
+    with pytest.raises(ValueError, match="at least one value"):
+        alarm_rate_threshold([NAN], 0.1)
+    with pytest.raises(ValueError, match="`rate` must be in"):
+        alarm_rate_threshold([0.1], 1.5)

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from eve_gym.ops.mmd import stac_score
+from eve_gym.ops.triggers import budget_trigger, chunk_dispersion
 from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
 from eve_gym.wrappers import CandidateSampling, ChunkExecution, STACMonitor, nominal_chunk
 
@@ -200,6 +201,12 @@ def test_stac_monitor_without_candidate_sampling_fails_at_construction():
         ({"triggers": ()}, "`triggers` must be a non-empty subset of"),
         ({"triggers": ("progress",)}, "the 'progress' trigger needs `progress_fn"),
         ({"every": 0}, "`every` must be >= 1, got 0"),
+        ({"random_p": 1.2}, r"`random_p` must be in \[0, 1\], got 1.2"),
+        ({"first_n": -1}, "`first_n` must be an int >= 0, got -1"),
+        ({"budget": 2.5}, "`budget` must be an int >= 0, got 2.5"),
+        ({"budget_quantile": -0.1}, "`budget_quantile` must be in"),
+        ({"budget_score": "mmd"}, "`budget_score` must be one of"),
+        ({"triggers": ("dispersion",)}, "the 'dispersion' trigger needs `dispersion_threshold`"),
     ],
 )
 def test_stac_monitor_rejects_bad_arguments(kwargs, match):
@@ -208,3 +215,106 @@ def test_stac_monitor_rejects_bad_arguments(kwargs, match):
     kwargs = {"threshold": 0.5, **kwargs}
     with pytest.raises(ValueError, match=match):
         STACMonitor(env, n_action_steps=N_ACT, **kwargs)
+
+
+# ---------------------------------------------------------------- when-to-ask triggers (issue 13)
+
+
+def fired(infos) -> list[bool]:
+    return [bool(stac(i)["triggered"][0]) for i in infos]
+
+
+def test_stac_monitor_random_trigger_replays_from_the_episode_seed():
+    env = make(triggers=("random",), random_p=0.5)
+    first = fired(rollout(env, 30, seed=3))
+    rollout(env, 30, seed=4)  # another episode in between: nothing carries over into the next one
+    assert fired(rollout(env, 30, seed=3)) == first
+    assert fired(rollout(make(triggers=("random",), random_p=0.5), 30, seed=3)) == first  # a fresh worker
+    assert fired(rollout(env, 30, seed=5)) != first
+    assert 5 < sum(first) < 26  # 31 Bernoulli(0.5) draws
+
+
+def test_stac_monitor_random_trigger_nests_across_p_and_ignores_other_triggers():
+    lo = fired(rollout(make(triggers=("random",), random_p=0.3), 40, seed=7))
+    hi = fired(rollout(make(triggers=("random",), random_p=0.7), 40, seed=7))
+    assert all(h for lo_, h in zip(lo, hi) if lo_) and sum(hi) > sum(lo)
+    # the schedule is a function of (seed, replan) only, whatever else is composed with it
+    composed = fired(rollout(make(triggers=("random", "never"), random_p=0.3), 40, seed=7))
+    assert composed == lo
+    # its stream is not the candidate sampler's (which is seeded with the episode seed itself)
+    for seed in range(3):
+        sampler_stream = [bool(torch.rand(1, generator=g)[0] < 0.5) for g in [torch.Generator().manual_seed(seed)]
+                          for _ in range(41)]
+        assert fired(rollout(make(triggers=("random",), random_p=0.5), 40, seed=seed)) != sampler_stream
+    # it can fire at the reset (replan 0)
+    firsts = [fired(rollout(make(triggers=("random",), random_p=0.5), 0, seed=s))[0] for s in range(20)]
+    assert 0 < sum(firsts) < 20
+
+
+def test_stac_monitor_first_n_trigger_fires_at_the_first_n_replans():
+    env = make(triggers=("first_n",), first_n=3)
+    assert fired(rollout(env, 5)) == [True, True, True, False, False, False]
+    assert fired(rollout(env, 5, seed=1)) == [True, True, True, False, False, False]  # reset restarts it
+    assert stac(rollout(env, 5)[-1])["num_triggers"].tolist() == [3]
+
+
+def test_stac_monitor_budget_trigger_spends_at_most_m_calls_on_high_scores():
+    infos = rollout(make(triggers=("budget",), budget=2, budget_quantile=0.5), 12)
+    scores = torch.tensor([float(stac(i)["score"][0]) for i in infos])
+    # the same rule replayed on the recorded scores (the reset has no STAC score and never fires)
+    used, expected = torch.zeros(1, dtype=torch.long), []
+    for t in range(len(scores)):
+        f = budget_trigger(scores[t:t + 1], scores[None, :t + 1], used, budget=2, quantile=0.5)
+        used += f.long()
+        expected.append(bool(f[0]))
+    assert fired(infos) == expected and sum(expected) == 2 and not expected[0]
+    assert stac(infos[-1])["num_triggers"].tolist() == [2]
+    # quantile 0 fires at every scored replan until the M calls are spent; a reset refills the budget
+    env = make(triggers=("budget",), budget=5, budget_quantile=0.0)
+    for seed in (0, 1):
+        assert fired(rollout(env, 12, seed=seed)) == [False] + [True] * 5 + [False] * 7
+
+
+def test_stac_monitor_budget_trigger_on_dispersion_can_fire_at_the_reset():
+    infos = rollout(make(triggers=("budget",), budget=1, budget_score="dispersion"), 4)
+    assert fired(infos) == [True, False, False, False, False]  # the first score is its own maximum
+
+
+def test_stac_monitor_records_the_dispersion_of_the_executed_rows():
+    # the executed rows are [action_offset, action_offset + n_action_steps), read from ChunkExecution
+    inner = ChunkExecution(FakeChunkEnv(num_envs=2), chunk_size=H, n_action_steps=N_ACT, action_offset=1)
+    env = STACMonitor(CandidateSampling(inner, ScriptedPolicy(chunk_size=H, n_action_steps=N_ACT), num_candidates=K),
+                      threshold=0.5, n_action_steps=N_ACT, action_dims=[1])
+    assert env.action_offset == 1
+    for info in rollout(env, 3):
+        chunks = info["eve"]["candidates"]["chunks"]
+        expected = chunk_dispersion(chunks, rows=slice(1, 1 + N_ACT), action_dims=[1])
+        torch.testing.assert_close(stac(info)["dispersion"], expected)
+        assert not torch.allclose(expected, chunk_dispersion(chunks, rows=slice(0, N_ACT), action_dims=[1]))
+        assert stac(info)["dispersion"].shape == (2,)
+
+
+def test_stac_monitor_dispersion_trigger_fires_on_a_spread_policy_only():
+    # spread 0.1: dispersion ~ N_ACT * A * 0.01 = 0.04; spread 1.0: ~ 4
+    wide = rollout(make(policy=ScriptedPolicy(chunk_size=H, n_action_steps=N_ACT, spread=1.0),
+                        triggers=("dispersion",), dispersion_threshold=0.5), 4)
+    tight = rollout(make(triggers=("dispersion",), dispersion_threshold=0.5), 4)
+    assert fired(wide) == [True] * 5  # including the reset: no wait for a second replan
+    assert fired(tight) == [False] * 5
+    assert max(float(stac(i)["dispersion"][0]) for i in tight) < 0.5 < min(
+        float(stac(i)["dispersion"][0]) for i in wide)
+
+
+def test_stac_monitor_dispersion_trigger_needs_two_candidates():
+    with pytest.raises(ValueError, match="needs `num_candidates` >= 2, got 1"):
+        make(k=1, triggers=("dispersion",), dispersion_threshold=0.1)
+
+
+def test_stac_monitor_budget_partial_reset_refills_only_the_reset_env():
+    env = make(num_envs=2, triggers=("budget",), budget=1, budget_score="dispersion")
+    infos = rollout(env, 2)
+    assert [stac(i)["triggered"].tolist() for i in infos] == [[True, True], [False, False], [False, False]]
+    _, info = env.reset(options={"env_idx": [1]})
+    assert stac(info)["triggered"].tolist() == [False, True]
+    _, _, _, _, info = env.step(nominal_chunk(info))
+    assert stac(info)["triggered"].tolist() == [False, False]
