@@ -22,8 +22,10 @@ bad_response, empty, oversized (client side), malformed, invalid_choice (the ver
 or error (anything else); `eve-eval` counts them per episode and in `summary.json`.
 
 Routing: among several endpoints the request goes to the one with the fewest requests in flight
-from this client; ties are broken round-robin. `max_concurrency` caps in-flight requests over all
-endpoints with an `asyncio.Semaphore`.
+from this client; ties are broken round-robin. `max_concurrency` caps in-flight requests per
+endpoint: one `asyncio.Semaphore` holds `max_concurrency` x endpoints slots and least-loaded routing
+keeps each endpoint at or below `max_concurrency`, so each server added adds its room (with one cap
+over all endpoints, two servers were measured no faster than one: `benchmarks/bench_verifiers.py`).
 
 The API key is read from the environment variable `api_key_env` at each request and sent as
 `Authorization: Bearer ...`; it is never stored on the client, logged, or put in an error.
@@ -45,6 +47,7 @@ Example:
 
 Change logs:
     0.1.0: first version.
+    0.1.0: `max_concurrency` is per endpoint (it was over all endpoints).
 """
 
 from __future__ import annotations
@@ -209,7 +212,8 @@ class VLMClient:
             api_key_env: environment variable holding the API key; unset = no Authorization header.
             timeout_s: hard limit on one HTTP attempt; raise it for long reasoning replies.
             max_retries: extra attempts after a 5xx or connection error.
-            max_concurrency: in-flight requests over all endpoints; match the servers' batch room.
+            max_concurrency: in-flight requests per endpoint (`total_concurrency` over all of them);
+                match each server's batch room.
             image_size: long side of images as sent (a multiple of 28), None = no resizing.
             temperature: sampling temperature; 0 makes replies repeatable.
             max_tokens: reply length cap; the reasoning text counts toward it.
@@ -252,6 +256,11 @@ class VLMClient:
     def __repr__(self) -> str:
         return f"VLMClient(base_urls={self.base_urls!r}, model={self.model!r})"
 
+    @property
+    def total_concurrency(self) -> int:
+        """In-flight requests allowed over all endpoints: `max_concurrency` per endpoint."""
+        return self.max_concurrency * len(self.base_urls)
+
     async def __aenter__(self) -> VLMClient:
         return self
 
@@ -273,7 +282,7 @@ class VLMClient:
             # behind, and a TCP connect is nothing next to a VLM reply.
             limits = httpx.Limits(max_connections=None, max_keepalive_connections=0)
             http = httpx.AsyncClient(timeout=httpx.Timeout(self.timeout_s), limits=limits)
-            self._states[loop] = _LoopState(http, asyncio.Semaphore(self.max_concurrency))
+            self._states[loop] = _LoopState(http, asyncio.Semaphore(self.total_concurrency))
         return self._states[loop]
 
     def _pick_endpoint(self) -> int:
