@@ -55,7 +55,10 @@ def test_vector_env_is_batched_and_partial_reset_touches_only_that_env():
     assert torch.equal(env.get_wrapper_attr("obs_history")[0], hist0)
     assert torch.equal(info["eve"]["candidates"]["chunks"][0], chunks0)
     stac = info["eve"]["stac"]
-    assert bool(stac["_score"][0]) is False or not bool(stac["triggered"][1])
+    # no env step separates the reset rows' candidates from the previous set: nothing is scored, and the
+    # freshly reset env 1 (per-step STAC, threshold 0) cannot trigger on an undefined score
+    assert stac["_score"].tolist() == [False, False]
+    assert stac["triggered"].tolist() == [False, False]
     assert int(stac["num_triggers"][1]) == 0 and int(stac["num_triggers"][0]) >= 1
     env.close()
 

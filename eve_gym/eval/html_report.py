@@ -193,9 +193,16 @@ def collect_episodes(out_dir: Path, records: list[EpisodeRecord], manifest: Mapp
             calls = read_calls(folder / CALLS_FILE)
             if not calls:
                 continue
+            names = [c.get("image") for c in calls if c.get("image")]
+            shared = {name for name in names if names.count(name) > 1} if len(set(names)) < len(names) else set()
             for c in calls:
                 if c.get("image"):
+                    # NOTE: two processes logging one arm number their calls alike, so one image file can be
+                    # written twice: then it may show another call's image, and the page says so
+                    c["image_shared"] = c["image"] in shared
                     c["image"] = (rel / folder.relative_to(root) / str(c["image"])).as_posix()
+            if shared:
+                logger.warning("%s: %d image files written by more than one call", folder, len(shared))
             by_id, rest, note = _attribute(calls, recs, workers=_workers(root_manifest),
                                            in_progress=in_progress and root == out_dir)
             for eid, cs in by_id.items():
@@ -408,6 +415,7 @@ def _call_payload(calls: list[dict[str, Any]]) -> dict[str, Any]:
     for c in calls:
         item = {k: c.get(k) for k in _CALL_FIELDS}
         item["image"] = c.get("image")
+        item["image_shared"] = bool(c.get("image_shared"))
         prompt = c.get("prompt")
         if prompt is not None:
             if prompt not in prompts:

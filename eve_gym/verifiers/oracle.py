@@ -25,6 +25,7 @@ from typing import Literal
 
 import numpy as np
 
+from eve_gym.seeding import numpy_generator
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, timed
 from eve_gym.verifiers.pivot import path_colours, select_diverse
 from eve_gym.verifiers.primitive import PRIMITIVES, primitive_displacement
@@ -90,7 +91,10 @@ class OracleVerifier:
         noise_std: Gaussian noise (metres) on every option's cost.
         min_improvement_m: primitive mode answers "none" unless the best primitive improves the
             task error by this much.
-        seed: seeds the error / noise generator.
+        seed: seeds the error / noise generator until the first :meth:`reseed`; in a stack,
+            :class:`~eve_gym.wrappers.VerifierEnsemble` calls ``reseed(seed)`` at every
+            ``reset(seed=...)``, so the random answers are a function of the episode seed alone
+            (stream ``"oracle-<mode>"``, :mod:`eve_gym.seeding`).
 
     Example:
         >>> import numpy as np
@@ -118,9 +122,13 @@ class OracleVerifier:
         self.mode, self.target_fn, self.num_paths, self.camera = mode, target_fn, num_paths, camera
         self.magnitude_m, self.error_rate, self.noise_std = magnitude_m, error_rate, noise_std
         self.min_improvement_m = min_improvement_m
-        self.rng = np.random.default_rng(seed)
         self.name = f"oracle-{mode}"
         self.uses_candidates = mode == "pivot"
+        self.reseed(seed)
+
+    def reseed(self, seed: int) -> None:
+        """Re-seeds the error / noise generator from the episode seed (stream ``self.name``)."""
+        self.rng = numpy_generator(seed, self.name)
 
     async def averify(self, inp: VerifierInput) -> VerifierOutput:
         return await timed(self._verify(inp))

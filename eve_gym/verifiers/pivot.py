@@ -309,6 +309,12 @@ class PivotVerifier:
         self.traj_perturb, self.prompt_template = traj_perturb, prompt_template
         self._rng = np.random.default_rng(seed)
 
+    def reseed(self, seed: int) -> None:
+        """Re-seeds the noise generator from the episode seed (called at every ``reset(seed=...)``)."""
+        from eve_gym.seeding import numpy_generator
+
+        self._rng = numpy_generator(seed, self.name)
+
     def _check(self, inp: VerifierInput) -> str | None:
         if inp.candidates is None or len(inp.candidates) == 0:
             return "no candidates"

@@ -283,6 +283,12 @@ class PrimitiveVerifier:
         self.prompt_template = prompt_template
         self._rng = np.random.default_rng(seed)
 
+    def reseed(self, seed: int) -> None:
+        """Re-seeds the noise generator from the episode seed (called at every ``reset(seed=...)``)."""
+        from eve_gym.seeding import numpy_generator
+
+        self._rng = numpy_generator(seed, self.name)
+
     def _horizon(self, inp: VerifierInput) -> int | None:
         if inp.candidates is not None:
             return int(np.asarray(inp.candidates).shape[1])

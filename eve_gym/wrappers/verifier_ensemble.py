@@ -12,6 +12,7 @@ import torch
 
 from eve_gym.keys import CANDIDATES, STAC, VERIFIERS, claim
 from eve_gym.ops.aggregation import aggregate
+from eve_gym.seeding import reseed_all
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, aclose_clients
 from eve_gym.wrappers._util import reset_index, set_timing
 
@@ -69,6 +70,7 @@ class VerifierEnsemble(gym.Wrapper):
     Change logs:
         v0.1.0: added.
         v0.1.0: an answer that is not a VerifierOutput, or not (H, A), is that verifier's abstention.
+        v0.1.0: ``reset(seed=...)`` re-seeds every verifier that has ``reseed`` (eve_gym.seeding).
     """
 
     def __init__(self, env: gym.Env, verifiers: Sequence, *, context_fn: Callable,
@@ -99,6 +101,8 @@ class VerifierEnsemble(gym.Wrapper):
         self.last_outputs: dict[int, list[VerifierOutput]] = {}
 
     def reset(self, *, seed=None, options=None):
+        if seed is not None:  # every verifier's random stream is a function of the episode seed
+            reseed_all(self.verifiers, seed)
         obs, info = self.env.reset(seed=seed, options=options)
         idx = reset_index(options, self.num_envs)
         for t in (self.num_calls, self.num_abstentions, self.num_fallbacks):

@@ -318,3 +318,20 @@ def test_run_eval_report_failure_does_not_end_the_run(tmp_path, monkeypatch, cap
     monkeypatch.setattr(hr, "_asset", lambda name: (_ for _ in ()).throw(OSError("disk full")))
     assert hr.try_write_html_report(run.out_dir) is None
     assert "could not write report.html" in caplog.text
+
+
+def test_html_report_flags_image_files_that_two_processes_wrote(tmp_path):
+    from eve_gym.verifiers.audit import AuditLog
+    from eve_gym.verifiers.base import VerifierOutput
+
+    run = _run(tmp_path, "r", episodes=1, workers=2)
+    run.append(make_record(arm="eve", task="T@s", episode_id=0, seed=0, verifier_calls=2))
+    folder = run.out_dir / "verifier_calls" / "T_s__eve"
+    logs = [AuditLog(folder), AuditLog(folder)]  # as two worker processes open it: both start at index 0
+    for log in logs:
+        log.record(VerifierOutput("pivot", None, parse_status="abstain", image_sent=np.zeros((4, 4, 3), np.uint8)),
+                   {"env_idx": 0})
+    (loose,) = _data(write_html_report(run.out_dir))["loose"]
+    calls = _calls(run.out_dir, loose["cf"])["calls"]
+    assert [c["index"] for c in calls] == [0, 0]
+    assert [c["image_shared"] for c in calls] == [True, True]

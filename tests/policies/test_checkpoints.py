@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
@@ -167,65 +166,82 @@ def test_load_policy_unknown_name():
 # shipped checkpoints (eve_gym/checkpoints/*/)
 # --------------------------------------------------------------------------------------------
 
-if SHIPPED:
+# The checkpoints the README's table and the task defaults name; `make test` (and CI) fails when one
+# does not ship (no silent pass on an empty folder).
+EXPECTED = ["PickCube-v1-diffusion", "PickCube-v1-flow", "PickCube-v1-joint-diffusion", "PushCube-v1-diffusion",
+            "StackCube-v1-diffusion"]
 
-    @pytest.mark.parametrize("name", SHIPPED)
-    def test_shipped_checkpoint_loads_and_samples(name):
-        policy = factory.load_policy(name)
+
+def test_shipped_checkpoints_are_the_documented_ones():
+    assert SHIPPED == EXPECTED
+    assert set(factory.DEFAULTS.values()) <= set(SHIPPED)
+    for name in SHIPPED:
         folder = factory.CHECKPOINT_DIR / name
-        assert (folder / "card.json").is_file(), (
-            f"{folder} has no card.json (training command, seeds, success)"
-        )
-        meta = policy.metadata
-        assert meta.env_id == policy.config.env_id and meta.action_dim == len(meta.action_low)
-        obs = torch.zeros(1, meta.n_obs_steps, policy.config.obs_dim_raw)
-        out = policy.sample(obs, 2, generator=torch.Generator().manual_seed(0))
-        assert out.shape == (1, 2, meta.chunk_size, meta.action_dim) and torch.isfinite(out).all()
+        weights = folder / "model.safetensors"
+        assert weights.stat().st_size > 100_000, f"{weights} is not a real checkpoint (Git LFS pointer?)"
+        assert (folder / "card.json").is_file() and (folder / "README.md").is_file()
 
-    @pytest.mark.parametrize("name", SHIPPED)
-    @pytest.mark.parametrize("guidance_steps", [6, None])
-    def test_shipped_checkpoint_guidance_converges_up_to_five(name, guidance_steps):
-        """The stable range pinned on random weights (test_diffusion.py) holds for the trained model.
 
-        Measured on PickCube-v1-diffusion (4 in-range observations, z = nominal + 0.3): distance 0.31
-        unguided, 0.20 / 0.14 / 0.070 at w = 1 / 2 / 5 over the last 6 steps; w = 10 is worse again
-        (0.27 last 6, 18 over all 10 steps: diverged).
-        """
-        policy = factory.load_policy(name)
-        cfg, norm = policy.config, policy.obs_normalizer
-        obs = torch.zeros(4, cfg.n_obs_steps, cfg.obs_dim_raw)
-        u = torch.rand(4, 1, len(policy.obs_keep), generator=torch.Generator().manual_seed(0))
-        obs[..., policy.obs_keep] = norm.low + (norm.high - norm.low) * u  # inside the training range
-        nominal = policy.sample(obs, 1, generator=torch.Generator().manual_seed(0))[:, 0]
-        z = torch.clamp(nominal + 0.3, torch.tensor(cfg.action_low), torch.tensor(cfg.action_high))
-        noise = torch.randn(4, cfg.chunk_size, cfg.action_dim, generator=torch.Generator().manual_seed(1))
-        dists = [
-            policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps, noise=noise)
-            .ref_distance.mean()
-            .item()
-            for w in (0.0, 1.0, 2.0, 5.0)
-        ]
-        assert all(b < a for a, b in zip(dists, dists[1:])), dists
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_checkpoint_loads_and_samples(name):
+    policy = factory.load_policy(name)
+    folder = factory.CHECKPOINT_DIR / name
+    assert (folder / "card.json").is_file(), (
+        f"{folder} has no card.json (training command, seeds, success)"
+    )
+    meta = policy.metadata
+    assert meta.env_id == policy.config.env_id and meta.action_dim == len(meta.action_low)
+    obs = torch.zeros(1, meta.n_obs_steps, policy.config.obs_dim_raw)
+    out = policy.sample(obs, 2, generator=torch.Generator().manual_seed(0))
+    assert out.shape == (1, 2, meta.chunk_size, meta.action_dim) and torch.isfinite(out).all()
 
-    @pytest.mark.sim
-    @pytest.mark.parametrize("name", SHIPPED)
-    def test_shipped_checkpoint_rollout(name):
-        from eve_gym.policies.rollout import evaluate_policy
 
-        policy = factory.load_policy(name)
-        res = evaluate_policy(policy, policy.metadata.env_id, num_episodes=1, seed=0, max_episode_steps=16)
-        assert res["num_episodes"] == 1 and len(res["success_once"]) == 1
-        assert 1 <= res["lengths"][0] <= 16
-        assert 0.0 <= res["success_rate"] <= 1.0
+@pytest.mark.parametrize("name", SHIPPED)
+@pytest.mark.parametrize("guidance_steps", [6, None])
+def test_shipped_checkpoint_guidance_converges_up_to_five(name, guidance_steps):
+    """The stable range pinned on random weights (test_diffusion.py) holds for the trained model.
 
-else:
+    Measured on PickCube-v1-diffusion (4 in-range observations, z = nominal + 0.3): distance 0.31
+    unguided, 0.20 / 0.14 / 0.070 at w = 1 / 2 / 5 over the last 6 steps; w = 10 is worse again
+    (0.27 last 6, 18 over all 10 steps: diverged).
+    """
+    policy = factory.load_policy(name)
+    cfg, norm = policy.config, policy.obs_normalizer
+    obs = torch.zeros(4, cfg.n_obs_steps, cfg.obs_dim_raw)
+    u = torch.rand(4, 1, len(policy.obs_keep), generator=torch.Generator().manual_seed(0))
+    obs[..., policy.obs_keep] = norm.low + (norm.high - norm.low) * u  # inside the training range
+    nominal = policy.sample(obs, 1, generator=torch.Generator().manual_seed(0))[:, 0]
+    z = torch.clamp(nominal + 0.3, torch.tensor(cfg.action_low), torch.tensor(cfg.action_high))
+    noise = torch.randn(4, cfg.chunk_size, cfg.action_dim, generator=torch.Generator().manual_seed(1))
+    dists = [
+        policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps, noise=noise)
+        .ref_distance.mean()
+        .item()
+        for w in (0.0, 1.0, 2.0, 5.0)
+    ]
+    assert all(b < a for a, b in zip(dists, dists[1:])), dists
 
-    def test_shipped_checkpoints_listed():
-        """No checkpoint is shipped yet; EVE_REQUIRE_CHECKPOINTS=1 (release CI) turns that into a failure."""
-        if os.environ.get("EVE_REQUIRE_CHECKPOINTS") == "1":
-            pytest.fail(
-                f"EVE_REQUIRE_CHECKPOINTS=1 but no checkpoint folder with a config.json exists under "
-                f"{factory.CHECKPOINT_DIR}; train one with `eve-train` and copy its best/ folder there"
-            )
-        assert factory.available_checkpoints() == []
-        assert isinstance(factory.available_checkpoints(), list)
+
+@pytest.mark.sim
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_checkpoint_rollout(name):
+    from eve_gym.policies.rollout import evaluate_policy
+
+    policy = factory.load_policy(name)
+    res = evaluate_policy(policy, policy.metadata.env_id, num_episodes=1, seed=0, max_episode_steps=16)
+    again = evaluate_policy(policy, policy.metadata.env_id, num_episodes=1, seed=0, max_episode_steps=16)
+    assert res["num_episodes"] == 1 and res["lengths"] == [16]  # no policy picks the cube in 16 steps
+    assert res == again  # seeded: the same episode replays exactly
+
+
+@pytest.mark.sim
+def test_card_with_a_perfect_score_succeeds_on_its_evaluation_seeds():
+    """PickCube-v1-flow's card says 100/100 on seeds 1000..1099: its first two seeds must succeed."""
+    from eve_gym.policies.rollout import evaluate_policy
+
+    card = json.loads((factory.CHECKPOINT_DIR / "PickCube-v1-flow" / "card.json").read_text())["eval"]
+    assert (card["successes"], card["episodes"], card["seed"]) == (100, 100, 1000)
+    policy = factory.load_policy("PickCube-v1-flow")
+    res = evaluate_policy(policy, "PickCube-v1", num_episodes=2, seed=card["seed"],
+                          max_episode_steps=card["max_episode_steps"])
+    assert res["success_once"] == [True, True], res

@@ -6,7 +6,6 @@ import asyncio
 import base64
 import logging
 import socket
-import time
 
 import cv2
 import httpx
@@ -92,10 +91,9 @@ def test_client_does_not_retry_4xx(make_server) -> None:
 @pytest.mark.vlm
 def test_client_times_out_on_a_hanging_server_without_retry(make_server) -> None:
     server = make_server(replies="hang", hang_s=10.0)
-    start = time.perf_counter()
     (err,) = chat(VLMClient([server.base_url], "m", timeout_s=0.3, max_retries=2, backoff_s=0.0))
     assert isinstance(err, VLMRequestError) and err.kind == "timeout"
-    assert len(server.requests) == 1 and time.perf_counter() - start < 5.0
+    assert len(server.requests) == 1 and err.attempts == 1  # a timeout is not retried (pytest-timeout guards hangs)
 
 
 @pytest.mark.vlm
@@ -153,11 +151,9 @@ def test_client_breaks_routing_ties_round_robin(make_server) -> None:
 def test_client_runs_requests_concurrently(make_server) -> None:
     n, latency = 8, 0.5
     server = make_server(latency_s=latency)
-    start = time.perf_counter()
     results = chat(VLMClient([server.base_url], "m", max_concurrency=n), n=n)
-    elapsed = time.perf_counter() - start
-    assert all(r.text for r in results) and server.max_in_flight == n
-    assert elapsed < n * latency / 2  # behaviour check (parallel, not serial), not a benchmark
+    assert all(r.text for r in results)
+    assert server.max_in_flight == n  # all n in flight at once (serial requests would give 1); speed: benchmarks/
 
 
 @pytest.mark.vlm

@@ -122,29 +122,111 @@ def test_guided_incorporation_select_executes_the_candidate_nearest_the_referenc
     assert matches[0] == int(dists.argmin())
 
 
-def test_guided_incorporation_guided_scale_zero_reproduces_the_sample_path():
-    seed = 5
-    env, rec, policy = make("guided", guidance_scale=0.0)
-    _, info = env.reset(seed=seed)
+class InRangeObsEnv(gym.Env):
+    """B envs whose observation is a fixed state inside the shipped policy's training range.
+
+    The observation does not depend on the action, so two stacks see the same observations whatever
+    they execute, and every executed action is echoed into ``info["action"]``.
+    """
+
+    def __init__(self, policy, num_envs: int = 2) -> None:
+        norm, d = policy.obs_normalizer, policy.config.obs_dim_raw
+        u = torch.rand(num_envs, len(policy.obs_keep), generator=torch.Generator().manual_seed(0))
+        self.obs = torch.zeros(num_envs, d)
+        self.obs[:, policy.obs_keep] = norm.low + (norm.high - norm.low) * u
+        self.num_envs, a = num_envs, policy.metadata.action_dim
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (a,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (num_envs, a), np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (num_envs, d), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        return self.obs.clone(), {"success": torch.zeros(self.num_envs, dtype=torch.bool)}
+
+    def step(self, action):
+        z = torch.zeros(self.num_envs)
+        return self.obs.clone(), z, z.bool(), z.bool(), {"success": z.bool(), "action": torch.as_tensor(action).clone()}
+
+
+@pytest.fixture(scope="module")
+def shipped_policy():
+    from eve_gym.policies.factory import load_policy
+
+    return load_policy("PickCube-v1-diffusion")
+
+
+def make_real(policy, *, reference=None, steered: bool = True, **kw):
+    """The stack on the real shipped policy; the reference is nominal + 0.3 (clipped) unless given."""
+    m = policy.metadata
+    rec = RecordSteps(InRangeObsEnv(policy))
+    env = ChunkExecution(rec, chunk_size=m.chunk_size, n_action_steps=m.n_action_steps,
+                         action_offset=m.action_offset, n_obs_steps=m.n_obs_steps)
+    env = STACMonitor(CandidateSampling(env, policy, num_candidates=K), threshold=0.0,
+                      n_action_steps=m.n_action_steps, triggers=("always",))
+    if not steered:
+        return env, rec
+
+    class Shifted:
+        name, uses_candidates = "shifted", True
+
+        async def averify(self, inp):
+            ref = np.clip(inp.candidates[0] + 0.3, -1, 1) if reference is None else reference
+            return VerifierOutput(self.name, ref.astype(np.float32), choice=0)
+
+    def real_ctx(env, b, info):
+        c = info["eve"]["candidates"]["chunks"][b].numpy()
+        return VerifierInput("", {}, {}, np.zeros(7), m.control_mode, -np.ones(m.action_dim), np.ones(m.action_dim),
+                             candidates=c)
+
+    env = VerifierEnsemble(env, [Shifted()], context_fn=real_ctx)
+    return GuidedIncorporation(env, policy, method="guided", **kw), rec
+
+
+def _executed(policy, rec) -> torch.Tensor:
+    return rec.executed(policy.metadata.n_action_steps)
+
+
+def test_guided_incorporation_scale_zero_is_the_unguided_sample_path_of_the_real_policy(shipped_policy):
+    """Scale 0 executes exactly ``policy.sample`` from the wrapper's own noise stream, whatever z is."""
+    policy, m = shipped_policy, shipped_policy.metadata
+    env, rec = make_real(policy, guidance_scale=0.0)
+    _, info = env.reset(seed=5)
     hist = env.get_wrapper_attr("obs_history").clone()
+    stream = torch.Generator()
+    stream.set_state(env.generator.get_state())  # the wrapper's stream, wherever its seed comes from
     env.step(nominal_chunk(info))
-    expected = policy.sample(hist, 1, generator=torch.Generator().manual_seed(seed + 7919))[:, 0]
-    torch.testing.assert_close(rec.executed(), expected[:, :N_ACT].clamp(-1, 1), rtol=0, atol=0)
-    # a different reference changes nothing at scale 0
-    env2, rec2, _ = make("guided", guidance_scale=0.0, verifier=RefVerifier(-REF))
-    _, info2 = env2.reset(seed=seed)
+    expected = policy.sample(hist, 1, generator=stream)[:, 0, m.action_offset:m.action_offset + m.n_action_steps]
+    torch.testing.assert_close(_executed(policy, rec), expected, rtol=0, atol=0)
+    assert not torch.equal(expected, nominal_chunk(info)[:, m.action_offset:m.action_offset + m.n_action_steps])
+    # another reference changes nothing at scale 0; the same reset seed replays the same chunk
+    env2, rec2 = make_real(policy, guidance_scale=0.0, reference=np.zeros((m.chunk_size, m.action_dim)))
+    _, info2 = env2.reset(seed=5)
     env2.step(nominal_chunk(info2))
-    torch.testing.assert_close(rec2.executed(), rec.executed(), rtol=0, atol=0)
+    torch.testing.assert_close(_executed(policy, rec2), _executed(policy, rec), rtol=0, atol=0)
 
 
-def test_guided_incorporation_guided_moves_toward_the_reference_as_the_scale_grows():
+def test_guided_incorporation_real_policy_moves_toward_the_reference_as_the_scale_grows(shipped_policy):
     dists = []
-    for scale in (0.0, 1.0, 9.0):
-        env, _, _ = make("guided", guidance_scale=scale)
+    for scale in (0.0, 1.0, 5.0):
+        env, _ = make_real(shipped_policy, guidance_scale=scale, guidance_steps=6)
         _, info = env.reset(seed=0)
         _, _, _, _, info = env.step(nominal_chunk(info))
-        dists.append(float(inc(info)["ref_distance"][0]))
-    assert dists[0] > dists[1] > dists[2]
+        dists.append(float(inc(info)["ref_distance"].mean()))
+    assert dists[0] > dists[1] > dists[2], dists
+
+
+def test_guided_incorporation_does_not_shift_the_candidate_stream(shipped_policy):
+    """Common random numbers: an intervention draws its noise from its own generator, so the next
+    candidates equal those of the unsteered stack on the same observations and seed."""
+    steered, _ = make_real(shipped_policy, guidance_scale=2.0)
+    base, _ = make_real(shipped_policy, steered=False)
+    _, info_s = steered.reset(seed=3)
+    _, info_b = base.reset(seed=3)
+    for _ in range(2):
+        *_, info_s = steered.step(nominal_chunk(info_s))
+        *_, info_b = base.step(nominal_chunk(info_b))
+        assert bool(inc(info_s)["applied"].all())
+        torch.testing.assert_close(info_s["eve"]["candidates"]["chunks"], info_b["eve"]["candidates"]["chunks"],
+                                   rtol=0, atol=0)
 
 
 def test_guided_incorporation_guided_needs_a_policy_with_guided_sample():

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import time
 
 import numpy as np
 import pytest
@@ -26,15 +25,24 @@ class FakeVerifier:
     uses_candidates = False
 
     def __init__(self, name: str, value: float = 0.0, *, mode: str = "answer", delay_s: float = 0.0,
-                 mask: np.ndarray | None = None, shape: tuple[int, int] = (H, A)) -> None:
+                 mask: np.ndarray | None = None, shape: tuple[int, int] = (H, A), probe: dict | None = None) -> None:
         self.name, self.value, self.mode, self.delay_s = name, value, mode, delay_s
         self.mask, self.shape = mask, shape
         self.asked: list[int] = []
+        self.answered: list[int] = []
+        #: shared by several fakes: calls in flight now and at most (concurrency without a clock)
+        self.probe = probe if probe is not None else {"now": 0, "max": 0}
 
     async def averify(self, inp: VerifierInput) -> VerifierOutput:
         self.asked.append(inp.meta["env_idx"])
-        if self.delay_s:
-            await asyncio.sleep(self.delay_s)
+        self.probe["now"] += 1
+        self.probe["max"] = max(self.probe["max"], self.probe["now"])
+        try:
+            if self.delay_s:
+                await asyncio.sleep(self.delay_s)
+        finally:
+            self.probe["now"] -= 1
+        self.answered.append(inp.meta["env_idx"])
         if self.mode == "raise":
             raise RuntimeError("verifier exploded")
         if self.mode == "abstain":
@@ -114,10 +122,10 @@ def test_verifier_ensemble_a_raising_verifier_is_a_counted_abstention():
 
 
 def test_verifier_ensemble_a_hanging_verifier_times_out_as_an_abstention():
-    env = make([FakeVerifier("slow", 1.0, delay_s=30.0)], timeout_s=0.2)
-    t0 = time.perf_counter()
+    slow = FakeVerifier("slow", 1.0, delay_s=30.0)
+    env = make([slow], timeout_s=0.2)
     _, info = env.reset(seed=0)
-    assert time.perf_counter() - t0 < 10  # guard only: the 30 s answer was not awaited
+    assert slow.asked == [0] and slow.answered == []  # asked, then cancelled: the 30 s answer was not awaited
     v = ver(info)
     assert v["fallback"].tolist() == [True] and v["num_abstentions"].tolist() == [1]
     assert "timed out after 0.2 s" in env.last_outputs[0][0].error
@@ -162,14 +170,13 @@ def test_verifier_ensemble_asks_only_the_triggered_envs():
 
 
 def test_verifier_ensemble_queries_verifiers_and_envs_concurrently():
-    vs = [FakeVerifier("a", 1.0, delay_s=0.3), FakeVerifier("b", 2.0, delay_s=0.3)]
+    probe = {"now": 0, "max": 0}
+    vs = [FakeVerifier("a", 1.0, delay_s=0.05, probe=probe), FakeVerifier("b", 2.0, delay_s=0.05, probe=probe)]
     env = make(vs, num_envs=2)
-    t0 = time.perf_counter()
     _, info = env.reset(seed=0)
-    elapsed = time.perf_counter() - t0
     assert ver(info)["num_calls"].tolist() == [2, 2]
-    assert elapsed < 0.5  # behaviour check: 4 calls of 0.3 s overlap (serial would take 1.2 s)
-    assert info["eve"]["timing"]["verify_s"] < 0.5
+    assert probe["max"] == 4  # all 2 verifiers x 2 envs in flight at once (serial calls would give 1)
+    assert probe["now"] == 0 and sorted(vs[0].answered) == sorted(vs[1].answered) == [0, 1]
 
 
 def test_verifier_ensemble_counters_reset_fully_and_partially():

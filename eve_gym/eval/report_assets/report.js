@@ -127,7 +127,7 @@
       ? el("a", { href: c.image, target: "_blank" }, el("img", { loading: "lazy", class: "sent", src: c.image, alt: `image sent to ${c.verifier}` }))
       : el("p", { class: "note", text: "no image was sent" });
     return el("div", { class: "call", "data-verifier": c.verifier },
-      img,
+      el("div", {}, img, c.image_shared ? el("p", { class: "warn", text: "this image file was written by more than one call (two processes logged this arm): it may be another call's image" }) : ""),
       el("div", { class: "callinfo" },
         el("h5", { text: `${c.verifier} · #${c.index}` }),
         el("table", { class: "kv" }, el("tbody", {},
