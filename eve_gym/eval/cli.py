@@ -245,13 +245,19 @@ class RunAborted(RuntimeError):
     """The run stopped early (too many failed episodes in a row); what was recorded is kept."""
 
 
-def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True) -> dict:
+def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, executor: str = "local",
+             ray_address: str | None = None) -> dict:
     """Runs (or resumes) ``cfg``; writes manifest first, one record per finished episode, the report.
+
+    ``executor="ray"`` runs the episodes on Ray actors (:mod:`eve_gym.eval.ray_executor`) at
+    ``ray_address`` (None: a local Ray instance); this process still writes every record.
 
     Raises:
         RunAborted: after ``cfg.max_consecutive_errors`` failed episodes in a row (the records so far
             and their report are written first, so ``--resume`` continues).
     """
+    if executor not in ("local", "ray"):
+        raise ValueError(f"`executor` must be 'local' or 'ray', got {executor!r}")
     from tqdm import tqdm
 
     from eve_gym.eval.records import RunDirectory, build_manifest, shard_episodes
@@ -301,7 +307,11 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True) -> di
 
     aborted = None
     try:
-        if cfg.workers > 1 and len(jobs) > 1:
+        if executor == "ray":
+            from eve_gym.eval.ray_executor import run_on_ray
+
+            run_on_ray(cfg, jobs, record, address=ray_address)
+        elif cfg.workers > 1 and len(jobs) > 1:
             ctx = mp.get_context("spawn")
             with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg, cfg.torch_threads)) as pool:
                 for rec in pool.imap_unordered(_job, jobs):
@@ -380,7 +390,7 @@ def main(argv: list[str] | None = None) -> None:
     except ConfigError as e:
         _fail(str(e), 2)
     try:
-        summary = run_eval(cfg, argv=["eve-eval", *argv])
+        summary = run_eval(cfg, argv=["eve-eval", *argv], executor=args.executor, ray_address=args.ray_address)
     except RunAborted as e:
         _fail(str(e), 1)
     bad = summary_errors(summary)
