@@ -58,6 +58,7 @@ class RemoteChunkPolicy:
         checkpoint_dir: None (the checkpoint is on the server); ``card``: the server's card or {}.
         stats: counters ``requests``, ``retries``, ``timeouts``, ``disconnects``, ``connect_failures``,
             ``reconnects``, ``server_restarts``, ``server_errors``.
+        last_server_timing: the ``"server_timing"`` map of the last reply (``infer_ms``), if the server sent one.
 
     Example:
         >>> from eve_gym.policies.serve import PolicyServer
@@ -76,7 +77,11 @@ class RemoteChunkPolicy:
     def __init__(self, url: str, *, timeout_s: float = 60.0, connect_timeout_s: float = 10.0,
                  max_retries: int = 3, backoff_s: float = 0.5, metadata: PolicyMetadata | None = None) -> None:
         parts = urlsplit(url)
-        if parts.scheme not in ("ws", "wss") or not parts.hostname:
+        try:
+            port = parts.port
+        except ValueError:
+            port = None
+        if parts.scheme not in ("ws", "wss") or not parts.hostname or port is None:
             raise ValueError(f"`url` must be ws://host:port or wss://host:port, got {url!r}")
         opts = {"timeout_s": timeout_s, "connect_timeout_s": connect_timeout_s, "max_retries": max_retries,
                 "backoff_s": backoff_s}
@@ -102,6 +107,7 @@ class RemoteChunkPolicy:
         self._lock = threading.RLock()
         self._server_id: str | None = None
         self.server_metadata: dict = {}
+        self.last_server_timing: dict | None = None
         self._with_retries(lambda: None, "connecting")
         meta = self.server_metadata.get(wire.META_METADATA)
         if metadata is None and not isinstance(meta, dict):
@@ -224,6 +230,7 @@ class RemoteChunkPolicy:
             raise RemotePolicyError(f"{self.url} sent an undecodable reply: {type(e).__name__}: {e}") from None
         if not isinstance(out, dict):
             raise RemotePolicyError(f"{self.url} replied with a {type(out).__name__}, not a map")
+        self.last_server_timing = out.get(wire.SERVER_TIMING)
         return out
 
     def _with_retries(self, fn, what: str):
