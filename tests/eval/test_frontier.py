@@ -1,0 +1,69 @@
+"""scripts/frontier.py: the success-vs-calls frontier, its matched random control and the issue-13 goal."""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from eve_gym.eval.records import _dumps, make_record
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "frontier.py"
+TASK = "PickCube-v1@qpos0.1"
+
+
+@pytest.fixture(scope="module")
+def frontier():
+    spec = importlib.util.spec_from_file_location("frontier", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def write_run(folder: Path, arms: dict[str, tuple[int, float]], n: int = 40, errors: dict | None = None) -> Path:
+    """Arm -> (episodes 0..k-1 succeed, verifier calls per episode), as eve-eval's episodes.jsonl."""
+    folder.mkdir(parents=True)
+    lines = []
+    for arm, (k, calls) in arms.items():
+        for i in range(n):
+            err = "RuntimeError: boom" if (errors or {}).get(arm) == i else None
+            lines.append(_dumps(make_record(arm=arm, task=TASK, episode_id=i, seed=1000 + i, success_once=i < k,
+                                            verifier_calls=int(calls), triggers=int(calls) // 2, error=err)))
+    (folder / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    return folder
+
+
+def test_frontier_pairs_arms_and_picks_the_matched_random_control(frontier, tmp_path):
+    run = write_run(tmp_path / "run", {"base": (10, 0), "always": (30, 20), "good": (28, 6),
+                                       "random0.35": (12, 7), "random0.65": (20, 13), "late": (14, 12)},
+                    errors={"good": 39})
+    table = frontier.main([str(run), "--out", str(tmp_path / "out")])
+    rows = {r["arm"]: r for r in table[TASK]}
+    good = rows["good"]
+    assert (good["k"], good["n"]) == (28, 39)  # the crashed episode is left out
+    assert good["matched_random"] == "random0.35" and rows["late"]["matched_random"] == "random0.65"
+    assert good["vs_base"]["diff"] == pytest.approx(18 / 39) and good["vs_base"]["rescued"] == 18
+    assert good["vs_random"]["rescued"] == 16 and good["vs_random"]["lost"] == 0
+    assert good["vs_random"]["p_value"] < 1e-4
+    assert good["call_share"] == pytest.approx(6 / 20) and good["gain_share"] == pytest.approx((18 / 39) / 0.5)
+    assert good["goal"] and not rows["late"]["goal"] and not rows["always"]["goal"]
+    assert rows["random0.35"]["matched_random"] is None and rows["base"]["vs_base"] is None
+    assert [r["arm"] for r in table[TASK]][0] == "base"
+    md = (tmp_path / "out" / "frontier.md").read_text()
+    assert "| `good` | 28/39 | +0.46 |" in md and "random0.35" in md
+    saved = json.loads((tmp_path / "out" / "frontier.json").read_text())
+    assert saved["tasks"][TASK][0]["arm"] == "base"
+    assert (tmp_path / "out" / "frontier.png").stat().st_size > 10_000
+    assert "random0.65" in (tmp_path / "out" / "frontier.html").read_text()
+
+
+def test_frontier_first_folder_wins_and_needs_a_base_arm(frontier, tmp_path):
+    a = write_run(tmp_path / "a", {"base": (10, 0), "always": (30, 20)})
+    b = write_run(tmp_path / "b", {"base": (40, 0), "random0.5": (20, 10)})
+    table = frontier.frontier(frontier.load([a, b]))
+    rows = {r["arm"]: r for r in table[TASK]}
+    assert rows["base"]["k"] == 10 and rows["random0.5"]["vs_base"]["diff"] == pytest.approx(0.25)
+    c = write_run(tmp_path / "c", {"always": (30, 20)})
+    with pytest.raises(SystemExit, match="no 'base' arm"):
+        frontier.frontier(frontier.load([c]))
