@@ -1,0 +1,133 @@
+"""Published numbers agree with the committed records they are generated from.
+
+Chain: ``docs/results/<run>/episodes.jsonl`` (one record per episode) -> ``summary.json``
+(:func:`eve_gym.eval.report.summarize`) -> the tables of README.md and docs/results.md
+(``scripts/tables.py``, ``scripts/results_doc.py``); ``eve_gym/checkpoints/*/card.json`` -> the card's
+README.md and the checkpoint table (``python -m eve_gym.policies.cards``). Each link is regenerated
+here and compared with what is committed. Layout (column widths) is compared with runs of spaces
+collapsed: a wider column is not a different number.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from eve_gym.eval.metrics import wilson_interval
+from eve_gym.eval.records import RunDirectory
+from eve_gym.eval.report import summarize
+from eve_gym.policies.cards import checkpoint_table
+from eve_gym.policies.factory import CHECKPOINT_DIR, available_checkpoints
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "docs" / "results"
+RUNS = sorted(p.parent.name for p in RESULTS.glob("*/episodes.jsonl"))
+README = (ROOT / "README.md").read_text(encoding="utf-8")
+RESULTS_MD = (ROOT / "docs" / "results.md").read_text(encoding="utf-8")
+
+
+def _norm(text: str) -> str:
+    return "\n".join(re.sub(r"[ \t]+", " ", line).strip() for line in text.strip().splitlines())
+
+
+def _close(a, b) -> bool:
+    if isinstance(a, float) or isinstance(b, float):
+        if a is None or b is None:  # strict JSON writes an undefined value (NaN) as null
+            return (a is None or math.isnan(a)) and (b is None or math.isnan(b))
+        return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12) or (math.isnan(a) and math.isnan(b))
+    return a == b
+
+
+def _diff(got: dict, want: dict, where: str) -> list[str]:
+    out = []
+    for key in want:
+        if isinstance(want[key], dict) and isinstance(got.get(key), dict):
+            out += _diff(got[key], want[key], f"{where}.{key}")
+        elif not _close(got.get(key), want[key]):
+            out.append(f"{where}.{key}: records give {got.get(key)!r}, summary.json has {want[key]!r}")
+    return out
+
+
+def test_published_runs_are_committed():
+    assert len(RUNS) >= 7, RUNS  # steering x2, ablations, ceilings, shifts x3
+
+
+@pytest.mark.parametrize("run", RUNS)
+def test_published_summary_is_the_summary_of_its_records(run):
+    """success (k, n, rate, Wilson), the paired statistics and the failure modes of every task and arm."""
+    folder = RESULTS / run
+    committed = json.loads((folder / "summary.json").read_text())
+    fresh = summarize(RunDirectory(folder).read_records(), base_arm=committed.get("base_arm", "base"))
+    assert set(fresh["per_task"]) == set(committed["per_task"])
+    problems = []
+    for task, arms in committed["per_task"].items():
+        assert set(fresh["per_task"][task]) == set(arms), task
+        for arm, row in arms.items():
+            for part in ("success", "paired", "failure_modes"):
+                want, got = row.get(part), fresh["per_task"][task][arm].get(part)
+                if want is None or got is None:
+                    if want != got:
+                        problems.append(f"{task}/{arm}.{part}: records give {got!r}, summary.json {want!r}")
+                    continue
+                problems += _diff(got, want, f"{task}/{arm}.{part}")
+    assert problems == []
+
+
+def _readme_table_commands(text: str) -> list[tuple[list[str], str]]:
+    """``(argv, the markdown table after the block)`` for every ``python scripts/tables.py`` line."""
+    out = []
+    for m in re.finditer(r"```bash\n(.*?)```\n(.*?)(?=\n\n[^|]|\Z)", text, re.S):
+        table = "\n".join(line for line in m.group(2).splitlines() if line.startswith("|"))
+        for line in m.group(1).splitlines():
+            if line.startswith("python scripts/tables.py"):
+                out.append((line.split()[1:], table))
+    return out
+
+
+def _run_tables(argv: list[str]) -> str:
+    proc = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return proc.stdout
+
+
+def test_readme_tables_are_regenerated_by_their_commands():
+    commands = _readme_table_commands(README)
+    assert len(commands) == 3  # Table 1, the shift x task grid, the ablations
+    for argv, table in commands:
+        assert table, f"no table follows `{' '.join(argv)}` in README.md"
+        assert _norm(_run_tables(argv)) == _norm(table), " ".join(argv)
+
+
+def test_checkpoint_table_in_readme_and_results_is_the_cards():
+    table = _norm(checkpoint_table())
+    assert table.count("\n") == 1 + len(available_checkpoints())
+    assert table in _norm(README)
+    assert table in _norm(RESULTS_MD)
+
+
+def test_results_doc_is_regenerated_by_its_script():
+    proc = subprocess.run([sys.executable, "scripts/results_doc.py"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    got, want = _norm(proc.stdout).splitlines(), _norm(RESULTS_MD).splitlines()
+    diff = [f"line {i + 1}: script {a!r} != committed {b!r}" for i, (a, b) in enumerate(zip(got, want)) if a != b]
+    assert diff == [] and len(got) == len(want), diff[:5] or (len(got), len(want))
+
+
+@pytest.mark.parametrize("name", available_checkpoints())
+def test_checkpoint_card_success_figures_agree(name):
+    """card.json's k/n, rate and Wilson interval agree with each other and with the card's README.md."""
+    folder = CHECKPOINT_DIR / name
+    e = json.loads((folder / "card.json").read_text())["eval"]
+    k, n = e["successes"], e["episodes"]
+    assert e["success_rate"] == pytest.approx(k / n)
+    lo, hi = wilson_interval(k, n)
+    assert e["wilson95"] == pytest.approx([lo, hi], abs=1e-9)
+    line = (f"- success: {k}/{n} = {k / n:.2f} (Wilson 95% [{lo:.2f}, {hi:.2f}]), seeds {e['seed']}.."
+            f"{e['seed'] + n - 1}, horizon {e['max_episode_steps']} steps")
+    assert line in (folder / "README.md").read_text().splitlines()
