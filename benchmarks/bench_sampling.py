@@ -87,7 +87,7 @@ def main() -> None:
                         help="shipped names or folders (default: PickCube-v1-diffusion and PickCube-v1-flow)")
     parser.add_argument("--num-candidates", type=int, default=40)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--threads", type=int, nargs="+", default=[1])
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     print(
