@@ -203,8 +203,10 @@ def collect_episodes(out_dir: Path, records: list[EpisodeRecord], manifest: Mapp
                     c["image"] = (rel / folder.relative_to(root) / str(c["image"])).as_posix()
             if shared:
                 logger.warning("%s: %d image files written by more than one call", folder, len(shared))
-            by_id, rest, note = _attribute(calls, recs, workers=_workers(root_manifest),
-                                           in_progress=in_progress and root == out_dir)
+            # NOTE: calls beyond the records are the running episode's only in a run never resumed; a killed
+            # episode's calls stay in the log, ahead of those of the episodes run after the resume
+            tail_ok = in_progress and root == out_dir and not (root_manifest or {}).get("resumed")
+            by_id, rest, note = _attribute(calls, recs, workers=_workers(root_manifest), in_progress=tail_ok)
             for eid, cs in by_id.items():
                 found.setdefault((arm, task, eid), {"video": None, "calls": None})["calls"] = cs
             if rest:

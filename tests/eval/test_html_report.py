@@ -130,8 +130,12 @@ def test_html_report_never_guesses_which_episode_a_call_belongs_to(tmp_path, cas
     assert len(_calls(run.out_dir, loose["cf"])["calls"]) == loose["n"]
 
 
-def test_html_report_of_a_run_in_progress(tmp_path):
+@pytest.mark.parametrize("resumed", [False, True])
+def test_html_report_of_a_run_in_progress(tmp_path, resumed):
     run = _run(tmp_path, "r", episodes=5)
+    if resumed:  # a killed episode's calls may sit before those of later episodes: no matching by order
+        m = run.read_manifest()
+        run.write_manifest({**m, "resumed": [{"argv": ["eve-eval", "--resume"], "config": m["config"]}]})
     run.append(make_record(arm="base", task="T@s", episode_id=0, seed=0))
     run.append(make_record(arm="eve", task="T@s", episode_id=0, seed=0, verifier_calls=1))
     _audit(run, "eve", [0, 1, 2])  # episode 1 of eve is running: its 2 calls are on disk, its record is not
@@ -140,6 +144,9 @@ def test_html_report_of_a_run_in_progress(tmp_path):
     assert "2 episodes recorded of 10 (run in progress or incomplete)" in page.read_text()
     assert "no Sankey image yet" in page.read_text()
     (row,) = data["groups"]["T@s|eve"]["rows"]
+    if resumed:
+        assert row["cf"] is None and data["loose"][0]["n"] == 3
+        return
     assert [c["choice"] for c in _calls(run.out_dir, row["cf"])["calls"]] == [0]
     assert data["loose"][0]["n"] == 2 and "in progress" in data["loose"][0]["note"]
 
