@@ -65,6 +65,9 @@ class EvalArgs:
     sensor_size: int | None = None
     """Render resolution of the verifier camera (default 256)."""
     policy: str | None = None
+    sampling: tuple[str, ...] | None = None
+    """Stochastic sampling of the candidates, KEY=VALUE: temperature=1.5, mix=0.5 mix_steps=3 (flow only);
+    candidate 0, the executed nominal, stays the shipped sampler's. Default: off."""
     stac_threshold: float | None = None
     num_candidates: int | None = None
     videos: int | None = None
@@ -114,7 +117,14 @@ def _resolve(args: EvalArgs):
     from eve_gym.eval.presets import ARMS, get_preset
 
     cfg = get_preset(args.preset)
-    over = {k: getattr(args, k) for k in ("tasks", "episodes", "seed", "out", "workers", "policy",
+    if args.sampling is not None:
+        from eve_gym.policies.modeling import parse_sampling
+
+        try:
+            parse_sampling(args.sampling)
+        except ValueError as e:
+            raise ConfigError(f"--sampling: {e}") from None
+    over = {k: getattr(args, k) for k in ("tasks", "episodes", "seed", "out", "workers", "policy", "sampling",
                                           "stac_threshold", "num_candidates", "videos", "max_consecutive_errors")
             if getattr(args, k) is not None}
     if args.arms is not None:

@@ -125,6 +125,9 @@ class EvalConfig:
     num_candidates: int = 40
     policy: str | None = None
     """Checkpoint name or folder; None = the task's shipped default."""
+    sampling: tuple[str, ...] = ()
+    """Stochastic sampling options of the policy, ``KEY=VALUE`` (``temperature``, ``mix``, ``mix_steps``,
+    ``keep_nominal``; eve_gym.policies.modeling.SamplingOptions); () = the shipped sampler."""
     verifier: VerifierBackendConfig = field(default_factory=VerifierBackendConfig)
     stac_threshold: float | None = None
     """None = the calibrated threshold shipped with the checkpoint (calibration.json)."""

@@ -80,6 +80,10 @@ class ArmRuntime:
 
         task, _ = get_task(task_name)
         self.policy = load_policy(cfg.policy or default_checkpoint(task.env_id))
+        if cfg.sampling:
+            from eve_gym.policies.modeling import parse_sampling
+
+            self.policy.set_sampling(**parse_sampling(cfg.sampling))
         meta = self.policy.metadata
         if meta.env_id != task.env_id:
             logger.warning("policy trained on %s evaluated on %s", meta.env_id, task.env_id)
@@ -114,6 +118,7 @@ def _f(x) -> float:
 def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = None) -> dict[str, Any]:
     """Runs one episode of ``rt``'s arm with seed ``cfg.seed + episode_id``; never raises."""
     from eve_gym.wrappers import nominal_chunk
+    from eve_gym.wrappers.verifier_ensemble import intervention_log
 
     seed = rt.cfg.seed + episode_id
     lat = {"sample_s": 0.0, "stac_s": 0.0, "verify_s": 0.0, "incorporate_s": 0.0, "env_s": 0.0, "total_s": 0.0}
@@ -149,7 +154,8 @@ def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = Non
             fallbacks=int(v["num_fallbacks"][0]) if v else 0, diverged=int(inc["num_diverged"][0]) if inc else 0,
             stac_max=_f(st["max_score"]), stac_cum=_f(st["cumulative"]), latency=lat,
             wall_s=time.perf_counter() - t0,
-            extra={"cumulative_force": _f(ep["cumulative_force"]), "threshold": rt.threshold})
+            extra={"cumulative_force": _f(ep["cumulative_force"]), "threshold": rt.threshold,
+                   **({"interventions": log} if (log := intervention_log(rt.env)) else {})})
     except Exception as e:  # noqa: BLE001 - an env or verifier failure must not end the evaluation
         lat["total_s"] = time.perf_counter() - t0
         logger.error("episode %s/%s/%d failed: %s", rt.task_name, rt.arm.name, episode_id, e)

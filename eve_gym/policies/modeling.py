@@ -17,7 +17,7 @@ from eve_gym.policies.configuration import PolicyConfig, load_config
 from eve_gym.policies.normalize import MinMaxNormalizer
 from eve_gym.policies.unet1d import ConditionalUnet1D
 
-__all__ = ["GenerativeChunkPolicy", "CheckpointError", "SamplingOptions"]
+__all__ = ["GenerativeChunkPolicy", "CheckpointError", "SamplingOptions", "parse_sampling"]
 
 logger = logging.getLogger(__name__)
 
@@ -59,6 +59,37 @@ class SamplingOptions:
     @property
     def is_default(self) -> bool:
         return self.temperature == 1.0 and (self.mix == 0.0 or self.mix_steps == 0)
+
+
+def parse_sampling(specs) -> dict:
+    """``("temperature=1.5", "mix=0.5")`` -> ``{"temperature": 1.5, "mix": 0.5}``, checked against
+    :class:`SamplingOptions`; raises ValueError naming the bad item.
+
+    Example:
+        >>> parse_sampling(["temperature=1.5", "mix_steps=3"])
+        {'temperature': 1.5, 'mix_steps': 3}
+    """
+    import dataclasses
+
+    known = {f.name: f for f in dataclasses.fields(SamplingOptions)}
+    out: dict = {}
+    for spec in specs:
+        key, sep, value = str(spec).partition("=")
+        if not sep or key not in known:
+            raise ValueError(f"expected KEY=VALUE with KEY in {sorted(known)}, got {spec!r}")
+        try:
+            if key == "keep_nominal":
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                out[key] = value.lower() in ("true", "1")
+            elif key == "mix_steps":
+                out[key] = _as_int(key, float(value))
+            else:
+                out[key] = float(value)
+        except ValueError:
+            raise ValueError(f"bad value for {key}: {value!r}") from None
+    SamplingOptions(**out)  # range checks, one line naming the field
+    return out
 
 
 def child_generator(generator: torch.Generator | None) -> torch.Generator | None:

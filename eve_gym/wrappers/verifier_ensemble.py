@@ -16,7 +16,7 @@ from eve_gym.seeding import reseed_all
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, aclose_clients
 from eve_gym.wrappers._util import reset_index, set_timing
 
-__all__ = ["VerifierEnsemble"]
+__all__ = ["VerifierEnsemble", "intervention_log"]
 
 logger = logging.getLogger(__name__)
 
@@ -42,7 +42,12 @@ class VerifierEnsemble(gym.Wrapper):
         ``reference`` (B, H, A) float (NaN where ``_reference`` is False); ``mask`` (B, H, A) bool;
         ``_reference`` (B,) bool; ``fallback`` (B,) bool; ``num_calls``, ``num_abstentions``,
         ``num_fallbacks`` (B,) long. info["eve"]["timing"]["verify_s"]. ``last_outputs``: the
-        VerifierOutputs of the last replan (attribute, for logging and videos).
+        VerifierOutputs of the last replan (attribute, for logging and videos). ``intervention_log``:
+        per env, one dict per replan at which the verifiers were asked since its reset (attribute;
+        :func:`intervention_log`): ``replan`` (0 = after reset), ``phase`` (``phase_fn`` of the
+        state; None without one), ``choice`` (verifier name -> choice label, None = abstained),
+        ``reference`` (bool; False = fallback) and ``z_nominal`` (RMS distance, env action units,
+        between the reference and candidate 0 over the reference's mask; None without reference).
     Spaces:
         unchanged.
 
@@ -70,12 +75,14 @@ class VerifierEnsemble(gym.Wrapper):
     Change logs:
         v0.1.0: added.
         v0.1.0: an answer that is not a VerifierOutput, or not (H, A), is that verifier's abstention.
+        v0.1.0: ``intervention_log`` (phase, choices, reference-to-nominal distance per intervention).
         v0.1.0: ``reset(seed=...)`` re-seeds every verifier that has ``reseed`` (eve_gym.seeding).
     """
 
     def __init__(self, env: gym.Env, verifiers: Sequence, *, context_fn: Callable,
                  weights: Mapping[str, float] | None = None, timeout_s: float = 120.0,
-                 audit=None, use_nominal_for_undefined: bool = False) -> None:
+                 audit=None, use_nominal_for_undefined: bool = False,
+                 phase_fn: Callable[[dict], str] | None = None) -> None:
         if not verifiers:
             raise ValueError("`verifiers` must name at least one verifier")
         names = [v.name for v in verifiers]
@@ -94,11 +101,17 @@ class VerifierEnsemble(gym.Wrapper):
         self.verifiers, self.names, self.weights = list(verifiers), names, weights
         self.context_fn, self.timeout_s, self.audit = context_fn, timeout_s, audit
         self.use_nominal_for_undefined = use_nominal_for_undefined
+        # NOTE: for the diagnosis log only; by default the phase an oracle verifier scores by
+        oracle = next((v.target_fn for v in self.verifiers if callable(getattr(v, "target_fn", None))), None)
+        self.phase_fn = phase_fn or (None if oracle is None else (lambda state: oracle(state)[2]))
         b = self.num_envs = int(getattr(env.unwrapped, "num_envs", 1))
         self.num_calls = torch.zeros(b, dtype=torch.long)
         self.num_abstentions = torch.zeros(b, dtype=torch.long)
         self.num_fallbacks = torch.zeros(b, dtype=torch.long)
         self.last_outputs: dict[int, list[VerifierOutput]] = {}
+        self.intervention_log: list[list[dict]] = [[] for _ in range(b)]
+        self._replan = torch.zeros(b, dtype=torch.long)
+        self._last_inputs: dict = {}
 
     def reset(self, *, seed=None, options=None):
         if seed is not None:  # every verifier's random stream is a function of the episode seed
@@ -107,6 +120,10 @@ class VerifierEnsemble(gym.Wrapper):
         idx = reset_index(options, self.num_envs)
         for t in (self.num_calls, self.num_abstentions, self.num_fallbacks):
             t[idx] = 0
+        for i in idx.tolist():
+            self.intervention_log[i] = []
+        self._replan -= 1  # NOTE: _verify counts a replan for every row; a partial reset moved only idx
+        self._replan[idx] = -1
         self._verify(info)
         return obs, info
 
@@ -147,6 +164,8 @@ class VerifierEnsemble(gym.Wrapper):
                     reference[env_i] = torch.as_tensor(ref, dtype=torch.float32)
                     mask[env_i] = torch.as_tensor(m, dtype=torch.bool)
                     has_ref[env_i] = bool(mask[env_i].any())
+                self.intervention_log[env_i].append(self._log_entry(env_i, outputs, chunks, reference, mask, has_ref))
+        self._replan += 1
         fallback = triggered & ~has_ref
         self.num_fallbacks += fallback.long()
         if bool(fallback.any()):
@@ -156,6 +175,24 @@ class VerifierEnsemble(gym.Wrapper):
                                 "num_abstentions": self.num_abstentions.clone(),
                                 "num_fallbacks": self.num_fallbacks.clone()}, writer="VerifierEnsemble")
         set_timing(info, "verify_s", time.perf_counter() - t0)
+
+    def _log_entry(self, env_i, outputs, chunks, reference, mask, has_ref) -> dict:
+        """One ``intervention_log`` entry (see the class docstring)."""
+        phase = None
+        inp = self._last_inputs.get(env_i)
+        if self.phase_fn is not None and inp is not None:
+            try:
+                phase = str(self.phase_fn(inp.state))
+            except Exception:  # noqa: BLE001 - the log must not end an evaluation
+                logger.debug("phase_fn failed for env %d", env_i, exc_info=True)
+        z_nominal = None
+        if bool(has_ref[env_i]):
+            m = mask[env_i].float()
+            d2 = ((reference[env_i].nan_to_num(0.0) - chunks[env_i, 0].float()) ** 2 * m).sum() / m.sum()
+            z_nominal = round(float(d2.sqrt()), 5)
+        return {"replan": int(self._replan[env_i]) + 1, "phase": phase,
+                "choice": {n: None if o.abstained else o.choice_label for n, o in zip(self.names, outputs)},
+                "reference": bool(has_ref[env_i]), "z_nominal": z_nominal}
 
     def _run_all(self, envs: list[int], info: dict) -> dict[int, list[VerifierOutput]]:
         shape = tuple(info["eve"][CANDIDATES]["chunks"].shape[2:])
@@ -167,6 +204,7 @@ class VerifierEnsemble(gym.Wrapper):
                 logger.exception("building the verifier input for env %d failed", env_i)
                 inputs[env_i] = None
                 inputs[f"err{env_i}"] = f"{type(e).__name__}: {e}"  # type: ignore[index]
+        self._last_inputs = inputs
 
         async def one(v, inp: VerifierInput | None, err: str | None) -> VerifierOutput:
             if inp is None:
@@ -213,3 +251,12 @@ def _checked(out, name: str, shape: tuple[int, ...], latency_s: float) -> Verifi
         return abstain(name, "error", error=f"trajectory must be {shape}, got {np.shape(out.trajectory)}",
                        latency_s=out.latency_s, raw_reply=out.raw_reply, prompt=out.prompt)
     return out
+
+
+def intervention_log(env: gym.Env, b: int = 0) -> list[dict]:
+    """Env ``b``'s per-intervention log since its last reset ([] for a stack without verifiers)."""
+    try:
+        log = env.get_wrapper_attr("intervention_log")
+    except AttributeError:
+        return []
+    return [dict(e, choice=dict(e["choice"])) for e in log[b]]

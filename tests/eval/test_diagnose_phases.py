@@ -1,0 +1,62 @@
+"""Tests for scripts/diagnose_phases.py: rescued / lost by the phase where a steered episode left its base twin."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+from eve_gym.eval.records import RunDirectory, make_record
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "diagnose_phases.py"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("diagnose_phases", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _entry(replan, phase, z, pivot="red", primitive="up"):
+    return {"replan": replan, "phase": phase, "choice": {"oracle-pivot": pivot, "oracle-primitive": primitive},
+            "reference": z is not None, "z_nominal": z}
+
+
+def _records():
+    base = [make_record(arm="base", task="T", episode_id=i, seed=i, success_once=ok)
+            for i, ok in enumerate([False, True, False, True, False])]
+    logs = [
+        [_entry(0, "pre-grasp", 0.0), _entry(1, "carry", 0.2)],        # 0: rescued, first change in carry
+        [_entry(0, "pre-grasp", 0.3), _entry(1, "carry", 0.1)],        # 1: lost, changed in pre-grasp
+        [_entry(0, "pre-grasp", None, pivot=None, primitive=None)],    # 2: failed, fallback only
+        [_entry(0, "descend", 0.05, primitive=None)],                  # 3: kept
+    ]
+    steered = [make_record(arm="always", task="T", episode_id=i, seed=i, success_once=ok,
+                           extra={"interventions": log})
+               for i, (ok, log) in enumerate(zip([True, False, False, True], logs))]
+    steered.append(make_record(arm="always", task="T", episode_id=4, seed=4, success_once=True))  # old record
+    return base + steered
+
+
+def test_outcomes_by_first_changing_phase_and_per_phase_counts():
+    d = _load().diagnose(_records())[("T", "always")]
+    assert d["episodes"] == 5 and d["no_log"] == 1
+    assert dict(d["outcomes"]["carry"]) == {"rescued": 1}
+    assert dict(d["outcomes"]["pre-grasp"]) == {"lost": 1}
+    assert dict(d["outcomes"]["descend"]) == {"kept": 1}
+    assert dict(d["outcomes"]["no change"]) == {"failed": 1}
+    pre = d["phases"]["pre-grasp"]
+    assert pre["interventions"] == 3 and pre["fallback"] == 1 and pre["changed"] == 1 and pre["with_z"] == 2
+    assert pre["abstain:oracle-pivot"] == 1 and d["phases"]["descend"]["abstain:oracle-primitive"] == 1
+    assert dict(d["ends"]["lost"]) == {"carry": 1} and dict(d["ends"]["failed"]) == {"pre-grasp": 1}
+
+
+def test_cli_reads_a_run_folder(tmp_path, capsys):
+    run = RunDirectory(tmp_path)
+    run.write_manifest({"test": True})
+    for r in _records():
+        run.append(r)
+    assert _load().main([str(tmp_path), "--json", str(tmp_path / "d.json")]) == 0
+    text = capsys.readouterr().out
+    assert "T | always vs base: 5 episodes, 1 without an intervention log" in text
+    assert (tmp_path / "d.json").is_file()
