@@ -235,7 +235,7 @@ def _table(header: Sequence[str], rows: Iterable[Sequence[str]], cls: str = "") 
     """An HTML table; cells are already-escaped HTML."""
     head = "".join(f"<th>{h}</th>" for h in header)
     body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in row) + "</tr>" for row in rows)
-    return f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+    return f'<div class="scroll"><table class="{cls}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table></div>'
 
 
 def _paired_table(summary: Mapping[str, Any]) -> str:
@@ -298,13 +298,15 @@ def _cost_benefit_svg(summary: Mapping[str, Any], task: str) -> str:
            if math.isfinite(float(e["cost"]["verifier_calls"])) and e["success"]["n"]]
     if sum(1 for _, x, _ in pts if x > 0) < 2:
         return ""
-    w, h, left, right, top, bottom = 640, 340, 56, 150, 16, 44
+    w, h, left, right, top, bottom = 760, 400, 56, 150, 16, 44
     xmax = max(x for _, x, _ in pts) * 1.08 or 1.0
     sx = lambda x: left + (w - left - right) * x / xmax
-    sy = lambda y: top + (h - top - bottom) * (1.0 - y)
+    # NOTE: the y axis starts at the lowest interval rounded down to 0.1, so close arms stay apart
+    ylo = max(0.0, math.floor(10 * min(float(s["ci_low"]) for _, _, s in pts)) / 10)
+    sy = lambda y: top + (h - top - bottom) * (1.0 - y) / (1.0 - ylo)
     out = [f'<svg class="costbenefit" viewBox="0 0 {w} {h}" width="{w}" height="{h}" role="img" '
            f'aria-label="success against verifier calls per episode, {_e(task)}">']
-    for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
+    for frac in (ylo + (1.0 - ylo) * i / 4 for i in range(5)):
         out.append(f'<line x1="{left}" x2="{w - right}" y1="{sy(frac):.1f}" y2="{sy(frac):.1f}" class="grid"/>'
                    f'<text x="{left - 6}" y="{sy(frac) + 4:.1f}" text-anchor="end">{frac:.2f}</text>')
     for i in range(5):
@@ -313,6 +315,14 @@ def _cost_benefit_svg(summary: Mapping[str, Any], task: str) -> str:
     out.append(f'<text x="{(left + w - right) / 2:.0f}" y="{h - 6}" text-anchor="middle">verifier calls per '
                f'episode</text><text transform="translate(14 {(top + h - bottom) / 2:.0f}) rotate(-90)" '
                f'text-anchor="middle">success (Wilson {100 * float(summary.get("confidence", 0.95)):g}%)</text>')
+    # the frontier: arms that no cheaper (or equally cheap) arm beats on success
+    frontier, best = [], -1.0
+    for _, x, s in sorted(pts, key=lambda p: (p[1], -float(p[2]["rate"]))):
+        if float(s["rate"]) > best:
+            frontier.append(f"{sx(x):.1f},{sy(float(s['rate'])):.1f}")
+            best = float(s["rate"])
+    out.append(f'<polyline class="frontier" points="{" ".join(frontier)}"><title>frontier: no cheaper arm '
+               "succeeds more</title></polyline>")
     for arm, x, s in sorted(pts, key=lambda p: p[1]):
         cx, cy = sx(x), sy(float(s["rate"]))
         out.append(f'<g class="pt"><title>{_e(arm)}: {s["k"]}/{s["n"]} = {float(s["rate"]):.3f} '

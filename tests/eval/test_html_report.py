@@ -179,6 +179,8 @@ def test_html_report_cost_benefit_figure_with_several_verifying_arms(tmp_path):
     (svg,) = re.findall(r'<svg class="costbenefit".*?</svg>', text, re.S)
     assert svg.count("<circle") == 3
     assert "b: 2/2 = 1.000" in svg and "8.00 calls/ep" in svg
+    (frontier,) = re.findall(r'<polyline class="frontier" points="([^"]*)"', svg)
+    assert len(frontier.split()) == 2  # base (0 calls, 0.5), then b (8 calls, 1.0); a (0.5) is no better than base
 
 
 def test_html_report_of_1000_episodes_stays_small_and_paginated(tmp_path):

@@ -90,7 +90,7 @@
     const summary = `${group.task} · ${group.arm}: ${group.rows.filter((r) => r.ok).length}/${group.rows.length} success` +
       (counts.rescued || counts.lost ? `, ${counts.rescued || 0} rescued / ${counts.lost || 0} lost` : "");
     return el("details", { class: "group", open: true, "data-group": gkey }, el("summary", { text: summary }),
-      el("div", { class: "controls" }, "show ", select, " ", prev, " ", info, " ", next), table);
+      el("div", { class: "controls" }, "show ", select, " ", prev, " ", info, " ", next), el("div", { class: "scroll" }, table));
   }
 
   const epHash = (group, row) => "#ep=" + encodeURIComponent(`${group.task}|${group.arm}|${row.id}`);
