@@ -5,7 +5,6 @@ import time
 from collections.abc import Callable, Sequence
 
 import gymnasium as gym
-import numpy as np
 import torch
 
 from eve_gym.keys import CANDIDATES, STAC, claim
@@ -21,14 +20,15 @@ from eve_gym.ops.triggers import (
     progress_stalled,
     random_trigger,
 )
+from eve_gym.seeding import derive_seed
 from eve_gym.wrappers._util import reset_index, set_timing
 
 __all__ = ["STACMonitor"]
 
 TRIGGERS = ("stac", "progress", "fixed_rate", "always", "never", "random", "first_n", "budget", "dispersion")
 BUDGET_SCORES = ("stac", "dispersion")
-#: mixed into the episode seed so the random trigger's stream is not the candidate sampler's
-_RANDOM_SALT = 0x7219_6E67
+#: the random trigger's stream name (eve_gym.seeding): not the candidate sampler's stream
+RANDOM_STREAM = "random-trigger"
 
 
 class STACMonitor(gym.Wrapper):
@@ -156,10 +156,9 @@ class STACMonitor(gym.Wrapper):
         self.budget_history: list[torch.Tensor] = []
 
     @staticmethod
-    def _random_seed(seed: int) -> int:
-        """The random trigger's seed for episode seed ``seed`` (independent of the candidates' stream)."""
-        return int(np.random.SeedSequence([int(seed) % 2**63, _RANDOM_SALT]).generate_state(1, np.uint64)[0]
-                   % 2**63)
+    def _random_seed(seed) -> int:
+        """The random trigger's seed for episode seed ``seed`` (an int or a batched reset's array)."""
+        return derive_seed(seed, RANDOM_STREAM)
 
     def reset(self, *, seed=None, options=None):
         if seed is not None:
