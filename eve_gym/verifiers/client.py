@@ -66,7 +66,7 @@ import httpx
 import numpy as np
 
 __all__ = ["API_KEY_ENV", "FAULT_KINDS", "ChatResult", "VLMClient", "VLMRequestError", "api_key_headers",
-           "encode_image", "fault_kind", "resize_for_vlm"]
+           "encode_image", "fault_kind", "redact", "resize_for_vlm"]
 
 logger = logging.getLogger(__name__)
 
@@ -80,6 +80,12 @@ def api_key_headers(env: str = API_KEY_ENV) -> dict[str, str]:
     """``{"Authorization": "Bearer <key>"}`` from the environment variable ``env``, ``{}`` when unset."""
     key = os.environ.get(env)
     return {"Authorization": f"Bearer {key}"} if key else {}
+
+
+def redact(text: str, env: str = API_KEY_ENV) -> str:
+    """``text`` with the API key (the value of ``env``) replaced by ``[REDACTED]``."""
+    key = os.environ.get(env)
+    return text.replace(key, "[REDACTED]") if key and len(key) >= 4 else text
 
 
 FAULT_KINDS = ("timeout", "connection", "http_5xx", "http_4xx", "bad_response", "empty", "oversized",
@@ -374,7 +380,7 @@ class VLMClient:
                 attempts=attempts, status=resp.status_code,
             )
         if resp.status_code != 200:
-            detail = resp.text[:300].replace("\n", " ")
+            detail = redact(resp.text[:300].replace("\n", " "), self.api_key_env)  # a server may echo headers
             msg = f"HTTP {resp.status_code} from {url}: {detail}"
             raise VLMRequestError("http", msg, endpoint=url, attempts=attempts, status=resp.status_code)
         try:
