@@ -141,6 +141,17 @@ def _check_calibration(policy, name: str, cfg) -> None:
                           f"was trained on {env_id!r}; recalibrate or pass --stac-threshold")
 
 
+def _check_trigger_options(policy, name: str, cfg) -> None:
+    """Each arm's trigger parameters resolve for this policy (e.g. a calibrated dispersion threshold)."""
+    from eve_gym.eval.calibrate import arm_trigger_options
+
+    for arm in cfg.arms:
+        try:
+            arm_trigger_options(arm, policy, cfg.num_candidates)
+        except ValueError as e:
+            raise ConfigError(f"--arms {arm.name}: {e} (policy {name!r})") from None
+
+
 def check_policies(cfg) -> None:
     """Each policy the run needs loads; its calibration matches when the run uses it."""
     from eve_gym.policies.factory import load_policy
@@ -154,6 +165,7 @@ def check_policies(cfg) -> None:
         try:
             if uses_calibrated_threshold(cfg):
                 _check_calibration(policy, name, cfg)
+            _check_trigger_options(policy, name, cfg)
         finally:
             close = getattr(policy, "close", None)
             if callable(close):

@@ -94,3 +94,26 @@ def test_arm_trigger_options_without_a_dispersion_calibration_names_the_fix(tmp_
         arm_trigger_options(ARMS["dispersion"], _Policy(tmp_path), 40)
     with pytest.raises(ValueError, match="no calibration.json beside the checkpoint"):
         arm_trigger_options(ARMS["dispersion"], _Policy(tmp_path / "missing"), 40)
+
+
+def test_preflight_refuses_a_dispersion_arm_without_a_calibrated_threshold(tmp_path):
+    import dataclasses
+    import json
+    import shutil
+
+    from eve_gym.eval.config import EvalConfig
+    from eve_gym.eval.preflight import ConfigError, check_policies
+    from eve_gym.policies.factory import default_checkpoint, load_policy
+
+    src = load_policy(default_checkpoint("PickCube-v1")).checkpoint_dir
+    ckpt = shutil.copytree(src, tmp_path / "PickCube-v1-diffusion")
+    cal = json.loads((ckpt / "calibration.json").read_text())
+    cal["thresholds"].pop("dispersion", None)
+    (ckpt / "calibration.json").write_text(json.dumps(cal))
+    cfg = EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(ARMS["base"], ARMS["random0.5"]), policy=str(ckpt))
+    check_policies(cfg)  # no dispersion arm: fine
+    with pytest.raises(ConfigError, match="--arms dispersion0.5: .*needs thresholds\\['dispersion'\\]"):
+        check_policies(dataclasses.replace(cfg, arms=(ARMS["base"], ARMS["dispersion0.5"])))
+    cal["thresholds"]["dispersion"] = 0.2
+    (ckpt / "calibration.json").write_text(json.dumps(cal))
+    check_policies(dataclasses.replace(cfg, arms=(ARMS["base"], ARMS["dispersion0.5"])))
