@@ -313,6 +313,22 @@ def test_report_of_a_real_run_renders_in_headless_chromium(tmp_path, capsys):
     assert all(src.startswith("verifier_calls/") for src, _ in harness["images"])
     assert {"ok", "repaired", "failed"} <= set(re.findall(r'<td class="status (\w+)">', html))
     assert "candidate " in html and "abstained" in html and '<pre class="prompt">' in html
+    # the same run as if two workers had run it: its calls are listed per arm, unmatched, and open alike
+    copy = tmp_path / "as_two_workers"
+    shutil.copytree(out, copy)
+    run = RunDirectory(copy)
+    manifest = run.read_manifest()
+    manifest["config"]["workers"] = 2
+    run.write_manifest(manifest)
+    loose_page = write_html_report(copy)
+    opener = '<script>addEventListener("load", () => { document.querySelector("details.loose").open = true; })</script>'
+    probe = copy / "report_probe.html"
+    probe.write_text(loose_page.read_text(encoding="utf-8").replace("<head>", "<head>" + HARNESS + opener, 1),
+                     encoding="utf-8")
+    dom = _render(browser, probe, "", tmp_path, ["--window-size=1400,40000", "--dump-dom"])
+    assert not [line for line in dom.stderr.splitlines() if ":CONSOLE" in line]
+    assert "2 worker processes" in dom.stdout
+    assert len(re.findall(r'<div class="call" data-verifier="(pivot|primitive)">', dom.stdout)) == n_calls
     shot = tmp_path / "report.png"
     proc = _render(browser, page, fragment, tmp_path, ["--window-size=1400,1100", f"--screenshot={shot}"])
     assert proc.returncode == 0 and shot.is_file() and shot.stat().st_size > 10_000, proc.stderr[-2000:]
