@@ -131,3 +131,17 @@ def test_checkpoint_card_success_figures_agree(name):
     line = (f"- success: {k}/{n} = {k / n:.2f} (Wilson 95% [{lo:.2f}, {hi:.2f}]), seeds {e['seed']}.."
             f"{e['seed'] + n - 1}, horizon {e['max_episode_steps']} steps")
     assert line in (folder / "README.md").read_text().splitlines()
+
+
+@pytest.mark.parametrize("env", ["PickCube-v1", "PushCube-v1"])
+def test_camera_shift_leaves_the_state_policies_episodes_unchanged(env):
+    """README: `cam0.05` moves only the verifiers' camera; the committed base episodes equal nominal,
+    seed by seed (outcome, length, label): a check of seeded determinism across two tasks of one run."""
+    recs = RunDirectory(RESULTS / f"shifts_{env}").read_records()
+
+    def episodes(task):
+        return {r["episode_id"]: (r["success_once"], r["length"], r["failure_label"]) for r in recs
+                if r["task"] == task and r["arm"] == "base"}
+
+    nominal, cam = episodes(env), episodes(f"{env}@cam0.05")
+    assert len(nominal) >= 30 and cam == nominal
