@@ -10,8 +10,10 @@ One replan of a steered stack costs one ``sample(obs, K)`` and, at an interventi
 * the round trip against a server whose policy returns zeros at once (transport and serialisation only);
 * msgpack encoding + decoding of one K-candidate request and reply (serialisation alone).
 
-Medians over ``--repeats`` after a warm-up; the wall times grow with other jobs' load on a shared
-machine, the overhead rows much less than the sampling rows. Well under a minute at the defaults.
+Medians over ``--repeats`` after a warm-up; in-process and remote calls are interleaved so that a
+change of load hits both. The wall times grow with other jobs' load on a shared machine; the
+overhead rows (outside the server's handler, zero policy) much less than the sampling rows. About a
+minute at the defaults on a quiet 2-core machine.
 
 Usage::
 
@@ -95,33 +97,43 @@ def main() -> None:
           f"policy {CHECKPOINT}, K={k}, B=1, median of {args.repeats}")
 
     rows: dict[str, float] = {}
-    rows["in-process sample"] = median_ms(lambda: policy.sample(obs, k, generator=g), args.repeats)
-    rows["in-process guided_sample"] = median_ms(
-        lambda: policy.guided_sample(obs, ref, guidance_scale=1.0, mask=mask, generator=g), args.repeats)
-
     procs = []
     try:
         proc, url = start([sys.executable, "-m", "eve_gym.policies.serve", "--policy", CHECKPOINT, "--port", "0",
                            "--torch-threads", "1"])
         procs.append(proc)
         remote = RemoteChunkPolicy(url)
-        server_ms: list[float] = []
-
-        def remote_sample():
-            remote.sample(obs, k, generator=g)
-            server_ms.append(remote.last_server_timing["infer_ms"])
-
-        rows["remote sample"] = median_ms(remote_sample, args.repeats)
-        rows["  of which outside the server's handler"] = rows["remote sample"] - statistics.median(server_ms[1:])
-        rows["remote guided_sample"] = median_ms(
-            lambda: remote.guided_sample(obs, ref, guidance_scale=1.0, mask=mask, generator=g), args.repeats)
+        calls = {
+            "sample": (lambda: policy.sample(obs, k, generator=g), lambda: remote.sample(obs, k, generator=g)),
+            "guided_sample": (
+                lambda: policy.guided_sample(obs, ref, guidance_scale=1.0, mask=mask, generator=g),
+                lambda: remote.guided_sample(obs, ref, guidance_scale=1.0, mask=mask, generator=g)),
+        }
+        for name, (fn_local, fn_remote) in calls.items():
+            # interleaved, so that a change of the machine's load hits both paths alike
+            fn_local(), fn_remote()
+            t_local, t_remote, outside = [], [], []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                fn_local()
+                t1 = time.perf_counter()
+                fn_remote()
+                t2 = time.perf_counter()
+                t_local.append(t1 - t0)
+                t_remote.append(t2 - t1)
+                outside.append(t2 - t1 - remote.last_server_timing["infer_ms"] / 1000.0)
+            rows[f"in-process {name}"] = 1000.0 * statistics.median(t_local)
+            rows[f"remote {name}"] = 1000.0 * statistics.median(t_remote)
+            rows[f"  paired difference (remote - in-process) {name}"] = 1000.0 * statistics.median(
+                r - t for r, t in zip(t_remote, t_local))
+            rows[f"  outside the server's handler, {name}"] = 1000.0 * statistics.median(outside)
         remote.close()
 
         proc, url = start([sys.executable, "-c", ZERO_SERVER, CHECKPOINT])
         procs.append(proc)
         zero = RemoteChunkPolicy(url)
-        rows["round trip, zero policy (sample K)"] = median_ms(lambda: zero.sample(obs, k, generator=g), args.repeats)
-        rows["round trip, zero policy (guided)"] = median_ms(
+        rows["round trip, zero policy, sample K"] = median_ms(lambda: zero.sample(obs, k, generator=g), args.repeats)
+        rows["round trip, zero policy, guided_sample"] = median_ms(
             lambda: zero.guided_sample(obs, ref, guidance_scale=1.0, mask=mask, generator=g), args.repeats)
         zero.close()
     finally:
@@ -138,15 +150,18 @@ def main() -> None:
     size = len(wire.packb(req)) + len(wire.packb(rep))
 
     base = rows["in-process sample"]
-    print(f"{'':44} {'ms':>9}")
+    print(f"{'':52} {'ms':>9}")
     for name, ms in rows.items():
-        print(f"{name:44} {ms:9.2f}")
-    over = rows["remote sample"] - base
-    print(f"per-replan overhead of the remote path (sample K={k}): {over:+.2f} ms ({100 * over / base:+.1f}% of "
-          f"in-process {base:.1f} ms); bytes on the wire per sample: {size}")
+        print(f"{name:52} {ms:9.2f}")
+    over = rows["  outside the server's handler, sample"]
+    print(f"per-replan overhead of the remote path (sample K={k}, outside the server's handler): {over:.2f} ms "
+          f"({100 * over / base:.1f}% of in-process {base:.1f} ms); zero-policy round trip "
+          f"{rows['round trip, zero policy, sample K']:.2f} ms; bytes on the wire per sample: {size}; "
+          f"load average {os.getloadavg()[0]:.1f}")
     if args.json:
         Path(args.json).write_text(json.dumps({"num_candidates": k, "repeats": args.repeats, "ms": rows,
-                                               "overhead_ms": over, "bytes": size}, indent=2))
+                                               "overhead_ms": over, "bytes": size,
+                                               "load_average": os.getloadavg()[0]}, indent=2))
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 BENCHES = ["bench_sampling.py", "bench_verifiers.py", "bench_stac.py", "calibrate_controller_gain.py",
-           "bench_steering.py", "bench_throughput.py"]
+           "bench_steering.py", "bench_throughput.py", "bench_remote.py"]
 # These write their figures to OUT/<name>.json; report.py turns them into results.json and README.md's table.
 JSON = {"bench_sampling.py", "bench_verifiers.py", "bench_steering.py", "bench_throughput.py"}
 OUT = HERE.parent / "outputs" / "bench"

@@ -239,7 +239,7 @@ class RemoteChunkPolicy:
         from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
         with self._lock:
-            attempt = 0
+            attempt, errors = 0, []
             while True:
                 stage = "connecting"
                 try:
@@ -260,9 +260,10 @@ class RemoteChunkPolicy:
                     self.stats["connect_failures" if stage == "connecting" else "disconnects"] += 1
                     err = f"{type(e).__name__} {stage}: {e}"
                 self._drop()
+                errors.append(err)
                 if attempt >= self.max_retries:
-                    raise RemotePolicyError(f"{self.url}: {err}; gave up after {attempt + 1} attempts "
-                                            f"({self.describe_stats()})")
+                    raise RemotePolicyError(f"{self.url}: {'; then '.join(errors)}; gave up after {attempt + 1} "
+                                            f"attempts ({self.describe_stats()})")
                 attempt += 1
                 self.stats["retries"] += 1
                 logger.warning("%s: %s; retry %d/%d", self.url, err, attempt, self.max_retries)
@@ -271,14 +272,19 @@ class RemoteChunkPolicy:
     def _connect(self) -> None:
         from websockets.sync.client import connect
 
+        # no keepalive pings: every request has its own timeout, and a client or server busy in C code
+        # for 20 s under load would otherwise drop a healthy connection ("keepalive ping timeout")
         ws = connect(self.url, compression=None, max_size=None, open_timeout=self.connect_timeout_s,
-                     close_timeout=1.0)
+                     close_timeout=1.0, ping_interval=None)
         try:
             first = ws.recv(timeout=self.connect_timeout_s)
         except BaseException:
             ws.close()
             raise
-        meta = wire.unpackb(first) if isinstance(first, bytes) else None
+        try:
+            meta = wire.unpackb(first) if isinstance(first, bytes) else None
+        except Exception:  # noqa: BLE001 - a garbled first frame is "no metadata"
+            meta = None
         if not isinstance(meta, dict):
             ws.close()
             raise RemotePolicyError(f"{self.url} sent no metadata map on connect (got {type(first).__name__})")

@@ -212,8 +212,9 @@ class PolicyServer:
         from websockets.asyncio.server import serve
 
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
+        # no keepalive pings (as RemoteChunkPolicy): requests carry their own timeouts on the client
         async with serve(self._handler, self.host, self.port, compression=None, max_size=None,
-                         process_request=_health_check) as server:
+                         ping_interval=None, process_request=_health_check) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
             await self._stop.wait()
