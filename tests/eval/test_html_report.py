@@ -360,3 +360,41 @@ def test_html_report_flags_image_files_that_two_processes_wrote(tmp_path):
     calls = _calls(run.out_dir, loose["cf"])["calls"]
     assert [c["index"] for c in calls] == [0, 0]
     assert [c["image_shared"] for c in calls] == [True, True]
+
+
+def test_episode_table_sorts_filters_and_paginates_in_chromium(tmp_path):
+    browser = _chromium()
+    if browser is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail("chromium is missing in CI: scripts/setup.sh installs Debian's chromium package")
+        pytest.skip("LOUD SKIP: chromium is not installed, so the episode table is NOT checked in a browser")
+    run = _run(tmp_path, "r", episodes=60)
+    for arm in ("base", "eve"):
+        for i in range(60):
+            ok = (i % 2 == 0) if arm == "base" else (i % 3 != 1)
+            run.append(make_record(arm=arm, task="T@s", episode_id=i, seed=1000 + i, success_once=ok,
+                                   latency={"total_s": float((i * 37) % 60)}))
+    page = write_html_report(run.out_dir, page_size=25)
+    act = """<script>addEventListener("load", () => {
+  const t = document.querySelector('details.group[data-group="T@s|eve"]');
+  const th = [...t.querySelectorAll("th")].find((x) => x.textContent.startsWith("latency"));
+  th.click(); th.click();  // descending
+  const first = t.querySelector("tbody tr").dataset.episode;
+  const next = [...t.querySelectorAll("button")].find((b) => b.textContent.startsWith("next"));
+  next.click(); next.click();
+  const info = t.querySelector(".pageinfo").textContent, rows = t.querySelectorAll("tbody tr").length;
+  const sel = t.querySelector("select"); sel.value = "rescued"; sel.dispatchEvent(new Event("change"));
+  const rescued = [...t.querySelectorAll("tbody tr")].map((r) => r.dataset.episode);
+  const o = document.createElement("pre"); o.id = "__act";
+  o.textContent = JSON.stringify({first, info, rows, rescued}); document.body.append(o);
+});</script>"""
+    probe = run.out_dir / "report_probe.html"
+    probe.write_text(page.read_text(encoding="utf-8").replace("<head>", "<head>" + HARNESS + act, 1), encoding="utf-8")
+    dom = _render(browser, probe, "", tmp_path, ["--dump-dom"])
+    assert not [line for line in dom.stderr.splitlines() if ":CONSOLE" in line]
+    got = json.loads(re.search(r'<pre id="__act">(.*?)</pre>', dom.stdout, re.S).group(1).replace("&quot;", '"'))
+    slowest = max(range(60), key=lambda i: ((i * 37) % 60, -i))
+    assert got["first"] == str(slowest)
+    assert got["info"] == "page 3 of 3 (60 episodes)" and got["rows"] == 10
+    # rescued: failed under base (odd i), succeeded under eve (i % 3 != 1)
+    assert sorted(map(int, got["rescued"])) == [i for i in range(60) if i % 2 == 1 and i % 3 != 1]

@@ -61,6 +61,7 @@
     const thead = el("tr", {}, ...COLUMNS.map(([key, name]) => el("th", {
       "data-key": key, tabindex: "0", text: name,
       onclick: () => { state.dir = state.key === key ? -state.dir : 1; state.key = key; draw(); },
+      onkeydown: (e) => { if (e.key === "Enter") e.target.click(); },
     })));
     const tbody = el("tbody");
     const table = el("table", { class: "episodes", "data-group": gkey }, el("thead", {}, thead), tbody);
@@ -77,6 +78,7 @@
       tbody.replaceChildren(...shown.map((r) => el("tr", {
         class: ["ep", r.mark].filter(Boolean).join(" "), "data-episode": r.id, tabindex: "0",
         onclick: () => { location.hash = epHash(group, r); },
+        onkeydown: (e) => { if (e.key === "Enter") location.hash = epHash(group, r); },
       }, ...COLUMNS.map(([key]) => el("td", {}, cell(r, key))))));
       for (const th of thead.children) {
         th.classList.toggle("sorted", th.dataset.key === state.key);
