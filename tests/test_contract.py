@@ -34,7 +34,7 @@ FAMILY: dict[str, dict[str, str]] = {
     keys.EPISODE: {"success_once": "bool", "success_at_end": "bool", "done": "bool", "return": "float",
                    "episode_len": "long", "failure_mode": "long", "_failure_mode": "bool",
                    "cumulative_force": "float", "labels": "list", "events": "list"},
-    keys.CANDIDATES: {"chunks": "float", "nominal": "long"},
+    keys.CANDIDATES: {"chunks": "float", "nominal": "long", "num_nonfinite": "long"},
     keys.STAC: {"score": "float", "_score": "bool", "cumulative": "float", "triggered": "bool",
                 "num_triggers": "long", "max_score": "float", "dispersion": "float"},
     keys.VERIFIERS: {"choice": "long", "reference": "float", "mask": "bool", "_reference": "bool",
@@ -42,7 +42,7 @@ FAMILY: dict[str, dict[str, str]] = {
                      "num_fallbacks": "long"},
     keys.INCORPORATION: {"applied": "bool", "ref_distance": "float", "nominal_distance": "float",
                          "max_abs": "float", "diverged": "bool", "num_interventions": "long",
-                         "num_diverged": "long"},
+                         "num_diverged": "long", "num_nonfinite": "long"},
 }
 WRAPPER_CLASSES = [getattr(wrappers, n) for n in wrappers.__all__ if inspect.isclass(getattr(wrappers, n))]
 

@@ -1,6 +1,7 @@
 """Samples K candidate chunks from the frozen policy at every replan, in one batched call."""
 from __future__ import annotations
 
+import logging
 import time
 
 import gymnasium as gym
@@ -10,6 +11,8 @@ from eve_gym.keys import CANDIDATES, claim
 from eve_gym.wrappers._util import reset_index, set_timing
 
 __all__ = ["CandidateSampling", "nominal_chunk"]
+
+logger = logging.getLogger(__name__)
 
 
 def nominal_chunk(info: dict) -> torch.Tensor:
@@ -32,10 +35,16 @@ class CandidateSampling(gym.Wrapper):
     A partial reset (``options["env_idx"]``) samples only the reset rows, in one call; the other
     rows keep the candidates they are acting on.
 
+    A policy fault, a candidate with a NaN or inf entry, is caught, logged and counted: it is
+    replaced by the first finite candidate of its env (so the nominal chunk is always finite), and
+    when all K are non-finite by the safe action, the centre of the policy's action bounds (no
+    motion for the delta controllers used here; zeros when the policy declares no bounds).
+
     Reads:
         ``obs_history`` (B, O, D) from ChunkExecution.
     Writes:
-        info["eve"]["candidates"]: ``chunks`` (B, K, H, A) float32; ``nominal`` (B,) long (0).
+        info["eve"]["candidates"]: ``chunks`` (B, K, H, A) float32 (finite); ``nominal`` (B,) long (0);
+        ``num_nonfinite`` (B,) long, non-finite candidates replaced this episode.
         info["eve"]["timing"]["sample_s"]: float.
     Spaces:
         unchanged.
@@ -53,6 +62,7 @@ class CandidateSampling(gym.Wrapper):
     Change logs:
         v0.1.0: added.
         v0.1.0: a partial reset resamples only the reset rows.
+        v0.1.0: non-finite candidates are replaced and counted (``num_nonfinite``).
     """
 
     def __init__(self, env: gym.Env, policy, *, num_candidates: int = 40, seed: int = 0) -> None:
@@ -68,12 +78,14 @@ class CandidateSampling(gym.Wrapper):
         self.generator = torch.Generator().manual_seed(seed)
         self.num_envs = int(getattr(env.unwrapped, "num_envs", 1))
         self.last_chunks: torch.Tensor | None = None
+        self.num_nonfinite_candidates = torch.zeros(self.num_envs, dtype=torch.long)
 
     def reset(self, *, seed=None, options=None):
         if seed is not None:
             self.generator.manual_seed(int(seed))
         obs, info = self.env.reset(seed=seed, options=options)
         idx = reset_index(options, self.num_envs)
+        self.num_nonfinite_candidates[idx] = 0
         self._sample(info, None if self.last_chunks is None or len(idx) == self.num_envs else idx)
         return obs, info
 
@@ -93,7 +105,31 @@ class CandidateSampling(gym.Wrapper):
             if len(idx):
                 new = self.policy.sample(hist[idx], self.num_candidates, generator=self.generator)
                 chunks[idx] = new.float()
+        chunks = self._finite(chunks)
         self.last_chunks = chunks
-        claim(info, CANDIDATES, {"chunks": chunks, "nominal": torch.zeros(self.num_envs, dtype=torch.long)},
+        claim(info, CANDIDATES, {"chunks": chunks, "nominal": torch.zeros(self.num_envs, dtype=torch.long),
+                                 "num_nonfinite": self.num_nonfinite_candidates.clone()},
               writer="CandidateSampling")
         set_timing(info, "sample_s", time.perf_counter() - t0)
+
+    def _finite(self, chunks: torch.Tensor) -> torch.Tensor:
+        """``chunks`` with each non-finite candidate replaced (see the class docstring), counted."""
+        bad = ~torch.isfinite(chunks).all(dim=-1).all(dim=-1)  # (B, K)
+        if not bool(bad.any()):
+            return chunks
+        chunks = chunks.clone()
+        for b in bad.any(dim=1).nonzero().reshape(-1).tolist():
+            good = (~bad[b]).nonzero().reshape(-1)
+            chunks[b, bad[b]] = chunks[b, good[0]].clone() if len(good) else self._safe_chunk(chunks.shape[2:])
+            self.num_nonfinite_candidates[b] += int(bad[b].sum())
+            logger.warning("policy fault: %d of %d candidates of env %d are NaN/inf; replaced by %s", int(bad[b].sum()),
+                           chunks.shape[1], b, "a finite candidate" if len(good) else "the safe action")
+        return chunks
+
+    def _safe_chunk(self, shape) -> torch.Tensor:
+        meta = getattr(self.policy, "metadata", None)
+        low, high = getattr(meta, "action_low", None), getattr(meta, "action_high", None)
+        if low is None or high is None:
+            return torch.zeros(tuple(shape))
+        centre = (torch.as_tensor(low, dtype=torch.float32) + torch.as_tensor(high, dtype=torch.float32)) / 2
+        return centre.expand(tuple(shape)).clone()

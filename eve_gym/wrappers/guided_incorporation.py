@@ -1,6 +1,7 @@
 """Replaces the agent's chunk with one steered toward the verifiers' reference when there is one."""
 from __future__ import annotations
 
+import logging
 import time
 
 import gymnasium as gym
@@ -13,6 +14,8 @@ from eve_gym.wrappers._util import reset_index, set_timing
 __all__ = ["GuidedIncorporation", "METHODS"]
 
 METHODS = ("guided", "average", "override", "select")
+
+logger = logging.getLogger(__name__)
 
 
 class GuidedIncorporation(gym.Wrapper):
@@ -35,14 +38,16 @@ class GuidedIncorporation(gym.Wrapper):
     z and to the nominal chunk; a sample with ``max_abs > divergence_threshold`` (normalised units;
     the demos span [-1, 1] and a sample converging to an out-of-range z reaches ~3.4) counts as
     diverged
-    (divergence is silent once the env clips actions).
+    (divergence is silent once the env clips actions). A steered chunk with a NaN or inf entry (a
+    policy fault) is caught, logged and counted in ``num_nonfinite``: that env executes its nominal
+    chunk instead, and the replan does not count as an intervention.
 
     Reads:
         info["eve"]["verifiers"]: ``reference``, ``mask``, ``_reference``; info["eve"]["candidates"].
     Writes:
         info["eve"]["incorporation"] (about the chunk just executed): ``applied`` (B,) bool;
         ``ref_distance``, ``nominal_distance``, ``max_abs`` (B,) float (NaN where not applied);
-        ``diverged`` (B,) bool; ``num_interventions``, ``num_diverged`` (B,) long.
+        ``diverged`` (B,) bool; ``num_interventions``, ``num_diverged``, ``num_nonfinite`` (B,) long.
         info["eve"]["timing"]["incorporate_s"].
     Spaces:
         unchanged.
@@ -71,6 +76,7 @@ class GuidedIncorporation(gym.Wrapper):
     Change logs:
         v0.1.0: added.
         v0.1.0: a partial reset keeps the other envs' pending references.
+        v0.1.0: a non-finite steered chunk falls back to the nominal chunk (``num_nonfinite``).
     """
 
     def __init__(self, env: gym.Env, policy, *, method: str = "guided", guidance_scale: float = 1.0,
@@ -95,6 +101,7 @@ class GuidedIncorporation(gym.Wrapper):
         b = self.num_envs = int(getattr(env.unwrapped, "num_envs", 1))
         self.num_interventions = torch.zeros(b, dtype=torch.long)
         self.num_diverged = torch.zeros(b, dtype=torch.long)
+        self.num_nonfinite_guided = torch.zeros(b, dtype=torch.long)
         self._pending: dict | None = None
 
     def reset(self, *, seed=None, options=None):
@@ -104,6 +111,7 @@ class GuidedIncorporation(gym.Wrapper):
         idx = reset_index(options, self.num_envs)
         self.num_interventions[idx] = 0
         self.num_diverged[idx] = 0
+        self.num_nonfinite_guided[idx] = 0
         self._remember(info, idx)
         claim(info, INCORPORATION, self._empty(), writer="GuidedIncorporation")
         return obs, info
@@ -118,6 +126,13 @@ class GuidedIncorporation(gym.Wrapper):
         if p is not None and bool(p["has_ref"].any()):
             idx = p["has_ref"].nonzero().reshape(-1)
             new, max_abs = self._incorporate(chunk[idx], p, idx)
+            finite = torch.isfinite(new).all(dim=-1).all(dim=-1)
+            if not bool(finite.all()):
+                bad = idx[~finite]
+                logger.warning("policy fault: the %s chunk of envs %s is NaN/inf; executing the nominal chunk",
+                               self.method, bad.tolist())
+                self.num_nonfinite_guided[bad] += 1
+                idx, new, max_abs = idx[finite], new[finite], max_abs[finite]
             rec["applied"][idx] = True
             rec["ref_distance"][idx] = masked_rms(new, p["reference"][idx], p["mask"][idx])
             rec["nominal_distance"][idx] = masked_rms(new, chunk[idx])
@@ -131,6 +146,7 @@ class GuidedIncorporation(gym.Wrapper):
         obs, reward, term, trunc, info = self.env.step(chunk)
         self._remember(info)
         rec["num_interventions"], rec["num_diverged"] = self.num_interventions.clone(), self.num_diverged.clone()
+        rec["num_nonfinite"] = self.num_nonfinite_guided.clone()
         claim(info, INCORPORATION, rec, writer="GuidedIncorporation")
         set_timing(info, "incorporate_s", t_inc)
         return obs, reward, term, trunc, info
@@ -177,4 +193,5 @@ class GuidedIncorporation(gym.Wrapper):
         return {"applied": torch.zeros(b, dtype=torch.bool), "ref_distance": nan.clone(),
                 "nominal_distance": nan.clone(), "max_abs": nan.clone(),
                 "diverged": torch.zeros(b, dtype=torch.bool),
-                "num_interventions": self.num_interventions.clone(), "num_diverged": self.num_diverged.clone()}
+                "num_interventions": self.num_interventions.clone(), "num_diverged": self.num_diverged.clone(),
+                "num_nonfinite": self.num_nonfinite_guided.clone()}
