@@ -398,3 +398,20 @@ def test_episode_table_sorts_filters_and_paginates_in_chromium(tmp_path):
     assert got["info"] == "page 3 of 3 (60 episodes)" and got["rows"] == 10
     # rescued: failed under base (odd i), succeeded under eve (i % 3 != 1)
     assert sorted(map(int, got["rescued"])) == [i for i in range(60) if i % 2 == 1 and i % 3 != 1]
+
+
+def test_eve_eval_merge_writes_the_report_of_the_merged_folder(tmp_path, capsys):
+    from eve_gym.eval.cli import main as cli_main
+
+    shards = []
+    for k in range(2):
+        run = _run(tmp_path, f"s{k}", episodes=2)
+        for arm in ("base", "eve"):
+            run.append(make_record(arm=arm, task="T@s", episode_id=k, seed=k, success_once=arm == "eve"))
+        shards.append(str(run.out_dir))
+    cli_main(["merge", *shards, "--out", str(tmp_path / "merged")])
+    page = tmp_path / "merged" / REPORT_NAME
+    assert f"report: {page.resolve()}" in capsys.readouterr().out
+    marks = [r["mark"] for r in _data(page)["groups"]["T@s|eve"]["rows"]]
+    assert marks == ["rescued", "rescued"]
+    assert 'src="sankey/T_s__base_to_eve.png"' in page.read_text()  # merge wrote the Sankey first
