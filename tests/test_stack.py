@@ -53,18 +53,10 @@ def base_env():
 
 @pytest.fixture(scope="module")
 def policy():
-    """The shipped PickCube checkpoint if there is one, else a small untrained DiffusionPolicy."""
-    from eve_gym.policies.factory import CHECKPOINT_DIR, load_policy
+    """The shipped PickCube checkpoint (tests/policies/test_checkpoints.py requires it to ship)."""
+    from eve_gym.policies.factory import load_policy
 
-    if (CHECKPOINT_DIR / "PickCube-v1-diffusion" / "config.json").is_file():
-        return load_policy("PickCube-v1-diffusion").eval()
-    from eve_gym.policies.configuration import PolicyConfig
-    from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
-
-    torch.manual_seed(0)
-    cfg = PolicyConfig(obs_dim_raw=42, obs_keep=[i for i in range(42) if not 9 <= i <= 17], action_dim=4,
-                       down_dims=[8, 16], num_inference_steps=3)
-    return DiffusionPolicy(cfg).eval()
+    return load_policy("PickCube-v1-diffusion").eval()
 
 
 @pytest.fixture
@@ -113,7 +105,8 @@ def test_make_steered_runs_the_canonical_stack_on_maniskill(base_env, policy, or
         has_ref = eve["verifiers"]["_reference"]
         ref, mask = eve["verifiers"]["reference"], eve["verifiers"]["mask"]
         assert torch.isfinite(ref[has_ref][mask[has_ref]]).all()
-        # the chunk just executed was steered: it is not the agent's chunk
+        # the chunk just executed was replaced (a guided re-sample); that guidance, not re-sampling, moves it
+        # toward the reference is test_claims.py::test_guided_steering_differs_from_resampling_at_scale_zero_...
         inc = eve["incorporation"]
         assert inc["applied"].tolist() == [True] and inc["num_interventions"].tolist() == [replan]
         executed = torch.stack(rec.actions[start:], dim=1)
