@@ -320,3 +320,30 @@ def test_summary_json_is_strict_json(tmp_path):
     summary = _strict_load((tmp_path / "summary.json").read_text())
     assert summary["per_task"]["T"]["base"]["trigger_quality"]["auroc_stac_max"] is None
     assert "NaN" not in (tmp_path / "episodes.jsonl").read_text()
+
+
+# ------------------------------------------------------------------ env faults inside an episode
+@pytest.mark.sim
+@pytest.mark.slow
+def test_an_exception_inside_an_episode_is_recorded_and_the_run_continues(tmp_path, monkeypatch):
+    import dataclasses
+
+    from eve_gym.eval.presets import ARMS
+    from eve_gym.wrappers import chunk_execution
+
+    real, calls = chunk_execution.ChunkExecution.step, []
+
+    def flaky(self, action):
+        calls.append(1)
+        if len(calls) == 3:  # mid-way through the first episode
+            raise RuntimeError("PhysX lost the cube")
+        return real(self, action)
+
+    monkeypatch.setattr(chunk_execution.ChunkExecution, "step", flaky)
+    cfg = EvalConfig(tasks=("PickCube-v1",), arms=(ARMS["base"],), episodes=2, num_candidates=4,
+                     out=str(tmp_path / "run"))
+    summary = cli.run_eval(dataclasses.replace(cfg), argv=["test"], progress=False)
+    recs = {r["episode_id"]: r for r in map(json.loads, (tmp_path / "run" / "episodes.jsonl").read_text().splitlines())}
+    assert "PhysX lost the cube" in recs[0]["error"] and recs[1]["error"] is None and recs[1]["length"] > 0
+    s = summary["per_task"]["PickCube-v1"]["base"]["success"]
+    assert (s["n"], s["errors"]) == (1, 1)
