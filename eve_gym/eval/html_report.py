@@ -488,25 +488,26 @@ def write_html_report(out_dir: str | os.PathLike[str], records: Iterable[Episode
     assets, loose = collect_episodes(out, records, manifest, in_progress=in_progress)
 
     tmp = Path(tempfile.mkdtemp(prefix=f".{ASSETS_DIR}.", dir=out))
-    os.chmod(tmp, 0o755)  # NOTE: mkdtemp makes it 0700; the folder may be served as it is
-    (tmp / "calls").mkdir()
-    payloads = [(key, a["calls"]) for key, a in assets.items() if a.get("calls")]
-    payloads += [(f"loose{m}", g["calls"]) for m, g in enumerate(loose)]
-    where = _write_call_chunks(tmp / "calls", payloads)
-    call_files = {key: ref for key, ref in where.items() if isinstance(key, tuple)}
-    data = {"groups": _episode_rows(records, base_arm, assets, call_files), "base": base_arm,
-            "pageSize": int(page_size), "assets": ASSETS_DIR,
-            "loose": [{"task": g["task"], "arm": g["arm"], "note": g["note"], "n": len(g["calls"]),
-                       "cf": where[f"loose{m}"]} for m, g in enumerate(loose)]}
+    try:
+        os.chmod(tmp, 0o755)  # NOTE: mkdtemp makes it 0700; the folder may be served as it is
+        (tmp / "calls").mkdir()
+        payloads = [(key, a["calls"]) for key, a in assets.items() if a.get("calls")]
+        payloads += [(f"loose{m}", g["calls"]) for m, g in enumerate(loose)]
+        where = _write_call_chunks(tmp / "calls", payloads)
+        call_files = {key: ref for key, ref in where.items() if isinstance(key, tuple)}
+        data = {"groups": _episode_rows(records, base_arm, assets, call_files), "base": base_arm,
+                "pageSize": int(page_size), "assets": ASSETS_DIR,
+                "loose": [{"task": g["task"], "arm": g["arm"], "note": g["note"], "n": len(g["calls"]),
+                           "cf": where[f"loose{m}"]} for m, g in enumerate(loose)]}
 
-    title = f"eve_gym report: {', '.join(summary['tasks']) or 'no episodes yet'}"
-    sections = []
-    for task in summary["tasks"]:
-        sections.append(f'<section class="task" data-task="{_e(task)}"><h2>{_e(task)}</h2>'
-                        f"{_cost_benefit_svg(summary, task)}{_sankeys(out, records, summary, task, base_arm)}"
-                        f"<details><summary>MS-HAB outcome labels</summary>{_failure_table(summary, task)}</details>"
-                        "</section>")
-    page = f"""<!DOCTYPE html>
+        title = f"eve_gym report: {', '.join(summary['tasks']) or 'no episodes yet'}"
+        sections = []
+        for task in summary["tasks"]:
+            sections.append(f'<section class="task" data-task="{_e(task)}"><h2>{_e(task)}</h2>'
+                            f"{_cost_benefit_svg(summary, task)}{_sankeys(out, records, summary, task, base_arm)}"
+                            "<details><summary>MS-HAB outcome labels</summary>"
+                            f"{_failure_table(summary, task)}</details></section>")
+        page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
 <title>{_e(title)}</title><style>{_asset("report.css")}</style></head>
 <body><header><h1>{_e(title)}</h1>{_provenance(manifest, len(records), expected)}</header>
@@ -522,10 +523,13 @@ Exact McNemar p on the discordant pairs; bold: p &lt; 0.05.</p>{_paired_table(su
 <script type="application/json" id="eve-data">{_json_for_script(data)}</script>
 <script>{_asset("report.js")}</script></body></html>
 """
-    final = out / ASSETS_DIR
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
+        final = out / ASSETS_DIR
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     path = out / REPORT_NAME
     fd, tmp_page = tempfile.mkstemp(prefix=f".{REPORT_NAME}.", dir=out)
     with os.fdopen(fd, "w", encoding="utf-8") as f:

@@ -343,6 +343,7 @@ def test_run_eval_report_failure_does_not_end_the_run(tmp_path, monkeypatch, cap
     monkeypatch.setattr(hr, "_asset", lambda name: (_ for _ in ()).throw(OSError("disk full")))
     assert hr.try_write_html_report(run.out_dir) is None
     assert "could not write report.html" in caplog.text
+    assert sorted(p.name for p in run.out_dir.iterdir()) == ["episodes.jsonl", "manifest.json"]  # no temp left
 
 
 def test_html_report_flags_image_files_that_two_processes_wrote(tmp_path):
