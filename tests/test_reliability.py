@@ -347,3 +347,42 @@ def test_an_exception_inside_an_episode_is_recorded_and_the_run_continues(tmp_pa
     assert "PhysX lost the cube" in recs[0]["error"] and recs[1]["error"] is None and recs[1]["length"] > 0
     s = summary["per_task"]["PickCube-v1"]["base"]["success"]
     assert (s["n"], s["errors"]) == (1, 1)
+
+
+# ------------------------------------------------------------------ checkpoints
+@pytest.mark.parametrize("damage, match", [
+    ("no_weights", r"is missing model\.safetensors"),
+    ("no_config", r"is missing config\.json"),
+    ("truncated", r"model\.safetensors is unreadable"),
+    ("action_dim", r"model\.safetensors does not match config\.json.*shape mismatch"),
+    ("obs_dim", r"model\.safetensors does not match config\.json.*shape mismatch"),
+])
+def test_a_damaged_checkpoint_is_a_clear_error_naming_the_file(tmp_path, damage, match, capsys, monkeypatch):
+    import shutil
+
+    from eve_gym.policies.factory import CHECKPOINT_DIR, load_policy
+    from eve_gym.policies.modeling import CheckpointError
+
+    ck = tmp_path / "ck"
+    shutil.copytree(CHECKPOINT_DIR / "PickCube-v1-diffusion", ck)
+    cfg = json.loads((ck / "config.json").read_text())
+    if damage == "no_weights":
+        (ck / "model.safetensors").unlink()
+    elif damage == "no_config":
+        (ck / "config.json").unlink()
+    elif damage == "truncated":
+        data = (ck / "model.safetensors").read_bytes()
+        (ck / "model.safetensors").write_bytes(data[: len(data) // 2])
+    elif damage == "action_dim":  # a config for another action dimension
+        cfg.update(action_dim=7, action_low=[-1.0] * 7, action_high=[1.0] * 7)
+    else:  # ... or another observation dimension
+        cfg["obs_keep"] = cfg["obs_keep"][:-3]
+    if damage in ("action_dim", "obs_dim"):
+        (ck / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match=match) as exc:
+        load_policy(str(ck))
+    assert str(ck) in str(exc.value)
+    # and eve-eval says so in one line before any env
+    line = _fails(["--tasks", "PickCube-v1", "--arms", "base", "--policy", str(ck), "--out", str(tmp_path / "o")],
+                  capsys, monkeypatch)
+    assert "--policy" in line and str(ck) in line
