@@ -17,7 +17,7 @@ import pytest
 from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.presets import ARMS
 from eve_gym.eval.records import RunDirectory, record_key
-from eve_gym.seeding import derive_seed, episode_seed, numpy_generator, reseed_all
+from eve_gym.seeding import Reseedable, derive_seed, episode_seed, numpy_generator, reseed_all
 from eve_gym.verifiers.base import VerifierInput, verify
 from eve_gym.verifiers.oracle import OracleVerifier
 
@@ -142,3 +142,22 @@ def _differences(a: dict, b: dict) -> list[str]:
         out += [f"{k[2]}: {f} {ra.get(f)!r} != {rb.get(f)!r}" for f in sorted(set(ra) | set(rb))
                 if json.dumps(ra.get(f)) != json.dumps(rb.get(f))]
     return out
+
+
+@pytest.mark.parametrize("kind", ["pivot", "primitive"])
+def test_vlm_verifiers_noise_streams_are_reseeded_per_episode(kind):
+    """The VLM verifiers' perturbation noise (Pivot's drawn points, Primitive's nudges) is per episode."""
+    from eve_gym.verifiers.pivot import PivotVerifier
+    from eve_gym.verifiers.primitive import PrimitiveVerifier
+
+    def draws(v, seed):
+        v.reseed(seed)
+        return v._rng.normal(size=4).tolist()
+
+    v = PivotVerifier(object(), seed=1) if kind == "pivot" else PrimitiveVerifier(object(), seed=1)
+    first = draws(v, 1000)
+    v._rng.normal(size=100)  # another episode's draws
+    assert draws(v, 1000) == first and draws(v, 1001) != first
+    other = PivotVerifier(object(), seed=2) if kind == "pivot" else PrimitiveVerifier(object(), seed=2)
+    assert draws(other, 1000) == first  # the construction seed does not matter once reset reseeds
+    assert isinstance(v, Reseedable)  # so VerifierEnsemble.reset reseeds it
