@@ -109,6 +109,9 @@ def test_output_folder_with_results_is_refused_unless_resume_or_overwrite(tmp_pa
     base = dict(tasks=("PickCube-v1",), arms=(ArmConfig("base", triggers=("never",)),), episodes=1, out=str(out))
     preflight(EvalConfig(**base, resume=True), check_network=False, load_policies=False)
     assert (out / "episodes.jsonl").exists()
+    with pytest.raises(ConfigError, match="--policy"):  # refused for another reason: nothing is deleted
+        preflight(EvalConfig(**base, overwrite=True, policy="no/such/policy"), check_network=False)
+    assert (out / "episodes.jsonl").exists()
     preflight(EvalConfig(**base, overwrite=True), check_network=False, load_policies=False)
     assert not (out / "episodes.jsonl").exists() and not (out / "manifest.json").exists()
     with pytest.raises(ValueError, match="resume.*overwrite"):

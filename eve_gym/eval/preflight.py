@@ -6,7 +6,7 @@ the command exits with status 2 before an env, a worker or a file exists. Checke
 
 1. tasks and shifts (``--tasks``): known env ids, shift tokens that parse and apply to the task;
 2. the output folder (``--out``): one that already holds results is refused unless
-   ``--resume`` or ``--overwrite`` (which removes those results first);
+   ``--resume`` or ``--overwrite`` (which removes those results, once every check has passed);
 3. the policy (``--policy``, or each task's shipped default) loads, and its calibration file
    (when an arm uses the calibrated STAC threshold) was made for this policy, its task and this K;
 4. a VLM arm's endpoints (``--vlm-base-url``) answer ``GET /v1/models`` and serve ``--vlm-model``.
@@ -28,7 +28,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ConfigError", "RESULT_FILES", "check_output", "check_policies", "check_tasks", "check_vlm",
+__all__ = ["ConfigError", "RESULT_FILES", "check_output", "clear_results", "check_policies", "check_tasks", "check_vlm",
            "preflight", "summary_errors", "uses_calibrated_threshold"]
 
 logger = logging.getLogger(__name__)
@@ -70,7 +70,7 @@ def _has_results(out: Path) -> list[str]:
 
 
 def check_output(cfg) -> None:
-    """Refuses an ``out`` that already holds results unless resuming; ``overwrite`` clears them."""
+    """Refuses an ``out`` that already holds results unless ``resume`` or ``overwrite``."""
     if cfg.out is None:
         return
     out = Path(cfg.out)
@@ -86,10 +86,19 @@ def check_output(cfg) -> None:
     if not cfg.overwrite:
         raise ConfigError(f"--out: {cfg.out!r} already holds results ({', '.join(found)}); "
                           "pass --resume to continue that run or --overwrite to replace it")
+
+
+def clear_results(cfg) -> None:
+    """With ``overwrite``: removes the results in ``out`` (:data:`RESULT_FILES`), after every check passed."""
+    if not cfg.overwrite or cfg.out is None:
+        return
+    out = Path(cfg.out)
+    found = _has_results(out)
     for n in found:
         p = out / n
         shutil.rmtree(p) if p.is_dir() else p.unlink()
-    logger.warning("--overwrite: removed %s from %s", ", ".join(found), cfg.out)
+    if found:
+        logger.warning("--overwrite: removed %s from %s", ", ".join(found), cfg.out)
 
 
 def uses_calibrated_threshold(cfg) -> bool:
@@ -211,6 +220,7 @@ def preflight(cfg, *, check_network: bool = True, load_policies: bool = True) ->
         check_policies(cfg)
     if check_network:
         check_vlm(cfg)
+    clear_results(cfg)  # NOTE: last, so that a run refused for another reason deletes nothing
 
 
 def summary_errors(summary: dict[str, Any]) -> list[str]:
