@@ -9,7 +9,8 @@ window after a warm-up, over the ideal min(N x J, C) / L (J = 2 verifiers per re
 machine's own ceiling is printed beside it: answers per second of compute (the lock's busy time),
 i.e. what this CPU could sustain if the server answered at once.
 
-Figure 6: resident memory after building 1, 10, 20 and 40 steered envs in the process.
+Figure 6: resident memory with 1, 10, 20 and 40 steered envs in the process, each measured after
+all of them have run for the window.
 
     python benchmarks/bench_throughput.py [--latency 8] [--concurrency 16] [--envs 1 10 20 40] [--json out.json]
 """
@@ -35,7 +36,8 @@ def main() -> None:
     p.add_argument("--concurrency", type=int, default=16, help="server concurrency C")
     p.add_argument("--envs", type=int, nargs="+", default=[1, 10, 20, 40])
     p.add_argument("--num-candidates", type=int, default=40)
-    p.add_argument("--window", type=float, default=None, help="measurement window, s (default 2 L)")
+    p.add_argument("--window", type=float, default=None,
+                   help="measurement window, s (default 2 L; twice that below 4 envs)")
     p.add_argument("--slots", type=int, default=1, help="threads computing at once")
     p.add_argument("--json", default=None)
     a = p.parse_args()
@@ -60,7 +62,6 @@ def main() -> None:
                 release_while_waiting(_verifiers(env), lock)
                 stacks.append(env)
             t_build = time.perf_counter() - t_build
-            memory[n] = rss_mb()
             pool = InFlightEnvs(stacks[:n], lock, nominal_chunk)
             t_go = time.perf_counter()
             pool.start()
@@ -68,9 +69,11 @@ def main() -> None:
                 time.sleep(0.1)
             busy0, t0 = lock.busy_s, time.perf_counter()
             server.max_in_flight = 0
-            time.sleep(window)
+            w = window if n >= 4 else 2 * window  # few envs answer in bursts of 2: a longer window
+            time.sleep(w)
             busy, t1 = lock.busy_s - busy0, time.perf_counter()
             counts = pool.stop()
+            memory[n] = rss_mb()  # every one of the n envs has run (rendered, sampled, been verified)
             answers = server.answered_between(t0, t1)
             rate = answers / (t1 - t0)
             ideal = min(2 * n, a.concurrency) / a.latency
@@ -78,7 +81,7 @@ def main() -> None:
             ceiling = answers / busy * a.slots if busy > 0 else float("inf")
             row = {"envs": n, "responses_per_s": rate, "ideal": ideal, "ratio": rate / ideal,
                    "cpu_ceiling": ceiling, "ratio_vs_min_ideal_ceiling": rate / min(ideal, ceiling),
-                   "busy_fraction": busy / window, "max_in_flight": server.max_in_flight,
+                   "busy_fraction": busy / w, "window_s": w, "max_in_flight": server.max_in_flight,
                    "warmup_s": t0 - t_go, "replans": sum(counts["replans"]), "rss_mb": memory[n],
                    "build_s": t_build, "errors": counts["errors"]}
             rows.append(row)

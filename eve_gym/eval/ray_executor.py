@@ -2,10 +2,11 @@
 
 ``eve-eval ... --executor ray [--ray-address ADDR]`` hands the job list that
 :func:`eve_gym.eval.cli.run_eval` built (already without the episodes a resumed run has recorded)
-to :func:`run_on_ray`. Each :class:`EpisodeActor` is a Ray actor holding, like a local worker
-process, one :class:`~eve_gym.eval.runner.ArmRuntime` (env + policy + steered stack) per
-(task, arm) it has been given, and runs :func:`~eve_gym.eval.runner.run_episode` on it, so the
-records are the local executor's, seeds included. Records come back to the driver, which appends
+to :func:`run_on_ray`. Each :class:`EpisodeActor` is a Ray actor that runs the local worker's
+code (``cli._job``): it holds one :class:`~eve_gym.eval.runner.ArmRuntime` (env + policy +
+steered stack) per (task, arm) it has been given and runs
+:func:`~eve_gym.eval.runner.run_episode` on it, so the records are the local executor's, seeds
+included. Records come back to the driver, which appends
 and fsyncs each one as it arrives (``record``); nothing else writes ``episodes.jsonl``.
 
 A lost actor (its process or node died, or it was killed) fails the episode it was running: the
@@ -45,7 +46,12 @@ Job = tuple[str, int, int, "str | None"]
 
 
 class EpisodeActor:
-    """Holds the arm runtimes of one worker and runs episodes on them (a Ray actor's class body).
+    """One Ray actor's body: the local worker process's code, in the actor's own process.
+
+    It runs ``eve_gym.eval.cli._init_worker`` once and ``eve_gym.eval.cli._job`` per episode, so it
+    holds one :class:`~eve_gym.eval.runner.ArmRuntime` per (task, arm) it was given, rebuilds a
+    broken one, runs :func:`~eve_gym.eval.runner.run_episode` and counts faults exactly as the
+    local executor does (each actor is a process of its own: the module's runtime cache is its own).
 
     Example:
         >>> EpisodeActor.__name__
@@ -53,12 +59,9 @@ class EpisodeActor:
     """
 
     def __init__(self, cfg, threads: int) -> None:
-        import torch
+        from eve_gym.eval import cli
 
-        torch.set_num_threads(threads)
-        logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-        self.cfg = cfg
-        self.runtimes: dict[tuple[str, int], Any] = {}
+        cli._init_worker(cfg, threads)
 
     def pid(self) -> int:
         import os
@@ -67,34 +70,9 @@ class EpisodeActor:
 
     def run(self, job: Job) -> dict[str, Any]:
         """One episode's record; never raises for env, policy or verifier failures."""
-        from eve_gym.eval.records import make_record
-        from eve_gym.eval.runner import ArmRuntime, run_episode
+        from eve_gym.eval import cli
 
-        task, arm_idx, episode_id, video = job
-        key = (task, arm_idx)
-        rt = self.runtimes.get(key)
-        if rt is None or getattr(rt, "broken", False):
-            if rt is not None:
-                try:
-                    rt.close()
-                except Exception:  # noqa: BLE001 - a broken runtime is replaced either way
-                    pass
-            try:
-                rt = self.runtimes[key] = ArmRuntime(task, self.cfg.arms[arm_idx], self.cfg, self.cfg.out)
-            except Exception as e:  # noqa: BLE001 - a broken env build is recorded, not raised
-                self.runtimes.pop(key, None)
-                return make_record(arm=self.cfg.arms[arm_idx].name, task=task, episode_id=episode_id,
-                                   seed=self.cfg.seed + episode_id,
-                                   error=f"building the arm failed: {type(e).__name__}: {e}")
-        return run_episode(rt, episode_id, video_path=video)
-
-    def close(self) -> None:
-        for rt in self.runtimes.values():
-            try:
-                rt.close()
-            except Exception:  # noqa: BLE001
-                pass
-        self.runtimes.clear()
+        return cli._job(job)
 
 
 def actor_count(*, workers: int, cluster_cpus: float, jobs: int) -> int:
