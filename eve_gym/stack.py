@@ -116,6 +116,7 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
                       action_offset=meta.action_offset, seed=seed, **dict(trigger_options or {}))
     if not verifiers:
         return env
-    env = VerifierEnsemble(env, verifiers, context_fn=make_context_fn(policy, task), weights=weights, audit=audit)
+    context_fn = task.context_fn(policy) if hasattr(task, "context_fn") else make_context_fn(policy, task)
+    env = VerifierEnsemble(env, verifiers, context_fn=context_fn, weights=weights, audit=audit)
     return GuidedIncorporation(env, policy, method=incorporation, guidance_scale=guidance_scale,
                                guidance_steps=guidance_steps, average_weight=average_weight, seed=seed)

@@ -55,15 +55,16 @@ class ArmConfig:
 
     def __post_init__(self) -> None:
         bad = [v for v in self.verifiers if v not in ("pivot", "primitive")]
-        if bad:
-            raise ValueError(f"`verifiers` must be a subset of ('pivot', 'primitive'), got {self.verifiers}")
+        if bad and self.verifiers != ("rollout",):  # ("rollout",): the privileged simulator verifier alone
+            raise ValueError(f"`verifiers` must be a subset of ('pivot', 'primitive'), or ('rollout',), got "
+                             f"{self.verifiers}")
         if not 1 <= self.num_paths <= 64:
             raise ValueError(f"`num_paths` must be in 1..64 (the VLM Pivot draws at most 7), got {self.num_paths}")
         if len(self.weights) != 2 or not all(math.isfinite(w) and w >= 0 for w in self.weights):
             raise ValueError(f"arm {self.name!r}: `weights` must be two finite numbers >= 0 (pivot, primitive), "
                              f"got {self.weights}")
         used = dict(zip(("pivot", "primitive"), self.weights))
-        if self.verifiers and sum(used[v] for v in self.verifiers) <= 0:
+        if self.verifiers and not bad and sum(used[v] for v in self.verifiers) <= 0:
             raise ValueError(f"arm {self.name!r}: `weights` {self.weights} give zero weight to its verifiers "
                              f"{self.verifiers} (weights are (pivot, primitive))")
         if self.guidance_steps is not None and self.guidance_steps < 1:

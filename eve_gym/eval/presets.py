@@ -62,6 +62,12 @@ ARMS: dict[str, ArmConfig] = {a.name: a for a in [
     # oracle best-of-K ceiling: the oracle scores all K candidates at every replan, the best is executed
     ArmConfig("ceiling", verifiers=("pivot",), weights=(1.0, 0.0), incorporation="select", triggers=("always",),
               num_paths=40),
+    # rollout best-of-K ceiling: the privileged simulator verifier executes every candidate from the saved state
+    # and the one with the highest summed reward is executed (eve_gym.verifiers.rollout; not a VLM)
+    ArmConfig("rollout_ceiling", verifiers=("rollout",), incorporation="select", triggers=("always",), num_paths=64),
+    # the rollout verifier with each incorporator that needs no denoiser (any SB3 agent: docs/any_env.md)
+    *[ArmConfig(f"rollout_{m}", verifiers=("rollout",), incorporation=m, triggers=("always",), num_paths=64)
+      for m in ("select", "override", "average")],
 ]}
 
 # The same ablations in the "verify at every replan" regime, where interventions are frequent enough to
@@ -126,6 +132,9 @@ PRESETS: dict[str, EvalConfig] = {
                            episodes=100, workers=2),
     "cost": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["always"], ARMS["fixed_rate"]),
                        episodes=100, workers=2),
+    # the worked example outside ManiSkill (docs/any_env.md): an SB3 SAC agent on Pendulum-v1, heavier pendulum
+    "pendulum": EvalConfig(tasks=("Pendulum-v1@mass1.5",), arms=(BASE, *[ARMS[f"rollout_{m}"] for m in (
+        "select", "override", "average")]), episodes=100, num_candidates=16, workers=1),
     # CI smoke: one task, two arms, two short episodes
     # (verify at every replan, so that a 1-episode run exercises every stage)
     "smoke": EvalConfig(tasks=("PickCube-v1@qpos0.2",), arms=(BASE, ARMS["always"]), episodes=2, num_candidates=8,

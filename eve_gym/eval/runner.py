@@ -43,8 +43,13 @@ def load_threshold(policy, mode: str, override: float | None, num_candidates: in
     return DEFAULT_THRESHOLDS[mode], "default (uncalibrated)"
 
 
-def _verifiers(arm: ArmConfig, cfg: EvalConfig, task, seed: int):
+def _verifiers(arm: ArmConfig, cfg: EvalConfig, task, seed: int, env=None):
     names, vs = [], []
+    if arm.verifiers == ("rollout",):  # the privileged simulator verifier, whatever the backend
+        from eve_gym.verifiers.rollout import RolloutVerifier
+
+        return [RolloutVerifier(env, num_paths=None if arm.num_paths >= cfg.num_candidates else arm.num_paths)], \
+            {"rollout": 1.0}
     if cfg.verifier.backend == "oracle":
         from eve_gym.verifiers.oracle import OracleVerifier
 
@@ -92,7 +97,7 @@ class ArmRuntime:
                                        **({"max_episode_steps": horizon} if horizon else {}))
         self.threshold, self.threshold_source = load_threshold(self.policy, arm.mode, cfg.stac_threshold,
                                                                cfg.num_candidates)
-        vs, weights = _verifiers(arm, cfg, self.task, cfg.seed)
+        vs, weights = _verifiers(arm, cfg, self.task, cfg.seed, env=env)
         audit = None
         if vs and cfg.audit and out_dir:
             from eve_gym.verifiers.audit import AuditLog

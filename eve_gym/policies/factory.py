@@ -9,7 +9,7 @@ CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 
 #: task -> shipped checkpoint used when none is named.
 DEFAULTS = {"PickCube-v1": "PickCube-v1-diffusion", "PushCube-v1": "PushCube-v1-diffusion",
-            "StackCube-v1": "StackCube-v1-diffusion"}
+            "StackCube-v1": "StackCube-v1-diffusion", "Pendulum-v1": "Pendulum-v1-sac"}
 
 
 def available_checkpoints() -> list[str]:
@@ -44,4 +44,8 @@ def load_policy(name_or_path: str):
     if not path.is_dir():
         raise CheckpointError(f"no checkpoint {name_or_path!r}: not a folder, and not among the shipped "
                               f"checkpoints {available_checkpoints()}")
+    if '"type": "sb3"' in (path / "config.json").read_text() if (path / "config.json").is_file() else False:
+        from eve_gym.policies.sb3 import load_sb3_policy  # an SB3 agent saved as safetensors + JSON
+
+        return load_sb3_policy(path)
     return GenerativeChunkPolicy.from_pretrained(path)

@@ -16,7 +16,7 @@ from stable_baselines3.common.distributions import (
 
 from eve_gym.policies.base import PolicyMetadata
 
-__all__ = ["SB3ChunkPolicy"]
+__all__ = ["SB3ChunkPolicy", "load_sb3_checkpoint", "load_sb3_policy", "save_sb3_checkpoint"]
 
 MODES = ("hold", "iid")
 
@@ -217,3 +217,103 @@ class SB3ChunkPolicy:
         return torch.randn(
             shape, generator=generator, device=generator.device if generator is not None else device
         )
+
+
+ALGORITHMS = ("SAC", "PPO", "A2C")
+
+
+class _SpacesEnv:
+    """The two spaces an SB3 algorithm needs to build its policy (never stepped)."""
+
+    def __init__(self, observation_space: spaces.Box, action_space: spaces.Box) -> None:
+        import gymnasium as gym
+
+        class _Env(gym.Env):
+            def reset(self, *, seed=None, options=None):
+                return observation_space.sample(), {}
+
+            def step(self, action):  # pragma: no cover - never called
+                raise RuntimeError("a spaces-only env is never stepped")
+
+        self.env = _Env()
+        self.env.observation_space, self.env.action_space = observation_space, action_space
+
+
+def _box_json(box: spaces.Box) -> dict:
+    return {"shape": list(box.shape), "low": box.low.ravel().tolist(), "high": box.high.ravel().tolist()}
+
+
+def _box(d: dict) -> spaces.Box:
+    shape = tuple(d["shape"])
+    return spaces.Box(np.asarray(d["low"], np.float32).reshape(shape), np.asarray(d["high"], np.float32).reshape(shape),
+                      dtype=np.float32)
+
+
+def save_sb3_checkpoint(model: BaseAlgorithm, folder, *, env_id: str, extra: dict | None = None) -> None:
+    """Saves ``model.policy``'s tensors as ``model.safetensors`` and how to rebuild it as ``config.json``.
+
+    Never pickles: SB3's own ``model.save`` writes a zip of pickles, which this project does not ship.
+    Only the policy is saved (no replay buffer, no optimiser state): enough to act, not to resume training.
+    """
+    import json
+    from pathlib import Path
+
+    from safetensors.torch import save_file
+
+    algo = type(model).__name__
+    if algo not in ALGORITHMS:
+        raise TypeError(f"`model` must be one of {ALGORITHMS}, got {algo}")
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in model.policy.state_dict().items()}
+    save_file(state, str(out / "model.safetensors"))
+    kwargs = {k: v for k, v in model.policy_kwargs.items() if k in ("net_arch", "log_std_init", "n_critics")}
+    cfg = {"type": "sb3", "algorithm": algo, "env_id": env_id, "policy_kwargs": kwargs,
+           "observation_space": _box_json(model.observation_space), "action_space": _box_json(model.action_space),
+           **(extra or {})}
+    (out / "config.json").write_text(json.dumps(cfg, indent=2) + "\n")
+
+
+def load_sb3_checkpoint(folder) -> BaseAlgorithm:
+    """Rebuilds the SB3 model saved by :func:`save_sb3_checkpoint` (policy weights only, on CPU).
+
+    Raises:
+        ValueError: the config names an unknown algorithm or the weights do not match it.
+    """
+    import json
+    from pathlib import Path
+
+    import stable_baselines3
+    from safetensors.torch import load_file
+
+    path = Path(folder)
+    cfg = json.loads((path / "config.json").read_text())
+    algo = cfg.get("algorithm")
+    if cfg.get("type") != "sb3" or algo not in ALGORITHMS:
+        raise ValueError(f"{path / 'config.json'}: `algorithm` must be one of {ALGORITHMS}, got {algo!r}")
+    env = _SpacesEnv(_box(cfg["observation_space"]), _box(cfg["action_space"])).env
+    extra = {"buffer_size": 1, "learning_starts": 0} if algo == "SAC" else {}
+    model = getattr(stable_baselines3, algo)("MlpPolicy", env, policy_kwargs=cfg.get("policy_kwargs") or None,
+                                             device="cpu", **extra)
+    try:
+        model.policy.load_state_dict(load_file(str(path / "model.safetensors")))
+    except RuntimeError as e:
+        raise ValueError(f"{path / 'model.safetensors'} does not match a {algo} policy with "
+                         f"{cfg.get('policy_kwargs')}: {e}") from None
+    model.policy.set_training_mode(False)
+    return model
+
+
+def load_sb3_policy(folder, *, chunk_size: int = 4, n_action_steps: int = 2, mode: Literal["hold", "iid"] = "hold"):
+    """An :class:`SB3ChunkPolicy` around the checkpoint in ``folder`` (chunk settings from its config)."""
+    import json
+    from pathlib import Path
+
+    cfg = json.loads((Path(folder) / "config.json").read_text())
+    chunk = cfg.get("chunk", {})
+    policy = SB3ChunkPolicy(load_sb3_checkpoint(folder), chunk_size=int(chunk.get("chunk_size", chunk_size)),
+                            n_action_steps=int(chunk.get("n_action_steps", n_action_steps)),
+                            mode=chunk.get("mode", mode), control_mode="default", env_id=cfg["env_id"],
+                            gripper_index=None)
+    policy.checkpoint_dir = str(folder)
+    return policy

@@ -231,8 +231,11 @@ def get_task(name: str) -> tuple[TaskAdapter, dict]:
         >>> task.horizon, shift
         (150, {'robot_init_qpos_noise': 0.2})
     """
+    from eve_gym.tasks.gym_tasks import get_gym_task, is_gym_task
     from eve_gym.tasks.shifts import parse_shift
 
+    if is_gym_task(name):  # a plain Gymnasium task (Pendulum-v1, ...): eve_gym.tasks.gym_tasks
+        return get_gym_task(name)  # type: ignore[return-value]
     env_id, _, shift_name = name.partition("@")
     if env_id not in TASKS:
         raise KeyError(f"unknown task {env_id!r}; known: {sorted(TASKS)}")
@@ -244,8 +247,11 @@ def make_task_env(name: str, control_mode: str, **kwargs) -> tuple[TaskAdapter, 
     kwargs and wrappers. ``kwargs`` go to :func:`eve_gym.envs.make_env` (``render_mode``,
     ``sensor_size``, ...). Returns ``(task, env)``."""
     from eve_gym.envs import make_env
+    from eve_gym.tasks.gym_tasks import is_gym_task, make_gym_task_env
     from eve_gym.tasks.shifts import apply_shift, env_kwargs, sized_env_id
 
+    if is_gym_task(name):  # a plain Gymnasium env as a BatchedEnv; ManiSkill-only kwargs are ignored
+        return make_gym_task_env(name, max_episode_steps=kwargs.get("max_episode_steps"))  # type: ignore[return-value]
     task, shift = get_task(name)
     env_id = sized_env_id(task.env_id, shift["object_scale"]) if "object_scale" in shift else task.env_id
     env = make_env(env_id, control_mode=control_mode, max_episode_steps=task.horizon,
