@@ -49,6 +49,9 @@ def _fails(argv: list[str], capsys, monkeypatch) -> str:
     (["--sensor-size", "0"], "--sensor-size", "0"),
     (["--preset", "nosuchpreset"], "--preset", "nosuchpreset"),
     (["--tasks", "PickCube-v1", "--arms", "base", "--policy", "no/such/checkpoint"], "--policy", "no/such/checkpoint"),
+    # a policy whose config.json is for another observation size (trained on PushCube-v1)
+    (["--tasks", "PickCube-v1", "--arms", "base", "--policy", "PushCube-v1-diffusion"], "--policy",
+     "observation dim 35 (the task gives 42)"),
     # a threshold file made for another K (the shipped calibration is K = 40; ensemble uses STAC)
     (["--tasks", "PickCube-v1", "--arms", "base", "ensemble", "--num-candidates", "8"], "--num-candidates", "K=40"),
 ])

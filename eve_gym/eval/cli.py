@@ -56,7 +56,8 @@ class EvalArgs:
     shard_id: int = 0
     num_shards: int = 1
     verifiers: str | None = None
-    """Verifier backend: "oracle" (privileged state, offline) or "vlm" (OpenAI-compatible server)."""
+    """Verifier backend: "oracle" (privileged state, offline), "vlm" (OpenAI-compatible server) or
+    "pixel" (the image-only verifier, started on loopback, asked through the VLM path)."""
     vlm_base_url: tuple[str, ...] | None = None
     vlm_model: str | None = None
     vlm_timeout_s: float | None = None

@@ -83,8 +83,9 @@ class ArmConfig:
 class VerifierBackendConfig:
     """Which verifiers answer: the privileged-state oracle (offline default) or a VLM server."""
 
-    backend: Literal["oracle", "vlm"] = "oracle"
-    """"oracle" reads simulator state (no VLM); "vlm" asks an OpenAI-compatible server (vLLM)."""
+    backend: Literal["oracle", "vlm", "pixel"] = "oracle"
+    """"oracle" reads simulator state (no VLM); "vlm" asks an OpenAI-compatible server (vLLM);
+    "pixel" starts the image-only verifier server on loopback and asks it through the VLM path."""
     vlm_base_url: tuple[str, ...] = ("http://127.0.0.1:8000/v1",)
     """One or more OpenAI-compatible endpoints (least-loaded routing)."""
     vlm_model: str = "Qwen/Qwen2.5-VL-72B-Instruct"
@@ -96,8 +97,8 @@ class VerifierBackendConfig:
     """Render resolution of the verifier camera."""
 
     def __post_init__(self) -> None:
-        if self.backend not in ("oracle", "vlm"):
-            raise ValueError(f"`verifiers` must be 'oracle' or 'vlm', got {self.backend!r}")
+        if self.backend not in ("oracle", "vlm", "pixel"):
+            raise ValueError(f"`verifiers` must be 'oracle', 'vlm' or 'pixel', got {self.backend!r}")
         if not self.vlm_base_url or not all(u.startswith(("http://", "https://")) for u in self.vlm_base_url):
             raise ValueError(f"`vlm_base_url` must be http(s):// URLs, got {list(self.vlm_base_url)}")
         if not self.vlm_model:

@@ -161,8 +161,37 @@ def _check_trigger_options(policy, name: str, cfg) -> None:
             raise ConfigError(f"--arms {arm.name}: {e} (policy {name!r})") from None
 
 
+def _check_dims(policy, name: str, tasks: list[str]) -> None:
+    """A policy trained on another task must match the task's observation and action sizes.
+
+    The sizes a task gives are read from its shipped checkpoint's ``config.json`` (no env is built);
+    a task without one is not checked here.
+    """
+    from eve_gym.policies.configuration import load_config
+    from eve_gym.policies.factory import CHECKPOINT_DIR, DEFAULTS
+    from eve_gym.tasks.adapters import get_task
+
+    meta, config = getattr(policy, "metadata", None), getattr(policy, "config", None)
+    if meta is None or config is None:
+        return
+    for t in tasks:
+        env_id = get_task(t)[0].env_id
+        ref_path = CHECKPOINT_DIR / DEFAULTS.get(env_id, "") / "config.json"
+        if env_id == meta.env_id or env_id not in DEFAULTS or not ref_path.is_file():
+            continue
+        ref = load_config(ref_path)
+        if ref.control_mode != meta.control_mode:
+            continue  # another controller: its own action space, not comparable here
+        got = {"observation dim": config.obs_dim_raw, "action dim": meta.action_dim}
+        want = {"observation dim": ref.obs_dim_raw, "action dim": ref.action_dim}
+        bad = [f"{k} {got[k]} (the task gives {want[k]})" for k in got if got[k] != want[k]]
+        if bad:
+            raise ConfigError(f"--policy {name!r}: its config.json (trained on {meta.env_id}) has "
+                              f"{', '.join(bad)} for task {t!r}")
+
+
 def check_policies(cfg) -> None:
-    """Each policy the run needs loads; its calibration matches when the run uses it."""
+    """Each policy the run needs loads, fits its tasks' sizes, and its calibration matches when used."""
     from eve_gym.policies.factory import load_policy
 
     for name, tasks in _policy_names(cfg).items():
@@ -172,6 +201,7 @@ def check_policies(cfg) -> None:
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise ConfigError(f"--policy {name!r} cannot be loaded (for {', '.join(tasks)}): {msg}") from None
         try:
+            _check_dims(policy, name, tasks)
             if uses_calibrated_threshold(cfg):
                 _check_calibration(policy, name, cfg)
             _check_trigger_options(policy, name, cfg)

@@ -400,7 +400,9 @@ def write_report(
 
     Files, under ``out_dir``:
 
-    * ``summary.json``: :func:`summarize` (layout in the module docstring).
+    * ``summary.json``: :func:`summarize` (layout in the module docstring), plus ``legibility``:
+      task -> arm -> verifier -> what its prompt images carried
+      (:func:`eve_gym.verifiers.legibility.legibility_by_arm`; arms with image calls only).
     * ``summary.txt``: :func:`format_table`, a blank line, :func:`failure_mode_table`.
     * ``sankey/<task>__<base_arm>_to_<arm>.html`` and ``.png``: the outcome labels of each paired
       episode under the base arm and under each steered arm (:mod:`eve_gym.eval.sankey`); only for
@@ -416,6 +418,9 @@ def write_report(
     run = RunDirectory(out_dir)
     records = run.read_records() if records is None else list(records)
     summary = summarize(records, base_arm=base_arm)
+    from eve_gym.verifiers.legibility import legibility_by_arm  # per-arm prompt-image legibility (audit logs)
+
+    summary["legibility"] = legibility_by_arm(run.out_dir, summary["tasks"])
     run.write_summary(summary)
     text = format_table(summary) + "\n\n" + failure_mode_table(summary) + "\n"
     (run.out_dir / "summary.txt").write_text(text, encoding="utf-8")

@@ -63,8 +63,13 @@ def _verifiers(arm: ArmConfig, cfg: EvalConfig, task, seed: int, env=None):
         from eve_gym.verifiers.primitive import PrimitiveVerifier
 
         v = cfg.verifier
+        urls, model = list(v.vlm_base_url), v.vlm_model
+        if v.backend == "pixel":  # the image-only verifier on loopback, one per worker process
+            from eve_gym.testing.pixel_server import MODEL, shared_server
+
+            urls, model = [shared_server().base_url], MODEL
         for kind in arm.verifiers:
-            client = VLMClient(list(v.vlm_base_url), v.vlm_model, timeout_s=v.vlm_timeout_s,
+            client = VLMClient(urls, model, timeout_s=v.vlm_timeout_s,
                                max_concurrency=v.vlm_max_concurrency, image_size=v.image_size)
             vs.append(PivotVerifier(client, num_paths=arm.num_paths, camera=task.camera, seed=seed)
                       if kind == "pivot" else PrimitiveVerifier(client, camera=task.camera, seed=seed))

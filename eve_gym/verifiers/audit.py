@@ -17,6 +17,8 @@ Files under `out_dir`:
     - `prompt` (str | null): the prompt text as sent.
     - `raw_reply` (str): the reply text as received.
     - `image` (str | null): path of the image-as-sent PNG relative to `out_dir`, null if none.
+    - `legibility` (object | null): what the image carried (path lengths and separations in px,
+      visible fractions, named objects in frame; `eve_gym.ops.legibility`), null if not measured.
     - `meta` (object): the caller's `inp_meta` (env_idx, episode_id, step, task, ...); numpy
       values become lists or numbers, anything else not JSON-serialisable becomes its `str`.
 
@@ -151,6 +153,7 @@ class AuditLog:
                 "prompt": output.prompt,
                 "raw_reply": output.raw_reply,
                 "image": image_rel,
+                "legibility": _jsonable(getattr(output, "legibility", None)),
                 "meta": _jsonable(inp_meta or {}),
             }
             line = self._scrub(json.dumps(entry, ensure_ascii=False))

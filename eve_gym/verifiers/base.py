@@ -80,6 +80,12 @@ class VerifierInput:
             `PrimitiveMapper`. None when the env offers none.
         state: privileged simulator state. ONLY the oracle verifier may read it.
         history: past frames, oldest first, each camera name -> (H, W, 3) uint8 image.
+        depth: camera name -> (H, W) float32 camera depth in metres of `images[camera]` (inf where
+            nothing was rendered), for the legibility occlusion test; empty when not rendered.
+        landmarks: the objects and goal the instruction names, name -> {"pos": (3,) world,
+            "radius": m, "kind": "object" | "goal", "drawn": bool (the image must draw it: the
+            scene hides it from cameras)}. Used to draw hidden goals and to measure whether every
+            named thing is in the frame; never to decide.
         meta: bookkeeping copied into the audit log: env_idx, episode_id, step, task, and
             optionally chunk_size (the horizon H when `candidates` is None).
 
@@ -111,6 +117,8 @@ class VerifierInput:
     state: dict[str, Any] = field(default_factory=dict)
     history: list[dict[str, np.ndarray]] = field(default_factory=list)
     meta: dict[str, Any] = field(default_factory=dict)
+    depth: dict[str, np.ndarray] = field(default_factory=dict)
+    landmarks: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 @dataclass
@@ -132,6 +140,8 @@ class VerifierOutput:
         error: what went wrong, None on success and on a deliberate "none".
         prompt: the prompt text as sent.
         image_sent: (H, W, 3) uint8, the current image with overlays, before client resizing.
+        legibility: what the image carries (`eve_gym.ops.legibility.legibility`: path lengths and
+            separations in pixels, visible fractions, named objects in frame), None if not measured.
 
     Example:
         >>> import numpy as np
@@ -155,6 +165,7 @@ class VerifierOutput:
     error: str | None = None
     prompt: str | None = None
     image_sent: np.ndarray | None = None
+    legibility: dict[str, Any] | None = None
 
     @property
     def abstained(self) -> bool:

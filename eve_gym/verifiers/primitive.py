@@ -46,13 +46,25 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
+from eve_gym.ops.legibility import legibility
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, ask_json, timed
 from eve_gym.verifiers.parsing import validate_choice
-from eve_gym.verifiers.pivot import project_points
+from eve_gym.verifiers.pivot import (
+    GOAL_RGB,
+    PALETTE,
+    draw_label,
+    draw_landmarks,
+    draw_start,
+    marker_radius,
+    project_points,
+    project_with_depth,
+    scene_note,
+)
 
 __all__ = [
     "MOBILE_OPTIONS",
     "PRIMITIVES",
+    "PRIMITIVE_MARKS",
     "PrimitiveVerifier",
     "build_primitive_prompt",
     "camera_horizontal_axes",
@@ -60,6 +72,7 @@ __all__ = [
     "mobile_choice",
     "primitive_displacement",
     "primitive_schema",
+    "render_primitive_image",
 ]
 
 PRIMITIVES: dict[str, str] = {
@@ -72,6 +85,21 @@ PRIMITIVES: dict[str, str] = {
     "Gripper Open": "open the gripper fingers",
     "Gripper Close": "close the gripper fingers",
 }
+PRIMITIVE_MARKS: dict[str, tuple[str, tuple[int, int, int], str]] = {
+    "Nudge Left": ("blue", PALETTE["blue"], "L"),
+    "Nudge Right": ("magenta", PALETTE["magenta"], "R"),
+    "Nudge Up": ("yellow", PALETTE["yellow"], "U"),
+    "Nudge Down": ("cyan", PALETTE["cyan"], "D"),
+    "Nudge Forward": ("orange", PALETTE["orange"], "F"),
+    "Retreat": ("purple", (150, 70, 255), "B"),
+}
+"""How each motion primitive is drawn: (colour name, RGB, letter in its end disc). A line from the
+gripper to where the primitive would take it (registered: the displacement projected through the
+same camera), ending in a disc with the letter."""
+CONTEXT_SUFFIX = ":context"
+"""``inp.images[camera + CONTEXT_SUFFIX]``, when present, is the camera framed on the gripper's
+reach and the named objects (`eve_gym.tasks.adapters`); the Primitive verifier draws on it and
+defines its directions in it."""
 _SIGNS = (-1, 0, 1, None)
 MOBILE_OPTIONS: dict[str, tuple[int | None, ...]] = {"move": _SIGNS, "rotate": _SIGNS, "grip": (-1, 1, None)}
 _UP = np.array([0.0, 0.0, 1.0])
@@ -163,9 +191,70 @@ def mark_goal(image: np.ndarray, goal_px: np.ndarray) -> np.ndarray | None:
     out = np.ascontiguousarray(image.copy())
     c, r = tuple(int(v) for v in np.round(goal_px)), max(4, round(min(h, w) / 25))
     cv2.circle(out, c, r + 1, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.circle(out, c, r, (0, 255, 0), 2, cv2.LINE_AA)
-    cv2.drawMarker(out, c, (0, 255, 0), cv2.MARKER_CROSS, r, 1, cv2.LINE_AA)
+    cv2.circle(out, c, r, GOAL_RGB, 2, cv2.LINE_AA)
+    cv2.drawMarker(out, c, GOAL_RGB, cv2.MARKER_CROSS, r, 1, cv2.LINE_AA)
     return out
+
+
+def render_primitive_image(
+    inp: VerifierInput,
+    *,
+    camera: str = "base_camera",
+    magnitude_m: float = 0.05,
+    mark: bool = True,
+    directions: bool = True,
+) -> tuple[np.ndarray, dict[str, Any], str, bool]:
+    """The Primitive prompt image: goal marker, the primitives' directions from the gripper, measured.
+
+    Args:
+        inp: needs `images[camera]`, `camera_params[camera]` and `tcp_pose`.
+        camera: the camera the primitives' directions are defined in.
+        magnitude_m: nudge length; each direction is drawn as the projection of tcp -> tcp + nudge.
+        mark: draw hidden goals (`inp.landmarks` with "drawn"), or `inp.goal_pos` when there are
+            no landmarks.
+        directions: draw the six nudges (`PRIMITIVE_MARKS`) and the gripper's dot.
+
+    Returns:
+        (image, legibility of the drawn directions (`eve_gym.ops.legibility.legibility`), the
+        goal note for the prompt ("" when nothing was marked), whether directions were drawn).
+    """
+    params = inp.camera_params[camera]
+    image, note, named = inp.images[camera], "", {}
+    if mark and inp.landmarks:
+        image, named = draw_landmarks(image, inp, params)
+        h, w = image.shape[:2]
+        inside = {n: bool(np.isfinite(p).all() and 0 <= p[0] < w and 0 <= p[1] < h) for n, p in named.items()}
+        note = scene_note(inp, inside)
+    elif mark and inp.goal_pos is not None:
+        px = project_points(np.asarray(inp.goal_pos)[None], params["intrinsic_cv"], params["extrinsic_cv"])[0]
+        drawn = mark_goal(image, px)
+        if drawn is not None:
+            image, note = drawn, " The goal location is marked with a green ring and cross."
+    tcp = np.asarray(inp.tcp_pose, np.float64)[:3]
+    lines, depths = [], []
+    for name in PRIMITIVE_MARKS:
+        disp, _ = primitive_displacement(name, params["extrinsic_cv"], magnitude_m)
+        px, d = project_with_depth(np.stack([tcp, tcp + disp]), params)
+        lines.append(px)
+        depths.append(d)
+    if directions:
+        image = np.ascontiguousarray(image.copy())
+        size = min(image.shape[:2])
+        width, radius = max(1, round(size / 170)), marker_radius(size)
+        for px, (_, rgb, _) in zip(lines, PRIMITIVE_MARKS.values()):
+            if np.isfinite(px).all():
+                a, b = (tuple(int(v) for v in np.round(np.clip(q, -4 * size, 5 * size))) for q in px)
+                cv2.line(image, a, b, (255, 255, 255), width + 2, cv2.LINE_AA)
+                cv2.line(image, a, b, rgb, width, cv2.LINE_AA)
+        for px, (_, rgb, letter) in zip(lines, PRIMITIVE_MARKS.values()):
+            if np.isfinite(px).all():
+                draw_label(image, tuple(int(v) for v in np.round(np.clip(px[1], -4 * size, 5 * size))), letter,
+                           rgb, radius)
+        if np.isfinite(lines[0][0]).all():
+            draw_start(image, tuple(int(v) for v in np.round(lines[0][0])), radius)
+    leg = legibility(lines, size=image.shape[:2], point_depths=depths,
+                     depth_image=(inp.depth or {}).get(camera), named_px=named)
+    return image, leg, note, directions
 
 
 def _object(props: dict[str, Any]) -> dict[str, Any]:
@@ -198,19 +287,33 @@ def build_primitive_prompt(
     goal_marked: bool = False,
     num_history: int = 0,
     template: str | None = None,
+    goal_note: str | None = None,
+    directions_drawn: bool = False,
 ) -> str:
-    """Fill the "arm" or "mobile" section of `prompts/primitive.txt` (`string.Template` syntax)."""
+    """Fill the "arm" or "mobile" section of `prompts/primitive.txt` (`string.Template` syntax).
+
+    `goal_note` replaces the default sentence for a marked goal; `directions_drawn` says that the
+    image shows each primitive's direction (`PRIMITIVE_MARKS`).
+    """
     images = "You are given one image, the current view."
     if num_history:
         images = f"You are given {num_history + 1} images from the same camera, oldest first; "
         images += "the last one is the current view."
     goal = " The goal location is marked with a green ring and cross." if goal_marked else ""
+    if goal_note is not None:
+        goal = goal_note
+    arrows = ""
+    if directions_drawn:
+        arrows = (" Each motion primitive is drawn from the gripper (the black dot with a white rim) as a line to "
+                  "where it would move the gripper, ending in a lettered disc: "
+                  + ", ".join(f'{letter} = "{n}" ({c})' for n, (c, _, letter) in PRIMITIVE_MARKS.items()) + ".")
     options = [*PRIMITIVES, "none"]
     return Template(template or _template(style)).substitute(
         instruction=instruction.strip(),
         camera=camera,
         images_note=images,
         goal_note=goal,
+        arrows_note=arrows,
         primitive_lines="\n".join(f'- "{k}": {v}.' for k, v in PRIMITIVES.items()),
         options=", ".join(f'"{o}"' for o in options),
         schema=json.dumps(primitive_schema(style)),
@@ -251,6 +354,7 @@ class PrimitiveVerifier:
         base_action_dims: tuple[int, int] | None = None,
         hold_gripper: bool = False,
         prompt_template: str | None = None,
+        draw_directions: bool = True,
     ) -> None:
         """Configure the verifier (no request is made here).
 
@@ -266,6 +370,7 @@ class PrimitiveVerifier:
             base_action_dims: ("mobile" only) action dims of base forward velocity and yaw rate.
             hold_gripper: ("arm" only) nudges also command the gripper state the VLM reports.
             prompt_template: replaces the style's section of `prompts/primitive.txt`.
+            draw_directions: ("arm" only) draw each nudge's direction from the gripper.
         """
         if magnitude_m <= 0:
             raise ValueError(f"`magnitude_m` must be > 0, got {magnitude_m}")
@@ -280,7 +385,7 @@ class PrimitiveVerifier:
         self.client, self.camera, self.magnitude_m, self.noise_std = client, camera, magnitude_m, noise_std
         self.history_frames, self.mark_goal, self.style = history_frames, mark_goal, style
         self.base_action_dims, self.hold_gripper = base_action_dims, hold_gripper
-        self.prompt_template = prompt_template
+        self.prompt_template, self.draw_directions = prompt_template, draw_directions
         self._rng = np.random.default_rng(seed)
 
     def reseed(self, seed: int) -> None:
@@ -305,18 +410,18 @@ class PrimitiveVerifier:
             return "no gripper action dim"
         return None
 
-    def _images(self, inp: VerifierInput) -> tuple[np.ndarray, list[np.ndarray], bool]:
-        image, marked = inp.images[self.camera], False
-        if self.mark_goal and inp.goal_pos is not None:
-            params = inp.camera_params[self.camera]
-            px = project_points(
-                np.asarray(inp.goal_pos)[None], params["intrinsic_cv"], params["extrinsic_cv"]
-            )[0]
-            drawn = mark_goal(image, px)
-            image, marked = (drawn, True) if drawn is not None else (image, False)
+    def view(self, inp: VerifierInput) -> str:
+        """The image key this verifier draws on: the context view of its camera when the input has one."""
+        key = self.camera + CONTEXT_SUFFIX
+        return key if key in inp.images and key in inp.camera_params else self.camera
+
+    def _images(self, inp: VerifierInput) -> tuple[np.ndarray, list[np.ndarray], str, bool, dict[str, Any]]:
+        image, leg, note, drawn = render_primitive_image(
+            inp, camera=self.view(inp), magnitude_m=self.magnitude_m, mark=self.mark_goal,
+            directions=self.draw_directions and self.style == "arm")
         past = [f[self.camera] for f in inp.history if self.camera in f]
         past = past[max(0, len(past) - self.history_frames) :] if self.history_frames else []
-        return image, [*past, image], marked
+        return image, [*past, image], note, drawn, leg
 
     async def averify(self, inp: VerifierInput) -> VerifierOutput:
         """Pick a primitive with the VLM; see the class docstring. Never raises for server/parse problems."""
@@ -326,20 +431,24 @@ class PrimitiveVerifier:
         problem = self._check(inp)
         if problem is not None:
             return abstain(self.name, "error", error=problem)
-        image, images, marked = self._images(inp)
+        image, images, note, drawn, leg = self._images(inp)
+        leg["view"] = inp.meta.get("view")
         prompt = build_primitive_prompt(
-            inp.instruction, style=self.style, camera=self.camera, goal_marked=marked,
-            num_history=len(images) - 1, template=self.prompt_template,
+            inp.instruction, style=self.style, camera=self.camera, goal_marked=bool(note),
+            num_history=len(images) - 1, template=self.prompt_template, goal_note=note,
+            directions_drawn=drawn,
         )  # fmt: skip
         reply = await ask_json(
             self.name, self.client, prompt, images, primitive_schema(self.style), image_sent=image
         )
         if reply.failure is not None:
+            reply.failure.legibility = leg
             return reply.failure
         decide = self._decide_mobile if self.style == "mobile" else self._decide_arm
         out = decide(inp, reply.data, reply.fields)
         if not out.abstained:
             out.parse_status = reply.status
+        out.legibility = leg
         return out
 
     def _decide_arm(self, inp: VerifierInput, data: dict[str, Any], common: dict[str, Any]) -> VerifierOutput:
@@ -351,7 +460,7 @@ class PrimitiveVerifier:
         if label == "none":
             return abstain(self.name, "abstain", **common)
         disp, grip = primitive_displacement(
-            label, inp.camera_params[self.camera]["extrinsic_cv"], self.magnitude_m
+            label, inp.camera_params[self.view(inp)]["extrinsic_cv"], self.magnitude_m
         )
         if grip is None and self.noise_std > 0:
             disp = disp + self._rng.normal(0.0, self.noise_std, size=3)

@@ -17,6 +17,7 @@ from eve_gym.verifiers.pivot import (
     project_points,
     render_pivot_image,
     select_diverse,
+    select_legible,
 )
 
 # Four 2-D "chunks" on the unit circle plus a near-duplicate of the first.
@@ -57,6 +58,29 @@ def test_select_diverse_rejects_bad_arguments(n, seed_index) -> None:
         select_diverse(CHUNKS, n, seed_index=seed_index)
 
 
+def test_select_legible_skips_candidates_whose_ends_collide() -> None:
+    order = select_diverse(CHUNKS, 5).tolist()  # [2, 0, 1, 3, 4]
+    ends = np.array([[0.0, 0.0], [0.0, 40.0], [0.0, 5.0], [40.0, 0.0], [80.0, 0.0]])  # 2's end is 5 px from 0's
+    assert select_legible(CHUNKS, 3, ends, min_separation_px=20).tolist() == [2, 1, 3]
+    assert select_legible(CHUNKS, 3, ends, min_separation_px=0).tolist() == order[:3]
+    # too few far-apart candidates: the skipped ones fill up, in the diversity order
+    assert select_legible(CHUNKS, 5, ends, min_separation_px=20).tolist() == [2, 1, 3, 4, 0]
+
+
+def test_pivot_verifier_draws_spaced_ends(make_input) -> None:
+    inp = make_input()
+    plain = select_diverse(inp.candidates, 5)
+    paths = inp.paths.copy()
+    paths[plain[1], -1] = paths[plain[0], -1]  # the second most diverse ends where the first does
+    inp = make_input(paths=paths)
+    assert PivotVerifier(None, num_paths=5, min_separation_px=None).select(inp).tolist() == plain.tolist()
+    spaced = PivotVerifier(None, num_paths=5).select(inp)
+    assert int(plain[1]) not in spaced.tolist() and spaced[0] == plain[0] and len(set(spaced.tolist())) == 5
+    out = render_pivot_image(inp, spaced, with_legibility=True)[1]
+    assert out["separation_ok"] is True
+    assert render_pivot_image(inp, plain, with_legibility=True)[1]["min_end_separation_px"] < 1
+
+
 def test_project_points_known_point() -> None:
     intrinsic = np.array([[200.0, 0, 320], [0, 200.0, 240], [0, 0, 1]])
     # camera at world (0, 0, -2) looking along +z (identity rotation): t = -R @ eye = (0, 0, 2)
@@ -67,9 +91,9 @@ def test_project_points_known_point() -> None:
 
 
 def test_path_colours_prefixes_the_palette() -> None:
-    assert path_colours(3) == ["red", "orange", "blue"]
-    assert path_colours(5) == ["red", "orange", "blue", "cyan", "magenta"]
-    assert path_colours(7)[5:] == ["green", "yellow"]
+    assert path_colours(3) == ["blue", "magenta", "yellow"]
+    assert path_colours(5) == ["blue", "magenta", "yellow", "cyan", "orange"]
+    assert path_colours(7)[5:] == ["red", "green"]  # last: the tabletop cube is red, the goal green
     with pytest.raises(ValueError, match="`n`"):
         path_colours(8)
 
@@ -158,7 +182,7 @@ def test_pivot_verifier_outcomes(make_server, make_input, behaviour, status, abs
         replies=Reply(behaviour, payload={"reasoning": "cyan reaches it", "chosen_trajectory": "Cyan"}),
         hang_s=10.0,
     )
-    client = VLMClient([server.base_url], "m", timeout_s=0.5, max_retries=1, backoff_s=0.0)
+    client = VLMClient([server.base_url], "m", timeout_s=2.0, max_retries=1, backoff_s=0.0)  # < hang_s
     inp = make_input()
     out = verify(PivotVerifier(client, num_paths=5), inp)
     assert out.verifier == "pivot" and out.parse_status == status and out.abstained is abstained
@@ -190,9 +214,9 @@ def test_pivot_verifier_sends_annotated_image_and_schema(make_server, make_input
     server = make_server()  # payload from the request's schema: the first colour
     inp = make_input(candidates=make_input().candidates[:3], paths=make_input().paths[:3])
     out = verify(PivotVerifier(VLMClient([server.base_url], "m", image_size=112), num_paths=5), inp)
-    assert out.choice_label == "red" and not out.abstained
+    assert out.choice_label == "blue" and not out.abstained
     body = server.requests[0]["json"]
     enum = body["response_format"]["json_schema"]["schema"]["properties"]["chosen_trajectory"]["enum"]
-    assert enum == ["red", "orange", "blue", "none"]  # only 3 candidates: 3 paths
+    assert enum == ["blue", "magenta", "yellow", "none"]  # only 3 candidates: 3 paths
     assert body["messages"][0]["content"][-1]["text"] == out.prompt
     assert not np.array_equal(out.image_sent, inp.images["base_camera"])

@@ -254,10 +254,10 @@ def test_verifier_ensemble_with_pivot_over_http_uses_the_chosen_candidate(make_s
     env = make([pivot(server)], context_fn=vlm_context(make_input))
     _, info = env.reset(seed=0)
     v, chunks = ver(info), info["eve"]["candidates"]["chunks"]
-    expected = int(select_diverse(chunks[0].numpy(), 5)[0])  # the schema's first colour, "red"
+    expected = int(select_diverse(chunks[0].numpy(), 5)[0])  # the schema's first colour, "blue"
     assert v["choice"].tolist() == [[expected]] and v["_reference"].tolist() == [True]
     torch.testing.assert_close(v["reference"][0], chunks[0, expected], rtol=0, atol=0)
-    assert len(server.requests) == 1 and env.last_outputs[0][0].choice_label == "red"
+    assert len(server.requests) == 1 and env.last_outputs[0][0].choice_label == "blue"
 
 
 @pytest.mark.vlm
