@@ -29,6 +29,7 @@ FIELDS = {
     "prompt",
     "raw_reply",
     "image",
+    "legibility",
     "meta",
 }
 

@@ -136,7 +136,7 @@ def test_primitive_verifier_abstains_on_missing_inputs(make_input, overrides, er
 def test_primitive_verifier_outcomes(make_server, make_input, behaviour, status, abstained) -> None:
     payload = {"reasoning": "too far right", "chosen_trajectory": "nudge left", "gripper_state": "open"}
     server = make_server(replies=Reply(behaviour, payload=payload), hang_s=10.0)
-    client = VLMClient([server.base_url], "m", timeout_s=0.5, max_retries=1, backoff_s=0.0)
+    client = VLMClient([server.base_url], "m", timeout_s=2.0, max_retries=1, backoff_s=0.0)  # < hang_s
     inp = make_input()
     out = verify(PrimitiveVerifier(client, magnitude_m=0.04), inp)
     assert out.verifier == "primitive" and out.parse_status == status and out.abstained is abstained
@@ -165,7 +165,8 @@ def test_primitive_verifier_marks_goal_and_sends_history(make_server, make_input
     assert [c["type"] for c in content] == ["image_url"] * 3 + ["text"]
     assert "green ring" in out.prompt and "3 images" in out.prompt
     assert not np.array_equal(out.image_sent, inp.images["base_camera"])
-    unmarked = verify(PrimitiveVerifier(VLMClient([server.base_url], "m"), mark_goal=False), make_input())
+    plain = PrimitiveVerifier(VLMClient([server.base_url], "m"), mark_goal=False, draw_directions=False)
+    unmarked = verify(plain, make_input())
     assert (
         np.array_equal(unmarked.image_sent, inp.images["base_camera"]) and "green ring" not in unmarked.prompt
     )

@@ -1,0 +1,120 @@
+"""Legibility of the Pivot and Primitive prompt images over a real run, before and after framing.
+
+Runs the oracle ``always`` arm (oracle Pivot + Primitive at every replan, weights 0.3 / 0.7, guided
+incorporation, as ``eve-eval --arms always``) and, beside the oracle, two probes that draw each
+call's Pivot and Primitive prompt images exactly as the VLM verifiers would, measure them
+(:func:`eve_gym.ops.legibility.legibility`) and abstain (abstentions never enter the aggregation,
+so the run's trajectories are the oracle arm's). Each call is measured twice on the same state:
+
+* ``legibility-pivot`` / ``legibility-primitive``: the framed verifier view (what is sent now);
+* ``sensor-pivot`` / ``sensor-primitive``: the sensor camera as configured, with
+  ``select_diverse``'s paths (the view before this change: same camera pose, the sensor's own
+  intrinsics; no depth test, so their visible fraction is the in-frame fraction).
+
+Writes ``<out>/verifier_calls/<task>__always/`` (the audit log, with the framed images) and
+``<out>/legibility.json`` (task -> arm -> probe -> summary, as in ``summary.json``), and prints it.
+
+    nice -n 10 .venv/bin/python scripts/legibility_run.py --task PickCube-v1@qpos0.1 --episodes 10 \
+        --seed 1000 --out outputs/legibility/PickCube-v1_qpos0.1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from eve_gym.ops.legibility import legibility
+from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
+
+
+class LegibilityProbe:
+    """Draws one prompt image (Pivot or Primitive) per call, measures it, abstains."""
+
+    uses_candidates = True
+
+    def __init__(self, kind: str, view: str, num_paths: int = 5) -> None:
+        self.kind, self.view, self.num_paths = kind, view, num_paths
+        self.name = f"{'legibility' if view == 'framed' else 'sensor'}-{kind}"
+
+    async def averify(self, inp: VerifierInput) -> VerifierOutput:
+        from eve_gym.verifiers.pivot import PivotVerifier, project_points, render_pivot_image, select_diverse
+        from eve_gym.verifiers.primitive import PRIMITIVE_MARKS, primitive_displacement, render_primitive_image
+
+        cam = next(iter(inp.camera_params))
+        if self.view == "framed":
+            if self.kind == "pivot":  # what PivotVerifier draws: its spacing rule in this view
+                idx = PivotVerifier(None, num_paths=self.num_paths, camera=cam).select(inp)
+                image, leg = render_pivot_image(inp, idx, camera=cam, with_legibility=True)
+            else:
+                key = cam + ":context" if cam + ":context" in inp.images else cam
+                image, leg, _, _ = render_primitive_image(inp, camera=key)
+            out = abstain(self.name, "abstain", image_sent=image)
+        else:  # the sensor's own intrinsics, same pose: the view before framing
+            k0 = np.asarray(inp.meta["view"]["sensor_intrinsic_cv"], np.float64)
+            e = np.asarray(inp.camera_params[cam]["extrinsic_cv"], np.float64)
+            size = inp.images[cam].shape[:2]
+            if self.kind == "pivot":
+                paths = inp.paths[select_diverse(inp.candidates, self.num_paths)]
+            else:
+                tcp = np.asarray(inp.tcp_pose[:3], np.float64)
+                paths = [np.stack([tcp, tcp + primitive_displacement(n, e, 0.05)[0]]) for n in PRIMITIVE_MARKS]
+            px = [project_points(np.asarray(p, np.float64), k0, e) for p in paths]
+            named = {n: project_points(np.asarray(m["pos"], np.float64)[None], k0, e)[0]
+                     for n, m in inp.landmarks.items()}
+            leg = legibility(px, size=size, named_px=named)
+            out = abstain(self.name, "abstain")
+        out.legibility = leg
+        return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--task", default="PickCube-v1@qpos0.1")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--num-candidates", type=int, default=40)
+    p.add_argument("--sensor-size", type=int, default=512)
+    p.add_argument("--out", default="outputs/legibility")
+    a = p.parse_args(argv)
+    torch.set_num_threads(1)
+
+    from eve_gym.policies.factory import default_checkpoint, load_policy
+    from eve_gym.stack import make_steered
+    from eve_gym.tasks.adapters import get_task, make_task_env
+    from eve_gym.verifiers.audit import AuditLog
+    from eve_gym.verifiers.legibility import legibility_by_arm
+    from eve_gym.verifiers.oracle import OracleVerifier
+    from eve_gym.wrappers import nominal_chunk
+
+    task, _ = get_task(a.task)
+    policy = load_policy(default_checkpoint(task.env_id))
+    task, env = make_task_env(a.task, policy.metadata.control_mode, sensor_size=a.sensor_size)
+    verifiers = [OracleVerifier("pivot", target_fn=task.oracle, camera=task.camera, seed=a.seed),
+                 OracleVerifier("primitive", target_fn=task.oracle, camera=task.camera, seed=a.seed),
+                 *(LegibilityProbe(k, v) for v in ("framed", "sensor") for k in ("pivot", "primitive"))]
+    weights = {"oracle-pivot": 0.3, "oracle-primitive": 0.7, **{v.name: 0.0 for v in verifiers[2:]}}
+    out = Path(a.out)
+    audit = AuditLog(out / "verifier_calls" / f"{a.task.replace('@', '_')}__always")
+    env = make_steered(env, policy, task=task, verifiers=verifiers, weights=weights, num_candidates=a.num_candidates,
+                       triggers=("always",), threshold=0.0, audit=audit, seed=a.seed)
+    for ep in range(a.episodes):
+        _, info = env.reset(seed=a.seed + ep, options={"reconfigure": True})
+        while True:
+            _, _, term, trunc, info = env.step(nominal_chunk(info))
+            if bool(torch.as_tensor(term).any() or torch.as_tensor(trunc).any()):
+                break
+        print(f"episode {ep}: success_once={bool(info['eve']['episode']['success_once'][0])}", flush=True)
+    env.close()
+    summary = legibility_by_arm(out, [a.task])
+    meta = {"task": a.task, "episodes": a.episodes, "seeds": [a.seed, a.seed + a.episodes - 1],
+            "num_candidates": a.num_candidates, "sensor_size": a.sensor_size, "legibility": summary}
+    (out / "legibility.json").write_text(json.dumps(meta, indent=1))
+    print(json.dumps(meta, indent=1))
+
+
+if __name__ == "__main__":
+    main()
