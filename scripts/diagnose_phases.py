@@ -13,7 +13,7 @@ still failed. A second table gives, per phase, the interventions, each verifier'
 the fallbacks (no reference), the share that changed the chunk and the mean ``z_nominal``; a third
 the phase of the last intervention of lost and of still-failed episodes (where they end).
 
-    .venv/bin/python scripts/diagnose_phases.py outputs/eval/RUN [--base base] [--json out.json]
+    .venv/bin/python scripts/diagnose_phases.py outputs/eval/RUN [--base base] [--base-from RUN0] [--json out.json]
 """
 from __future__ import annotations
 
@@ -104,12 +104,17 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run", nargs="+", help="run folders (their episodes.jsonl are read together)")
     ap.add_argument("--base", default="base")
+    ap.add_argument("--base-from", default=None, help="take the base arm's records from this run folder (e.g. "
+                    "for a --sampling run of steered arms only: its base arm is the shipped one)")
     ap.add_argument("--eps", type=float, default=1e-6, help="z_nominal above this changed the chunk")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     from eve_gym.eval.records import RunDirectory
 
-    records = [r for run in args.run for r in RunDirectory(run).read_records()]
+    records = [r for run in args.run for r in RunDirectory(run).read_records()
+               if args.base_from is None or r["arm"] != args.base]
+    if args.base_from is not None:
+        records += [r for r in RunDirectory(args.base_from).read_records() if r["arm"] == args.base]
     if not records:
         print(f"no records in {args.run}", file=sys.stderr)
         return 1

@@ -60,3 +60,14 @@ def test_cli_reads_a_run_folder(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "T | always vs base: 5 episodes, 1 without an intervention log" in text
     assert (tmp_path / "d.json").is_file()
+
+
+def test_base_from_another_run(tmp_path, capsys):
+    base_run, steered_run = RunDirectory(tmp_path / "b"), RunDirectory(tmp_path / "s")
+    for run in (base_run, steered_run):
+        run.write_manifest({"test": True})
+    for r in _records():
+        (base_run if r["arm"] == "base" else steered_run).append(r)
+    assert _load().main([str(tmp_path / "s"), "--base-from", str(tmp_path / "b")]) == 0
+    text = capsys.readouterr().out
+    assert "5 episodes, 1 without an intervention log" in text and "without a base twin" not in text
