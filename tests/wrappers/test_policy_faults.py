@@ -8,8 +8,14 @@ import torch
 
 from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput
-from eve_gym.wrappers import (CandidateSampling, ChunkExecution, GuidedIncorporation, STACMonitor,
-                              VerifierEnsemble, nominal_chunk)
+from eve_gym.wrappers import (
+    CandidateSampling,
+    ChunkExecution,
+    GuidedIncorporation,
+    STACMonitor,
+    VerifierEnsemble,
+    nominal_chunk,
+)
 
 
 class NaNPolicy(ScriptedPolicy):
