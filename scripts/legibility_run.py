@@ -11,6 +11,10 @@ so the run's trajectories are the oracle arm's). Each call is measured twice on 
   ``select_diverse``'s paths (the view before this change: same camera pose, the sensor's own
   intrinsics; no depth test, so their visible fraction is the in-frame fraction).
 
+With ``--pixel``, two more probes ask the image-only ``pixel`` server through the VLM path
+(PivotVerifier / PrimitiveVerifier -> VLMClient -> HTTP) and an oracle on the same input, and
+record both choices: ``agreement`` in the output (per call, same candidate index / primitive).
+
 Writes ``<out>/verifier_calls/<task>__always/`` (the audit log, with the framed images) and
 ``<out>/legibility.json`` (task -> arm -> probe -> summary, as in ``summary.json``), and prints it.
 
@@ -71,6 +75,57 @@ class LegibilityProbe:
         return out
 
 
+class AgreementProbe:
+    """Asks the `pixel` server through the real VLM path (PivotVerifier / PrimitiveVerifier ->
+    VLMClient -> HTTP) and, on the same input, an oracle of the same kind; records both choices
+    and abstains (so the run stays the oracle arm)."""
+
+    def __init__(self, kind: str, base_url: str, task, seed: int) -> None:
+        from eve_gym.testing.pixel_server import MODEL
+        from eve_gym.verifiers.client import VLMClient
+        from eve_gym.verifiers.oracle import OracleVerifier
+        from eve_gym.verifiers.pivot import PivotVerifier
+        from eve_gym.verifiers.primitive import PrimitiveVerifier
+
+        self.kind, self.name, self.uses_candidates = kind, f"pixel-{kind}", kind == "pivot"
+        client = VLMClient([base_url], MODEL, timeout_s=120.0)
+        self.client = client
+        self.inner = (PivotVerifier(client, camera=task.camera, seed=seed) if kind == "pivot"
+                      else PrimitiveVerifier(client, camera=task.camera, seed=seed))
+        self.oracle = OracleVerifier(kind, target_fn=task.oracle, camera=task.camera, seed=seed)
+
+    async def averify(self, inp: VerifierInput) -> VerifierOutput:
+        px = await self.inner.averify(inp)
+        ref = await self.oracle.averify(inp)
+        leg = dict(px.legibility or {})
+        drawn = self.inner.select(inp).tolist() if self.kind == "pivot" else None
+        leg.update(pixel_choice=px.choice_label, oracle_choice=ref.choice_label, pixel_index=int(px.choice),
+                   oracle_index=int(ref.choice), agree=bool(px.choice == ref.choice),
+                   oracle_in_drawn=None if drawn is None else bool(ref.choice in drawn))
+        out = abstain(self.name, "abstain", image_sent=px.image_sent, prompt=px.prompt, raw_reply=px.raw_reply,
+                      reasoning=px.reasoning, endpoint=px.endpoint)
+        out.legibility = leg
+        return out
+
+
+def agreement(out: Path) -> dict:
+    """Per probe: calls, fraction where the pixel verifier chose what the oracle chose (and, for Pivot,
+    where the oracle's choice was among the drawn paths)."""
+    rows: dict[str, list] = {}
+    for f in (out / "verifier_calls").glob("*/verifier_calls.jsonl"):
+        for line in f.read_text().splitlines():
+            r = json.loads(line)
+            if str(r.get("verifier", "")).startswith("pixel-") and r.get("legibility"):
+                rows.setdefault(r["verifier"], []).append(r["legibility"])
+    res = {}
+    for name, ls in rows.items():
+        res[name] = {"calls": len(ls), "agree": round(float(np.mean([x["agree"] for x in ls])), 4),
+                     "pixel_none": round(float(np.mean([x["pixel_choice"] == "none" for x in ls])), 4)}
+        if name == "pixel-pivot":
+            res[name]["oracle_in_drawn"] = round(float(np.mean([bool(x["oracle_in_drawn"]) for x in ls])), 4)
+    return res
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="PickCube-v1@qpos0.1")
@@ -79,6 +134,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--num-candidates", type=int, default=40)
     p.add_argument("--sensor-size", type=int, default=512)
     p.add_argument("--out", default="outputs/legibility")
+    p.add_argument("--pixel", action="store_true",
+                   help="also ask the pixel server (VLM path) and an oracle on every call: choice agreement")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -96,6 +153,10 @@ def main(argv: list[str] | None = None) -> None:
     verifiers = [OracleVerifier("pivot", target_fn=task.oracle, camera=task.camera, seed=a.seed),
                  OracleVerifier("primitive", target_fn=task.oracle, camera=task.camera, seed=a.seed),
                  *(LegibilityProbe(k, v) for v in ("framed", "sensor") for k in ("pivot", "primitive"))]
+    if a.pixel:
+        from eve_gym.testing.pixel_server import shared_server
+
+        verifiers += [AgreementProbe(k, shared_server().base_url, task, a.seed) for k in ("pivot", "primitive")]
     weights = {"oracle-pivot": 0.3, "oracle-primitive": 0.7, **{v.name: 0.0 for v in verifiers[2:]}}
     out = Path(a.out)
     audit = AuditLog(out / "verifier_calls" / f"{a.task.replace('@', '_')}__always")
@@ -111,7 +172,8 @@ def main(argv: list[str] | None = None) -> None:
     env.close()
     summary = legibility_by_arm(out, [a.task])
     meta = {"task": a.task, "episodes": a.episodes, "seeds": [a.seed, a.seed + a.episodes - 1],
-            "num_candidates": a.num_candidates, "sensor_size": a.sensor_size, "legibility": summary}
+            "num_candidates": a.num_candidates, "sensor_size": a.sensor_size, "legibility": summary,
+            "agreement": agreement(out)}
     (out / "legibility.json").write_text(json.dumps(meta, indent=1))
     print(json.dumps(meta, indent=1))
 

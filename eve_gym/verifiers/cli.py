@@ -7,7 +7,7 @@ asks each chosen verifier once (concurrently) and writes to ``--out``:
 * ``pivot_overlay.png``: the ``--num-paths`` most diverse candidates drawn as coloured paths;
 * ``<verifier>_sent.png``: the image each VLM verifier was sent (with its overlays);
 * ``messages.json``: each verifier's message (choice, label, reasoning, parse status, latency,
-  endpoint, error, prompt, raw reply; the trajectory as a list).
+  endpoint, error, prompt, raw reply, the image's legibility; the trajectory as a list).
 
 Examples::
 
@@ -116,7 +116,7 @@ def verify_once(args: VerifyArgs) -> list[dict]:
         messages.append({"verifier": o.verifier, "choice": o.choice, "choice_label": o.choice_label,
                          "abstained": o.abstained, "parse_status": o.parse_status, "reasoning": o.reasoning,
                          "latency_s": o.latency_s, "endpoint": o.endpoint, "error": o.error, "prompt": o.prompt,
-                         "raw_reply": o.raw_reply,
+                         "raw_reply": o.raw_reply, "legibility": getattr(o, "legibility", None),
                          "trajectory": None if o.trajectory is None else np.asarray(o.trajectory).round(4).tolist()})
     state = {k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else v) for k, v in inp.state.items()}
     (out / "messages.json").write_text(json.dumps({"task": args.task, "step": args.step, "seed": args.seed,
