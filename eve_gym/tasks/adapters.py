@@ -279,18 +279,45 @@ def render_view(env, camera: str, b: int = 0, focus: np.ndarray | None = None, *
 
 
 # ---------------------------------------------------------------------- oracle targets
-def _pick_then(state: dict, place: np.ndarray, release: bool) -> tuple[np.ndarray, float | None, str]:
-    """Phase machine shared by pick-and-place tasks: pre-grasp above, descend, close, carry, place."""
+def _pick_then(state: dict, place: np.ndarray, release: bool,
+               clearance: float = 0.0) -> tuple[np.ndarray, float | None, str]:
+    """Phase machine shared by pick-and-place tasks: pre-grasp above, descend, close, carry, place.
+
+    With ``clearance`` > 0 (a place target that sits on or in something, e.g. a cube to stack on),
+    the carry aims ``clearance`` m above the place until the object is over it (xy within 1 cm),
+    then ``align`` lowers it straight down: a straight carry drives the held cube into the side of
+    the one below (measured on StackCube: steered episodes stuck in "carry" for 20 replans).
+    With ``release``, an object at its place is let go (``release``), and once let go the gripper
+    backs off upwards (``retreat``) instead of grasping it again.
+
+    Example:
+        >>> st = {"tcp": np.zeros(3), "obj": np.zeros(3), "half_size": 0.02, "is_grasped": True}
+        >>> target, grip, phase = _pick_then(st, np.array([0.1, 0, 0.04]), release=True, clearance=0.04)
+        >>> phase, target.round(2).tolist(), grip
+        ('carry', [0.1, 0.0, 0.08], -1.0)
+        >>> _pick_then({**st, "obj": np.array([0.1, 0, 0.06])}, np.array([0.1, 0, 0.04]), True, 0.04)[2]
+        'align'
+        >>> _pick_then({**st, "obj": np.array([0.1, 0, 0.04]), "is_grasped": False},
+        ...            np.array([0.1, 0, 0.04]), True, 0.04)[2]
+        'retreat'
+    """
     tcp, obj, half = state["tcp"], state["obj"], state["half_size"]
+    placed = release and np.linalg.norm(obj - place) < 0.01
     if not state["is_grasped"]:
+        if placed:
+            return place + np.array([0, 0, 3 * half]), 1.0, "retreat"
         xy = np.linalg.norm(tcp[:2] - obj[:2])
         if xy > 0.01:
             return obj + np.array([0, 0, 2.5 * half]), 1.0, "pre-grasp"
         if tcp[2] > obj[2] + 0.005:
             return obj.copy(), 1.0, "descend"
         return obj.copy(), -1.0, "close"
-    if release and np.linalg.norm(obj - place) < 0.01:
+    if placed:
         return place.copy(), 1.0, "release"
+    if clearance > 0:
+        if np.linalg.norm(obj[:2] - place[:2]) > 0.01:
+            return place + np.array([0, 0, clearance]), -1.0, "carry"
+        return place.copy(), -1.0, "align"
     return place.copy(), -1.0, "carry"
 
 
@@ -300,7 +327,7 @@ def _pick_cube_oracle(state: dict):
 
 def _stack_cube_oracle(state: dict):
     above_b = state["cubeB"] + np.array([0, 0, 2 * state["half_size"]])
-    return _pick_then(state, above_b, release=True)
+    return _pick_then(state, above_b, release=True, clearance=2 * state["half_size"])
 
 
 def _push_oracle(sign: float):
