@@ -13,7 +13,8 @@ How it answers (`PixelPolicy`):
    `PALETTE`; Primitive: `PRIMITIVE_MARKS`), the gripper's black dot, the goal marker or its
    border arrow (green), and the task's object by the colour word the instruction gives it
    ("red cube": red pixels; border arrows toward objects are red too).
-3. Target: the object, until the gripper dot lies on it; then the goal.
+3. Target: a point above the object (image-up), until the gripper dot is over it; then the
+   object; once the dot lies on the object, the goal.
 4. Pivot: the path whose end disc is nearest the target in the image. Primitive: "Gripper
    Close" when the gripper dot is on the object's centre; else the nudge whose disc is nearest
    the target, if it brings the gripper at least `min_gain_px` closer; else "none". Mobile-style
@@ -133,7 +134,7 @@ def find_start(image: np.ndarray, radius: int, near: np.ndarray | None = None) -
     mask = colour_mask(image, (0, 0, 0), tol=14).astype(np.uint8)
     n, labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
     r = max(3, radius // 2)
-    white = colour_mask(image, (255, 255, 255), tol=20)
+    white = colour_mask(image, (255, 255, 255), tol=45)  # the rim blurs when the client resizes
     best, best_d = None, np.inf
     for i in range(1, n):
         area = stats[i, cv2.CC_STAT_AREA]
@@ -142,7 +143,7 @@ def find_start(image: np.ndarray, radius: int, near: np.ndarray | None = None) -
         c = centroids[i]
         u0, v0 = int(round(c[0])), int(round(c[1]))
         ring = white[max(0, v0 - r - 3): v0 + r + 4, max(0, u0 - r - 3): u0 + r + 4]
-        if ring.mean() < 0.15:
+        if ring.mean() < 0.08:  # the digits in the end discs are black too, but ringed by colour
             continue
         d = 0.0 if near is None else float(np.linalg.norm(c - near))
         if d < best_d:
@@ -227,8 +228,11 @@ class PixelPolicy:
         obj, goal, grip = scene["object"], scene["goal"], scene["grip"]
         if obj is not None and grip is not None and np.linalg.norm(grip - obj[0]) <= 0.6 * obj[1]:
             return (goal, "goal") if goal is not None else (None, "none")
-        if obj is not None:
-            return obj[0], "object"
+        if obj is not None:  # reach above it first, then straight down onto it
+            centre, size = obj
+            if grip is not None and abs(grip[0] - centre[0]) <= 0.25 * size:
+                return centre, "object"
+            return centre - np.array([0.0, 0.6 * size]), "above the object"
         return (goal, "goal") if goal is not None else (None, "none")
 
     def _reply(self, choice: str, reasoning: str, *, primitive: bool) -> str:

@@ -112,15 +112,16 @@ def test_pixel_server_through_the_vlm_path_with_audit(make_input, tmp_path) -> N
         client = VLMClient([server.base_url], "eve-pixel", image_size=224)
         out = verify(PivotVerifier(client, num_paths=5), inp)
     assert not out.abstained and out.parse_status == "ok" and out.endpoint == server.base_url
-    assert out.reasoning.startswith("pixel: target object")
-    # the chosen path is the drawn candidate whose end is nearest the cube in the image
-    from eve_gym.verifiers.pivot import project_points, select_diverse
+    assert out.reasoning.startswith("pixel: target above the object")  # the gripper is not over the cube yet
+    # the chosen path is the drawn candidate whose end is nearest that target, in the image as sent
+    import re
 
-    params = inp.camera_params["base_camera"]
-    idx = select_diverse(inp.candidates, 5)
-    ends = project_points(inp.paths[idx, -1], params["intrinsic_cv"], params["extrinsic_cv"])
-    cube = project_points(np.array([[0.0, 0.2, 0.25]]), params["intrinsic_cv"], params["extrinsic_cv"])[0]
-    assert out.choice == int(idx[np.argmin(np.linalg.norm(ends - cube, axis=1))])
+    target = np.array([float(v) for v in re.search(r"at \[([-0-9.]+), ([-0-9.]+)\]", out.reasoning).groups()])
+    ends = np.asarray(out.legibility["end_px"]) * 224 / 128  # the client resized 128 px to 224 px
+    idx = PivotVerifier(None, num_paths=5).select(inp)
+    assert out.choice == int(idx[np.argmin(np.linalg.norm(ends - target, axis=1))])
+    cube_px = blob_centre(colour_mask(inp.images["base_camera"], "red")) * 224 / 128
+    assert target[1] < cube_px[1] and abs(target[0] - cube_px[0]) < 3  # straight above the cube in the image
     assert out.legibility["num_paths"] == 5 and out.legibility["named_in_frame"] == {"red cube": True}
     rec = AuditLog(tmp_path).record(out, inp.meta)
     assert rec["legibility"]["min_end_separation_px"] == out.legibility["min_end_separation_px"]
@@ -141,3 +142,16 @@ def test_pixel_server_answers_primitive_prompts(make_input) -> None:
 
     assert primitive_displacement("Nudge Right", inp.camera_params["base_camera"]["extrinsic_cv"], 0.05)[0][1] > 0
     assert out.legibility["num_paths"] == 6  # six drawn directions, measured like paths
+
+
+def test_gripper_dot_is_found_after_the_client_resizes() -> None:
+    """The start dot's white rim blurs when the client resizes 512 px to 448 px; it must still be found."""
+    from eve_gym.testing.pixel_server import find_start
+    from eve_gym.verifiers.client import resize_for_vlm
+
+    img = np.full((512, 512, 3), (150, 100, 60), np.uint8)
+    drawn = draw_paths(img, _fan((300, 250), [(100, 100), (420, 120), (250, 450)]), path_colours(3))
+    small = resize_for_vlm(drawn, 448)
+    found = find_start(small, marker_radius(448))
+    assert found is not None
+    np.testing.assert_allclose(found, np.array([300, 250]) * 448 / 512, atol=1.5)

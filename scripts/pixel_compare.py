@@ -1,0 +1,61 @@
+"""Pairs a `--verifiers pixel` run with an oracle run of the same task and seeds, episode by episode.
+
+Prints, over the episodes the pixel run has finished: success of the base arm and the oracle
+`always` arm (from the oracle run) and of the pixel `always` arm, each k/n with its Wilson 95%
+interval, the paired difference to base with its exact McNemar p (rescued/lost), and the share of
+the oracle's gain the pixel verifier reaches.
+
+    python scripts/pixel_compare.py outputs/pixel/PickCube-v1_qpos0.1 docs/results/steering_PickCube-v1_qpos0.1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from scipy.stats import binomtest
+
+from eve_gym.eval.metrics import wilson_interval
+
+
+def _records(folder: str, arm: str) -> dict[int, bool]:
+    out = {}
+    for line in Path(folder, "episodes.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        if r.get("arm") == arm and not r.get("error"):
+            out[int(r["episode_id"])] = bool(r["success_once"])
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("pixel_run")
+    p.add_argument("oracle_run")
+    p.add_argument("--arm", default="always")
+    a = p.parse_args(argv)
+    pixel = _records(a.pixel_run, a.arm)
+    base, oracle = _records(a.oracle_run, "base"), _records(a.oracle_run, a.arm)
+    eps = sorted(set(pixel) & set(base) & set(oracle))
+    if not eps:
+        raise SystemExit("no episode is in both runs")
+    print(f"{len(eps)} paired episodes (ids {eps[0]}..{eps[-1]})")
+    rates = {}
+    for name, rec in (("base", base), (f"oracle {a.arm}", oracle), (f"pixel {a.arm}", pixel)):
+        k = sum(rec[e] for e in eps)
+        lo, hi = wilson_interval(k, len(eps))
+        rates[name] = k / len(eps)
+        line = f"{name:16} {k}/{len(eps)} = {k / len(eps):.2f} [{lo:.2f}, {hi:.2f}]"
+        if name != "base":
+            rescued = sum(rec[e] and not base[e] for e in eps)
+            lost = sum(base[e] and not rec[e] for e in eps)
+            pval = binomtest(rescued, rescued + lost, 0.5).pvalue if rescued + lost else 1.0
+            line += f"; {rates[name] - rates['base']:+.2f}, McNemar p = {pval:.2g} ({rescued}/{lost})"
+        print(line)
+    gain = rates[f"oracle {a.arm}"] - rates["base"]
+    if gain > 0:
+        print(f"pixel reaches {(rates[f'pixel {a.arm}'] - rates['base']) / gain:.2f} of the oracle's gain")
+
+
+if __name__ == "__main__":
+    main()
