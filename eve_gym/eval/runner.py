@@ -43,12 +43,14 @@ def load_threshold(policy, mode: str, override: float | None, num_candidates: in
     return DEFAULT_THRESHOLDS[mode], "default (uncalibrated)"
 
 
-def _verifiers(arm: ArmConfig, cfg: EvalConfig, task, seed: int, env=None):
+def _verifiers(arm: ArmConfig, cfg: EvalConfig, task, seed: int, env=None, policy=None):
     names, vs = [], []
     if arm.verifiers == ("rollout",):  # the privileged simulator verifier, whatever the backend
         from eve_gym.verifiers.rollout import RolloutVerifier
 
-        return [RolloutVerifier(env, num_paths=None if arm.num_paths >= cfg.num_candidates else arm.num_paths)], \
+        look = int(getattr(task, "rollout_lookahead", 0))  # gym tasks: continue with the policy's mean action
+        return [RolloutVerifier(env, num_paths=None if arm.num_paths >= cfg.num_candidates else arm.num_paths,
+                                lookahead=look, continuation=task.rollout_continuation(policy) if look else None)], \
             {"rollout": 1.0}
     if cfg.verifier.backend == "oracle":
         from eve_gym.verifiers.oracle import OracleVerifier
@@ -102,7 +104,7 @@ class ArmRuntime:
                                        **({"max_episode_steps": horizon} if horizon else {}))
         self.threshold, self.threshold_source = load_threshold(self.policy, arm.mode, cfg.stac_threshold,
                                                                cfg.num_candidates)
-        vs, weights = _verifiers(arm, cfg, self.task, cfg.seed, env=env)
+        vs, weights = _verifiers(arm, cfg, self.task, cfg.seed, env=env, policy=self.policy)
         audit = None
         if vs and cfg.audit and out_dir:
             from eve_gym.verifiers.audit import AuditLog
@@ -140,7 +142,7 @@ def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = Non
         _add_timing(lat, info)
         interventions = 0
         while True:
-            if video_path is not None:
+            if video_path is not None and hasattr(rt.env.unwrapped, "get_sensor_images"):  # no camera: no video
                 frames.append(_frame(rt, info))
             obs, _, term, trunc, info = rt.env.step(nominal_chunk(info))
             _add_timing(lat, info)

@@ -6,13 +6,15 @@ verifier input (candidates and chunk bookkeeping; no images, no privileged state
 that applies is the privileged simulator one, :class:`~eve_gym.verifiers.rollout.RolloutVerifier`).
 Tasks are addressed as ``"<env id>"`` or ``"<env id>@<shift>"`` like the ManiSkill ones:
 
-* ``mass<s>``: the pendulum's mass times a factor drawn per episode, uniform in [0.9 s, 1.1 s],
+* ``mass<s>``: the pendulum's mass times a factor drawn per episode, uniform in [0.9 s, 1.1 s]
+  (``mass3``: the shift of the worked example, docs/any_env.md),
   seeded by the episode seed (:class:`MassShift`);
 * ``anoise<std>``: seeded Gaussian action noise, ``delay<n>``: actions delayed by n steps
   (:class:`~eve_gym.tasks.shifts.ActionPerturbation`); joined by ``+``.
 
-Success (Pendulum): upright and nearly still, ``cos(theta) > 0.95`` and ``|theta_dot| < 1`` rad/s, in
-``info["success"]``; ``success_at_end`` is the balancing outcome, the return the continuous one.
+Success (Pendulum): balanced, i.e. upright and nearly still (``cos(theta) > 0.95`` and ``|theta_dot| < 1``
+rad/s) over the episode's last 20 steps (1 s), reported on its last step in ``info["success"]`` (so
+``success_once`` = ``success_at_end``); the return is the continuous outcome.
 """
 from __future__ import annotations
 
@@ -38,21 +40,37 @@ def _pendulum_success(u) -> bool:
 
 
 class SuccessInfo(gym.Wrapper):
-    """Adds ``info["success"]`` (bool) from ``success_fn(env.unwrapped)`` after every step."""
+    """Adds ``info["success"]``: ``success_fn(env.unwrapped)`` held for ``hold`` consecutive steps.
 
-    def __init__(self, env: gym.Env, success_fn: Callable[[Any], bool]) -> None:
+    With ``horizon`` set, success is reported only on the episode's last step (step ``horizon``): the
+    task is "balanced over the last ``hold`` steps", so ``success_once`` equals ``success_at_end``.
+    ``info["upright_steps"]`` is the current run of steps where ``success_fn`` held (plain int
+    attributes, so :class:`~eve_gym.verifiers.rollout.RolloutVerifier` restores them with the env).
+    """
+
+    def __init__(self, env: gym.Env, success_fn: Callable[[Any], bool], *, hold: int = 1,
+                 horizon: int | None = None) -> None:
+        if hold < 1:
+            raise ValueError(f"`hold` must be >= 1, got {hold}")
         super().__init__(env)
-        self.success_fn = success_fn
+        self.success_fn, self.hold, self.horizon = success_fn, hold, horizon
+        self.run = self.t = 0
+
+    def _update(self, info: dict) -> dict:
+        self.run = self.run + 1 if self.success_fn(self.env.unwrapped) else 0
+        at_end = self.horizon is None or self.t >= self.horizon
+        info["success"], info["upright_steps"] = at_end and self.run >= self.hold, self.run
+        return info
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
-        info["success"] = self.success_fn(self.env.unwrapped)
-        return obs, info
+        self.run = self.t = 0
+        return obs, self._update(info)
 
     def step(self, action):
         obs, r, term, trunc, info = self.env.step(action)
-        info["success"] = self.success_fn(self.env.unwrapped)
-        return obs, r, term, trunc, info
+        self.t += 1
+        return obs, r, term, trunc, self._update(info)
 
 
 class MassShift(gym.Wrapper):
@@ -126,6 +144,13 @@ class GymTask:
     instruction: str
     horizon: int
     success_fn: Callable[[Any], bool] | None = None
+    success_hold: int = 1
+    """Consecutive steps ``success_fn`` must hold for ``info["success"]``."""
+    success_at_end: bool = False
+    """Success only counts on the episode's last step (the task: balanced at the end)."""
+    rollout_lookahead: int = 0
+    """Steps the rollout verifier continues each candidate with the policy's mean action (0: its own
+    rows only). Pendulum: 10, since a step's reward is computed from the state before the step."""
     mass_attribute: str = "m"
     env_kwargs: dict = dataclasses.field(default_factory=dict)
     subtask: str = ""
@@ -138,6 +163,19 @@ class GymTask:
 
     def progress(self, env):
         raise ValueError(f"{self.env_id}: the 'progress' trigger needs a ManiSkill task adapter")
+
+    def rollout_continuation(self, policy):
+        """``obs (B, D) -> action (B, A)``: the policy's noise-free action (RolloutVerifier's look-ahead)."""
+        import torch
+
+        meta = policy.metadata
+
+        def act(obs):
+            obs = torch.as_tensor(obs, dtype=torch.float32)
+            b = obs.shape[0]
+            zero = torch.zeros(b, 1, meta.chunk_size, meta.action_dim)
+            return policy.sample(obs.reshape(b, 1, -1), 1, noise=zero)[:, 0, meta.action_offset]
+        return act
 
     def context_fn(self, policy):
         """``context_fn(env, b, info, step=None) -> VerifierInput``: the candidates and chunk bookkeeping."""
@@ -156,7 +194,8 @@ class GymTask:
 
 GYM_TASKS: dict[str, GymTask] = {
     "Pendulum-v1": GymTask("Pendulum-v1", "swing the pendulum up and balance it upright", 200,
-                           success_fn=_pendulum_success),
+                           success_fn=_pendulum_success, success_hold=20,
+                           success_at_end=True, rollout_lookahead=10),
 }
 
 
@@ -193,7 +232,8 @@ def make_gym_task_env(name: str, *, max_episode_steps: int | None = None, **_ign
     if "mass" in shift:
         env = MassShift(env, scale=shift["mass"], attribute=task.mass_attribute)
     if task.success_fn is not None:
-        env = SuccessInfo(env, task.success_fn)
+        horizon = (max_episode_steps or task.horizon) if task.success_at_end else None
+        env = SuccessInfo(env, task.success_fn, hold=task.success_hold, horizon=horizon)
     env = BatchedEnv(env)
     if shift.get("anoise", 0) or shift.get("delay", 0):
         env = ActionPerturbation(env, noise_std=float(shift.get("anoise", 0.0)), delay=int(shift.get("delay", 0)))

@@ -152,7 +152,8 @@ def state_functions(env) -> tuple[SaveFn, RestoreFn, str]:
             u.set_state(qpos, qvel)  # copies and calls mj_forward
             data.time = t
         return save, restore, "mujoco"
-    if hasattr(u, "state"):  # classic control: the whole state is env.state (restored with the attributes)
+    if hasattr(u, "state") or ".classic_control." in type(u).__module__:
+        # classic control: the whole state is env.state (set at reset; restored with the attributes)
         return (lambda: None), (lambda s: None), "attributes"
     raise TypeError(f"{type(u).__name__} offers no state interface (get_state_dict/set_state_dict, MuJoCo "
                     "data.qpos/qvel, or .state): pass `save=` and `restore=` to RolloutVerifier")
@@ -218,6 +219,11 @@ class RolloutVerifier:
         num_paths: candidates scored per call (the most diverse, as the Pivot verifier draws them);
             None = all K.
         extra_rows: rows after the executed ones also rolled out (a longer look-ahead), 0 by default.
+        continuation, lookahead: after a candidate's rows, ``lookahead`` more steps with the actions
+            ``continuation(obs (B, D)) -> (B, A)`` (normally the policy's mean action), so that a
+            candidate is scored by its return over ``rows + lookahead`` steps, not by the rewards of
+            its own rows alone (which are myopic where the reward lags the action: Pendulum's
+            reward of a step is computed from the state before it).
 
     Reads ``inp.candidates`` (K, H, A) and ``inp.meta`` ``env_idx``, ``action_offset``,
     ``n_action_steps``. Writes a ``VerifierOutput`` named ``"rollout"``: the chosen candidate as the
@@ -247,7 +253,7 @@ class RolloutVerifier:
 
     def __init__(self, env, *, save: SaveFn | None = None, restore: RestoreFn | None = None,
                  score: Literal["reward", "success"] = "reward", num_paths: int | None = None,
-                 extra_rows: int = 0) -> None:
+                 extra_rows: int = 0, continuation: Callable | None = None, lookahead: int = 0) -> None:
         if (save is None) != (restore is None):
             raise ValueError("`save` and `restore` must be given together (or neither)")
         if score not in ("reward", "success"):
@@ -256,6 +262,9 @@ class RolloutVerifier:
             raise ValueError(f"`num_paths` must be >= 1 or None, got {num_paths}")
         if extra_rows < 0:
             raise ValueError(f"`extra_rows` must be >= 0, got {extra_rows}")
+        if lookahead < 0 or (lookahead > 0 and continuation is None):
+            raise ValueError(f"`lookahead` must be >= 0 and needs a `continuation`, got {lookahead}")
+        self.continuation, self.lookahead = continuation, lookahead
         self.env, self.score, self.num_paths, self.extra_rows = env, score, num_paths, extra_rows
         if save is None:
             save, restore, self.state_kind = state_functions(env)
@@ -295,20 +304,30 @@ class RolloutVerifier:
         state = self.save_state()
         try:
             for i in range(k):
+                done, obs = False, None
                 for r in rows:
                     act = torch.zeros(self.num_envs, a)
                     act[env_idx] = torch.as_tensor(cands[i, r])
-                    _, rew, term, trunc, info = self.env.step(act)
-                    self.num_env_steps += 1
-                    out[i, 1] += _num(rew, env_idx)
-                    if "success" in info:
-                        out[i, 0] = max(out[i, 0], float(_flag(info["success"], env_idx)))
-                    if _flag(term, env_idx) or _flag(trunc, env_idx):
+                    obs, done = self._step(act, out[i], env_idx)
+                    if done:
+                        break
+                for _ in range(self.lookahead if not done else 0):
+                    act = torch.as_tensor(self.continuation(obs), dtype=torch.float32).reshape(self.num_envs, a)
+                    obs, done = self._step(act, out[i], env_idx)
+                    if done:
                         break
                 self.restore_state(state)
         finally:
             self.restore_state(state)
         return out
+
+    def _step(self, act: torch.Tensor, out: np.ndarray, env_idx: int):
+        obs, rew, term, trunc, info = self.env.step(act)
+        self.num_env_steps += 1
+        out[1] += _num(rew, env_idx)
+        if "success" in info:
+            out[0] = max(out[0], float(_flag(info["success"], env_idx)))
+        return obs, _flag(term, env_idx) or _flag(trunc, env_idx)
 
     async def averify(self, inp: VerifierInput) -> VerifierOutput:
         return await timed(self._verify(inp))

@@ -141,3 +141,30 @@ def test_user_save_restore_pair_and_clear_error():
     cands = np.array([[[1.0]], [[0.5]], [[-1.0]]], np.float32)
     out = verify(v, _input(cands, n=1))
     assert out.choice == 1 and base.box == {"x": 0.0} and v.state_kind == "user"
+
+
+def test_lookahead_scores_rows_then_the_continuation():
+    """With a continuation, each candidate's score is its return over rows + lookahead steps (replayed by hand)."""
+    with pytest.raises(ValueError, match="`lookahead`"):
+        RolloutVerifier(_pendulum("mass1.5"), lookahead=3)
+
+    def cont(obs):  # a fixed feedback law standing in for the policy's mean action
+        return (-2.0 * obs[:, 1:2]).clamp(-2, 2)
+
+    env = _pendulum("mass1.5")
+    env.reset(seed=4)
+    cands = np.linspace(-2, 2, 4, dtype=np.float32)[:, None, None].repeat(2, 1)
+    v = RolloutVerifier(env, continuation=cont, lookahead=5)
+    scores = v.rollout_scores(cands, n_action_steps=2)
+    for i in range(len(cands)):
+        fresh = _pendulum("mass1.5")
+        obs, _ = fresh.reset(seed=4)
+        total = 0.0
+        for r in range(2):
+            obs, rew, *_ = fresh.step(torch.as_tensor(cands[i, r])[None])
+            total += float(rew[0])
+        for _ in range(5):
+            obs, rew, *_ = fresh.step(cont(obs))
+            total += float(rew[0])
+        assert total == pytest.approx(scores[i, 1], abs=1e-5)
+    assert v.num_env_steps == 4 * 7
