@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "docs" / "results"
 RUNS = sorted(p.parent.name for p in RESULTS.glob("*/episodes.jsonl"))
 README = (ROOT / "README.md").read_text(encoding="utf-8")
+CARDS = [n for n in available_checkpoints() if (CHECKPOINT_DIR / n / "card.json").is_file()]
 RESULTS_MD = (ROOT / "docs" / "results.md").read_text(encoding="utf-8")
 
 
@@ -105,7 +106,7 @@ def test_readme_tables_are_regenerated_by_their_commands():
 
 def test_checkpoint_table_in_readme_and_results_is_the_cards():
     table = _norm(checkpoint_table())
-    assert table.count("\n") == 1 + len(available_checkpoints())
+    assert table.count("\n") == 1 + len(CARDS) and len(CARDS) >= 5
     assert table in _norm(README)
     assert table in _norm(RESULTS_MD)
 
@@ -119,7 +120,7 @@ def test_results_doc_is_regenerated_by_its_script():
     assert diff == [] and len(got) == len(want), diff[:5] or (len(got), len(want))
 
 
-@pytest.mark.parametrize("name", available_checkpoints())
+@pytest.mark.parametrize("name", CARDS)
 def test_checkpoint_card_success_figures_agree(name):
     """card.json's k/n, rate and Wilson interval agree with each other and with the card's README.md."""
     folder = CHECKPOINT_DIR / name
