@@ -155,3 +155,29 @@ def test_gripper_dot_is_found_after_the_client_resizes() -> None:
     found = find_start(small, marker_radius(448))
     assert found is not None
     np.testing.assert_allclose(found, np.array([300, 250]) * 448 / 512, atol=1.5)
+
+
+@pytest.mark.sim
+@pytest.mark.vlm
+@pytest.mark.slow
+def test_eve_eval_with_the_pixel_backend_runs_a_real_env_through_the_vlm_path(tmp_path) -> None:
+    """`--verifiers pixel`: eve-eval starts the server, asks it through VLMClient; legibility in audit, summary."""
+    import dataclasses
+
+    from eve_gym.eval.cli import run_eval
+    from eve_gym.eval.config import EvalConfig, VerifierBackendConfig
+    from eve_gym.eval.presets import ARMS
+
+    arm = dataclasses.replace(ARMS["always"], name="always")
+    cfg = EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(arm,), episodes=1, num_candidates=8, workers=1,
+                     audit=True, out=str(tmp_path), verifier=VerifierBackendConfig(backend="pixel"))
+    summary = run_eval(cfg, argv=["test"], progress=False)
+    log = tmp_path / "verifier_calls" / "PickCube-v1_qpos0.1__always" / "verifier_calls.jsonl"
+    calls = [json.loads(line) for line in log.read_text().splitlines()]
+    assert calls and {c["verifier"] for c in calls} == {"pivot", "primitive"}
+    assert all(c["endpoint"].startswith("http://127.0.0.1:") for c in calls)
+    assert all(c["parse_status"] in ("ok", "abstain") and c["raw_reply"] for c in calls)
+    assert all(c["reasoning"].startswith("pixel:") and c["legibility"]["view"]["framed"] for c in calls)
+    leg = summary["legibility"]["PickCube-v1@qpos0.1"]["always"]
+    assert leg["pivot"]["calls"] == sum(c["verifier"] == "pivot" for c in calls) > 0
+    assert 0.0 <= leg["pivot"]["frac_separation_ok"] <= 1.0
