@@ -11,7 +11,7 @@ chunk. The nominal replan is the frozen policy alone: one sample and the same en
 Figure 3: the same stack against a server of fixed latency L, with both verifiers and with each
 alone; the ensemble's verify time over the slower single verifier's.
 
-    python benchmarks/bench_steering.py [--replans 6] [--latency 0.5] [--json out.json]
+    python benchmarks/bench_steering.py [--replans 6] [--latency 2.0] [--json out.json]
 """
 from __future__ import annotations
 
@@ -135,7 +135,7 @@ def ensemble(latency: float, replans: int) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--replans", type=int, default=6)
-    p.add_argument("--latency", type=float, default=0.5, help="server latency of figure 3, seconds")
+    p.add_argument("--latency", type=float, default=2.0, help="server latency of figure 3, seconds")
     p.add_argument("--json", default=None)
     a = p.parse_args()
     torch.set_num_threads(1)
@@ -155,7 +155,7 @@ def main() -> None:
     print(f"  the stack itself, median per replan (wall s): {s['stack_timing_s']}")
     print(f"figure 6: RSS with one steered env {s['rss_one_steered_env_mb']:.0f} MB "
           f"(before building it {s['rss_before_mb']:.0f} MB), peak {s['peak_rss_mb']:.0f} MB")
-    e = ensemble(a.latency, max(3, a.replans // 2))
+    e = ensemble(a.latency, a.replans)
     print(f"\nfigure 3: verify time per replan against a server of latency {a.latency:.2f} s: pivot "
           f"{e['pivot_verify_s']:.3f} s, primitive {e['primitive_verify_s']:.3f} s, ensemble "
           f"{e['ensemble_verify_s']:.3f} s -> {e['ratio_vs_slowest']:.2f}x its slowest verifier")

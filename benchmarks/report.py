@@ -39,7 +39,7 @@ def rows(folder: Path) -> tuple[list[list[str]], dict]:
     if st:
         res["steering"] = st
         c = st["steering"]["stages"]["cpu"]
-        stages = ", ".join(f"{k} {v * 1e3:.0f}" for k, v in c["stages_s"].items())
+        stages = ", ".join(f"{k} {v * 1e3:.1f}" for k, v in c["stages_s"].items())
         out.append(["2. steered replan over a nominal replan (VLM wait excluded), K=40",
                     f"{c['ratio_vs_nominal']:.2f}x ({c['steered_replan_s'] * 1e3:.0f} vs "
                     f"{c['nominal_replan_s'] * 1e3:.0f} ms CPU); {c['ratio_vs_monitored']:.2f}x the monitored base arm "
@@ -93,7 +93,9 @@ def rows(folder: Path) -> tuple[list[list[str]], dict]:
 def main(folder: str) -> None:
     table, res = rows(Path(folder))
     m = next((r.get("machine") for r in res.values() if isinstance(r, dict) and r.get("machine")), {})
-    stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    files = list(Path(folder).glob("*.json"))  # when the figures were measured, not when this ran
+    when = max((f.stat().st_mtime for f in files), default=datetime.now(timezone.utc).timestamp())
+    stamp = datetime.fromtimestamp(when, timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     (HERE / "results.json").write_text(json.dumps({"measured": stamp, "machine": m, **res}, indent=1) + "\n")
     lines = [BEGIN, "", f"Measured {stamp} by `make bench` on: {m.get('cpu', '?')}, {m.get('nproc', '?')} cores "
              f"(1-min load average {m.get('load_avg_1min', '?')} at the start: the machine is shared), torch "
