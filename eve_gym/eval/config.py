@@ -38,6 +38,8 @@ class ArmConfig:
     every: int = 2
     num_paths: int = 5
     oracle_error_rate: float = 0.0
+    oracle_margin_m: float = 0.0
+    """Oracle Pivot answers "none" unless a drawn path beats the nominal chunk by this much (0: never)."""
     threshold_scale: float = 1.0
     """Multiplies the calibrated threshold (trigger-threshold ablation)."""
     random_p: float = 0.5

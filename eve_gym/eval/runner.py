@@ -57,7 +57,8 @@ def _verifiers(arm: ArmConfig, cfg: EvalConfig, task, seed: int, env=None, polic
 
         for kind in arm.verifiers:
             vs.append(OracleVerifier(kind, target_fn=task.oracle, num_paths=arm.num_paths, camera=task.camera,
-                                     error_rate=arm.oracle_error_rate, seed=seed))
+                                     error_rate=arm.oracle_error_rate, pivot_margin_m=arm.oracle_margin_m,
+                                     seed=seed))
             names.append(f"oracle-{kind}")
     else:
         from eve_gym.verifiers.client import VLMClient

@@ -91,6 +91,11 @@ class OracleVerifier:
         noise_std: Gaussian noise (metres) on every option's cost.
         min_improvement_m: primitive mode answers "none" unless the best primitive improves the
             task error by this much.
+        pivot_margin_m: pivot mode answers "none" (keep the policy's own chunk) unless the best drawn
+            path's cost beats the nominal chunk's (candidate 0) by this much; 0 (the default) never
+            compares with the nominal. The Pivot counterpart of ``min_improvement_m``: a verifier
+            that only speaks when it sees a clearly better plan does not disturb a phase that is
+            going well.
         seed: seeds the error / noise generator until the first :meth:`reseed`; in a stack,
             :class:`~eve_gym.wrappers.VerifierEnsemble` calls ``reseed(seed)`` at every
             ``reset(seed=...)``, so the random answers are a function of the episode seed alone
@@ -112,16 +117,19 @@ class OracleVerifier:
 
     def __init__(self, mode: Literal["pivot", "primitive"], *, target_fn: Callable, num_paths: int = 5,
                  camera: str = "base_camera", magnitude_m: float = 0.05, error_rate: float = 0.0,
-                 noise_std: float = 0.0, min_improvement_m: float = 0.005, seed: int = 0) -> None:
+                 noise_std: float = 0.0, min_improvement_m: float = 0.005, pivot_margin_m: float = 0.0,
+                 seed: int = 0) -> None:
         if mode not in ("pivot", "primitive"):
             raise ValueError(f"`mode` must be 'pivot' or 'primitive', got {mode!r}")
         if not 0.0 <= error_rate <= 1.0:
             raise ValueError(f"`error_rate` must be in [0, 1], got {error_rate}")
         if noise_std < 0 or magnitude_m <= 0 or num_paths < 1:
             raise ValueError("`noise_std` must be >= 0, `magnitude_m` > 0 and `num_paths` >= 1")
+        if pivot_margin_m < 0:
+            raise ValueError(f"`pivot_margin_m` must be >= 0, got {pivot_margin_m}")
         self.mode, self.target_fn, self.num_paths, self.camera = mode, target_fn, num_paths, camera
         self.magnitude_m, self.error_rate, self.noise_std = magnitude_m, error_rate, noise_std
-        self.min_improvement_m = min_improvement_m
+        self.min_improvement_m, self.pivot_margin_m = min_improvement_m, pivot_margin_m
         self.name = f"oracle-{mode}"
         self.uses_candidates = mode == "pivot"
         self.reseed(seed)
@@ -157,11 +165,19 @@ class OracleVerifier:
         off = int(inp.meta.get("action_offset", 0))
         grips = None if inp.gripper_index is None else inp.candidates[drawn, off:, inp.gripper_index]
         costs = pivot_costs(inp.paths[drawn], grips, np.asarray(target), want, phase, inp.state)
-        options = np.append(costs, np.inf)  # "none" is offered but never best without an error
+        # "none" is offered but never best without an error, unless gated on the nominal chunk
+        none_cost = np.inf
+        if self.pivot_margin_m > 0:
+            ngrip = None if grips is None else inp.candidates[:1, off:, inp.gripper_index]
+            nominal = float(pivot_costs(inp.paths[:1], ngrip, np.asarray(target), want, phase, inp.state)[0])
+            none_cost = nominal - self.pivot_margin_m
+        options = np.append(costs, none_cost)
         k = self._pick(options)
         colours = path_colours(n) if n <= 7 else [f"candidate {int(i)}" for i in drawn]
         reason = f"oracle: phase {phase}, path costs (m) " + ", ".join(
             f"{c}={v:.3f}" for c, v in zip(colours, costs))
+        if np.isfinite(none_cost):
+            reason += f", nominal={none_cost + self.pivot_margin_m:.3f}"
         if k == n:
             return abstain(self.name, "abstain", reasoning=reason, raw_reply="oracle chose none")
         return VerifierOutput(self.name, inp.candidates[drawn[k]].astype(np.float32), choice=int(drawn[k]),
