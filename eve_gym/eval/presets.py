@@ -76,6 +76,12 @@ for _name in ("resample", "pivot", "primitive", "average", "override", "select",
               "paths3", "paths7", "pivot0.1", "pivot0.5", "pivot0.7", "err0.25", "w1", "w10"):
     ARMS[f"always_{_name}"] = dataclasses.replace(ARMS[_name], name=f"always_{_name}", triggers=("always",))
 
+# The oracle Pivot gated on the nominal chunk: it answers "none" (the policy's own chunk runs) unless a drawn
+# path beats the nominal by 5 mm, the primitive oracle's own min_improvement_m (issue 12: guidance that
+# disturbs a phase going well).
+for _name in ("always", "always_pivot", "ceiling"):
+    ARMS[f"{_name}_gated"] = dataclasses.replace(ARMS[_name], name=f"{_name}_gated", oracle_margin_m=0.005)
+
 SHIFTED = ("PickCube-v1@qpos0.1", "PushCube-v1@qpos0.1")
 
 PRESETS: dict[str, EvalConfig] = {
