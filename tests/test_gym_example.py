@@ -15,7 +15,7 @@ from eve_gym.policies.sb3 import SB3ChunkPolicy, load_sb3_checkpoint, save_sb3_c
 
 def test_shipped_agent_is_safetensors_and_json_and_round_trips(tmp_path):
     folder = CHECKPOINT_DIR / "Pendulum-v1-sac"
-    assert sorted(p.name for p in folder.iterdir()) == ["config.json", "model.safetensors"]  # nothing pickled
+    assert sorted(p.name for p in folder.iterdir()) == ["README.md", "config.json", "model.safetensors"]  # no pickle
     policy = load_policy("Pendulum-v1-sac")
     assert isinstance(policy, SB3ChunkPolicy) and policy.metadata.env_id == "Pendulum-v1"
     assert (policy.metadata.chunk_size, policy.metadata.n_action_steps) == (4, 2)

@@ -140,7 +140,7 @@ PRESETS: dict[str, EvalConfig] = {
                        episodes=100, workers=2),
     # the worked example outside ManiSkill (docs/any_env.md): an SB3 SAC agent on Pendulum-v1, heavier pendulum
     "pendulum": EvalConfig(tasks=("Pendulum-v1@mass3",), arms=(BASE, *[ARMS[f"rollout_{m}"] for m in (
-        "select", "average")]), episodes=100, num_candidates=8, workers=1),
+        "select", "average")]), episodes=100, num_candidates=4, workers=2),
     # CI smoke: one task, two arms, two short episodes
     # (verify at every replan, so that a 1-episode run exercises every stage)
     "smoke": EvalConfig(tasks=("PickCube-v1@qpos0.2",), arms=(BASE, ARMS["always"]), episodes=2, num_candidates=8,
