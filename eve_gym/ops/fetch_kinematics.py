@@ -120,7 +120,8 @@ def rotation_error(current: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 def dls_step(
-    jacobian: np.ndarray, error: np.ndarray, *, damping: float = 0.05, max_step: float | None = None
+    jacobian: np.ndarray, error: np.ndarray, *, damping: float = 0.05, max_step: float | None = None,
+    nullspace: np.ndarray | None = None,
 ) -> np.ndarray:
     """One damped-least-squares step ``J^T (J J^T + damping^2 I)^-1 e``, its max-norm clipped.
 
@@ -129,6 +130,8 @@ def dls_step(
         error: (m,) task-space error.
         damping: The damping factor (>= 0).
         max_step: Largest absolute joint change; the whole step is scaled down to it.
+        nullspace: Optional (n,) joint motion projected onto the task's null space
+            (``(I - J^+ J) nullspace``) and added, e.g. a pull towards a rest posture.
 
     Example:
         >>> dls_step(np.eye(2), np.array([1.0, 0.0]), damping=0.0).tolist()
@@ -138,7 +141,10 @@ def dls_step(
         raise ValueError(f"`damping` must be >= 0, got {damping}")
     j = np.asarray(jacobian, np.float64)
     e = np.asarray(error, np.float64)
-    dq = j.T @ np.linalg.solve(j @ j.T + damping**2 * np.eye(j.shape[0]), e)
+    pinv = j.T @ np.linalg.inv(j @ j.T + damping**2 * np.eye(j.shape[0]))
+    dq = pinv @ e
+    if nullspace is not None:
+        dq = dq + (np.eye(j.shape[1]) - pinv @ j) @ np.asarray(nullspace, np.float64)
     if max_step is not None:
         peak = np.abs(dq).max()
         if peak > max_step:
@@ -205,6 +211,8 @@ class FetchKinematics:
         rot_weight: float = 0.3,
         damping: float = 0.05,
         max_step: float = 0.1,
+        rest: np.ndarray | None = None,
+        rest_gain: float = 0.1,
     ) -> np.ndarray:
         """One DLS step (7,) of the arm joints towards a TCP target in the root frame.
 
@@ -215,6 +223,8 @@ class FetchKinematics:
             rot_weight: Weight of the orientation error (rad) against the position error (m).
             damping: DLS damping.
             max_step: Largest joint change per step in rad (``pd_joint_delta_pos``'s 0.1).
+            rest: Optional (7,) arm posture that the task's null space is pulled towards.
+            rest_gain: Fraction of the way to ``rest`` asked for per step (in the null space).
         """
         q = _np(q).astype(np.float64)
         m = self.fk_matrix(q)
@@ -225,7 +235,8 @@ class FetchKinematics:
         else:
             j = np.concatenate([jac[:3], rot_weight * jac[3:]])
             e = np.concatenate([err, rot_weight * rotation_error(m[:3, :3], np.asarray(target_rot))])
-        dq = dls_step(j, e, damping=damping, max_step=max_step)
+        pull = None if rest is None else rest_gain * (np.asarray(rest, np.float64) - q[ARM_SLICE])
+        dq = dls_step(j, e, damping=damping, max_step=max_step, nullspace=pull)
         low, high = self.arm_low_high
         return np.clip(q[ARM_SLICE] + dq, low, high) - q[ARM_SLICE]
 

@@ -395,6 +395,31 @@ register_task(TaskAdapter("CloseDrawer-v1", "push the drawer closed", "close", 2
                           articulation=True))
 
 
+def _fetch_oracle(state: dict):
+    """Fetch subtasks: the object (or handle) until the subtask condition holds, then the rest TCP."""
+    if state.get("subtask_condition"):
+        return state["ee_rest"], (-1.0 if state["is_grasped"] else 1.0), "return-to-rest"
+    if state["is_grasped"] and state.get("goal") is not None:
+        return state["goal"], -1.0, "carry"
+    return state["obj"], 1.0, "reach"
+
+
+def _fetch_extra(env, b: int) -> dict:
+    return {"ee_rest": _np(env.ee_rest_world_pos[b]).astype(np.float64),
+            "subtask_condition": bool(_np(env.evaluate()["subtask_condition"])[b])}
+
+
+for _id, _text, _sub, _target, _goal in (
+        ("FetchPick-v1", "pick up the red cube from the counter", "pick", "cube", None),
+        ("FetchPlace-v1", "place the red cube on the side table", "place", "cube", "goal_site"),
+        ("FetchOpen-v1", "open the drawer of the cabinet on the counter", "open", "drawer", None),
+        ("FetchClose-v1", "close the drawer of the cabinet on the counter", "close", "drawer", None)):
+    register_task(TaskAdapter(_id, _text, _sub, 200, _target, _goal, camera="fetch_head", goal_radius=0.15,
+                              oracle=_fetch_oracle, extra_state=_fetch_extra,
+                              articulation=_sub in ("open", "close"),
+                              env_kwargs={"robot_uids": "fetch"}))
+
+
 def get_task(name: str) -> tuple[TaskAdapter, dict]:
     """Adapter and shift spec for ``"<env id>"`` or ``"<env id>@<shift>"``.
 
@@ -417,7 +442,7 @@ def get_task(name: str) -> tuple[TaskAdapter, dict]:
 def make_task_env(name: str, control_mode: str, **kwargs) -> tuple[TaskAdapter, Any]:
     """Builds ``"<env id>[@<shift>]"`` for a controller: the task's horizon and kwargs, the shift's
     kwargs and wrappers. ``kwargs`` go to :func:`eve_gym.envs.make_env` (``render_mode``,
-    ``sensor_size``, ...). Returns ``(task, env)``."""
+    ``sensor_size``, ``max_episode_steps`` to replace the task's horizon, ...). Returns ``(task, env)``."""
     from eve_gym.envs import make_env
     from eve_gym.tasks.gym_tasks import is_gym_task, make_gym_task_env
     from eve_gym.tasks.shifts import apply_shift, env_kwargs, sized_env_id
@@ -426,6 +451,7 @@ def make_task_env(name: str, control_mode: str, **kwargs) -> tuple[TaskAdapter, 
         return make_gym_task_env(name, max_episode_steps=kwargs.get("max_episode_steps"))  # type: ignore[return-value]
     task, shift = get_task(name)
     env_id = sized_env_id(task.env_id, shift["object_scale"]) if "object_scale" in shift else task.env_id
-    env = make_env(env_id, control_mode=control_mode, max_episode_steps=task.horizon,
+    horizon = kwargs.pop("max_episode_steps", None) or task.horizon
+    env = make_env(env_id, control_mode=control_mode, max_episode_steps=horizon,
                    **{**task.env_kwargs, **env_kwargs(shift), **kwargs})
     return task, apply_shift(env, shift, task)

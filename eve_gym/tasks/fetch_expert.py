@@ -93,7 +93,8 @@ class FetchExpert:
         # the DLS step towards a point `gain` times as far (the PD lags the target), clipped to 0.1 rad
         tcp = self._tcp(q)[:3, 3]
         pos = tcp + gain * (np.asarray(pos) - tcp)
-        dq = self.kin.arm_ik_step(chain_qpos(q), pos, rot, max_step=ARM_SCALE)
+        dq = self.kin.arm_ik_step(chain_qpos(q), pos, rot, max_step=ARM_SCALE,
+                                  rest=REST_QPOS[ARM_QPOS_IDX].astype(np.float64), rest_gain=0.2)
         return dq / ARM_SCALE
 
     def _arm_rest(self, q: np.ndarray) -> np.ndarray:
@@ -126,6 +127,13 @@ class FetchExpert:
         return torch.as_tensor(out)
 
     def _act_one(self, i: int, q: np.ndarray) -> np.ndarray:
+        a = self._act_arm_base(i, q)
+        # hold head and torso at rest: the delta controller targets qpos + delta, so a zero action
+        # lets the torso sag under the arm's weight (~0.5 mm per step)
+        a[8:11] = np.clip((REST_QPOS[[4, 6, 3]] - q[[4, 6, 3]]) / ARM_SCALE, -1, 1)
+        return a
+
+    def _act_arm_base(self, i: int, q: np.ndarray) -> np.ndarray:
         env = self.env
         a = np.zeros(13, np.float64)
         a[7] = GRIP_CLOSED if self.subtask == "place" else GRIP_OPEN
@@ -144,7 +152,7 @@ class FetchExpert:
         if phase == "approach":
             a[11:13], done = self._base_approach(q, target)
             a[:7] = self._arm_rest(q)
-            if done or self.count[i] > 40:
+            if done or self.count[i] > 25:
                 go("pre")
             return np.clip(a, -1, 1)
 
@@ -212,24 +220,25 @@ class FetchExpert:
                 a[:7] = self._arm_rest(q)
             return np.clip(a, -1, 1)
 
-        # open / close: grasp the fin handle with the gripper pointing into the cabinet
+        # open / close: grasp the fin handle from above (pointing down, as at rest, so the wrist
+        # never flips), the fingers closing on its side faces
         open_dir = self._to_root(_np(env.open_direction[i]).astype(np.float64), i) - self._to_root(np.zeros(3), i)
-        rot = _frame(-open_dir, np.cross([0, 0, 1.0], -open_dir))
+        rot = _frame(np.array([0.0, 0.0, -1.0]), np.cross([0, 0, 1.0], -open_dir))  # fingers as at rest
         qd = float(_np(env.drawer_qpos[i]))
         qmin, qmax = (float(_np(v[i])) for v in env._qlimits())
-        pre = target + 0.1 * open_dir
+        pre = target + np.array([0.0, 0.0, 0.1])
         if phase == "pre":
             a[:7] = self._arm_to(q, pre, rot)
-            if np.linalg.norm(tcp[:3, 3] - pre) < 0.025 or self.count[i] > 50:
+            if np.linalg.norm(tcp[:3, 3] - pre) < 0.03 or self.count[i] > 35:
                 go("reach")
         elif phase == "reach":
-            a[:7] = self._arm_to(q, target - 0.005 * open_dir, rot)
+            a[:7] = self._arm_to(q, target - np.array([0.0, 0.0, 0.005]), rot)
             if np.linalg.norm(tcp[:3, 3] - target) < 0.012 or self.count[i] > 40:
                 go("grasp")
         elif phase == "grasp":
             a[:7] = self._arm_to(q, target, rot) * 0.3
             a[7] = GRIP_CLOSED
-            if self.count[i] > 6:
+            if self.count[i] > 5:
                 go("move")
         elif phase == "move":
             a[7] = GRIP_CLOSED
@@ -242,11 +251,12 @@ class FetchExpert:
         elif phase == "release":
             a[7] = GRIP_OPEN
             if self.count[i] > 6:
-                self.anchor[i] = tcp[:3, 3] + 0.1 * open_dir
+                # back off and up, so the joint-space return to rest clears the drawer
+                self.anchor[i] = tcp[:3, 3] + 0.05 * open_dir + np.array([0, 0, 0.2])
                 go("retreat")
         elif phase == "retreat":
             a[:7] = self._arm_to(q, self.anchor[i], rot)
-            if np.linalg.norm(tcp[:3, 3] - self.anchor[i]) < 0.02 or self.count[i] > 20:
+            if np.linalg.norm(tcp[:3, 3] - self.anchor[i]) < 0.05 or self.count[i] > 20:
                 go("rest")
         else:
             a[:7] = self._arm_rest(q)

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 import sapien
 import torch
-from mani_skill.agents.robots.fetch.fetch import Fetch
+from mani_skill.agents.robots.fetch.fetch import FETCH_BASE_COLLISION_BIT, FETCH_WHEELS_COLLISION_BIT, Fetch
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
@@ -149,6 +149,12 @@ class FetchHomeEnv(BaseEnv):
         builder.initial_pose = sapien.Pose(p=[*SIDE_TABLE_CENTER, 2 * SIDE_TABLE_HALF[2] + CUBE_HALF])
         self.goal_site = builder.build_kinematic(name="goal_site")
         self._hidden_objects.append(self.goal_site)
+        # as ReplicaCAD's scene builder does: the wheels collide with nothing in the scene and the
+        # base not with the floor (the base moves on its root joints; a floor contact would count
+        # hundreds of newtons per step into MS-HAB's robot_force)
+        for actor in (self.ground, self.counter, self.side_table, *self.cabinet.links):
+            actor.set_collision_group_bit(group=2, bit_idx=FETCH_WHEELS_COLLISION_BIT, bit=1)
+        self.ground.set_collision_group_bit(group=2, bit_idx=FETCH_BASE_COLLISION_BIT, bit=1)
 
     # ------------------------------------------------------------------ episodes
     def _spawn_target_xy(self, b: int) -> torch.Tensor:
