@@ -69,6 +69,15 @@ if __name__ == "__main__":
             parts += [f"### {spec['title']}", "", spec.get("note", ""), "", f"`{cmd}` (from the run sections below):",
                       "", render, ""]
             continue
+        if "include" in spec:  # a table written by another script (e.g. scripts/frontier.py), with its figure
+            inc = RES / spec["include"]
+            if inc.is_file():
+                parts += [f"## {spec['heading']}", ""] if spec.get("heading") else []
+                parts += [spec.get("note", ""), ""] if spec.get("note") else []
+                parts += [inc.read_text().rstrip(), ""]
+                if spec.get("image"):
+                    parts += [f"![{spec['heading']}]({spec['image']})", ""]
+            continue
         folder = RES / spec["folder"]
         if (folder / "summary.txt").is_file():
             parts += [f"## {spec['heading']}", ""] if spec.get("heading") else []
