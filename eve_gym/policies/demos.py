@@ -3,7 +3,9 @@
 ``eve-demos --env PickCube-v1 --num 200 --control-mode pd_ee_delta_pos`` runs ManiSkill's own
 motion planner (``mani_skill.examples.motionplanning.panda.run``, CPU backend, needs numpy<2) and
 then ``mani_skill.trajectory.replay_trajectory`` to convert the joint-position demos into the
-chosen controller with state observations. Output layout, under ``--out`` (default ``demos/``)::
+chosen controller with state observations. ``Fetch*`` envs (eve_gym.tasks.fetch_home) have no
+planner solution: their demos come from the scripted joint-space expert
+(:func:`generate_fetch_demos`, ``pd_joint_delta_pos``). Output layout, under ``--out`` (default ``demos/``)::
 
     <out>/<env_id>/motionplanning/trajectory.h5            planner output (pd_joint_pos, obs none)
     <out>/<env_id>/motionplanning/trajectory.state.<control_mode>.h5   converted, used by eve-train
@@ -41,6 +43,8 @@ def generate_demos(env_id: str, num: int, control_modes: list[str], out: str | P
     Returns the converted ``.h5`` paths. Raises ``RuntimeError`` naming the failing command.
     """
     out = Path(out)
+    if env_id.startswith("Fetch"):  # no motion-planning solution for Fetch: the scripted expert
+        return [generate_fetch_demos(env_id, num, out, seed_offset=seed_offset)]
     raw_dir = out / env_id / "motionplanning"
     raw = raw_dir / "trajectory.h5"
     if not raw.exists():
@@ -61,6 +65,57 @@ def generate_demos(env_id: str, num: int, control_modes: list[str], out: str | P
     return paths
 
 
+def generate_fetch_demos(env_id: str, num: int, out: str | Path = "demos", *, seed_offset: int = 0,
+                         max_tries: int | None = None) -> Path:
+    """Record ``num`` successful episodes of the scripted Fetch expert (``pd_joint_delta_pos``).
+
+    Runs :class:`eve_gym.tasks.fetch_expert.FetchExpert` on ``env_id`` (CPU, state obs) from seed
+    ``seed_offset`` on, and keeps only the episodes that succeed at some step, through ManiSkill's
+    ``RecordEpisode``. The file lands where :func:`demo_files` looks for ``pd_joint_delta_pos``
+    demos (``<out>/<env_id>/motionplanning/trajectory.state.pd_joint_delta_pos.physx_cpu.h5``),
+    so eve-train reads it as it reads converted motion-planning demos. An existing file is kept.
+
+    Raises:
+        RuntimeError: If fewer than ``num`` episodes succeed within ``max_tries`` seeds
+            (default ``3 * num``); the successful ones are still saved.
+    """
+    import gymnasium as gym
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    import eve_gym.tasks.fetch_home  # noqa: F401  (registers the Fetch envs)
+    from eve_gym.tasks.fetch_expert import FetchExpert
+
+    folder = Path(out) / env_id / "motionplanning"
+    name = "trajectory.state.pd_joint_delta_pos.physx_cpu"
+    path = folder / f"{name}.h5"
+    if path.exists():
+        return path
+    env = gym.make(env_id, obs_mode="state", control_mode="pd_joint_delta_pos", sim_backend="cpu",
+                   render_backend="cpu")
+    env = RecordEpisode(env, str(folder), save_trajectory=True, trajectory_name=name, save_video=False,
+                        save_on_reset=False, record_reward=True, source_type="scripted",
+                        source_desc="eve_gym.tasks.fetch_expert.FetchExpert")
+    kept, tries = 0, 0
+    max_tries = 3 * num if max_tries is None else int(max_tries)
+    try:
+        while kept < num and tries < max_tries:
+            env.reset(seed=seed_offset + tries)
+            tries += 1
+            expert = FetchExpert(env)
+            succeeded = False
+            for _ in range(getattr(env.spec, "max_episode_steps", None) or 200):
+                *_, info = env.step(expert.act())
+                succeeded |= bool(info["success"][0])
+            env.flush_trajectory(save=succeeded)
+            kept += succeeded
+            logger.info("%s seed %d: success=%s (%d/%d kept)", env_id, seed_offset + tries - 1, succeeded, kept, num)
+    finally:
+        env.close()
+    if kept < num:
+        raise RuntimeError(f"only {kept}/{num} expert episodes of {env_id} succeeded in {tries} seeds ({path})")
+    return path
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="eve-demos", description=__doc__.splitlines()[0])
     p.add_argument("--env", action="append", required=True, help="ManiSkill env id (repeatable)")
@@ -69,11 +124,12 @@ def main(argv: list[str] | None = None) -> None:
                    help="controller(s) to convert to (default pd_ee_delta_pos)")
     p.add_argument("--out", default="demos")
     p.add_argument("--num-procs", type=int, default=2)
+    p.add_argument("--seed-offset", type=int, default=0, help="first seed (Fetch expert demos)")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     for env_id in a.env:
-        for path in generate_demos(env_id, a.num, a.control_mode or ["pd_ee_delta_pos"], a.out,
-                                   a.num_procs):
+        modes = a.control_mode or (["pd_joint_delta_pos"] if env_id.startswith("Fetch") else ["pd_ee_delta_pos"])
+        for path in generate_demos(env_id, a.num, modes, a.out, a.num_procs, a.seed_offset):
             print(path)
 
 
