@@ -71,7 +71,7 @@ class FetchExpert:
             raise ValueError(f"FetchExpert acts in pd_joint_delta_pos, got control_mode={base.control_mode!r}")
         self.env = base
         self.subtask = base.subtask
-        default = {"pick": 0.6, "place": 0.6, "open": 0.72, "close": 0.8}[self.subtask]
+        default = {"pick": 0.6, "place": 0.6, "open": 0.72, "close": 0.52}[self.subtask]  # close: the open handle
         self.working_distance = default if working_distance is None else float(working_distance)
         self.kin = _kin()
         self.reset()
@@ -243,7 +243,8 @@ class FetchExpert:
         elif phase == "move":
             a[7] = GRIP_CLOSED
             goal_q = qmax if self.subtask == "open" else qmin
-            step = np.clip(goal_q - qd, -0.04, 0.04)
+            # aim past the joint limit (the limit stops the drawer), so the push does not fade
+            step = np.clip(goal_q - qd, -0.04, 0.04) if self.subtask == "open" else -0.04
             a[:7] = self._arm_to(q, target + step * open_dir, rot)
             done = qd > qmin + 0.93 * (qmax - qmin) if self.subtask == "open" else qd < qmin + 0.003 * (qmax - qmin)
             if done or self.count[i] > 60:

@@ -387,7 +387,7 @@ class FetchCloseEnv(FetchOpenEnv):
     """
 
     subtask = "close"
-    standoff = DRAWER_STANDOFF + 0.1
+    standoff = DRAWER_STANDOFF  # from the shut handle position, as Open
 
     def _condition(self, info: dict[str, torch.Tensor]) -> torch.Tensor:
         return info["articulation_closed"]

@@ -134,3 +134,23 @@ def test_open_expert_succeeds_and_standing_still_cannot_reach() -> None:
     assert "opened" in events and "contact" in events
     label, events, success = _rollout_label("FetchOpen-v1", "still")
     assert not success and label == "cant_reach_articulation_failure", events
+
+
+@pytest.mark.slow
+def test_place_expert_releases_at_the_goal() -> None:
+    """Place starts with the cube held; the expert lowers it onto the side table and lets go."""
+    label, events, success = _rollout_label("FetchPlace-v1", "expert")
+    assert success and label == "placed_in_goal_success", events
+    assert events[:3] == ["grasped", "obj_at_goal", "released_at_goal"]
+
+
+@pytest.mark.slow
+def test_eve_demos_writes_fetch_expert_demos_where_eve_train_reads(tmp_path) -> None:
+    from eve_gym.policies.dataset import load_demos
+    from eve_gym.policies.demos import demo_files, main
+
+    main(["--env", "FetchPick-v1", "--num", "1", "--out", str(tmp_path)])
+    files = demo_files(tmp_path, "FetchPick-v1", "pd_joint_delta_pos")
+    assert len(files) == 1
+    data = load_demos(files, n_obs_steps=2, chunk_size=16)
+    assert data.num_episodes == 1 and data.actions.shape[-1] == 13 and data.obs.shape[-1] == 45
