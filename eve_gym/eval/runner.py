@@ -117,7 +117,7 @@ class ArmRuntime:
                                 trigger_options=arm_trigger_options(arm, self.policy, cfg.num_candidates),
                                 guidance_scale=arm.guidance_scale, guidance_steps=arm.guidance_steps,
                                 audit=audit, seed=cfg.seed)
-        self.arm, self.task_name, self.cfg = arm, task_name, cfg
+        self.arm, self.task_name, self.cfg, self.audit = arm, task_name, cfg, audit
 
     def close(self) -> None:
         self.env.close()
@@ -134,6 +134,8 @@ def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = Non
     from eve_gym.wrappers.verifier_ensemble import intervention_log
 
     seed = rt.cfg.seed + episode_id
+    if getattr(rt, "audit", None) is not None:  # every verifier call of this episode names it
+        rt.audit.context = {"episode_id": episode_id, "seed": seed}
     lat = {"sample_s": 0.0, "stac_s": 0.0, "verify_s": 0.0, "incorporate_s": 0.0, "env_s": 0.0, "total_s": 0.0}
     t0 = time.perf_counter()
     frames: list[np.ndarray] = []

@@ -22,8 +22,12 @@ Files under `out_dir`:
     - `meta` (object): the caller's `inp_meta` (env_idx, episode_id, step, task, ...); numpy
       values become lists or numbers, anything else not JSON-serialisable becomes its `str`.
 
-`verifier_images/<index:06d>_<verifier>.png`: the `image_sent` (RGB, overlays drawn, before the
-client's resizing).
+`verifier_images/<index:06d>_p<pid>_<verifier>.png`: the `image_sent` (RGB, overlays drawn, before
+the client's resizing). The process id keeps the names of several worker processes appending to one
+log apart (each numbers its calls from the lines it found at start).
+
+`context` (a dict the caller sets, e.g. ``{"episode_id": 3, "seed": 1003}`` before each episode) is
+merged under every record's `meta`, so a call can be matched to its episode whatever the process.
 
 Nothing here ever holds the API key: the log never sees request headers, and as a second guard
 every string is scrubbed of the value of the `api_key_env` environment variable ("[REDACTED]").
@@ -40,6 +44,8 @@ Example:
 
 Change logs:
     0.1.0: first version.
+    0.1.0: `context` merged into `meta`; image names carry the process id (two workers appending to
+        one log wrote the same image names).
 """
 
 from __future__ import annotations
@@ -109,6 +115,7 @@ class AuditLog:
         self.api_key_env = api_key_env
         self._lock = threading.Lock()
         self._index = self._count_existing()
+        self.context: dict[str, Any] = {}
 
     def _count_existing(self) -> int:
         if not self.calls_path.exists():
@@ -133,7 +140,7 @@ class AuditLog:
             image_rel = None
             if output.image_sent is not None:
                 name = re.sub(r"[^A-Za-z0-9_.-]", "_", output.verifier)
-                image_rel = f"{IMAGES_DIR}/{index:06d}_{name}.png"
+                image_rel = f"{IMAGES_DIR}/{index:06d}_p{os.getpid()}_{name}.png"
                 bgr = cv2.cvtColor(np.asarray(output.image_sent, np.uint8), cv2.COLOR_RGB2BGR)
                 if not cv2.imwrite(str(self.out_dir / image_rel), bgr):
                     logger.warning("could not write %s", image_rel)
@@ -154,7 +161,7 @@ class AuditLog:
                 "raw_reply": output.raw_reply,
                 "image": image_rel,
                 "legibility": _jsonable(getattr(output, "legibility", None)),
-                "meta": _jsonable(inp_meta or {}),
+                "meta": _jsonable({**self.context, **(inp_meta or {})}),
             }
             line = self._scrub(json.dumps(entry, ensure_ascii=False))
             with self.calls_path.open("a", encoding="utf-8") as f:

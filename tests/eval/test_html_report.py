@@ -87,7 +87,7 @@ def test_html_report_matches_calls_to_episodes_by_order_and_links_images(tmp_pat
     assert [c["choice"] for c in ep0["calls"]] == [0, 1] and [c["choice"] for c in ep2["calls"]] == [2, 3, 4]
     assert ep2["prompts"] == ["prompt 0", "prompt 1"] and [c["prompt"] for c in ep2["calls"]] == [0, 1, 0]
     image = ep2["calls"][0]["image"]
-    assert image == "verifier_calls/T_s__eve/verifier_images/000002_pivot.png"
+    assert image == f"verifier_calls/T_s__eve/verifier_images/000002_p{os.getpid()}_pivot.png"
     assert (run.out_dir / image).is_file()
     assert data["loose"] == []
     assert rows[0]["cf"][0] == rows[2]["cf"][0] == 0  # small payloads share one file

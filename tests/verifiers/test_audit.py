@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import cv2
 import numpy as np
@@ -58,7 +59,7 @@ def test_audit_log_writes_fields_and_image(tmp_path) -> None:
         and first["choice_label"] == "cyan"
         and first["meta"] == {"env_idx": 1, "step": 8, "goal": [0.1, 0.2]}
     )
-    assert first["image"] == "verifier_images/000000_oracle-pivot.png" and second["image"] is None
+    assert first["image"] == f"verifier_images/000000_p{os.getpid()}_oracle-pivot.png" and second["image"] is None
     assert second["abstained"] and second["error"] == "timeout"
     saved = cv2.cvtColor(cv2.imread(str(tmp_path / "run" / first["image"])), cv2.COLOR_BGR2RGB)
     np.testing.assert_array_equal(saved, image)
