@@ -313,9 +313,17 @@ def test_report_of_a_real_run_renders_in_headless_chromium(tmp_path, capsys):
     assert all(src.startswith("verifier_calls/") for src, _ in harness["images"])
     assert {"ok", "repaired", "failed"} <= set(re.findall(r'<td class="status (\w+)">', html))
     assert "candidate " in html and "abstained" in html and '<pre class="prompt">' in html
-    # the same run as if two workers had run it: its calls are listed per arm, unmatched, and open alike
+    # the same run as if two workers had run it with a log that names no episode (as logs did before the
+    # audit context): its calls are listed per arm, unmatched, and open alike
     copy = tmp_path / "as_two_workers"
     shutil.copytree(out, copy)
+    for log in copy.glob("verifier_calls/*/verifier_calls.jsonl"):
+        lines = [json.loads(x) for x in log.read_text(encoding="utf-8").splitlines() if x.strip()]
+        assert lines and all("episode_id" in x["meta"] for x in lines)  # the run names each call's episode
+        for x in lines:
+            x["meta"].pop("episode_id", None)
+            x["meta"].pop("seed", None)
+        log.write_text("".join(json.dumps(x) + "\n" for x in lines), encoding="utf-8")
     run = RunDirectory(copy)
     manifest = run.read_manifest()
     manifest["config"]["workers"] = 2
