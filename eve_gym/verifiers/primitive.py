@@ -50,11 +50,11 @@ from eve_gym.ops.legibility import legibility
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, ask_json, timed
 from eve_gym.verifiers.parsing import validate_choice
 from eve_gym.verifiers.pivot import (
-    GOAL_RGB,
     PALETTE,
     draw_label,
     draw_landmarks,
     draw_start,
+    mark_goal,
     marker_radius,
     project_points,
     project_with_depth,
@@ -181,19 +181,6 @@ def mobile_choice(action: Any) -> tuple[int, dict[str, int | None]] | None:
         values[key] = value
     code = {-1: 0, 0: 1, 1: 2, None: 3}
     return 16 * code[values["move"]] + 4 * code[values["rotate"]] + code[values["grip"]], values
-
-
-def mark_goal(image: np.ndarray, goal_px: np.ndarray) -> np.ndarray | None:
-    """Draw a green ring with a cross at `goal_px` (u, v); None when it is not inside the image."""
-    h, w = image.shape[:2]
-    if not np.isfinite(goal_px).all() or not (0 <= goal_px[0] < w and 0 <= goal_px[1] < h):
-        return None
-    out = np.ascontiguousarray(image.copy())
-    c, r = tuple(int(v) for v in np.round(goal_px)), max(4, round(min(h, w) / 25))
-    cv2.circle(out, c, r + 1, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.circle(out, c, r, GOAL_RGB, 2, cv2.LINE_AA)
-    cv2.drawMarker(out, c, GOAL_RGB, cv2.MARKER_CROSS, r, 1, cv2.LINE_AA)
-    return out
 
 
 def render_primitive_image(
