@@ -95,7 +95,35 @@ def build_drawer_cabinet(scene: Any, name: str = "cabinet") -> Articulation:
     return builder.build(name=name, fix_root_link=True)
 
 
-class DrawerEnv(BaseEnv):
+class DrawerQuantities:
+    """The drawer's joint limits, opening, handle pose and opening direction, for any env that holds a
+    :func:`build_drawer_cabinet` as ``self.cabinet`` / ``self.drawer`` / ``self.drawer_joint`` (the
+    tabletop drawer tasks and the Fetch home scene)."""
+
+    def _qlimits(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B,) lower and upper limits of the drawer joint."""
+        limits = self.drawer_joint.limits.reshape(-1, 2).to(self.device)
+        return limits[:, 0], limits[:, 1]
+
+    @property
+    def drawer_qpos(self) -> torch.Tensor:
+        """(B,) drawer opening in metres."""
+        return self.drawer_joint.qpos.reshape(-1)
+
+    @property
+    def handle_pose(self) -> Pose:
+        """(B,) world pose of the handle grasp point (the drawer link's orientation)."""
+        drawer = self.drawer.pose
+        local = torch.tensor(HANDLE_GRASP_LOCAL, device=self.device, dtype=torch.float32)
+        return drawer * Pose.create_from_pq(p=local.expand(drawer.p.shape[0], 3))
+
+    @property
+    def open_direction(self) -> torch.Tensor:
+        """(B, 3) unit world vector along which the drawer opens (the cabinet's -x axis)."""
+        return -self.cabinet.pose.to_transformation_matrix()[:, :3, 0]
+
+
+class DrawerEnv(DrawerQuantities, BaseEnv):
     """Base of the drawer tasks; subclasses set ``start_open`` and the success predicate.
 
     **Task Description:**
@@ -174,29 +202,7 @@ class DrawerEnv(BaseEnv):
             self.cabinet.set_qvel(torch.zeros((b, 1)))
 
     # ------------------------------------------------------------------------------------------
-    # Quantities shared by evaluate, observations, reward and the scripted controller.
-
-    def _qlimits(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B,) lower and upper limits of the drawer joint."""
-        limits = self.drawer_joint.limits.reshape(-1, 2).to(self.device)
-        return limits[:, 0], limits[:, 1]
-
-    @property
-    def drawer_qpos(self) -> torch.Tensor:
-        """(B,) drawer opening in metres."""
-        return self.drawer_joint.qpos.reshape(-1)
-
-    @property
-    def handle_pose(self) -> Pose:
-        """(B,) world pose of the handle grasp point (the drawer link's orientation)."""
-        drawer = self.drawer.pose
-        local = torch.tensor(HANDLE_GRASP_LOCAL, device=self.device, dtype=torch.float32)
-        return drawer * Pose.create_from_pq(p=local.expand(drawer.p.shape[0], 3))
-
-    @property
-    def open_direction(self) -> torch.Tensor:
-        """(B, 3) unit world vector along which the drawer opens (the cabinet's -x axis)."""
-        return -self.cabinet.pose.to_transformation_matrix()[:, :3, 0]
+    # evaluate, observations, reward (the drawer quantities come from DrawerQuantities).
 
     def evaluate(self) -> dict[str, torch.Tensor]:
         qpos = self.drawer_qpos

@@ -47,7 +47,7 @@ from mani_skill.utils.building.ground import build_ground
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 
-from eve_gym.tasks.drawer import HANDLE_GRASP_LOCAL, build_drawer_cabinet
+from eve_gym.tasks.drawer import HANDLE_GRASP_LOCAL, DrawerQuantities, build_drawer_cabinet
 
 __all__ = [
     "ARM_QPOS_IDX",
@@ -95,7 +95,7 @@ def _yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
     return torch.stack([half.cos(), zero, zero, half.sin()], -1)
 
 
-class FetchHomeEnv(BaseEnv):
+class FetchHomeEnv(DrawerQuantities, BaseEnv):
     """The shared scene and spawn of the Fetch subtasks; subclasses set the target and success.
 
     Attributes set by subclasses: ``subtask`` ("pick", "place", "open", "close").
@@ -215,26 +215,6 @@ class FetchHomeEnv(BaseEnv):
         """Hook after the robot is placed (Place puts the cube in the gripper)."""
 
     # ------------------------------------------------------------------ quantities
-    def _qlimits(self) -> tuple[torch.Tensor, torch.Tensor]:
-        limits = self.drawer_joint.limits.reshape(-1, 2).to(self.device)
-        return limits[:, 0], limits[:, 1]
-
-    @property
-    def drawer_qpos(self) -> torch.Tensor:
-        return self.drawer_joint.qpos.reshape(-1)
-
-    @property
-    def handle_pose(self) -> Pose:
-        """(B,) world pose of the drawer handle's grasp point (the drawer link's orientation)."""
-        drawer = self.drawer.pose
-        local = torch.tensor(HANDLE_GRASP_LOCAL, device=self.device, dtype=torch.float32)
-        return drawer * Pose.create_from_pq(p=local.expand(drawer.p.shape[0], 3))
-
-    @property
-    def open_direction(self) -> torch.Tensor:
-        """(B, 3) unit world vector along which the drawer opens (the cabinet's -x axis)."""
-        return -self.cabinet.pose.to_transformation_matrix()[:, :3, 0]
-
     @property
     def base_pose(self) -> Pose:
         """(B,) world pose of the mobile base (root pose times the base joints x, y, yaw)."""
