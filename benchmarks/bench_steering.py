@@ -54,7 +54,8 @@ def _run(env, replans: int, seed: int = 0) -> list[dict]:
 
 
 def stages(replans: int) -> dict:
-    from eve_gym.ops.projection import EE_DELTA_POS_GAIN, make_path_decoder
+    from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN
+    from eve_gym.ops.path_decoder import make_path_decoder
 
     rss0 = rss_mb()
     with LimitedVLMServer(latency_s=0.0, concurrency=64) as server:

@@ -7,13 +7,9 @@ from collections.abc import Mapping, Sequence
 import gymnasium as gym
 import numpy as np
 
-from eve_gym.ops.projection import (
-    EE_DELTA_POS_GAIN,
-    JOINT_DELTA_POS_GAIN,
-    PandaKinematics,
-    displacement_to_ee_actions,
-    make_path_decoder,
-)
+from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN, displacement_to_ee_actions
+from eve_gym.ops.panda import JOINT_DELTA_POS_GAIN, PandaKinematics
+from eve_gym.ops.path_decoder import make_path_decoder
 from eve_gym.wrappers import (
     CandidateSampling,
     ChunkExecution,

@@ -153,7 +153,7 @@ def choose_framing(
         select: K' (3, 3) -> indices of the paths drawn under that framing (when the choice of
             paths depends on the view, as `PivotVerifier`'s spacing rule does).
     """
-    from eve_gym.ops.projection import project_points
+    from eve_gym.ops.camera import project_points
 
     goal = SEPARATION_GOAL_PX * size / 512.0
     best: tuple[str, np.ndarray, float | None] | None = None

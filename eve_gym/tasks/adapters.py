@@ -179,8 +179,8 @@ class TaskAdapter:
         (:func:`~eve_gym.verifiers.pivot.select_legible`) keep their end markers >= 20 px apart
         (on 512 px) wins (:func:`eve_gym.ops.legibility.choose_framing`).
         """
+        from eve_gym.ops.camera import project_points
         from eve_gym.ops.legibility import SEPARATION_GOAL_PX, choose_framing
-        from eve_gym.ops.projection import project_points
         from eve_gym.verifiers.pivot import select_diverse, select_legible
 
         sensor = env._sensors.get(self.camera)

@@ -5,7 +5,7 @@ The generator-conditioned verifier of the EVE paper (appendix "Verifier Ensemble
 1. choose `num_paths` (5 in the paper) of the K candidate chunks that are maximally diverse under
    cosine distance (`select_diverse`);
 2. project their decoded TCP paths (`VerifierInput.paths`, world frame) into the camera image
-   (`project_points`, re-exported from `eve_gym.ops.projection`: pixel = K @ E @ [p, 1] / depth)
+   (`project_points`, re-exported from `eve_gym.ops.camera`: pixel = K @ E @ [p, 1] / depth)
    and draw them as coloured polylines with an end marker (`draw_paths`);
    optional Gaussian noise (`traj_perturb`, metres) jitters the drawn points, never row 0;
 3. ask the VLM for JSON `{"reasoning": str, "chosen_trajectory": colour | "none"}`;
@@ -50,8 +50,8 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
+from eve_gym.ops.camera import project_points
 from eve_gym.ops.legibility import legibility
-from eve_gym.ops.projection import project_points
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, ask_json, timed
 from eve_gym.verifiers.parsing import validate_choice
 

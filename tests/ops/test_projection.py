@@ -1,4 +1,5 @@
-"""Tests for eve_gym.ops.projection: pure maths first, then checks against real ManiSkill3 envs."""
+"""Tests for the robot maths in eve_gym.ops (camera, ee_control, panda, path_decoder): pure maths first,
+then checks against real ManiSkill3 envs."""
 
 from __future__ import annotations
 
@@ -8,18 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from eve_gym.ops.projection import (
-    EE_DELTA_POS_GAIN,
-    JOINT_DELTA_POS_GAIN,
-    SUPPORTED_CONTROL_MODES,
-    PandaKinematics,
-    calibrate_ee_gain,
-    calibrate_joint_gain,
-    displacement_to_ee_actions,
-    integrate_ee_delta_pos,
-    make_path_decoder,
-    project_points,
-)
+from eve_gym.ops.camera import project_points
+from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN, displacement_to_ee_actions, integrate_ee_delta_pos
+from eve_gym.ops.panda import JOINT_DELTA_POS_GAIN, PandaKinematics
+from eve_gym.ops.path_decoder import SUPPORTED_CONTROL_MODES, make_path_decoder
 
 # Quaternion (wxyz) of +90 degrees about world z: root x -> world y, root y -> world -x.
 QUAT_Z90 = np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])
@@ -304,16 +297,6 @@ def test_projected_tcp_lands_on_the_gripper_mask():
         assert max(dists) <= 1.0, dists
     finally:
         env.close()
-
-
-@pytest.mark.sim
-def test_calibrate_ee_gain_is_sane_and_predicts_8_step_endpoints():
-    result = calibrate_ee_gain(num_episodes=2, steps=24, seed=0)
-    assert 0.3 < result["gain"] < 0.5, result
-    assert abs(result["gain"] - EE_DELTA_POS_GAIN) < 0.03, result
-    assert result["cosine"] > 0.95 and result["median_error_m"] < 0.015, result
-    joint = calibrate_joint_gain(num_episodes=1, steps=20, seed=0)
-    assert abs(joint["gain"] - JOINT_DELTA_POS_GAIN) < 0.03 and joint["cosine"] > 0.95, joint
 
 
 @pytest.mark.sim

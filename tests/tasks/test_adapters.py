@@ -31,7 +31,8 @@ def test_every_offline_task_has_an_instruction_and_explicit_horizon():
 @pytest.mark.sim
 def test_verifier_input_from_a_real_env_renders_and_decodes():
     from eve_gym.envs import make_env
-    from eve_gym.ops.projection import EE_DELTA_POS_GAIN, make_path_decoder
+    from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN
+    from eve_gym.ops.path_decoder import make_path_decoder
     from eve_gym.policies.configuration import PolicyConfig
     from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
     from eve_gym.stack import make_steered, primitive_mapper_factory

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from eve_gym.ops.camera import project_points
 from eve_gym.ops.legibility import (
     choose_framing,
     crop_intrinsic,
@@ -14,7 +15,6 @@ from eve_gym.ops.legibility import (
     summarize_legibility,
     visible_fraction,
 )
-from eve_gym.ops.projection import project_points
 
 K0 = np.array([[256.0, 0, 256], [0, 256.0, 256], [0, 0, 1]])
 EYE = np.array([0.3, 0.0, 0.6])

@@ -94,7 +94,7 @@ def _input(make_input, **kw) -> VerifierInput:
     """The conftest scene with a red cube drawn into the image where the world point (0, 0.2, 0.25) projects."""
     inp = make_input(instruction="pick up the red cube and move it to the green goal point", **kw)
     params = inp.camera_params["base_camera"]
-    from eve_gym.ops.projection import project_points
+    from eve_gym.ops.camera import project_points
 
     image = inp.images["base_camera"].copy()
     u, v = np.round(project_points(np.array([[0.0, 0.2, 0.25]]), params["intrinsic_cv"], params["extrinsic_cv"])[0])
