@@ -249,7 +249,7 @@ def trigger_report(episodes: list[dict], cfg: CalibrateConfig, thr: dict,
     it separates while the outcome can still be changed). Rows "<trigger>_conformal" and
     "<trigger>@<rate>" repeat the threshold triggers with the conformal and the target-rate thresholds.
     """
-    from eve_gym.ops.triggers import detection_metrics
+    from eve_gym.eval.trigger_calibration import detection_metrics
 
     failed = np.array([not e["success"] for e in episodes])
     rep = {"episodes": len(episodes), "failures": int(failed.sum()), "early_replans": cfg.early_replans}
@@ -304,7 +304,7 @@ def thresholds_from(stats: dict, cfg: CalibrateConfig) -> tuple[dict, dict, dict
     episode alarms at about a fraction r of its replans (for "cumulative": once past it, every
     later replan alarms, so r is the fraction of replans past the threshold).
     """
-    from eve_gym.ops.triggers import alarm_rate_threshold, calibrate_threshold, conformal_threshold
+    from eve_gym.eval.trigger_calibration import alarm_rate_threshold, calibrate_threshold, conformal_threshold
 
     raw, conf, by_rate = {}, {}, {f"{r:g}": {} for r in cfg.target_rates}
     for key, st in stats.items():
