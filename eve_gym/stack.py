@@ -77,7 +77,7 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
                  weights: Mapping[str, float] | None = None, incorporation: str = "guided",
                  guidance_scale: float = 1.0, guidance_steps: int | None = None, average_weight: float = 0.5,
                  track_events: bool = True, audit=None, seed: int = 0,
-                 trigger_options: Mapping[str, object] | None = None) -> gym.Env:
+                 trigger_options: Mapping[str, object] | None = None, hold: int = 0) -> gym.Env:
     """Wraps ``env`` (a batched ManiSkill3 env) and ``policy`` (a ChunkPolicy) into the EVE stack.
 
     Order, innermost first: EpisodeOutcome -> ChunkExecution -> CandidateSampling -> STACMonitor
@@ -87,7 +87,9 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
     and the progress trigger; by default it is looked up from the env id. Every wrapper is usable on
     its own; each checks that what it reads is inside it. ``trigger_options`` are passed to
     :class:`~eve_gym.wrappers.STACMonitor` (``random_p``, ``first_n``, ``budget``, ``budget_quantile``,
-    ``budget_score``, ``dispersion_threshold``); its random trigger is seeded from ``seed``.
+    ``budget_score``, ``dispersion_threshold``, ``min_gap``); its random trigger is seeded from ``seed``;
+    the "event" trigger asks before ``task.key_event`` holds. ``hold``: replans an answer keeps guiding,
+    shifted (:class:`~eve_gym.wrappers.GuidedIncorporation`).
 
     Returns:
         The outermost wrapper: ``reset`` / ``step(chunk (B, H, A))`` with ``info["eve"]`` filled.
@@ -105,14 +107,15 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
                          action_offset=meta.action_offset, n_obs_steps=meta.n_obs_steps)
     env = CandidateSampling(env, policy, num_candidates=num_candidates, seed=seed)
     progress_fn = task.progress if (task is not None and "progress" in triggers) else None
+    event_fn = task.key_event if (task is not None and "event" in triggers) else None
     if action_dims is None and meta.gripper_index is not None:
         action_dims = [i for i in range(meta.action_dim) if i != meta.gripper_index % meta.action_dim]
     env = STACMonitor(env, threshold=threshold, n_action_steps=meta.n_action_steps, mode=mode, gamma=gamma,
                       action_dims=action_dims, triggers=triggers, every=every, progress_fn=progress_fn,
-                      action_offset=meta.action_offset, seed=seed, **dict(trigger_options or {}))
+                      event_fn=event_fn, action_offset=meta.action_offset, seed=seed, **dict(trigger_options or {}))
     if not verifiers:
         return env
     context_fn = task.context_fn(policy) if hasattr(task, "context_fn") else make_context_fn(policy, task)
     env = VerifierEnsemble(env, verifiers, context_fn=context_fn, weights=weights, audit=audit)
     return GuidedIncorporation(env, policy, method=incorporation, guidance_scale=guidance_scale,
-                               guidance_steps=guidance_steps, average_weight=average_weight, seed=seed)
+                               guidance_steps=guidance_steps, average_weight=average_weight, hold=hold, seed=seed)

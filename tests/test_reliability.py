@@ -68,6 +68,13 @@ def test_weights_that_do_not_match_the_verifiers_are_refused():
         ArmConfig("p", verifiers=("pivot", "primitive"), weights=(float("nan"), 1.0))
 
 
+@pytest.mark.parametrize("field", ["min_gap", "hold"])
+@pytest.mark.parametrize("value", [-1, 1.5, True])
+def test_a_bad_hold_or_min_gap_is_refused(field, value):
+    with pytest.raises(ValueError, match=rf"arm 'h': `{field}` must be an int >= 0, got {value!r}"):
+        ArmConfig("h", verifiers=("pivot",), weights=(1.0, 0.0), **{field: value})
+
+
 def _policy_copy(tmp_path: Path, **calibration) -> Path:
     import shutil
 

@@ -97,7 +97,7 @@ def arm_trigger_options(arm, policy, num_candidates: int) -> dict:
             (one line naming the file and the command that adds it).
     """
     opts = {"random_p": arm.random_p, "first_n": arm.first_n, "budget": arm.budget,
-            "budget_quantile": arm.budget_quantile, "budget_score": arm.budget_score}
+            "budget_quantile": arm.budget_quantile, "budget_score": arm.budget_score, "min_gap": arm.min_gap}
     if "dispersion" in arm.triggers:
         cal, source = load_calibration(policy)
         thr = (cal or {}).get("thresholds", {}).get("dispersion")

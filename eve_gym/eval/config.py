@@ -19,7 +19,7 @@ class ArmConfig:
         incorporation: "guided", "average", "override" or "select".
         guidance_scale, guidance_steps: guided incorporation (scale 0 = plain re-sampling control).
         triggers: detectors composed with any-of: "stac", "progress", "fixed_rate", "always", "never",
-            "random", "first_n", "budget", "dispersion" (see eve_gym.wrappers.STACMonitor).
+            "random", "first_n", "budget", "dispersion", "event" (see eve_gym.wrappers.STACMonitor).
         mode: STAC threshold on the "cumulative" score or the "per_step" score.
         every: replans between fixed-rate triggers.
         num_paths: candidates drawn for the Pivot verifier (3, 5 or 7; the oracle may score all K,
@@ -54,6 +54,10 @@ class ArmConfig:
     """"budget" trigger: which per-replan score it ranks."""
     dispersion_scale: float = 1.0
     """"dispersion" trigger: multiplies the calibrated dispersion threshold (calibration.json)."""
+    min_gap: int = 0
+    """Replans the trigger stays silent after it fired (refractory period; 0: none)."""
+    hold: int = 0
+    """Replans an answer keeps guiding, shifted by the executed steps (reference hold; 0: none)."""
 
     def __post_init__(self) -> None:
         bad = [v for v in self.verifiers if v not in ("pivot", "primitive")]
@@ -75,6 +79,10 @@ class ArmConfig:
             raise ValueError(f"arm {self.name!r}: `guidance_scale` must be finite and >= 0, got {self.guidance_scale}")
         if self.every < 1:
             raise ValueError(f"arm {self.name!r}: `every` must be >= 1, got {self.every}")
+        for k in ("min_gap", "hold"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"arm {self.name!r}: `{k}` must be an int >= 0, got {v!r}")
         if not 0.0 <= self.oracle_error_rate <= 1.0:
             raise ValueError(f"arm {self.name!r}: `oracle_error_rate` must be in [0, 1], got {self.oracle_error_rate}")
         if not math.isfinite(self.threshold_scale) or self.threshold_scale <= 0:

@@ -57,6 +57,14 @@ ARMS: dict[str, ArmConfig] = {a.name: a for a in [
       for m in BUDGETS],
     *[dataclasses.replace(ENSEMBLE, name="dispersion" if d == 1 else f"dispersion{d:g}", triggers=("dispersion",),
                           dispersion_scale=d) for d in DISPERSION_SCALES],
+    # ask at most every other replan, the last answer's unexpired half guiding the replan between (hold)
+    dataclasses.replace(ENSEMBLE, name="always_hold", triggers=("always",), min_gap=1, hold=1),
+    # the event trigger: ask before the task's key event (the grasp), every replan / every other with hold
+    dataclasses.replace(ENSEMBLE, name="event", triggers=("event",)),
+    dataclasses.replace(ENSEMBLE, name="event_hold", triggers=("event",), min_gap=1, hold=1),
+    # matched-budget blind controls for the held arms: Bernoulli asks, the same hold between them
+    *[dataclasses.replace(ENSEMBLE, name=f"random{p:g}_hold", triggers=("random",), random_p=p, min_gap=1, hold=1)
+      for p in RANDOM_P],
     dataclasses.replace(ENSEMBLE, name="steps_all", guidance_steps=None),
     dataclasses.replace(ENSEMBLE, name="steps2", guidance_steps=2),
     # oracle best-of-K ceiling: the oracle scores all K candidates at every replan, the best is executed

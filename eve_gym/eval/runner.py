@@ -116,7 +116,7 @@ class ArmRuntime:
                                 every=arm.every, weights=weights, incorporation=arm.incorporation,
                                 trigger_options=arm_trigger_options(arm, self.policy, cfg.num_candidates),
                                 guidance_scale=arm.guidance_scale, guidance_steps=arm.guidance_steps,
-                                audit=audit, seed=cfg.seed)
+                                hold=arm.hold, audit=audit, seed=cfg.seed)
         self.arm, self.task_name, self.cfg, self.audit = arm, task_name, cfg, audit
 
     def close(self) -> None:
@@ -170,6 +170,7 @@ def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = Non
             stac_max=_f(st["max_score"]), stac_cum=_f(st["cumulative"]), latency=lat,
             wall_s=time.perf_counter() - t0,
             extra={"cumulative_force": _f(ep["cumulative_force"]), "threshold": rt.threshold,
+                   **({"held": int(inc["num_held"][0])} if inc is not None and rt.arm.hold else {}),
                    **({"interventions": log} if (log := intervention_log(rt.env)) else {})})
     except Exception as e:  # noqa: BLE001 - an env or verifier failure must not end the evaluation
         lat["total_s"] = time.perf_counter() - t0

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["average", "override", "select_nearest", "masked_rms"]
+__all__ = ["average", "override", "select_nearest", "masked_rms", "shift_reference"]
 
 
 def _mask(reference: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -63,3 +63,27 @@ def select_nearest(candidates: torch.Tensor, reference: torch.Tensor,
     """
     m = None if mask is None else mask[:, None]
     return masked_rms(candidates, reference[:, None], m).argmin(dim=1)
+
+
+def shift_reference(reference: torch.Tensor, mask: torch.Tensor, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The reference (B, H, A) and its mask as seen ``steps`` env steps later (reference hold).
+
+    Row ``r`` of a chunk sampled ``steps`` steps later is meant for the same time as row
+    ``r + steps`` of this one, so rows ``[steps, H)`` move to ``[0, H - steps)``; the last
+    ``steps`` rows become undefined (mask False, reference NaN). ``steps >= H`` leaves nothing.
+    Exact for per-step delta actions and absolute targets alike (nothing is re-anchored).
+
+    Example:
+        >>> ref, m = shift_reference(torch.arange(4.).reshape(1, 4, 1), torch.ones(1, 4, 1, dtype=torch.bool), 3)
+        >>> ref[0, :, 0].tolist()[:1], m[0, :, 0].tolist()
+        ([3.0], [True, False, False, False])
+    """
+    if steps < 0:
+        raise ValueError(f"`steps` must be >= 0, got {steps}")
+    h = reference.shape[-2]
+    out = torch.full_like(reference, float("nan"))
+    keep = torch.zeros_like(mask, dtype=torch.bool)
+    if steps < h:
+        out[..., : h - steps, :] = reference[..., steps:, :]
+        keep[..., : h - steps, :] = mask[..., steps:, :].bool()
+    return out, keep

@@ -28,6 +28,7 @@ __all__ = [
     "per_step_trigger",
     "progress_stalled",
     "random_trigger",
+    "refractory",
 ]
 
 
@@ -280,6 +281,29 @@ def chunk_dispersion(chunks: torch.Tensor, *, rows: slice | None = None,
     if x.shape[1] < 2:
         return torch.full((x.shape[0],), float("nan"))
     return x.var(dim=1, unbiased=True).sum(dim=-1).float()
+
+
+def refractory(triggered: torch.Tensor, replan_index: torch.Tensor, last_fired: torch.Tensor,
+               min_gap: int) -> torch.Tensor:
+    """Drops alarms within ``min_gap`` replans of the last one (a detector's refractory period).
+
+    With a held reference (``GuidedIncorporation(hold=1)``) a gap of 1 asks at most every other
+    replan and lets the unexpired half of the last answer guide the replan in between.
+
+    Args:
+        triggered: (B,) bool, the detectors' alarms at this replan.
+        replan_index: (B,) long, this replan's index in each env's episode.
+        last_fired: (B,) long, the replan of each env's last kept alarm (a large negative number if none).
+        min_gap: replans to stay silent after a kept alarm, >= 0 (0 keeps every alarm).
+
+    Example:
+        >>> import torch
+        >>> refractory(torch.tensor([True, True]), torch.tensor([3, 3]), torch.tensor([2, 1]), 1).tolist()
+        [False, True]
+    """
+    if min_gap < 0:
+        raise ValueError(f"`min_gap` must be >= 0, got {min_gap}")
+    return triggered & ((replan_index - last_fired) > min_gap)
 
 
 def any_of(*masks: torch.Tensor) -> torch.Tensor:

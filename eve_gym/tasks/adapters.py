@@ -3,16 +3,15 @@
 A :class:`TaskAdapter` names the language instruction, the MS-HAB subtask used to label episodes,
 the target object and goal (for the oracle and for goal marking), the camera the verifiers see, and
 the horizon, which is always set explicitly (the registered 50 steps are shorter than the demos).
-It builds the :class:`~eve_gym.verifiers.base.VerifierInput` of one env at an intervention
-(rendering the camera on demand) and the phase-aware targets that :class:`OracleVerifier` scores
-against. Tasks are addressed as ``"<env id>"`` or ``"<env id>@<shift>"`` (see
-:mod:`eve_gym.tasks.shifts`), e.g. ``"PickCube-v1@qpos0.2"``.
+It reads the privileged state and the named objects of one env, which the verifier input
+(:mod:`eve_gym.verifiers.inputs`: rendering, poses, candidates, decoding) puts before the verifiers,
+and the phase-aware targets that :class:`OracleVerifier` scores against. Tasks are addressed as
+``"<env id>"`` or ``"<env id>@<shift>"`` (see :mod:`eve_gym.tasks.shifts`), e.g. ``"PickCube-v1@qpos0.2"``.
 """
 from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,9 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from eve_gym.verifiers.base import VerifierInput
-
-__all__ = ["CONTEXT_SUFFIX", "TaskAdapter", "TASKS", "get_task", "make_task_env", "register_task", "render_view"]
+__all__ = ["TaskAdapter", "TASKS", "get_task", "make_task_env", "register_task"]
 
 logger = logging.getLogger(__name__)
 
@@ -109,6 +106,13 @@ class TaskAdapter:
             return -torch.linalg.norm(tgt.pose.p - getattr(env, self.goal).pose.p, dim=-1)
         return -torch.linalg.norm(env.agent.tcp.pose.p - tgt.pose.p, dim=-1)
 
+    def key_event(self, env) -> torch.Tensor:
+        """(B,) bool: the task's key event holds now (the target is grasped), for the "event" trigger.
+
+        A push task never grasps, so the event never holds there and the trigger asks at every replan.
+        """
+        return torch.as_tensor(env.agent.is_grasping(getattr(env, self.target))).bool().reshape(-1)
+
     def signals(self):
         """MS-HAB per-step signals for :class:`~eve_gym.wrappers.EpisodeOutcome`."""
         from eve_gym.tasks.signals import EventSignals
@@ -116,7 +120,7 @@ class TaskAdapter:
         return EventSignals(target=self.target, goal=self.goal, goal_radius=self.goal_radius,
                             articulation=self.articulation)
 
-    # -------------------------------------------------------------- verifier input
+    # -------------------------------------------------------------- what the verifiers are told
     def landmarks(self, env, b: int) -> dict[str, dict[str, Any]]:
         """The objects and goal the instruction names: name -> {"pos": (3,) world, "radius": m,
         "kind": "object" | "goal", "drawn": whether the verifier image must draw it}."""
@@ -129,153 +133,8 @@ class TaskAdapter:
                                    "drawn": self.goal_hidden}
         return out
 
-    def verifier_input(self, env, b: int, info: dict, *, policy, decoder, mapper_factory,
-                       step: int | None = None) -> VerifierInput:
-        """Everything a verifier may use about env ``b`` now; renders the camera on demand.
-
-        The camera is framed on the gripper, the candidate paths and the named objects
-        (:func:`render_view`); ``EVE_VERIFIER_VIEW=sensor`` keeps the sensor camera as configured
-        (the view before framing, for comparisons).
-        """
-        meta = policy.metadata
-        tcp_pose = _np(env.agent.tcp.pose.raw_pose[b]).astype(np.float64)
-        qpos = _np(env.agent.robot.get_qpos()[b]).astype(np.float64)
-        base_pose = _np(env.agent.robot.pose.raw_pose[b]).astype(np.float64)
-        chunks = _np(info["eve"]["candidates"]["chunks"][b]).astype(np.float32)
-        future = chunks[:, meta.action_offset:]
-        paths = np.asarray(decoder(future, tcp_pose, qpos, base_pose), dtype=np.float32)
-        marks = self.landmarks(env, b)
-        framed = os.environ.get("EVE_VERIFIER_VIEW", "framed") != "sensor"
-        focus, level = (self.framing(env, b, tcp_pose[:3], chunks, paths, marks) if framed else (None, "sensor"))
-        view = render_view(env, self.camera, b, focus)
-        images, cams, depth = {self.camera: view["rgb"]}, {}, {self.camera: view["depth"]}
-        if framed:  # the Primitive view: the gripper's reach (5 cm nudges) and the named objects
-            reach = [tcp_pose[None, :3] + PRIMITIVE_REACH_M * _BOX]
-            reach += [m["pos"][None] + m["radius"] * _BOX for m in marks.values()]
-            context = render_view(env, self.camera, b, np.concatenate(reach))
-            key = self.camera + CONTEXT_SUFFIX
-            images[key], depth[key] = context["rgb"], context["depth"]
-            cams[key] = {"intrinsic_cv": context["intrinsic_cv"], "extrinsic_cv": context["extrinsic_cv"]}
-        cam = {self.camera: {"intrinsic_cv": view["intrinsic_cv"], "extrinsic_cv": view["extrinsic_cv"]}, **cams}
-        return VerifierInput(
-            instruction=self.instruction, images=images, camera_params=cam, tcp_pose=tcp_pose,
-            control_mode=meta.control_mode, action_low=np.asarray(meta.action_low, np.float32),
-            action_high=np.asarray(meta.action_high, np.float32), candidates=chunks, paths=paths,
-            gripper_index=meta.gripper_index, goal_pos=self.goal_pos(env, b),
-            primitive_mapper=mapper_factory(qpos, base_pose), state=self.state(env, b),
-            depth=depth, landmarks=marks,
-            meta={"env_idx": b, "task": self.env_id, "step": step, "chunk_size": meta.chunk_size,
-                  "action_offset": meta.action_offset, "n_action_steps": meta.n_action_steps,
-                  "view": {"framed": framed, "framing": level, "zoom": view["zoom"],
-                           "sensor_intrinsic_cv": view["sensor_intrinsic_cv"].round(4).tolist()}})
-
-    def framing(self, env, b: int, tcp: np.ndarray, chunks: np.ndarray, paths: np.ndarray,
-                marks: dict[str, dict[str, Any]], *, num_paths: int = 5) -> tuple[np.ndarray | None, str]:
-        """World points to frame the verifier view on, and the framing's name.
-
-        Widest first: the gripper, every candidate's path, the named object and goal ("scene");
-        without the goal ("object"); the gripper and the ``num_paths`` most diverse paths alone
-        ("paths"). The first under which the paths Pivot would draw there
-        (:func:`~eve_gym.verifiers.pivot.select_legible`) keep their end markers >= 20 px apart
-        (on 512 px) wins (:func:`eve_gym.ops.legibility.choose_framing`).
-        """
-        from eve_gym.ops.camera import project_points
-        from eve_gym.ops.legibility import SEPARATION_GOAL_PX, choose_framing
-        from eve_gym.verifiers.pivot import select_diverse, select_legible
-
-        sensor = env._sensors.get(self.camera)
-        if sensor is None:
-            return None, "sensor"
-        params = sensor.get_params()
-        e0 = _np(params["extrinsic_cv"][b]).astype(np.float64)
-        k0 = _np(params["intrinsic_cv"][b]).astype(np.float64)
-        size = min(int(sensor.camera.get_width()), int(sensor.camera.get_height()))
-        base = [tcp[None], paths.reshape(-1, 3)]
-        boxes = {k: m["pos"][None] + m["radius"] * _BOX for k, m in marks.items()}
-        objects = [v for k, v in boxes.items() if marks[k]["kind"] == "object"]
-        n, gap = min(num_paths, len(chunks)), SEPARATION_GOAL_PX * size / 512.0
-
-        def select(k: np.ndarray) -> np.ndarray:  # what PivotVerifier draws under intrinsics k
-            ends = project_points(np.asarray(paths, np.float64)[:, -1], k, e0)
-            return select_legible(chunks, n, ends, min_separation_px=gap)
-
-        drawn = paths[select_diverse(chunks, n)]
-        levels = [("scene", np.concatenate(base + list(boxes.values()))), ("object", np.concatenate(base + objects)),
-                  ("paths", np.concatenate([tcp[None], drawn.reshape(-1, 3)]))]
-        name, focus, _ = choose_framing(e0, k0, paths, levels, size=size, select=select)
-        return focus, name
-
     def with_kwargs(self, **env_kwargs) -> TaskAdapter:
         return dataclasses.replace(self, env_kwargs={**self.env_kwargs, **env_kwargs})
-
-
-# ---------------------------------------------------------------------- verifier view
-CONTEXT_SUFFIX = ":context"
-"""``images[camera + CONTEXT_SUFFIX]``: the same camera framed on the gripper's reach and the named
-objects (the Primitive verifier's view, when present)."""
-PRIMITIVE_REACH_M = 0.06
-"""Half size of the box around the gripper that the context view keeps in frame (nudges are 5 cm)."""
-_BOX = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
-"""Corners of a unit cube: an object of half size r is framed by its 8 corners pos + r * _BOX."""
-
-
-def render_view(env, camera: str, b: int = 0, focus: np.ndarray | None = None, *, margin: float = 0.12,
-                max_zoom: float = 20.0, segmentation: bool = False) -> dict[str, Any]:
-    """Renders sensor ``camera`` of sub-scene ``b``, zoomed onto the world points ``focus`` (N, 3).
-
-    The camera keeps its pose; its focal length and principal point are set by
-    :func:`eve_gym.ops.legibility.crop_intrinsic` (the points' bounding box fills the frame less
-    ``margin`` per side, at most ``max_zoom`` times the sensor's focal length, never wider than
-    it), and restored afterwards, so observations and later renders are unchanged. Objects the
-    task hides from sensors (``_hidden_objects``) stay hidden. ``focus=None`` renders the sensor
-    as configured.
-
-    Returns:
-        ``rgb`` (H, W, 3) uint8; ``depth`` (H, W) float32 camera depth in metres (inf where
-        nothing was rendered); ``intrinsic_cv`` (3, 3) and ``extrinsic_cv`` (3, 4) float64 of the
-        camera as rendered (read back from the camera); ``zoom`` (focal over the sensor's);
-        ``sensor_intrinsic_cv`` (3, 3) the sensor's own K (the view before framing);
-        ``segmentation`` (H, W) int per-actor ids when asked.
-    """
-    from eve_gym.ops.legibility import crop_intrinsic
-
-    sensors = env._sensors
-    if camera not in sensors:
-        raise KeyError(f"camera {camera!r} not among the env's sensors {sorted(sensors)}")
-    sensor = sensors[camera]
-    cam = sensor.camera
-    params0 = sensor.get_params()
-    k0 = _np(params0["intrinsic_cv"][b]).astype(np.float64)
-    zoom, changed = 1.0, False
-    try:
-        if focus is not None:
-            size = min(int(cam.get_width()), int(cam.get_height()))
-            e0 = _np(params0["extrinsic_cv"][b]).astype(np.float64)
-            k, zoom = crop_intrinsic(focus, e0, k0, size=size, margin=margin, max_zoom=max_zoom)
-            changed = True
-            cam.set_focal_lengths(float(k[0, 0]), float(k[1, 1]))
-            cam.set_principal_point(float(k[0, 2]), float(k[1, 2]))
-            cam._cached_intrinsic_matrix = None  # NOTE: RenderCamera caches K and misses these setters
-        for obj in env._hidden_objects:
-            obj.hide_visual()
-        env.scene.update_render(update_sensors=True, update_human_render_cameras=False)
-        sensor.capture()
-        obs = sensor.get_obs(rgb=True, depth=True, position=False, segmentation=segmentation)
-        params = sensor.get_params()
-        out = {"rgb": _np(obs["rgb"][b]).astype(np.uint8),
-               "intrinsic_cv": _np(params["intrinsic_cv"][b]).astype(np.float64),
-               "extrinsic_cv": _np(params["extrinsic_cv"][b]).astype(np.float64), "zoom": round(float(zoom), 4),
-               "sensor_intrinsic_cv": k0}
-        depth = _np(obs["depth"][b][..., 0]).astype(np.float32) / 1000.0  # int16 millimetres
-        out["depth"] = np.where(depth > 0, depth, np.inf).astype(np.float32)
-        if segmentation:
-            out["segmentation"] = _np(obs["segmentation"][b][..., 0]).astype(np.int64)
-        return out
-    finally:
-        if changed:
-            cam.set_focal_lengths(float(k0[0, 0]), float(k0[1, 1]))
-            cam.set_principal_point(float(k0[0, 2]), float(k0[1, 2]))
-            cam._cached_intrinsic_matrix = None
 
 
 # ---------------------------------------------------------------------- oracle targets

@@ -8,7 +8,7 @@ import gymnasium as gym
 import torch
 
 from eve_gym.keys import CANDIDATES, INCORPORATION, VERIFIERS, claim
-from eve_gym.ops.incorporation import average, masked_rms, override, select_nearest
+from eve_gym.ops.incorporation import average, masked_rms, override, select_nearest, shift_reference
 from eve_gym.wrappers._util import reset_index, set_timing
 
 __all__ = ["GuidedIncorporation", "METHODS"]
@@ -34,6 +34,12 @@ class GuidedIncorporation(gym.Wrapper):
     * ``"override"``: execute z where it is defined;
     * ``"select"``: execute the candidate nearest z (best-of-N).
 
+    Reference hold (``hold`` = h >= 1): an answer keeps guiding the next h replans at which the
+    verifiers were not asked, shifted by the steps executed since (``ops.incorporation.shift_reference``:
+    with chunks of H rows and n executed per replan, the next replan inherits the last H - n rows).
+    A held reference costs no verifier call; a fresh answer replaces it. Pair it with
+    ``STACMonitor(min_gap=h)`` to ask at most every h + 1 replans without gaps in the guidance.
+
     Every intervention records the guided sample's largest normalised magnitude and its distance to
     z and to the nominal chunk; a sample with ``max_abs > divergence_threshold`` (normalised units;
     the demos span [-1, 1] and a sample converging to an out-of-range z reaches ~3.4) counts as
@@ -47,7 +53,8 @@ class GuidedIncorporation(gym.Wrapper):
     Writes:
         info["eve"]["incorporation"] (about the chunk just executed): ``applied`` (B,) bool;
         ``ref_distance``, ``nominal_distance``, ``max_abs`` (B,) float (NaN where not applied);
-        ``diverged`` (B,) bool; ``num_interventions``, ``num_diverged``, ``num_nonfinite`` (B,) long.
+        ``diverged`` (B,) bool; ``held`` (B,) bool (the reference applied was a held one);
+        ``num_interventions`` (held ones included), ``num_held``, ``num_diverged``, ``num_nonfinite`` (B,) long.
         info["eve"]["timing"]["incorporate_s"].
     Spaces:
         unchanged.
@@ -77,11 +84,12 @@ class GuidedIncorporation(gym.Wrapper):
         v0.1.0: added.
         v0.1.0: a partial reset keeps the other envs' pending references.
         v0.1.0: a non-finite steered chunk falls back to the nominal chunk (``num_nonfinite``).
+        v0.2.0: ``hold``: an answer keeps guiding the next replans, shifted (``held``, ``num_held``).
     """
 
     def __init__(self, env: gym.Env, policy, *, method: str = "guided", guidance_scale: float = 1.0,
                  guidance_steps: int | None = None, average_weight: float = 0.5,
-                 divergence_threshold: float = 5.0, seed: int = 0) -> None:
+                 divergence_threshold: float = 5.0, hold: int = 0, seed: int = 0) -> None:
         if method not in METHODS:
             raise ValueError(f"`method` must be one of {METHODS}, got {method!r}")
         if method == "guided" and not callable(getattr(policy, "guided_sample", None)):
@@ -91,6 +99,8 @@ class GuidedIncorporation(gym.Wrapper):
             raise ValueError(f"`guidance_scale` must be >= 0, got {guidance_scale}")
         if not 0 <= average_weight <= 1:
             raise ValueError(f"`average_weight` must be in [0, 1], got {average_weight}")
+        if isinstance(hold, bool) or not isinstance(hold, int) or hold < 0:
+            raise ValueError(f"`hold` must be an int >= 0, got {hold!r}")
         if not env.has_wrapper_attr("verifiers"):
             raise TypeError("GuidedIncorporation must wrap a stack that contains VerifierEnsemble")
         super().__init__(env)
@@ -98,8 +108,12 @@ class GuidedIncorporation(gym.Wrapper):
         self.guidance_scale, self.guidance_steps = float(guidance_scale), guidance_steps
         self.average_weight, self.divergence_threshold = average_weight, divergence_threshold
         self.generator = torch.Generator().manual_seed(seed + 7919)
+        self.hold = hold
+        self.shift = int(env.get_wrapper_attr("n_action_steps")) if hold else 0
         b = self.num_envs = int(getattr(env.unwrapped, "num_envs", 1))
         self.num_interventions = torch.zeros(b, dtype=torch.long)
+        self.num_held = torch.zeros(b, dtype=torch.long)
+        self.held_age = torch.full((b,), hold + 1, dtype=torch.long)  # replans since the held answer
         self.num_diverged = torch.zeros(b, dtype=torch.long)
         self.num_nonfinite_guided = torch.zeros(b, dtype=torch.long)
         self._pending: dict | None = None
@@ -110,6 +124,7 @@ class GuidedIncorporation(gym.Wrapper):
         obs, info = self.env.reset(seed=seed, options=options)
         idx = reset_index(options, self.num_envs)
         self.num_interventions[idx] = 0
+        self.num_held[idx] = 0
         self.num_diverged[idx] = 0
         self.num_nonfinite_guided[idx] = 0
         self._remember(info, idx)
@@ -134,6 +149,8 @@ class GuidedIncorporation(gym.Wrapper):
                 self.num_nonfinite_guided[bad] += 1
                 idx, new, max_abs = idx[finite], new[finite], max_abs[finite]
             rec["applied"][idx] = True
+            rec["held"][idx] = p["held"][idx]
+            self.num_held[idx] += p["held"][idx].long()
             rec["ref_distance"][idx] = masked_rms(new, p["reference"][idx], p["mask"][idx])
             rec["nominal_distance"][idx] = masked_rms(new, chunk[idx])
             rec["max_abs"][idx] = max_abs
@@ -146,7 +163,7 @@ class GuidedIncorporation(gym.Wrapper):
         obs, reward, term, trunc, info = self.env.step(chunk)
         self._remember(info)
         rec["num_interventions"], rec["num_diverged"] = self.num_interventions.clone(), self.num_diverged.clone()
-        rec["num_nonfinite"] = self.num_nonfinite_guided.clone()
+        rec["num_nonfinite"], rec["num_held"] = self.num_nonfinite_guided.clone(), self.num_held.clone()
         claim(info, INCORPORATION, rec, writer="GuidedIncorporation")
         set_timing(info, "incorporate_s", t_inc)
         return obs, reward, term, trunc, info
@@ -178,7 +195,12 @@ class GuidedIncorporation(gym.Wrapper):
         """Keeps the references of ``info`` for the next step: all rows, or (partial reset) rows ``idx``."""
         v, c = info["eve"][VERIFIERS], info["eve"][CANDIDATES]
         new = {"has_ref": v["_reference"].clone(), "reference": v["reference"].clone(),
-               "mask": v["mask"].clone(), "candidates": c["chunks"].clone()}
+               "mask": v["mask"].clone(), "candidates": c["chunks"].clone(),
+               "held": torch.zeros(self.num_envs, dtype=torch.bool)}
+        if idx is not None:  # a (partial) reset: a new episode holds only its own first answer
+            self.held_age[idx] = torch.where(new["has_ref"][idx], 0, self.hold + 1)
+        elif self.hold and self._pending is not None:
+            self._hold(new)
         if self._pending is None or idx is None or len(idx) == self.num_envs:
             self._pending = new
             return
@@ -187,11 +209,22 @@ class GuidedIncorporation(gym.Wrapper):
             self._pending[key] = self._pending[key].clone()
             self._pending[key][idx] = value[idx]
 
+    def _hold(self, new: dict) -> None:
+        """Rows of ``new`` with no fresh answer inherit the last one, shifted (at most ``hold`` replans)."""
+        p = self._pending
+        self.held_age = torch.where(new["has_ref"], torch.zeros_like(self.held_age), self.held_age + 1)
+        ref, mask = shift_reference(p["reference"], p["mask"], self.shift)
+        use = ~new["has_ref"] & p["has_ref"] & (self.held_age <= self.hold) & mask.flatten(1).any(1)
+        if bool(use.any()):
+            new["reference"][use], new["mask"][use] = ref[use], mask[use]
+            new["has_ref"] = new["has_ref"] | use
+            new["held"] = use
+
     def _empty(self) -> dict:
         b = self.num_envs
         nan = torch.full((b,), float("nan"))
         return {"applied": torch.zeros(b, dtype=torch.bool), "ref_distance": nan.clone(),
                 "nominal_distance": nan.clone(), "max_abs": nan.clone(),
-                "diverged": torch.zeros(b, dtype=torch.bool),
+                "diverged": torch.zeros(b, dtype=torch.bool), "held": torch.zeros(b, dtype=torch.bool),
                 "num_interventions": self.num_interventions.clone(), "num_diverged": self.num_diverged.clone(),
-                "num_nonfinite": self.num_nonfinite_guided.clone()}
+                "num_nonfinite": self.num_nonfinite_guided.clone(), "num_held": self.num_held.clone()}

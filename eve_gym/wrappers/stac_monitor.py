@@ -19,13 +19,15 @@ from eve_gym.ops.triggers import (
     per_step_trigger,
     progress_stalled,
     random_trigger,
+    refractory,
 )
 from eve_gym.seeding import derive_seed
 from eve_gym.wrappers._util import reset_index, set_timing
 
 __all__ = ["STACMonitor"]
 
-TRIGGERS = ("stac", "progress", "fixed_rate", "always", "never", "random", "first_n", "budget", "dispersion")
+TRIGGERS = ("stac", "progress", "fixed_rate", "always", "never", "random", "first_n", "budget", "dispersion",
+            "event")
 BUDGET_SCORES = ("stac", "dispersion")
 #: the random trigger's stream name (eve_gym.seeding): not the candidate sampler's stream
 RANDOM_STREAM = "random-trigger"
@@ -93,6 +95,7 @@ class STACMonitor(gym.Wrapper):
         v0.1.0: added.
         v0.1.0: a partial reset no longer scores, triggers or shifts the progress window of the other envs.
         v0.2.0: "random", "first_n", "budget" and "dispersion" triggers; ``dispersion`` score in info.
+        v0.3.0: "event" trigger (before the task's key event) and ``min_gap`` (refractory period).
     """
 
     def __init__(self, env: gym.Env, *, threshold: float, n_action_steps: int,
@@ -102,7 +105,7 @@ class STACMonitor(gym.Wrapper):
                  progress_min_delta: float = 0.005, random_p: float = 0.5, first_n: int = 6,
                  budget: int = 6, budget_quantile: float = 0.75, budget_score: str = "stac",
                  dispersion_threshold: float | None = None, action_offset: int | None = None,
-                 seed: int = 0) -> None:
+                 event_fn: Callable | None = None, min_gap: int = 0, seed: int = 0) -> None:
         if threshold < 0:
             raise ValueError(f"`threshold` must be >= 0, got {threshold}")
         if mode not in ("cumulative", "per_step"):
@@ -112,8 +115,12 @@ class STACMonitor(gym.Wrapper):
             raise ValueError(f"`triggers` must be a non-empty subset of {TRIGGERS}, got {tuple(triggers)}")
         if "progress" in triggers and progress_fn is None:
             raise ValueError("the 'progress' trigger needs `progress_fn(env) -> (B,) progress`")
+        if "event" in triggers and event_fn is None:
+            raise ValueError("the 'event' trigger needs `event_fn(env) -> (B,) bool` (the task's key event holds now)")
         if every < 1:
             raise ValueError(f"`every` must be >= 1, got {every}")
+        if isinstance(min_gap, bool) or not isinstance(min_gap, int) or min_gap < 0:
+            raise ValueError(f"`min_gap` must be an int >= 0, got {min_gap!r}")
         if not 0.0 <= random_p <= 1.0:
             raise ValueError(f"`random_p` must be in [0, 1], got {random_p}")
         if isinstance(first_n, bool) or not isinstance(first_n, int) or first_n < 0:
@@ -135,7 +142,7 @@ class STACMonitor(gym.Wrapper):
         super().__init__(env)
         self.threshold, self.n_action_steps, self.mode = float(threshold), n_action_steps, mode
         self.gamma, self.action_dims, self.triggers = gamma, action_dims, tuple(triggers)
-        self.every, self.progress_fn = every, progress_fn
+        self.every, self.progress_fn, self.event_fn, self.min_gap = every, progress_fn, event_fn, min_gap
         self.progress_window, self.progress_min_delta = progress_window, progress_min_delta
         self.random_p, self.first_n, self.budget = float(random_p), first_n, budget
         self.budget_quantile, self.budget_score = float(budget_quantile), budget_score
@@ -154,6 +161,7 @@ class STACMonitor(gym.Wrapper):
         self.progress: list[torch.Tensor] = []
         self.budget_used = torch.zeros(b, dtype=torch.long)
         self.budget_history: list[torch.Tensor] = []
+        self.last_fired = torch.full((b,), -(10**9), dtype=torch.long)
 
     @staticmethod
     def _random_seed(seed) -> int:
@@ -170,6 +178,7 @@ class STACMonitor(gym.Wrapper):
         self.num_triggers[idx] = 0
         self.budget_used[idx] = 0
         self.replan[idx] = 0
+        self.last_fired[idx] = -(10**9)
         self.has_prev[idx] = False
         full = len(idx) == self.num_envs
         self.progress = [] if full else self._blank_rows(self.progress, idx)
@@ -243,6 +252,8 @@ class STACMonitor(gym.Wrapper):
             masks.append(first_n_trigger(self.replan, self.first_n))
         if "dispersion" in self.triggers:
             masks.append(per_step_trigger(dispersion, self.dispersion_threshold))
+        if "event" in self.triggers:
+            masks.append(~torch.as_tensor(self.event_fn(self.env.unwrapped), dtype=torch.bool).reshape(b))
         budget_mask = None
         if "budget" in self.triggers:
             s = score if self.budget_score == "stac" else dispersion
@@ -255,9 +266,10 @@ class STACMonitor(gym.Wrapper):
             budget_mask = budget_trigger(s, torch.stack(self.budget_history, 1), self.budget_used, self.budget,
                                          self.budget_quantile) & active
             masks.append(budget_mask)
-        triggered = any_of(*masks) & active
+        triggered = refractory(any_of(*masks) & active, self.replan, self.last_fired, self.min_gap)
+        self.last_fired = torch.where(triggered, self.replan, self.last_fired)
         if budget_mask is not None:
-            self.budget_used += budget_mask.long()
+            self.budget_used += (budget_mask & triggered).long()
         self.num_triggers += triggered.long()
         claim(info, STAC, {"score": score, "_score": valid, "cumulative": self.cumulative.clone(),
                            "max_score": self.max_score.clone(), "triggered": triggered,

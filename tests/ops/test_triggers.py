@@ -15,6 +15,7 @@ from eve_gym.ops.triggers import (
     per_step_trigger,
     progress_stalled,
     random_trigger,
+    refractory,
 )
 
 NAN = float("nan")
@@ -178,3 +179,16 @@ def test_chunk_dispersion_one_candidate_is_nan_and_bad_shape_raises():
     assert torch.isnan(chunk_dispersion(torch.zeros(2, 1, 3, 2))).all()
     with pytest.raises(ValueError, match=r"`chunks` must be \(B, K, H, A\)"):
         chunk_dispersion(torch.zeros(2, 3, 2))
+
+
+def test_refractory_drops_alarms_within_the_gap_of_the_last_kept_one():
+    replan = torch.tensor([4, 4, 4, 4])
+    last = torch.tensor([3, 2, 1, -(10**9)])
+    fired = torch.tensor([True, True, True, False])
+    assert refractory(fired, replan, last, 2).tolist() == [False, False, True, False]
+    assert refractory(fired, replan, last, 0).tolist() == [True, True, True, False]  # 0 keeps every alarm
+
+
+def test_refractory_bad_gap_raises():
+    with pytest.raises(ValueError, match="`min_gap` must be >= 0, got -1"):
+        refractory(torch.tensor([True]), torch.tensor([0]), torch.tensor([0]), -1)

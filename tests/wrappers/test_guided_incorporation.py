@@ -311,3 +311,70 @@ def test_guided_incorporation_without_verifier_ensemble_fails_at_construction():
 def test_guided_incorporation_rejects_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         make(**kwargs)
+
+
+def make_held(hold: int, min_gap: int, *, num_envs: int = 1):
+    """An override stack that asks at most every ``min_gap + 1`` replans and holds answers ``hold`` replans."""
+    policy = ScriptedPolicy(chunk_size=H, n_action_steps=N_ACT)
+    rec = RecordSteps(FakeChunkEnv(num_envs=num_envs))
+    env = ChunkExecution(rec, chunk_size=H, n_action_steps=N_ACT)
+    env = STACMonitor(CandidateSampling(env, policy, num_candidates=K), threshold=0.0, n_action_steps=N_ACT,
+                      triggers=("always",), min_gap=min_gap)
+    env = VerifierEnsemble(env, [RefVerifier()], context_fn=ctx)
+    return GuidedIncorporation(env, policy, method="override", hold=hold), rec
+
+
+def test_guided_incorporation_hold_guides_the_silent_replan_with_the_shifted_answer():
+    env, rec = make_held(hold=1, min_gap=1)
+    _, info = env.reset(seed=0)
+    executed, held, calls = [], [], []
+    for _ in range(4):
+        _, _, _, _, info = env.step(nominal_chunk(info))
+        executed.append(rec.executed()[0].clone())
+        held.append(bool(inc(info)["held"][0]))
+        calls.append(int(info["eve"]["verifiers"]["num_calls"][0]))
+    ref = torch.as_tensor(REF)
+    # asked at replans 0 and 2: rows [0, 2) of the answer, then the held rows [2, 4), then a fresh answer
+    for i, rows in enumerate([ref[:N_ACT], ref[N_ACT:2 * N_ACT], ref[:N_ACT], ref[N_ACT:2 * N_ACT]]):
+        torch.testing.assert_close(executed[i], rows, rtol=0, atol=0)
+    assert held == [False, True, False, True]
+    assert inc(info)["num_held"].tolist() == [2] and inc(info)["num_interventions"].tolist() == [4]
+    assert calls == [1, 2, 2, 3]  # the held replans cost no call
+
+
+def test_guided_incorporation_hold_expires_when_the_answer_has_no_rows_left():
+    env, rec = make_held(hold=3, min_gap=10)  # asked once, at the reset; H = 4 rows, 2 executed per replan
+    _, info = env.reset(seed=0)
+    agent = 0.5 * torch.ones(1, H, A)
+    applied = []
+    for _ in range(3):
+        _, _, _, _, info = env.step(agent)
+        applied.append(bool(inc(info)["applied"][0]))
+    assert applied == [True, True, False]  # fresh rows [0, 2), held rows [2, 4), then nothing is left
+    torch.testing.assert_close(rec.executed(), agent[:, :N_ACT], rtol=0, atol=0)
+
+
+def test_guided_incorporation_hold_does_not_carry_an_answer_into_a_new_episode():
+    env, rec = make_held(hold=1, min_gap=10)
+    _, info = env.reset(seed=0)  # answer at the reset's replan
+    env.step(nominal_chunk(info))
+    _, info = env.reset(seed=1)  # the new episode is asked again at its replan 0 ...
+    _, _, _, _, info = env.step(nominal_chunk(info))
+    assert not bool(inc(info)["held"][0])
+    _, _, _, _, info = env.step(0.5 * torch.ones(1, H, A))  # ... and holds its own answer once
+    assert bool(inc(info)["held"][0]) and inc(info)["num_held"].tolist() == [1]
+
+
+def test_guided_incorporation_without_hold_a_silent_replan_executes_the_agent_chunk():
+    env, rec = make_held(hold=0, min_gap=1)
+    _, info = env.reset(seed=0)
+    env.step(nominal_chunk(info))
+    agent = 0.5 * torch.ones(1, H, A)
+    _, _, _, _, info = env.step(agent)
+    assert inc(info)["applied"].tolist() == [False]
+    torch.testing.assert_close(rec.executed(), agent[:, :N_ACT], rtol=0, atol=0)
+
+
+def test_guided_incorporation_rejects_a_negative_hold():
+    with pytest.raises(ValueError, match="`hold` must be an int >= 0, got -1"):
+        make_held(hold=-1, min_gap=0)

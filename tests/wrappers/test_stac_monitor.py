@@ -318,3 +318,38 @@ def test_stac_monitor_budget_partial_reset_refills_only_the_reset_env():
     assert stac(info)["triggered"].tolist() == [False, True]
     _, _, _, _, info = env.step(nominal_chunk(info))
     assert stac(info)["triggered"].tolist() == [False, False]
+
+
+def test_stac_monitor_min_gap_keeps_one_alarm_per_gap_whatever_the_detectors():
+    env = make(triggers=("always",), min_gap=2)
+    assert fired(rollout(env, 7)) == [True, False, False, True, False, False, True, False]
+    assert fired(rollout(env, 3, seed=1)) == [True, False, False, True]  # a reset forgets the last alarm
+    assert fired(rollout(make(triggers=("always",), min_gap=0), 2)) == [True, True, True]
+
+
+class GraspAfter:
+    """event_fn: the key event holds from the n-th call on (per env)."""
+
+    def __init__(self, n: list[int]) -> None:
+        self.n, self.calls = torch.tensor(n), 0
+
+    def __call__(self, env) -> torch.Tensor:
+        out = self.calls >= self.n
+        self.calls += 1
+        return out
+
+
+def test_stac_monitor_event_trigger_asks_until_the_key_event_holds():
+    env = make(num_envs=2, triggers=("event",), event_fn=GraspAfter([2, 4]))
+    infos = rollout(env, 5)
+    per_env = [[bool(stac(i)["triggered"][b]) for i in infos] for b in range(2)]
+    assert per_env == [[True, True, False, False, False, False], [True, True, True, True, False, False]]
+    with_gap = make(triggers=("event",), event_fn=GraspAfter([4]), min_gap=1)
+    assert fired(rollout(with_gap, 5)) == [True, False, True, False, False, False]
+
+
+def test_stac_monitor_event_trigger_needs_an_event_fn_and_min_gap_an_int():
+    with pytest.raises(ValueError, match="the 'event' trigger needs `event_fn"):
+        make(triggers=("event",))
+    with pytest.raises(ValueError, match="`min_gap` must be an int >= 0, got -1"):
+        make(min_gap=-1)
