@@ -22,8 +22,8 @@ import torch
 from _common import LimitedVLMServer, build_stack, machine, median, peak_rss_mb, rss_mb, write_json
 
 from eve_gym.ops.mmd import stac_score
-from eve_gym.stack import make_context_fn
 from eve_gym.verifiers.client import encode_image, resize_for_vlm
+from eve_gym.verifiers.inputs import make_context_fn
 from eve_gym.verifiers.pivot import project_points, render_pivot_image, select_diverse
 from eve_gym.wrappers import nominal_chunk
 

@@ -5,11 +5,8 @@ import logging
 from collections.abc import Mapping, Sequence
 
 import gymnasium as gym
-import numpy as np
 
-from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN, displacement_to_ee_actions
-from eve_gym.ops.panda import JOINT_DELTA_POS_GAIN, PandaKinematics
-from eve_gym.ops.path_decoder import make_path_decoder
+from eve_gym.verifiers.inputs import make_context_fn
 from eve_gym.wrappers import (
     CandidateSampling,
     ChunkExecution,
@@ -19,56 +16,9 @@ from eve_gym.wrappers import (
     VerifierEnsemble,
 )
 
-__all__ = ["make_context_fn", "make_steered", "primitive_mapper_factory"]
+__all__ = ["make_steered"]
 
 logger = logging.getLogger(__name__)
-
-
-def primitive_mapper_factory(policy, kinematics: PandaKinematics | None = None):
-    """Returns ``factory(qpos, base_pose) -> mapper(displacement, gripper_cmd, H) -> (traj, mask)``.
-
-    The displacement is spread over the rows that will be executed next,
-    ``[action_offset, action_offset + n_action_steps)``; other rows are masked out.
-    """
-    meta = policy.metadata
-    off, n, a = meta.action_offset, meta.n_action_steps, meta.action_dim
-    gi = meta.gripper_index if meta.gripper_index is not None else -1
-
-    def factory(qpos: np.ndarray, base_pose: np.ndarray):
-        def mapper(disp, grip, h):
-            traj = np.zeros((h, a), np.float32)
-            mask = np.zeros((h, a), bool)
-            if meta.control_mode in ("pd_ee_delta_pos", "pd_ee_delta_pose"):
-                t, m = displacement_to_ee_actions(np.asarray(disp), n, gain=EE_DELTA_POS_GAIN,
-                                                  base_quat_wxyz=base_pose[3:], action_dim=a,
-                                                  gripper_index=gi, gripper_cmd=grip)
-            elif meta.control_mode == "pd_joint_delta_pos":
-                kin = kinematics or PandaKinematics()
-                t, m = kin.displacement_to_joint_actions(qpos, np.asarray(disp), n, base_pose, gripper_cmd=grip)
-            else:
-                raise ValueError(f"no primitive mapper for control mode {meta.control_mode!r}")
-            traj[off:off + n], mask[off:off + n] = np.asarray(t), np.asarray(m)
-            return traj, mask
-        return mapper
-    return factory
-
-
-def make_context_fn(policy, task):
-    """``context_fn(unwrapped_env, env_idx, info, step=None) -> VerifierInput`` for ``task`` and ``policy``.
-
-    Builds the path decoder (calibrated gain; Panda FK for joint control) and the primitive mapper once.
-    """
-    meta = policy.metadata
-    kin = PandaKinematics() if meta.control_mode == "pd_joint_delta_pos" else None
-    gain = JOINT_DELTA_POS_GAIN if kin is not None else EE_DELTA_POS_GAIN
-    decoder = make_path_decoder(meta.control_mode, gain=gain, kinematics=kin)
-    factory = primitive_mapper_factory(policy, kin)
-
-    def context_fn(unwrapped, b, info, step=None):
-        return task.verifier_input(unwrapped, b, info, policy=policy, decoder=decoder, mapper_factory=factory,
-                                   step=step)
-
-    return context_fn
 
 
 def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, num_candidates: int = 40,
@@ -115,7 +65,7 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
                       event_fn=event_fn, action_offset=meta.action_offset, seed=seed, **dict(trigger_options or {}))
     if not verifiers:
         return env
-    context_fn = task.context_fn(policy) if hasattr(task, "context_fn") else make_context_fn(policy, task)
+    context_fn = make_context_fn(policy, task)
     env = VerifierEnsemble(env, verifiers, context_fn=context_fn, weights=weights, audit=audit)
     return GuidedIncorporation(env, policy, method=incorporation, guidance_scale=guidance_scale,
                                guidance_steps=guidance_steps, average_weight=average_weight, hold=hold, seed=seed)

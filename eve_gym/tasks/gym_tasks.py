@@ -28,7 +28,6 @@ import gymnasium as gym
 import numpy as np
 
 from eve_gym.seeding import numpy_generator
-from eve_gym.verifiers.base import VerifierInput
 
 __all__ = ["GYM_TASKS", "GymTask", "MassShift", "SuccessInfo", "get_gym_task", "is_gym_task", "make_gym_task_env",
            "parse_gym_shift"]
@@ -176,20 +175,6 @@ class GymTask:
             zero = torch.zeros(b, 1, meta.chunk_size, meta.action_dim)
             return policy.sample(obs.reshape(b, 1, -1), 1, noise=zero)[:, 0, meta.action_offset]
         return act
-
-    def context_fn(self, policy):
-        """``context_fn(env, b, info, step=None) -> VerifierInput``: the candidates and chunk bookkeeping."""
-        meta = policy.metadata
-
-        def context(env, b, info, step=None):
-            chunks = info["eve"]["candidates"]["chunks"][b].detach().cpu().numpy().astype(np.float32)
-            return VerifierInput(
-                instruction=self.instruction, images={}, camera_params={}, tcp_pose=np.zeros(7),
-                control_mode=meta.control_mode, action_low=np.asarray(meta.action_low, np.float32),
-                action_high=np.asarray(meta.action_high, np.float32), candidates=chunks,
-                meta={"env_idx": b, "task": self.env_id, "step": step, "chunk_size": meta.chunk_size,
-                      "action_offset": meta.action_offset, "n_action_steps": meta.n_action_steps})
-        return context
 
 
 GYM_TASKS: dict[str, GymTask] = {

@@ -34,6 +34,7 @@ from eve_gym.verifiers.client import VLMRequestError
 from eve_gym.verifiers.parsing import parse_json_reply
 
 __all__ = [
+    "CONTEXT_SUFFIX",
     "aclose_clients",
     "Exchange",
     "ParseStatus",
@@ -56,6 +57,11 @@ after `json_repair`), "failed" (no JSON object, a missing key or an invalid choi
 PrimitiveMapper = Callable[[np.ndarray, "float | None", int], "tuple[np.ndarray, np.ndarray]"]
 """(displacement_world (3,) metres, gripper_cmd or None, horizon H) -> (trajectory (H, A) float32,
 mask (H, A) bool): turns a primitive into a chunk in the env's action units."""
+
+CONTEXT_SUFFIX = ":context"
+"""``inp.images[camera + CONTEXT_SUFFIX]``, when present, is the camera framed on the gripper's
+reach and the named objects (:mod:`eve_gym.verifiers.inputs`); the Primitive verifier draws on it and
+defines its directions in it."""
 
 
 @dataclass

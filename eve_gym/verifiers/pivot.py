@@ -19,7 +19,7 @@ be told from it), and keeps orange late because the table is wood. A prefix of o
 every colour's meaning the same when `num_paths` changes. Each end marker also carries the path's
 number (1 = the first colour), so colours are never the only cue.
 
-The image is the task's framed verifier view (`eve_gym.tasks.adapters.render_view`: the sensor
+The image is the task's framed verifier view (`eve_gym.verifiers.inputs.render_view`: the sensor
 camera turned and zoomed onto the gripper, the candidates and the named objects); goals that the
 scene hides from cameras are drawn as a green ring with a cross (`inp.landmarks`), and every call
 measures what the image carries (`eve_gym.ops.legibility.legibility`, in `VerifierOutput.legibility`).

@@ -47,7 +47,7 @@ import cv2
 import numpy as np
 
 from eve_gym.ops.legibility import legibility
-from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, ask_json, timed
+from eve_gym.verifiers.base import CONTEXT_SUFFIX, VerifierInput, VerifierOutput, abstain, ask_json, timed
 from eve_gym.verifiers.parsing import validate_choice
 from eve_gym.verifiers.pivot import (
     PALETTE,
@@ -96,10 +96,6 @@ PRIMITIVE_MARKS: dict[str, tuple[str, tuple[int, int, int], str]] = {
 """How each motion primitive is drawn: (colour name, RGB, letter in its end disc). A line from the
 gripper to where the primitive would take it (registered: the displacement projected through the
 same camera), ending in a disc with the letter."""
-CONTEXT_SUFFIX = ":context"
-"""``inp.images[camera + CONTEXT_SUFFIX]``, when present, is the camera framed on the gripper's
-reach and the named objects (`eve_gym.tasks.adapters`); the Primitive verifier draws on it and
-defines its directions in it."""
 _SIGNS = (-1, 0, 1, None)
 MOBILE_OPTIONS: dict[str, tuple[int | None, ...]] = {"move": _SIGNS, "rotate": _SIGNS, "grip": (-1, 1, None)}
 _UP = np.array([0.0, 0.0, 1.0])

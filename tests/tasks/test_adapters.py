@@ -1,7 +1,6 @@
-"""Task adapters: task names with shifts, and the verifier input built from a real env."""
+"""Task adapters: task names with shifts, privileged state and oracle targets on real envs."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from eve_gym.tasks import TASKS, get_task
@@ -26,37 +25,6 @@ def test_every_offline_task_has_an_instruction_and_explicit_horizon():
         t = TASKS[name]
         assert t.instruction and t.horizon > 50 and t.subtask in ("pick", "place", "open", "close")
     assert parse_shift("") == {}
-
-
-@pytest.mark.sim
-def test_verifier_input_from_a_real_env_renders_and_decodes():
-    from eve_gym.envs import make_env
-    from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN
-    from eve_gym.ops.path_decoder import make_path_decoder
-    from eve_gym.policies.configuration import PolicyConfig
-    from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
-    from eve_gym.stack import make_steered, primitive_mapper_factory
-
-    keep = [i for i in range(42) if not 9 <= i < 18]
-    policy = DiffusionPolicy(PolicyConfig(obs_dim_raw=42, obs_keep=keep, down_dims=[8, 16], num_inference_steps=2))
-    task = TASKS["PickCube-v1"]
-    env = make_steered(make_env("PickCube-v1", control_mode="pd_ee_delta_pos", max_episode_steps=20,
-                                sensor_size=128), policy, task=task, num_candidates=6, triggers=("never",))
-    try:
-        _, info = env.reset(seed=0)
-        decoder = make_path_decoder("pd_ee_delta_pos", gain=EE_DELTA_POS_GAIN)
-        inp = task.verifier_input(env.unwrapped, 0, info, policy=policy, decoder=decoder,
-                                  mapper_factory=primitive_mapper_factory(policy))
-        img = inp.images["base_camera"]
-        assert img.shape == (128, 128, 3) and img.dtype == np.uint8 and img.std() > 5
-        assert inp.camera_params["base_camera"]["extrinsic_cv"].shape == (3, 4)
-        assert inp.candidates.shape == (6, 16, 4) and inp.paths.shape == (6, 16, 3)
-        np.testing.assert_allclose(inp.paths[:, 0], np.repeat(inp.tcp_pose[None, :3], 6, 0), atol=1e-6)
-        assert set(inp.state) >= {"tcp", "obj", "goal", "is_grasped", "gripper_open"}
-        traj, mask = inp.primitive_mapper(np.array([0.0, 0.0, 0.05]), None, 16)
-        assert mask[1:9, :3].all() and not mask[0].any() and not mask[9:].any() and traj[1:9, 2].min() > 0
-    finally:
-        env.close()
 
 
 @pytest.mark.sim

@@ -127,7 +127,7 @@ def pick_env():
 @pytest.mark.sim
 def test_framed_view_is_registered_to_the_simulator_gripper(pick_env) -> None:
     """The projected TCP (the simulator's own link pose) lands between the rendered finger pads."""
-    from eve_gym.tasks.adapters import render_view
+    from eve_gym.verifiers.inputs import render_view
 
     task, u = pick_env
     tcp = u.agent.tcp.pose.p[0].numpy().astype(np.float64)
@@ -171,10 +171,11 @@ def test_prompts_name_only_what_the_frame_shows(task_name, make_server) -> None:
     import torch
 
     from eve_gym.policies.factory import default_checkpoint, load_policy
-    from eve_gym.stack import make_context_fn, make_steered
+    from eve_gym.stack import make_steered
     from eve_gym.tasks.adapters import get_task, make_task_env
     from eve_gym.verifiers.base import verify
     from eve_gym.verifiers.client import VLMClient
+    from eve_gym.verifiers.inputs import make_context_fn
     from eve_gym.verifiers.pivot import PivotVerifier
     from eve_gym.verifiers.primitive import PrimitiveVerifier
     from eve_gym.wrappers import nominal_chunk
