@@ -59,8 +59,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from eve_gym.eval.records import EpisodeRecord, RunDirectory, record_key, shard_episodes
 from eve_gym.eval.outcomes import is_success, label_is_success, outcome_label
+from eve_gym.eval.records import EpisodeRecord, RunDirectory, record_key, shard_episodes
 from eve_gym.eval.report import _safe_name, summarize
 from eve_gym.eval.sankey import sankey_counts
 

@@ -47,7 +47,7 @@ import logging
 import math
 import os
 import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
@@ -55,7 +55,6 @@ import numpy as np
 from eve_gym.eval.metrics import auroc, mcnemar_exact, percentiles, summarize_arm
 from eve_gym.eval.outcomes import ERROR_LABEL, is_success, label_is_success, label_order, outcome_label
 from eve_gym.eval.records import LATENCY_FIELDS, EpisodeRecord, RunDirectory, record_key
-from eve_gym.ops.failure_modes import ALL_LABELS
 
 __all__ = [
     "COST_FIELDS",

@@ -26,8 +26,8 @@ import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
-from eve_gym.eval.records import EpisodeRecord
 from eve_gym.eval.outcomes import ERROR_LABEL, label_is_success, label_order, outcome_label
+from eve_gym.eval.records import EpisodeRecord
 
 __all__ = ["sankey_counts", "write_sankey_html", "write_sankey_png"]
 
