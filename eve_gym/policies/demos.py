@@ -37,12 +37,18 @@ def _run(cmd: list[str]) -> None:
 
 
 def generate_demos(env_id: str, num: int, control_modes: list[str], out: str | Path = "demos",
-                   num_procs: int = 2, seed_offset: int = 0) -> list[Path]:
+                   num_procs: int = 2, seed_offset: int = 0, obs_mode: str = "state") -> list[Path]:
     """Plan ``num`` demos of ``env_id`` and convert them to each of ``control_modes``.
 
     Returns the converted ``.h5`` paths. Raises ``RuntimeError`` naming the failing command.
     """
     out = Path(out)
+    if env_id in _simpler_ids():  # SimplerEnv-style tasks: the scripted expert, state or rgb observations
+        from eve_gym.tasks.simpler import generate_simpler_demos
+
+        if list(control_modes) != ["pd_ee_delta_pos"]:
+            raise ValueError(f"--control-mode {control_modes}: the {env_id} expert acts in pd_ee_delta_pos only")
+        return [generate_simpler_demos(env_id, num, out, obs_mode=obs_mode, seed_offset=seed_offset)]
     if env_id.startswith("Fetch"):  # no motion-planning solution for Fetch: the scripted expert
         return [generate_fetch_demos(env_id, num, out, seed_offset=seed_offset)]
     raw_dir = out / env_id / "motionplanning"
@@ -63,6 +69,12 @@ def generate_demos(env_id: str, num: int, control_modes: list[str], out: str | P
             raise RuntimeError(f"replay produced no file for {env_id} {mode} in {raw_dir}")
         paths.extend(found)
     return paths
+
+
+def _simpler_ids() -> tuple[str, ...]:
+    from eve_gym.tasks.simpler import SIMPLER_IDS
+
+    return SIMPLER_IDS
 
 
 def generate_fetch_demos(env_id: str, num: int, out: str | Path = "demos", *, seed_offset: int = 0,
@@ -125,11 +137,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", default="demos")
     p.add_argument("--num-procs", type=int, default=2)
     p.add_argument("--seed-offset", type=int, default=0, help="first seed (Fetch expert demos)")
+    p.add_argument("--obs-mode", default="state", choices=["state", "rgb"],
+                   help="recorded observations of scripted-expert demos (SimplerEnv-style tasks: rgb adds the "
+                        "policy camera)")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     for env_id in a.env:
         modes = a.control_mode or (["pd_joint_delta_pos"] if env_id.startswith("Fetch") else ["pd_ee_delta_pos"])
-        for path in generate_demos(env_id, a.num, modes, a.out, a.num_procs, a.seed_offset):
+        for path in generate_demos(env_id, a.num, modes, a.out, a.num_procs, a.seed_offset, obs_mode=a.obs_mode):
             print(path)
 
 

@@ -32,6 +32,10 @@ def load_policy(name_or_path: str):
         eve_gym.policies.modeling.CheckpointError: missing files or shapes that do not match.
         eve_gym.policies.remote.RemotePolicyError: the server cannot be reached.
     """
+    if str(name_or_path).startswith("scripted:"):  # a SimplerEnv-style task's scripted expert (no weights)
+        from eve_gym.tasks.simpler import scripted_policy
+
+        return scripted_policy(str(name_or_path)[len("scripted:"):])
     if str(name_or_path).startswith(("ws://", "wss://")):
         from eve_gym.policies.remote import RemoteChunkPolicy
 

@@ -14,6 +14,10 @@ A shift is written after the task id: ``"PickCube-v1@qpos0.2"``. Several combine
 | ``fric<f>`` | object friction coefficient (static and dynamic) set to f (default 0.3) | :class:`SceneShift` |
 | ``goal<d>`` | goal marker moved d metres in a random horizontal direction (goal-marker tasks) | :class:`SceneShift` |
 | ``cam<s>`` | verifier camera moved by N(0, s) metres per axis and turned N(0, s) radians | :class:`SceneShift` |
+| ``light``, ``tabletex``, ``bg``, ``distract``, ``pcam`` | SimplerEnv-style visual variants | ``visual_variants`` |
+
+The last row (lighting, table texture, background, distractors, policy camera pose) applies to the
+SimplerEnv-style tasks only; :mod:`eve_gym.tasks.simpler` documents each.
 
 Every random draw comes from a generator seeded by ``reset(seed=...)``, so every arm of a paired
 evaluation sees the same noise, goal displacement and camera for the same episode. ``cam`` changes
@@ -30,10 +34,11 @@ import torch
 
 __all__ = ["ActionPerturbation", "SceneShift", "parse_shift", "apply_shift", "env_kwargs", "sized_env_id"]
 
-_TOKEN = re.compile(r"^(qpos|anoise|delay|table|size|mass|fric|goal|cam)(-?[0-9.]+)$")
+_TOKEN = re.compile(r"^(qpos|anoise|delay|tabletex|table|size|mass|fric|goal|cam|light|bg|distract|pcam)(-?[0-9.]+)$")
 _KEYS = {"qpos": "robot_init_qpos_noise", "anoise": "action_noise", "delay": "action_delay",
          "table": "table_height", "size": "object_scale", "mass": "mass_scale", "fric": "friction",
-         "goal": "goal_offset", "cam": "camera_jitter"}
+         "goal": "goal_offset", "cam": "camera_jitter",
+         **{k: "visual_" + k for k in ("light", "tabletex", "bg", "distract", "pcam")}}  # eve_gym.tasks.simpler
 _SCENE_KEYS = ("table_height", "mass_scale", "friction", "goal_offset", "camera_jitter")
 
 
@@ -302,4 +307,8 @@ def apply_shift(env: gym.Env, shift: dict, task=None) -> gym.Env:
 
 def env_kwargs(shift: dict) -> dict:
     """The ``gym.make`` keyword parts of ``shift``."""
-    return {k: v for k, v in shift.items() if k == "robot_init_qpos_noise"}
+    out = {k: v for k, v in shift.items() if k == "robot_init_qpos_noise"}
+    visual = {k[len("visual_"):]: v for k, v in shift.items() if k.startswith("visual_")}
+    if visual:  # only the SimplerEnv-style tasks (eve_gym.tasks.simpler) take this kwarg
+        out["visual_variants"] = visual
+    return out
