@@ -63,7 +63,7 @@ ARMS: dict[str, ArmConfig] = {a.name: a for a in [
     dataclasses.replace(ENSEMBLE, name="event", triggers=("event",)),
     dataclasses.replace(ENSEMBLE, name="event_hold", triggers=("event",), min_gap=1, hold=1),
     # matched-budget blind controls for the held arms: Bernoulli asks, the same hold between them
-    *[dataclasses.replace(ENSEMBLE, name=f"random{p:g}_hold", triggers=("random",), random_p=p, min_gap=1, hold=1)
+    *[dataclasses.replace(ENSEMBLE, name=f"random{p:g}_hold", triggers=("random",), random_p=p, hold=1)
       for p in RANDOM_P],
     dataclasses.replace(ENSEMBLE, name="steps_all", guidance_steps=None),
     dataclasses.replace(ENSEMBLE, name="steps2", guidance_steps=2),
@@ -89,6 +89,16 @@ for _name in ("resample", "pivot", "primitive", "average", "override", "select",
 # disturbs a phase going well).
 for _name in ("always", "always_pivot", "ceiling"):
     ARMS[f"{_name}_gated"] = dataclasses.replace(ARMS[_name], name=f"{_name}_gated", oracle_margin_m=0.005)
+
+# Pivot alone (one call per ask, ~half the ensemble's calls at every replan), with the reference hold:
+# asked every other replan (always), before the grasp (event), and the matched-budget random controls
+# with the same verifier and hold, Bernoulli(p) asks with no gap (the control isolates *when* from *whom*
+# and *how*; random0.5_pivot_hold asks about as often as always_pivot_hold).
+for _trig, _kw in (("always", {"triggers": ("always",)}), ("event", {"triggers": ("event",)})):
+    ARMS[f"{_trig}_pivot_hold"] = dataclasses.replace(PIVOT, name=f"{_trig}_pivot_hold", min_gap=1, hold=1, **_kw)
+for _p in RANDOM_P:
+    ARMS[f"random{_p:g}_pivot_hold"] = dataclasses.replace(PIVOT, name=f"random{_p:g}_pivot_hold",
+                                                           triggers=("random",), random_p=_p, hold=1)
 
 SHIFTED = ("PickCube-v1@qpos0.1", "PushCube-v1@qpos0.1")
 
