@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["CHECKPOINT_DIR", "available_checkpoints", "load_policy", "default_checkpoint"]
+__all__ = ["CHECKPOINT_DIR", "available_checkpoints", "default_checkpoint", "get_policy_class", "load_policy"]
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 
@@ -21,6 +21,27 @@ def default_checkpoint(env_id: str) -> str:
     if env_id not in DEFAULTS:
         raise KeyError(f"no shipped checkpoint for {env_id!r}; shipped: {available_checkpoints()}")
     return DEFAULTS[env_id]
+
+
+def _register_policy_classes() -> None:
+    """Imports the modeling modules, which registers each class in ``eve_gym.policies.modeling.POLICY_CLASSES``."""
+    from eve_gym.policies.diffusion import modeling_diffusion  # noqa: F401  (registers "diffusion")
+    from eve_gym.policies.flow_matching import modeling_flow_matching  # noqa: F401  (registers "flow_matching")
+
+
+def get_policy_class(policy_type: str):
+    """The generative policy class of a ``config.json`` ``policy_type`` ("diffusion", "flow_matching").
+
+    Example:
+        >>> get_policy_class("flow_matching").__name__
+        'FlowMatchingPolicy'
+    """
+    from eve_gym.policies.modeling import POLICY_CLASSES, CheckpointError
+
+    _register_policy_classes()
+    if policy_type not in POLICY_CLASSES:
+        raise CheckpointError(f"unknown policy_type {policy_type!r}; known: {sorted(POLICY_CLASSES)}")
+    return POLICY_CLASSES[policy_type]
 
 
 def load_policy(name_or_path: str):
@@ -52,4 +73,5 @@ def load_policy(name_or_path: str):
         from eve_gym.policies.sb3 import load_sb3_policy  # an SB3 agent saved as safetensors + JSON
 
         return load_sb3_policy(path)
+    _register_policy_classes()
     return GenerativeChunkPolicy.from_pretrained(path)

@@ -104,13 +104,28 @@ def child_generator(generator: torch.Generator | None) -> torch.Generator | None
     return torch.Generator(device=generator.device).manual_seed(int.from_bytes(digest, "little") >> 1)
 
 
+POLICY_CLASSES: dict[str, type[GenerativeChunkPolicy]] = {}
+"""``policy_type`` -> concrete policy class, filled as each modeling module is imported."""
+
+
 class GenerativeChunkPolicy(nn.Module):
     """Base class: a UNet denoiser over normalised chunks, conditioned on O flat observations.
 
     Subclasses implement ``_integrate(cond, x, guidance, generator, stochastic=None)`` (the
     written-out denoising loop; ``stochastic`` is ``(mix, mix_steps, rows (N,) bool, generator)`` of
-    :class:`SamplingOptions`, or None) and ``compute_loss(obs, actions, generator)``.
+    :class:`SamplingOptions`, or None) and ``compute_loss(obs, actions, generator)``. A subclass
+    names the ``config.json`` ``policy_type`` it loads (``class DiffusionPolicy(GenerativeChunkPolicy,
+    policy_type="diffusion")``); defining it registers it for :meth:`from_pretrained`.
     """
+
+    policy_type: str = ""
+    """The ``policy_type`` of ``config.json`` that this class loads ("" for the base class)."""
+
+    def __init_subclass__(cls, policy_type: str | None = None, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        if policy_type is not None:
+            cls.policy_type = policy_type
+            POLICY_CLASSES[policy_type] = cls
 
     def __init__(self, config: PolicyConfig, obs_normalizer: MinMaxNormalizer | None = None,
                  action_normalizer: MinMaxNormalizer | None = None) -> None:
@@ -282,7 +297,10 @@ class GenerativeChunkPolicy(nn.Module):
             config = load_config(folder / "config.json")
         except (ValueError, TypeError) as e:
             raise CheckpointError(str(e)) from None
-        policy_cls = _policy_class(config.policy_type)
+        policy_cls = POLICY_CLASSES.get(config.policy_type)
+        if policy_cls is None:
+            raise CheckpointError(f"unknown policy_type {config.policy_type!r}; known: {sorted(POLICY_CLASSES)} "
+                                  "(load with eve_gym.policies.factory.load_policy, which imports every policy class)")
         if cls is not GenerativeChunkPolicy and not issubclass(policy_cls, cls):
             raise CheckpointError(f"{folder} holds a {config.policy_type} policy, not {cls.__name__}")
         try:
@@ -313,13 +331,3 @@ def _as_int(name: str, value) -> int:
     if isinstance(value, bool) or float(value) != int(value):
         raise ValueError(f"`{name}` must be an integer, got {value!r}")
     return int(value)
-
-
-def _policy_class(policy_type: str) -> type[GenerativeChunkPolicy]:
-    if policy_type == "diffusion":
-        from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
-        return DiffusionPolicy
-    if policy_type == "flow_matching":
-        from eve_gym.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
-        return FlowMatchingPolicy
-    raise CheckpointError(f"unknown policy_type {policy_type!r}")

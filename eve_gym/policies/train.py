@@ -220,7 +220,7 @@ def _env_facts(cfg: TrainConfig) -> dict:
 
 def _build(cfg: TrainConfig, facts: dict, data):
     from eve_gym.policies.configuration import PolicyConfig
-    from eve_gym.policies.modeling import _policy_class
+    from eve_gym.policies.factory import get_policy_class
     from eve_gym.policies.normalize import MinMaxNormalizer
 
     pcfg = PolicyConfig(policy_type=cfg.policy_type, env_id=cfg.env_id, control_mode=cfg.control_mode,
@@ -233,7 +233,7 @@ def _build(cfg: TrainConfig, facts: dict, data):
     keep = torch.tensor(pcfg.obs_keep)
     obs_n = MinMaxNormalizer.fit(data.obs[:, -1][:, keep], min_range=pcfg.obs_min_range)
     act_n = MinMaxNormalizer.fit(data.actions.reshape(-1, pcfg.action_dim), min_range=pcfg.action_min_range)
-    return _policy_class(cfg.policy_type)(pcfg, obs_n, act_n)
+    return get_policy_class(cfg.policy_type)(pcfg, obs_n, act_n)
 
 
 def train(cfg: TrainConfig) -> Path:
@@ -320,11 +320,11 @@ def train(cfg: TrainConfig) -> Path:
 
 def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Path:
     from eve_gym.eval.metrics import wilson_interval
-    from eve_gym.policies.modeling import GenerativeChunkPolicy
+    from eve_gym.policies.factory import load_policy
     from eve_gym.policies.rollout import evaluate_policy
 
     best = out / "best"
-    policy = GenerativeChunkPolicy.from_pretrained(best)
+    policy = load_policy(str(best))
     res = evaluate_policy(policy, cfg.env_id, num_episodes=cfg.final_eval_episodes, seed=cfg.final_eval_seed,
                           max_episode_steps=cfg.max_episode_steps, progress=True)
     k, n = sum(res["success_once"]), cfg.final_eval_episodes

@@ -248,3 +248,21 @@ def test_card_with_a_perfect_score_succeeds_on_its_evaluation_seeds():
     res = evaluate_policy(policy, "PickCube-v1", num_episodes=2, seed=card["seed"],
                           max_episode_steps=card["max_episode_steps"])
     assert res["success_once"] == [True, True], res
+
+
+def test_the_base_class_loads_registered_types_only_and_load_policy_registers_them():
+    """modeling.py imports no subclass (no cycle): a fresh process that imported none gets a CheckpointError
+    naming the fix, and load_policy registers both classes first."""
+    import subprocess
+    import sys
+
+    code = ("from eve_gym.policies.modeling import CheckpointError, GenerativeChunkPolicy\n"
+            "from eve_gym.policies.factory import CHECKPOINT_DIR, load_policy\n"
+            "try:\n"
+            "    GenerativeChunkPolicy.from_pretrained(CHECKPOINT_DIR / 'PickCube-v1-flow')\n"
+            "except CheckpointError as e:\n"
+            "    print('error:', e)\n"
+            "print(type(load_policy('PickCube-v1-flow')).__name__)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "error: unknown policy_type 'flow_matching'; known: []" in out and "load_policy" in out
+    assert out.strip().endswith("FlowMatchingPolicy")

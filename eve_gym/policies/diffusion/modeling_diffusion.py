@@ -26,7 +26,7 @@ from eve_gym.policies.modeling import GenerativeChunkPolicy
 __all__ = ["DiffusionPolicy"]
 
 
-class DiffusionPolicy(GenerativeChunkPolicy):
+class DiffusionPolicy(GenerativeChunkPolicy, policy_type="diffusion"):
     """Epsilon-predicting DDPM (100 train steps, squaredcos_cap_v2), DDIM or DDPM at inference.
 
     Example:

@@ -30,7 +30,7 @@ __all__ = ["FlowMatchingPolicy"]
 TIME_SCALE = 1000.0  # tau in [0, 1] is embedded as tau * 1000, the range the step embedding was built for
 
 
-class FlowMatchingPolicy(GenerativeChunkPolicy):
+class FlowMatchingPolicy(GenerativeChunkPolicy, policy_type="flow_matching"):
     """Velocity-predicting policy integrated with ``num_inference_steps`` Euler steps.
 
     Example:
