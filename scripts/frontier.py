@@ -35,10 +35,22 @@ from eve_gym.eval.metrics import mcnemar_exact  # noqa: E402
 
 #: trigger family of an arm name (colour and legend of the plot); first match wins
 FAMILIES = (("base", r"^base$"), ("every replan", r"^always$"), ("random (blind)", r"^random"),
+            ("reference hold", r"^(always|event).*_hold$"), ("event (before the grasp)", r"^event"),
+            ("one verifier, every replan", r"^always_(pivot|primitive)$"),
             ("fixed rate (blind)", r"^fixed_rate"), ("first n (blind)", r"^first\d"),
             ("budget", r"^budget"), ("dispersion", r"^dispersion"), ("STAC cumulative", r"^cumulative"),
             ("STAC per-step", r"^(alg1|ensemble|thr)"), ("progress", r"^progress"), ("other", r".*"))
 BLIND = ("random (blind)", "fixed rate (blind)", "first n (blind)")
+#: an arm name is <trigger><kind>: the kind (verifiers, hold: "_pivot_hold") pairs an arm with the random arms
+#: of the same kind, the control that differs from it only in *when* it asks
+TRIGGER_PREFIX = re.compile(r"^(always|event|random[\d.]+|first\d+|fixed_rate\d*|budget\d+|dispersion[\d.]*|"
+                            r"cumulative(?:_thr[\d.]+)?|thr[\d.]+|ensemble|alg1)")
+
+
+def kind(arm: str) -> str | None:
+    """The part of an arm name after its trigger (``always_pivot_hold`` -> ``_pivot_hold``); None if no trigger."""
+    m = TRIGGER_PREFIX.match(arm)
+    return arm[m.end():] if m else None
 
 
 def family(arm: str) -> str:
@@ -97,12 +109,16 @@ def frontier(data: dict[str, dict[str, dict[int, dict]]], *, base: str = "base",
         randoms = [r for r in rows if r["family"] == "random (blind)"]
         ref = by.get(full)
         for r in rows:
-            r["matched_random"] = None
-            r["vs_random"] = None
+            r["matched_random"] = r["vs_random"] = r["kind_random"] = r["vs_kind_random"] = None
             if randoms and r["family"] != "random (blind)" and r["arm"] != base:
                 m = min(randoms, key=lambda x: abs(x["calls_per_ep"] - r["calls_per_ep"]))
                 r["matched_random"] = m["arm"]
                 r["vs_random"] = _paired(arms[r["arm"]], arms[m["arm"]])
+                same = [x for x in randoms if kind(x["arm"]) == kind(r["arm"])]
+                if same and kind(r["arm"]):  # a control of the same kind (verifiers, hold), closest in calls
+                    m = min(same, key=lambda x: abs(x["calls_per_ep"] - r["calls_per_ep"]))
+                    r["kind_random"] = m["arm"]
+                    r["vs_kind_random"] = _paired(arms[r["arm"]], arms[m["arm"]])
             r["gain_share"] = r["call_share"] = None
             full_gain = ref and ref["vs_base"] and ref["vs_base"]["diff"]
             if ref is not None and r["vs_base"] is not None and full_gain and full_gain > 0:
@@ -129,29 +145,32 @@ def markdown(table: dict[str, list[dict]], command: str) -> str:
     for task, rows in table.items():
         lines += [f"**{task}**", "",
                   "| arm | k/n | Δ vs base | p vs base | calls/ep | asks/ep | gain share | call share | "
-                  "matched random | Δ vs random | p vs random | goal |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "matched random | Δ vs random | p vs random | same-kind random | Δ | p | goal |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
-            vb, vr = r["vs_base"] or {}, r["vs_random"] or {}
+            vb, vr, vk = r["vs_base"] or {}, r["vs_random"] or {}, r["vs_kind_random"] or {}
             pairs = f" ({vr['n_pairs']} pairs)" if vr else ""
             lines.append(
                 f"| `{r['arm']}` | {r['k']}/{r['n']} | {_f(vb.get('diff'), '+.2f')} | {_p(vb.get('p_value'))} | "
                 f"{r['calls_per_ep']:.1f} | {r['triggers_per_ep']:.1f} | {_f(r['gain_share'], '.0%')} | "
                 f"{_f(r['call_share'], '.0%')} | {r['matched_random'] or '—'} | "
                 f"{_f(vr.get('diff'), '+.2f')}{pairs} | "
-                f"{_p(vr.get('p_value'))} | {'yes' if r['goal'] else ''} |")
+                f"{_p(vr.get('p_value'))} | {r['kind_random'] or '—'} | {_f(vk.get('diff'), '+.2f')} | "
+                f"{_p(vk.get('p_value'))} | {'yes' if r['goal'] else ''} |")
         lines.append("")
     lines.append("Δ: paired success difference on the shared seeds; p: exact McNemar. calls/ep: verifier calls "
                  "per episode (all verifiers); asks/ep: trigger firings. Shares are of the every-replan arm's gain "
-                 "and calls. Goal: gain share >= 90 %, call share <= 40 %, better than the matched random arm "
-                 "(p < 0.05).")
+                 "and calls. Matched random: the random arm closest in calls; same-kind random: the random arm "
+                 "with the same verifiers and hold (the arm name after its trigger), closest in calls, which "
+                 "differs only in when it asks. Goal: gain share >= 90 %, call share <= 40 %, better than the "
+                 "matched random arm (p < 0.05).")
     return "\n".join(lines) + "\n"
 
 
 def _colours() -> dict[str, str]:
     names = [n for n, _ in FAMILIES]
-    palette = ["#000000", "#d62728", "#7f7f7f", "#bcbd22", "#17becf", "#9467bd", "#2ca02c", "#1f77b4",
-               "#ff7f0e", "#8c564b", "#e377c2"]
+    palette = ["#000000", "#d62728", "#7f7f7f", "#e31a1c", "#6a3d9a", "#fb9a99", "#bcbd22", "#17becf",
+               "#9467bd", "#2ca02c", "#1f77b4", "#ff7f0e", "#8c564b", "#e377c2"]
     return dict(zip(names, palette))
 
 

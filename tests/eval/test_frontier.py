@@ -67,3 +67,16 @@ def test_frontier_first_folder_wins_and_needs_a_base_arm(frontier, tmp_path):
     c = write_run(tmp_path / "c", {"always": (30, 20)})
     with pytest.raises(SystemExit, match="no 'base' arm"):
         frontier.frontier(frontier.load([c]))
+
+
+def test_frontier_pairs_an_arm_with_the_random_arm_of_its_own_kind(frontier, tmp_path):
+    # always_pivot_hold's calls are nearest random0.2 (the ensemble), but its same-kind control is the random
+    # arm with the same verifiers and hold: random0.5_pivot_hold
+    run = write_run(tmp_path / "run", {"base": (10, 0), "always": (30, 20), "always_pivot_hold": (29, 6),
+                                       "random0.2": (14, 6), "random0.5_pivot_hold": (25, 8)})
+    rows = {r["arm"]: r for r in frontier.frontier(frontier.load([run]))[TASK]}
+    held = rows["always_pivot_hold"]
+    assert held["family"] == "reference hold" and held["matched_random"] == "random0.2"
+    assert held["kind_random"] == "random0.5_pivot_hold" and held["vs_kind_random"]["rescued"] == 4
+    assert rows["always"]["kind_random"] is None  # no kind: the matched random arm is its control
+    assert frontier.kind("random0.5_pivot_hold") == "_pivot_hold" and frontier.kind("base") is None
