@@ -47,7 +47,7 @@ the same variant in every arm:
   s U(-0.4, 0.4) rad in elevation.
 * ``tabletex<s>``: the table top's texture replaced: its wood colour blended toward a random colour
   by s, with stripes of random angle and frequency and contrast 0.5 s.
-* ``bg<s>``: the back wall's and the floor's colours blended toward random colours by s.
+* ``bg<s>``: the back wall's and the floor's colours blended toward random saturated colours by s.
 * ``distract<n>``: n (<= 4) visual-only shapes (box, ball, cylinder, capsule) of random colour on
   the table, >= 8 cm from the source and the target's rim.
 * ``pcam<s>``: the camera mount (policy and verifier camera together) moved by N(0, s) m per axis
@@ -88,9 +88,9 @@ POLICY_CAMERA = "policy_camera"
 """The camera a pixel-conditioned policy observes."""
 VERIFIER_CAMERA = "base_camera"
 POLICY_IMAGE_SIZE = 64
-CAMERA_EYE, CAMERA_TARGET, CAMERA_FOV = (0.32, 0.28, 0.50), (-0.06, 0.0, 0.02), 1.0
-"""A third-person view from the front-left of the workspace (Bridge's ``3rd_view_camera`` faces the
-robot; here the robot reaches in from the back of the image)."""
+CAMERA_EYE, CAMERA_TARGET, CAMERA_FOV = (0.50, 0.20, 0.42), (-0.20, -0.05, 0.05), 0.95
+"""A third-person view facing the robot from the front-left, as Bridge's ``3rd_view_camera``: the
+workspace in the lower half, the robot and the back wall (the background) above it."""
 
 VISUAL_KINDS = ("light", "tabletex", "bg", "distract", "pcam")
 """Keys of ``visual_variants`` (shift tokens ``light<s>``, ``tabletex<s>``, ``bg<s>``, ``distract<n>``,
@@ -134,6 +134,13 @@ def _shape_materials(actor) -> list:
 
 def _quat_from_x(direction: np.ndarray) -> np.ndarray:
     return np.asarray(sapien.math.shortest_rotation([1, 0, 0], direction.astype(np.float32)), np.float64)
+
+
+def _vivid(rng: np.random.Generator) -> np.ndarray:
+    """A random saturated colour (uniform hue), so a background variant never looks like the grey nominal."""
+    import colorsys
+
+    return np.array(colorsys.hsv_to_rgb(rng.uniform(0, 1), rng.uniform(0.6, 1.0), rng.uniform(0.35, 0.95)))
 
 
 def _stripes(rng: np.random.Generator, base: np.ndarray, contrast: float, size: int = 64) -> np.ndarray:
@@ -309,7 +316,7 @@ class SimplerTabletopEnv(BaseEnv):
     def _vary_table(self, rng, s: float) -> None:
         textured = [m for m in _shape_materials(self.table_scene.table) if m.base_color_texture is not None]
         wood = np.array([0.55, 0.42, 0.30])
-        base = (1 - s) * wood + s * rng.uniform(0.05, 0.95, size=3)
+        base = (1 - s) * wood + s * _vivid(rng)
         tex = sapien.render.RenderTexture2D(_stripes(rng, base, 0.5 * s), "R8G8B8A8Unorm", srgb=True)
         for m in textured:
             m.base_color_texture = tex
@@ -317,7 +324,7 @@ class SimplerTabletopEnv(BaseEnv):
     def _vary_background(self, rng, s: float) -> None:
         for actor, nominal in ((self.back_wall, _NOMINAL_WALL),
                                (self.table_scene.ground, _NOMINAL_FLOOR)):
-            color = (1 - s) * np.asarray(nominal[:3]) + s * rng.uniform(0.0, 1.0, size=3)
+            color = (1 - s) * np.asarray(nominal[:3]) + s * _vivid(rng)
             for m in _shape_materials(actor):
                 m.base_color = _rgba(color)
                 if actor is self.table_scene.ground:
