@@ -28,6 +28,7 @@ import torch
 
 from eve_gym.keys import CANDIDATES, EVE
 from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN, displacement_to_ee_actions
+from eve_gym.ops.fetch_decoder import fetch_context_parts, is_fetch
 from eve_gym.ops.panda import JOINT_DELTA_POS_GAIN, PandaKinematics
 from eve_gym.ops.path_decoder import make_path_decoder
 from eve_gym.verifiers.base import CONTEXT_SUFFIX, VerifierInput
@@ -103,10 +104,13 @@ def make_context_fn(policy, task) -> ContextFn:
             return candidates_input(task, policy, b, info, step=step)
         return blind
     meta = policy.metadata
-    kin = PandaKinematics() if meta.control_mode == "pd_joint_delta_pos" else None
-    gain = JOINT_DELTA_POS_GAIN if kin is not None else EE_DELTA_POS_GAIN
-    decoder = make_path_decoder(meta.control_mode, gain=gain, kinematics=kin)
-    factory = primitive_mapper_factory(policy, kin)
+    if is_fetch(task):  # Fetch (MS-HAB): arm, torso and base rows decoded with Fetch's FK
+        decoder, factory = fetch_context_parts(policy)
+    else:
+        kin = PandaKinematics() if meta.control_mode == "pd_joint_delta_pos" else None
+        gain = JOINT_DELTA_POS_GAIN if kin is not None else EE_DELTA_POS_GAIN
+        decoder = make_path_decoder(meta.control_mode, gain=gain, kinematics=kin)
+        factory = primitive_mapper_factory(policy, kin)
 
     def context_fn(unwrapped, b, info, step=None):
         return build_verifier_input(task, unwrapped, b, info, policy=policy, decoder=decoder,
@@ -168,7 +172,7 @@ def build_verifier_input(task, env, b: int, info: dict, *, policy, decoder, mapp
         instruction=task.instruction, images=images, camera_params=cam, tcp_pose=tcp_pose,
         control_mode=meta.control_mode, action_low=np.asarray(meta.action_low, np.float32),
         action_high=np.asarray(meta.action_high, np.float32), candidates=chunks, paths=paths,
-        gripper_index=meta.gripper_index, goal_pos=task.goal_pos(env, b),
+        gripper_index=getattr(decoder, "gripper_index", meta.gripper_index), goal_pos=task.goal_pos(env, b),
         primitive_mapper=mapper_factory(qpos, base_pose), state=task.state(env, b),
         depth=depth, landmarks=marks,
         meta={**_chunk_meta(meta, task, b, step),
