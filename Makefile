@@ -9,7 +9,7 @@ setup:
 
 ## The main job: a steered vs unsteered evaluation on the embedded defaults (prints the table).
 demo: setup
-	$(PY) -m eve_gym.eval.cli --preset demo
+	$(PY) -m eve_gym.cli.eval --preset demo
 
 ## The whole test suite (sim, vlm and slow markers included).
 test: setup

@@ -99,7 +99,7 @@ def main() -> None:
     rows: dict[str, float] = {}
     procs = []
     try:
-        proc, url = start([sys.executable, "-m", "eve_gym.policies.serve", "--policy", CHECKPOINT, "--port", "0",
+        proc, url = start([sys.executable, "-m", "eve_gym.cli.serve_policy", "--policy", CHECKPOINT, "--port", "0",
                            "--torch-threads", "1"])
         procs.append(proc)
         remote = RemoteChunkPolicy(url)

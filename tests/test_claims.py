@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _run(cfg: EvalConfig) -> list[dict]:
-    from eve_gym.eval.cli import run_eval
+    from eve_gym.eval.evaluate import run_eval
 
     run_eval(cfg, argv=["test"], progress=False)
     return sorted(RunDirectory(cfg.out).read_records(), key=lambda r: r["episode_id"])
@@ -131,7 +131,7 @@ def test_episode_outcome_labels_on_a_real_env_reproduce_the_committed_records(tm
 @pytest.mark.vlm
 @pytest.mark.slow
 def test_eve_eval_with_vlm_verifiers_against_a_loopback_server(tmp_path, monkeypatch):
-    from eve_gym.eval import cli
+    from eve_gym.cli import eval as cli
     from eve_gym.testing.vlm_server import ScriptedVLMServer
 
     real_resolve = cli.resolve

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from eve_gym.eval import cli
+from eve_gym.cli import eval as cli
 from eve_gym.eval.config import ArmConfig, EvalConfig
 from eve_gym.eval.preflight import ConfigError, preflight
 from eve_gym.testing import ScriptedVLMServer

@@ -67,7 +67,7 @@ def test_a_planted_key_is_in_no_output_of_a_vlm_evaluation(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "EVE_VLM_API_KEY": KEY}
     with ScriptedVLMServer(replies="valid", api_key=KEY, model="scripted-vlm") as server:
-        proc = subprocess.run([sys.executable, "-m", "eve_gym.eval.cli", "--preset", "smoke", "--episodes", "1",
+        proc = subprocess.run([sys.executable, "-m", "eve_gym.cli.eval", "--preset", "smoke", "--episodes", "1",
                                "--verifiers", "vlm", "--vlm-base-url", server.base_url, "--vlm-model", "scripted-vlm",
                                "--out", str(out)], env=env, capture_output=True, text=True, timeout=1200,
                               stdin=subprocess.DEVNULL)
@@ -78,7 +78,7 @@ def test_a_planted_key_is_in_no_output_of_a_vlm_evaluation(tmp_path):
     assert KEY not in proc.stdout and KEY not in proc.stderr
     assert _grep_tree(out) == []
     # and the wrong key is a one-line error before any env, without the key in it
-    bad = subprocess.run([sys.executable, "-m", "eve_gym.eval.cli", "--preset", "smoke", "--episodes", "1",
+    bad = subprocess.run([sys.executable, "-m", "eve_gym.cli.eval", "--preset", "smoke", "--episodes", "1",
                           "--verifiers", "vlm", "--vlm-base-url", "http://127.0.0.1:9/v1",
                           "--out", str(tmp_path / "b")],
                          env=env, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)

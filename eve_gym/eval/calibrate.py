@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["CalibrateConfig", "arm_trigger_options", "calibrate", "load_calibration", "main", "rollout_scores"]
+__all__ = ["CalibrateConfig", "arm_trigger_options", "calibrate", "load_calibration", "rollout_scores"]
 
 logger = logging.getLogger(__name__)
 
@@ -386,15 +386,3 @@ def format_report(result: dict) -> str:
             row += f" {_num(r.get('auroc_early')):8.2f}" if early is not None else ""
             lines.append(row + f" {_num(r['alarms_per_episode']):9.2f} {_num(r['mean_first_alarm_replan']):9.1f}")
     return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> None:
-    import tyro
-
-    logging.basicConfig(level=logging.WARNING)
-    cfg = tyro.cli(CalibrateConfig, args=argv)
-    print(format_report(calibrate(cfg)))
-
-
-if __name__ == "__main__":
-    main()

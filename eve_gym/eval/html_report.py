@@ -83,7 +83,7 @@ _CALL_FIELDS = ("index", "verifier", "choice", "choice_label", "abstained", "par
 
 
 def _arm_folder(task: str, arm: str) -> str:
-    """The folder / file stem the runner uses for a (task, arm) (``eval/runner.py``, ``eval/cli.py``)."""
+    """The folder / file stem the runner uses for a (task, arm) (``eval/runner.py``, ``eval/evaluate.py``)."""
     return f"{task.replace('@', '_')}__{arm}"
 
 

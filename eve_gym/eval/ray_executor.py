@@ -1,9 +1,9 @@
 """Runs an evaluation's episodes on Ray actors; the driver stays the one writer of the run directory.
 
 ``eve-eval ... --executor ray [--ray-address ADDR]`` hands the job list that
-:func:`eve_gym.eval.cli.run_eval` built (already without the episodes a resumed run has recorded)
+:func:`eve_gym.eval.evaluate.run_eval` built (already without the episodes a resumed run has recorded)
 to :func:`run_on_ray`. Each :class:`EpisodeActor` is a Ray actor that runs the local worker's
-code (``cli._job``): it holds one :class:`~eve_gym.eval.runner.ArmRuntime` (env + policy +
+code (``eve_gym.eval.worker._job``): it holds one :class:`~eve_gym.eval.runner.ArmRuntime` (env + policy +
 steered stack) per (task, arm) it has been given and runs
 :func:`~eve_gym.eval.runner.run_episode` on it, so the records are the local executor's, seeds
 included. Records come back to the driver, which appends
@@ -48,7 +48,7 @@ Job = tuple[str, int, int, "str | None"]
 class EpisodeActor:
     """One Ray actor's body: the local worker process's code, in the actor's own process.
 
-    It runs ``eve_gym.eval.cli._init_worker`` once and ``eve_gym.eval.cli._job`` per episode, so it
+    It runs ``eve_gym.eval.worker._init_worker`` once and ``eve_gym.eval.worker._job`` per episode, so it
     holds one :class:`~eve_gym.eval.runner.ArmRuntime` per (task, arm) it was given, rebuilds a
     broken one, runs :func:`~eve_gym.eval.runner.run_episode` and counts faults exactly as the
     local executor does (each actor is a process of its own: the module's runtime cache is its own).
@@ -59,9 +59,9 @@ class EpisodeActor:
     """
 
     def __init__(self, cfg, threads: int) -> None:
-        from eve_gym.eval import cli
+        from eve_gym.eval import worker
 
-        cli._init_worker(cfg, threads)
+        worker._init_worker(cfg, threads)
 
     def pid(self) -> int:
         import os
@@ -70,9 +70,9 @@ class EpisodeActor:
 
     def run(self, job: Job) -> dict[str, Any]:
         """One episode's record; never raises for env, policy or verifier failures."""
-        from eve_gym.eval import cli
+        from eve_gym.eval import worker
 
-        return cli._job(job)
+        return worker._job(job)
 
 
 def actor_count(*, workers: int, cluster_cpus: float, jobs: int) -> int:

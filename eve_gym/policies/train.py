@@ -28,7 +28,7 @@ from typing import Any, Literal
 
 import torch
 
-__all__ = ["RESUME_NAME", "ResumeError", "TrainConfig", "load_resume", "main", "save_resume", "train"]
+__all__ = ["RESUME_NAME", "ResumeError", "TrainConfig", "load_resume", "save_resume", "train"]
 
 RESUME_NAME = "resume.json"
 
@@ -348,15 +348,3 @@ def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Pat
         f"- command: `{card['command']}`\n")
     logger.info("final: %d/%d success", k, n)
     return best
-
-
-def main(argv: list[str] | None = None) -> None:
-    import tyro
-
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    cfg = tyro.cli(TrainConfig, args=argv)
-    print(train(cfg))
-
-
-if __name__ == "__main__":
-    main()

@@ -20,7 +20,7 @@ TINY = EvalConfig(tasks=("PickCube-v1@qpos0.2",), arms=(ARMS["base"], ARMS["ense
 
 
 def _run(cfg: EvalConfig) -> dict:
-    from eve_gym.eval.cli import run_eval
+    from eve_gym.eval.evaluate import run_eval
 
     return run_eval(cfg, argv=["test"], progress=False)
 
@@ -32,7 +32,7 @@ def _outcomes(out: Path) -> dict:
 
 def test_cli_smoke_subprocess_prints_table(tmp_path):
     out = tmp_path / "smoke"
-    proc = subprocess.run([sys.executable, "-m", "eve_gym.eval.cli", "--preset", "smoke", "--episodes", "1",
+    proc = subprocess.run([sys.executable, "-m", "eve_gym.cli.eval", "--preset", "smoke", "--episodes", "1",
                            "--out", str(out)], capture_output=True, text=True, timeout=900, stdin=subprocess.DEVNULL)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Wilson 95%" in proc.stdout and "always" in proc.stdout
@@ -86,7 +86,7 @@ def test_calibrate_writes_thresholds_and_trigger_report(tmp_path):
 
 
 def test_eve_verify_with_the_oracle_writes_overlays_and_messages(tmp_path):
-    from eve_gym.verifiers.cli import VerifyArgs, verify_once
+    from eve_gym.cli.verify import VerifyArgs, verify_once
 
     msgs = verify_once(VerifyArgs(out=str(tmp_path), num_candidates=8, step=1, sensor_size=128))
     assert {m["verifier"] for m in msgs} == {"oracle-pivot", "oracle-primitive"}
@@ -97,8 +97,8 @@ def test_eve_verify_with_the_oracle_writes_overlays_and_messages(tmp_path):
 
 @pytest.mark.vlm
 def test_eve_verify_against_a_loopback_vlm_server(tmp_path):
+    from eve_gym.cli.verify import VerifyArgs, verify_once
     from eve_gym.testing import ScriptedVLMServer
-    from eve_gym.verifiers.cli import VerifyArgs, verify_once
 
     with ScriptedVLMServer(replies=["valid"]) as server:
         msgs = verify_once(VerifyArgs(out=str(tmp_path), verifiers=("pivot", "primitive"),

@@ -209,7 +209,7 @@ def test_html_report_escapes_what_it_inlines(tmp_path):
 
 
 def test_eve_eval_report_command(tmp_path, capsys):
-    from eve_gym.eval.cli import main as cli_main
+    from eve_gym.cli.eval import main as cli_main
 
     run = _run(tmp_path, "r", episodes=1, arms=("base",))
     run.append(make_record(arm="base", task="T@s", episode_id=0, seed=0))
@@ -273,8 +273,8 @@ def test_report_of_a_real_run_renders_in_headless_chromium(tmp_path, capsys):
             pytest.fail("chromium is missing in CI: scripts/setup.sh installs Debian's chromium package")
         pytest.skip("LOUD SKIP: chromium is not installed (apt-get install -y chromium; scripts/setup.sh does it), "
                     "so report.html is NOT checked in a browser here")
-    from eve_gym.eval.cli import run_eval
     from eve_gym.eval.config import EvalConfig, VerifierBackendConfig
+    from eve_gym.eval.evaluate import run_eval
     from eve_gym.eval.presets import ARMS
     from eve_gym.testing import ScriptedVLMServer
 
@@ -410,7 +410,7 @@ def test_episode_table_sorts_filters_and_paginates_in_chromium(tmp_path):
 
 
 def test_eve_eval_merge_writes_the_report_of_the_merged_folder(tmp_path, capsys):
-    from eve_gym.eval.cli import main as cli_main
+    from eve_gym.cli.eval import main as cli_main
 
     shards = []
     for k in range(2):

@@ -19,7 +19,7 @@ _TIMINGS = {"latency", "wall_s"}
 
 
 def _cli(out: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "eve_gym.eval.cli", *ARGS, "--out", str(out), *extra],
+    return subprocess.Popen([sys.executable, "-m", "eve_gym.cli.eval", *ARGS, "--out", str(out), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
 
 

@@ -41,7 +41,7 @@ def cluster():
 
 @pytest.fixture(scope="module")
 def local_records(tmp_path_factory):
-    from eve_gym.eval.cli import run_eval
+    from eve_gym.eval.evaluate import run_eval
 
     out = tmp_path_factory.mktemp("local")
     run_eval(dataclasses.replace(CFG, out=str(out)), argv=["test"], progress=False)
@@ -51,7 +51,7 @@ def local_records(tmp_path_factory):
 
 
 def test_ray_executor_gives_the_local_records_and_resumes(cluster, local_records, tmp_path):
-    from eve_gym.eval.cli import run_eval
+    from eve_gym.eval.evaluate import run_eval
 
     out = tmp_path / "ray"
     cfg = dataclasses.replace(CFG, out=str(out))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from eve_gym.eval import cli
+from eve_gym.cli import eval as cli
 from eve_gym.eval.preflight import ConfigError
 
 

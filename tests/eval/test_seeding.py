@@ -114,7 +114,7 @@ def _records(out) -> dict:
 @pytest.mark.sim
 @pytest.mark.slow
 def test_randomized_arm_is_identical_unsharded_sharded_and_on_two_workers(tmp_path):
-    from eve_gym.eval.cli import main, run_eval
+    from eve_gym.cli.eval import main, run_eval
 
     cfg = EvalConfig(tasks=("PickCube-v1@qpos0.1+anoise0.1",), arms=(ARMS["always_err0.5"],), episodes=3,
                      num_candidates=8, workers=1, audit=False, max_episode_steps=24, out=str(tmp_path / "full"))

@@ -72,7 +72,7 @@ def start_server(cmd: list[str]) -> tuple[subprocess.Popen, str]:
 
 
 def serve_cli(port: int = 0) -> tuple[subprocess.Popen, str]:
-    return start_server([sys.executable, "-m", "eve_gym.policies.serve", "--policy", CHECKPOINT,
+    return start_server([sys.executable, "-m", "eve_gym.cli.serve_policy", "--policy", CHECKPOINT,
                          "--port", str(port), "--torch-threads", "1"])
 
 
@@ -328,7 +328,7 @@ def _comparable(rec: dict) -> dict:
 @pytest.mark.slow
 def test_eve_eval_against_a_server_that_restarts_mid_episode_equals_in_process(tmp_path):
     def eve_eval(out: str, *policy: str) -> subprocess.CompletedProcess:
-        proc = subprocess.run([sys.executable, "-m", "eve_gym.eval.cli", "--preset", "smoke", "--arms", "always",
+        proc = subprocess.run([sys.executable, "-m", "eve_gym.cli.eval", "--preset", "smoke", "--arms", "always",
                                "--episodes", "1", *policy, "--out", str(tmp_path / out)],
                               capture_output=True, text=True, timeout=900, stdin=subprocess.DEVNULL, cwd=REPO)
         assert proc.returncode == 0, proc.stderr[-3000:]
@@ -362,7 +362,7 @@ def test_eve_eval_against_a_server_that_restarts_mid_episode_equals_in_process(t
 @pytest.mark.sim
 @pytest.mark.slow
 def test_a_server_killed_mid_episode_is_an_error_record_and_the_run_goes_on(tmp_path):
-    from eve_gym.eval.cli import run_eval
+    from eve_gym.eval.evaluate import run_eval
     from eve_gym.eval.presets import ARMS, get_preset
 
     port = free_port()

@@ -166,7 +166,7 @@ def test_fault_counts_reach_the_records_and_summary():
 
 
 def test_the_eval_fault_counter_counts_what_the_ensemble_audits():
-    from eve_gym.eval.cli import _FaultCounter
+    from eve_gym.eval.worker import _FaultCounter
 
     seen = []
 

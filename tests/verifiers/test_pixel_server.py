@@ -164,8 +164,8 @@ def test_eve_eval_with_the_pixel_backend_runs_a_real_env_through_the_vlm_path(tm
     """`--verifiers pixel`: eve-eval starts the server, asks it through VLMClient; legibility in audit, summary."""
     import dataclasses
 
-    from eve_gym.eval.cli import run_eval
     from eve_gym.eval.config import EvalConfig, VerifierBackendConfig
+    from eve_gym.eval.evaluate import run_eval
     from eve_gym.eval.presets import ARMS
 
     arm = dataclasses.replace(ARMS["always"], name="always")

@@ -1,0 +1,214 @@
+"""``eve-eval``: paired steered-vs-unsteered evaluation; ``eve-eval merge``: join shards.
+
+Examples::
+
+    eve-eval --preset demo
+    eve-eval --preset table1 --episodes 100 --out outputs/table1
+    eve-eval --tasks PickCube-v1@qpos0.2 --arms base ensemble resample --episodes 75 --workers 2
+    eve-eval --preset table1 --verifiers vlm --vlm-base-url http://127.0.0.1:8000/v1 --image-size 504 --sensor-size 512
+    eve-eval --preset table1 --shard-id 0 --num-shards 2 --out outputs/s0   # on two machines, then:
+    eve-eval merge outputs/s0 outputs/s1 --out outputs/merged
+    eve-eval report outputs/merged   # (re)write report.html of a folder, finished or still running
+
+Bad input (unknown task, shift or arm, counts < 1, a policy that does not load, a calibration made
+for another K or policy, an unreachable VLM server, an --out that already holds results) stops
+with one line and exit status 2 before any env is built. The VLM API key is read from the
+environment variable EVE_VLM_API_KEY only. Exit status 1: every episode of some arm errored, or
+the run stopped after --max-consecutive-errors failed episodes in a row.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as dt
+import logging
+import sys
+from dataclasses import dataclass
+from typing import Literal
+
+from eve_gym.eval.evaluate import RunAborted, run_eval
+
+__all__ = ["EvalArgs", "main", "resolve", "run_eval"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class EvalArgs:
+    """Command line of eve-eval: a preset plus overrides (None keeps the preset's value)."""
+
+    preset: str = "demo"
+    """Named preset from eve_gym.eval.presets (demo, table1, steering, incorporators, guidance, paths,
+    weights, triggers, oracle_error, cost, smoke)."""
+    tasks: tuple[str, ...] | None = None
+    arms: tuple[str, ...] | None = None
+    """Arm names from eve_gym.eval.presets.ARMS (base, pivot, primitive, ensemble, resample, override,
+    average, select, always, fixed_rate, progress, stac_or_progress, cumulative)."""
+    episodes: int | None = None
+    seed: int | None = None
+    out: str | None = None
+    resume: bool = False
+    """Continue the run in --out: skip the episodes already recorded (a half-written last line is repaired)."""
+    overwrite: bool = False
+    """Replace the results already in --out (without it or --resume such a folder is refused)."""
+    workers: int | None = None
+    shard_id: int = 0
+    num_shards: int = 1
+    verifiers: str | None = None
+    """Verifier backend: "oracle" (privileged state, offline), "vlm" (OpenAI-compatible server) or
+    "pixel" (the image-only verifier, started on loopback, asked through the VLM path)."""
+    vlm_base_url: tuple[str, ...] | None = None
+    vlm_model: str | None = None
+    vlm_timeout_s: float | None = None
+    image_size: int | None = None
+    """Long side of the images sent to the VLM (a multiple of 28; default 448)."""
+    sensor_size: int | None = None
+    """Render resolution of the verifier camera (default 256)."""
+    policy: str | None = None
+    sampling: tuple[str, ...] | None = None
+    """Stochastic sampling of the candidates, KEY=VALUE: temperature=1.5, mix=0.5 mix_steps=3 (flow only);
+    candidate 0, the executed nominal, stays the shipped sampler's. Default: off."""
+    stac_threshold: float | None = None
+    num_candidates: int | None = None
+    videos: int | None = None
+    guidance_scale: float | None = None
+    guidance_steps: int | None = None
+    executor: Literal["local", "ray"] = "local"
+    """Where episodes run: "local" (this process, or --workers processes) or "ray" (Ray actors)."""
+    ray_address: str | None = None
+    """With --executor ray: a running cluster (HOST:PORT or "auto"); None starts a local one."""
+    max_consecutive_errors: int | None = None
+    """Stop after this many failed episodes in a row (default 10)."""
+
+
+_COUNTS = {"episodes": 1, "workers": 1, "num_candidates": 2, "videos": 0, "seed": 0, "num_shards": 1,
+           "shard_id": 0, "image_size": 28, "sensor_size": 16, "guidance_steps": 1, "max_consecutive_errors": 1}
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def resolve(args: EvalArgs):
+    """The preset with the flags applied; raises ConfigError (one line, naming the flag) on bad input."""
+    from eve_gym.eval.preflight import ConfigError
+    from eve_gym.eval.presets import PRESETS
+
+    for name, low in _COUNTS.items():
+        value = getattr(args, name)
+        if value is not None and value < low:
+            raise ConfigError(f"{_flag(name)} must be >= {low}, got {value}")
+    if args.preset not in PRESETS:
+        raise ConfigError(f"--preset: unknown preset {args.preset!r}; known: {sorted(PRESETS)}")
+    if args.num_shards is not None and args.shard_id >= args.num_shards:
+        raise ConfigError(f"--shard-id must be < --num-shards {args.num_shards}, got {args.shard_id}")
+    if args.tasks is not None and not args.tasks:
+        raise ConfigError("--tasks must name at least one task")
+    if args.arms is not None and not args.arms:
+        raise ConfigError("--arms must name at least one arm")
+    try:
+        return _resolve(args)
+    except (ValueError, KeyError) as e:
+        raise ConfigError(str(e.args[0]) if e.args else str(e)) from None
+
+
+def _resolve(args: EvalArgs):
+    from eve_gym.eval.preflight import ConfigError
+    from eve_gym.eval.presets import ARMS, get_preset
+
+    cfg = get_preset(args.preset)
+    if args.sampling is not None:
+        from eve_gym.policies.modeling import parse_sampling
+
+        try:
+            parse_sampling(args.sampling)
+        except ValueError as e:
+            raise ConfigError(f"--sampling: {e}") from None
+    over = {k: getattr(args, k) for k in ("tasks", "episodes", "seed", "out", "workers", "policy", "sampling",
+                                          "stac_threshold", "num_candidates", "videos", "max_consecutive_errors")
+            if getattr(args, k) is not None}
+    if args.arms is not None:
+        unknown = [a for a in args.arms if a not in ARMS]
+        if unknown:
+            raise ConfigError(f"--arms: unknown arm {unknown[0]!r}; known: {sorted(ARMS)}")
+        over["arms"] = tuple(ARMS[a] for a in args.arms)
+    arms = over.get("arms", cfg.arms)
+    if args.guidance_scale is not None or args.guidance_steps is not None:
+        arms = tuple(dataclasses.replace(a, **{k: getattr(args, k) for k in ("guidance_scale", "guidance_steps")
+                                               if getattr(args, k) is not None}) if a.verifiers else a for a in arms)
+        over["arms"] = arms
+    ver = {}
+    if args.verifiers is not None:
+        ver["backend"] = args.verifiers
+    if args.vlm_base_url is not None:
+        ver["vlm_base_url"] = args.vlm_base_url
+    if args.vlm_model is not None:
+        ver["vlm_model"] = args.vlm_model
+    for k in ("vlm_timeout_s", "image_size", "sensor_size"):
+        if getattr(args, k) is not None:
+            ver[k] = getattr(args, k)
+    if ver:
+        over["verifier"] = dataclasses.replace(cfg.verifier, **ver)
+    over.update(resume=args.resume, overwrite=args.overwrite, shard_id=args.shard_id, num_shards=args.num_shards)
+    cfg = dataclasses.replace(cfg, **over)
+    if cfg.out is None:
+        now = dt.datetime.now()
+        cfg = dataclasses.replace(cfg, out=f"outputs/eval/{now:%Y-%m-%d}/{now:%H%M%S}_{args.preset}")
+    return cfg
+
+
+def _merge(argv: list[str]) -> None:
+    from eve_gym.eval.records import merge_runs
+    from eve_gym.eval.report import format_table, write_report
+
+    p = argparse.ArgumentParser(prog="eve-eval merge", description="join shard outputs, de-duplicated")
+    p.add_argument("inputs", nargs="+")
+    p.add_argument("--out", required=True)
+    a = p.parse_args(argv)
+    stats = merge_runs(a.inputs, a.out)
+    print(f"merged {stats}")
+    print(format_table(write_report(a.out)))
+    from eve_gym.eval.html_report import try_write_html_report
+
+    page = try_write_html_report(a.out)
+    if page is not None:
+        print(f"report: {page.resolve()}")
+
+
+def _fail(msg: str, code: int) -> None:
+    print(f"eve-eval: error: {msg}", file=sys.stderr)
+    raise SystemExit(code)
+
+
+def main(argv: list[str] | None = None) -> None:
+    import tyro
+
+    from eve_gym.eval.preflight import ConfigError, preflight, summary_errors
+
+    argv = sys.argv[1:] if argv is None else argv
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if argv and argv[0] == "merge":
+        _merge(argv[1:])
+        return
+    if argv and argv[0] == "report":
+        from eve_gym.eval.html_report import main as report_main
+
+        report_main(argv[1:])
+        return
+    args = tyro.cli(EvalArgs, args=argv, description=__doc__)
+    try:
+        cfg = resolve(args)
+        preflight(cfg)
+    except ConfigError as e:
+        _fail(str(e), 2)
+    try:
+        summary = run_eval(cfg, argv=["eve-eval", *argv], executor=args.executor, ray_address=args.ray_address)
+    except RunAborted as e:
+        _fail(str(e), 1)
+    bad = summary_errors(summary)
+    if bad:
+        _fail("; ".join(bad) + " (see error in episodes.jsonl)", 1)
+
+
+if __name__ == "__main__":
+    main()

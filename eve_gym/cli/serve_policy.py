@@ -1,0 +1,63 @@
+"""``eve-serve-policy``: serve a checkpoint over openpi's websocket protocol (:mod:`eve_gym.policies.serve`)."""
+from __future__ import annotations
+
+import asyncio
+import logging
+from dataclasses import dataclass
+
+import torch
+
+from eve_gym.policies import serve, wire
+
+__all__ = ["ServeArgs", "main"]
+
+
+@dataclass
+class ServeArgs:
+    """Command line of eve-serve-policy."""
+
+    policy: str
+    """A shipped checkpoint name (``PickCube-v1-diffusion``) or a checkpoint folder."""
+    port: int = 8765
+    """TCP port; 0 picks a free one (printed on start)."""
+    host: str = "127.0.0.1"
+    """Interface to bind; 127.0.0.1 serves this machine only (the protocol has no authentication)."""
+    seed: int = 0
+    """Seed of the server's generator, used by requests that carry no random state."""
+    torch_threads: int = 1
+    """torch.set_num_threads: bitwise equality with an in-process run needs the same thread count."""
+
+
+def main(argv: list[str] | None = None) -> None:
+    import tyro
+
+    from eve_gym.policies.factory import load_policy
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("websockets").setLevel(logging.WARNING)
+    args = tyro.cli(ServeArgs, args=argv, description=serve.__doc__)
+    if args.torch_threads < 1:
+        raise SystemExit(f"eve-serve-policy: --torch-threads must be >= 1, got {args.torch_threads}")
+    if args.policy.startswith(("ws://", "wss://")):
+        raise SystemExit(f"eve-serve-policy: --policy must be a checkpoint, not a server url: {args.policy!r}")
+    torch.set_num_threads(args.torch_threads)
+    server = serve.PolicyServer(load_policy(args.policy), name=args.policy, host=args.host, port=args.port,
+                          seed=args.seed)
+
+    async def run() -> None:
+        task = asyncio.create_task(server.serve())
+        while not server._ready.is_set() and not task.done():
+            await asyncio.sleep(0.01)
+        if not task.done():
+            cal = "with" if wire.META_CALIBRATION in server.metadata else "without"
+            print(f"eve-serve-policy: serving {args.policy} on {server.url} ({cal} calibration.json)", flush=True)
+        await task
+
+    try:
+        asyncio.run(run())
+    except KeyboardInterrupt:
+        pass
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,24 @@
+"""``eve-train``: train a diffusion or flow-matching chunk policy on ManiSkill3 demos (resumable).
+
+The options are those of :class:`eve_gym.policies.train.TrainConfig`; the training loop is
+:func:`eve_gym.policies.train.train`.
+"""
+from __future__ import annotations
+
+import logging
+
+from eve_gym.policies.train import TrainConfig, train
+
+__all__ = ["main"]
+
+
+def main(argv: list[str] | None = None) -> None:
+    import tyro
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    cfg = tyro.cli(TrainConfig, args=argv)
+    print(train(cfg))
+
+
+if __name__ == "__main__":
+    main()
