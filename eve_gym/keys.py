@@ -10,12 +10,12 @@ seconds of each stage's last call.
 
 | sub-key | writer | leaves (shape, dtype) |
 |---|---|---|
-| ``chunk`` | ChunkExecution | ``steps`` (B,) long env steps run by the last chunk; ``replan`` (B,) long replans this episode |
+| ``chunk`` | ChunkExecution | ``steps`` (B,) long env steps run by the last chunk; ``replan`` (B,) long replans this episode; ``obs_history`` (B,O,D) float the policy's observation history (oldest first) |
 | ``episode`` | EpisodeOutcome | ``success_once``, ``success_at_end``, ``done`` (B,) bool; ``return`` (B,) float; ``episode_len`` (B,) long; ``failure_mode`` (B,) long (codes of ``ops.failure_modes``), ``_failure_mode`` (B,) bool; ``cumulative_force`` (B,) float; ``labels``/``events``: lists of B python values (set at episode end only) |
 | ``candidates`` | CandidateSampling | ``chunks`` (B,K,H,A) float; ``nominal`` (B,) long; ``num_nonfinite`` (B,) long non-finite candidates replaced this episode |
 | ``stac`` | STACMonitor | ``score`` (B,) float; ``_score`` (B,) bool; ``cumulative`` (B,) float; ``triggered`` (B,) bool; ``num_triggers`` (B,) long; ``max_score`` (B,) float; ``dispersion`` (B,) float (within-replan spread of the K candidates) |
 | ``verifiers`` | VerifierEnsemble | ``choice`` (B,J) long (-1 abstain); ``reference`` (B,H,A) float; ``mask`` (B,H,A) bool; ``_reference`` (B,) bool; ``fallback`` (B,) bool; ``num_calls``, ``num_abstentions``, ``num_fallbacks`` (B,) long |
-| ``incorporation`` | GuidedIncorporation | ``applied`` (B,) bool; ``ref_distance``, ``nominal_distance``, ``max_abs`` (B,) float; ``diverged`` (B,) bool; ``num_interventions``, ``num_diverged``, ``num_nonfinite`` (B,) long |
+| ``incorporation`` | GuidedIncorporation | ``applied`` (B,) bool; ``ref_distance``, ``nominal_distance``, ``max_abs`` (B,) float; ``diverged`` (B,) bool; ``held`` (B,) bool (a held reference was applied); ``num_interventions``, ``num_held``, ``num_diverged``, ``num_nonfinite`` (B,) long |
 | ``timing`` | every wrapper | ``env_s``, ``sample_s``, ``stac_s``, ``verify_s``, ``incorporate_s``: float |
 """
 from __future__ import annotations
@@ -34,7 +34,7 @@ TIMING = "timing"
 
 #: sub-key -> (writer, leaves). A contract test holds the wrappers to this table.
 CONTRACT: dict[str, tuple[str, frozenset[str]]] = {
-    CHUNK: ("ChunkExecution", frozenset({"steps", "replan"})),
+    CHUNK: ("ChunkExecution", frozenset({"steps", "replan", "obs_history"})),
     EPISODE: ("EpisodeOutcome", frozenset({"success_once", "success_at_end", "done", "return", "episode_len",
                                            "failure_mode", "_failure_mode", "cumulative_force", "labels",
                                            "events"})),
@@ -45,7 +45,7 @@ CONTRACT: dict[str, tuple[str, frozenset[str]]] = {
                                                "num_calls", "num_abstentions", "num_fallbacks"})),
     INCORPORATION: ("GuidedIncorporation", frozenset({"applied", "ref_distance", "nominal_distance",
                                                       "max_abs", "diverged", "num_interventions",
-                                                      "num_diverged", "num_nonfinite"})),
+                                                      "num_diverged", "num_nonfinite", "held", "num_held"})),
     TIMING: ("every wrapper", frozenset({"env_s", "sample_s", "stac_s", "verify_s", "incorporate_s"})),
 }
 

@@ -30,7 +30,7 @@ B, H, N_ACT, A, K = 2, 4, 2, 2, 4
 
 #: dtype family of every declared leaf; "list" = a list of B python values (episode end only).
 FAMILY: dict[str, dict[str, str]] = {
-    keys.CHUNK: {"steps": "long", "replan": "long"},
+    keys.CHUNK: {"steps": "long", "replan": "long", "obs_history": "float"},
     keys.EPISODE: {"success_once": "bool", "success_at_end": "bool", "done": "bool", "return": "float",
                    "episode_len": "long", "failure_mode": "long", "_failure_mode": "bool",
                    "cumulative_force": "float", "labels": "list", "events": "list"},
@@ -42,7 +42,7 @@ FAMILY: dict[str, dict[str, str]] = {
                      "num_fallbacks": "long"},
     keys.INCORPORATION: {"applied": "bool", "ref_distance": "float", "nominal_distance": "float",
                          "max_abs": "float", "diverged": "bool", "num_interventions": "long",
-                         "num_diverged": "long", "num_nonfinite": "long"},
+                         "num_diverged": "long", "num_nonfinite": "long", "held": "bool", "num_held": "long"},
 }
 WRAPPER_CLASSES = [getattr(wrappers, n) for n in wrappers.__all__ if inspect.isclass(getattr(wrappers, n))]
 

@@ -7,7 +7,7 @@ import time
 import gymnasium as gym
 import torch
 
-from eve_gym.keys import CANDIDATES, claim
+from eve_gym.keys import CANDIDATES, CHUNK, EVE, claim
 from eve_gym.wrappers._util import reset_index, set_timing
 
 __all__ = ["CandidateSampling", "nominal_chunk"]
@@ -41,7 +41,7 @@ class CandidateSampling(gym.Wrapper):
     motion for the delta controllers used here; zeros when the policy declares no bounds).
 
     Reads:
-        ``obs_history`` (B, O, D) from ChunkExecution.
+        info["eve"]["chunk"]["obs_history"] (B, O, D) from ChunkExecution.
     Writes:
         info["eve"]["candidates"]: ``chunks`` (B, K, H, A) float32 (finite); ``nominal`` (B,) long (0);
         ``num_nonfinite`` (B,) long, non-finite candidates replaced this episode.
@@ -63,6 +63,7 @@ class CandidateSampling(gym.Wrapper):
         v0.1.0: added.
         v0.1.0: a partial reset resamples only the reset rows.
         v0.1.0: non-finite candidates are replaced and counted (``num_nonfinite``).
+        v0.1.0: the observation history is read from ``info["eve"]["chunk"]`` (the contract).
     """
 
     def __init__(self, env: gym.Env, policy, *, num_candidates: int = 40, seed: int = 0) -> None:
@@ -97,7 +98,7 @@ class CandidateSampling(gym.Wrapper):
     def _sample(self, info: dict, idx: torch.Tensor | None = None) -> None:
         """Samples all rows, or (partial reset) only rows ``idx``, keeping the others' candidates."""
         t0 = time.perf_counter()
-        hist = self.env.get_wrapper_attr("obs_history")
+        hist = info[EVE][CHUNK]["obs_history"]
         if idx is None:
             chunks = self.policy.sample(hist, self.num_candidates, generator=self.generator).float()
         else:

@@ -20,13 +20,15 @@ class ChunkExecution(gym.Wrapper):
     as consecutive env steps (Diffusion Policy's convention: row ``n_obs_steps - 1`` is "now"),
     sums the rewards, and stops early as soon as any env terminates or truncates, so no env is
     stepped past its episode end; the caller then (partially) resets the finished envs. It keeps the
-    last ``n_obs_steps`` observations as ``obs_history`` (B, O, D) for the policy.
+    last ``n_obs_steps`` observations as ``obs_history`` (B, O, D) for the policy, and publishes a
+    copy in ``info`` (what CandidateSampling and GuidedIncorporation condition on).
 
     Reads:
         nothing.
     Writes:
         info["eve"]["chunk"]: ``steps`` (B,) long, env steps executed by this chunk;
-        ``replan`` (B,) long, chunks executed this episode.
+        ``replan`` (B,) long, chunks executed this episode; ``obs_history`` (B, O, D) float, the
+        last ``n_obs_steps`` observations, oldest first (a copy).
         info["eve"]["timing"]["env_s"]: float.
     Spaces:
         action space becomes Box (B, H, A); observation space unchanged.
@@ -36,11 +38,12 @@ class ChunkExecution(gym.Wrapper):
         >>> env = ChunkExecution(FakeChunkEnv(num_envs=2), chunk_size=4, n_action_steps=2)
         >>> obs, info = env.reset(seed=0)
         >>> obs, r, term, trunc, info = env.step(torch.zeros(2, 4, 2))
-        >>> info["eve"]["chunk"]["steps"].tolist(), env.obs_history.shape
+        >>> info["eve"]["chunk"]["steps"].tolist(), info["eve"]["chunk"]["obs_history"].shape
         ([2, 2], torch.Size([2, 1, 2]))
 
     Change logs:
         v0.1.0: added.
+        v0.1.0: ``obs_history`` is in ``info["eve"]["chunk"]`` (the contract), not only an attribute.
     """
 
     def __init__(self, env: gym.Env, *, chunk_size: int, n_action_steps: int, action_offset: int = 0,
@@ -76,8 +79,8 @@ class ChunkExecution(gym.Wrapper):
         else:
             self.obs_history[idx] = obs[idx, None].repeat(1, self.n_obs_steps, 1)
         self.replan[idx] = 0
-        claim(info, CHUNK, {"steps": torch.zeros(self.num_envs, dtype=torch.long), "replan": self.replan.clone()},
-              writer="ChunkExecution")
+        claim(info, CHUNK, {"steps": torch.zeros(self.num_envs, dtype=torch.long), "replan": self.replan.clone(),
+                            "obs_history": self.obs_history.clone()}, writer="ChunkExecution")
         return obs, info
 
     def step(self, action):
@@ -100,6 +103,7 @@ class ChunkExecution(gym.Wrapper):
             if bool((term | trunc).any()):
                 break
         self.replan += 1
-        claim(info, CHUNK, {"steps": steps, "replan": self.replan.clone()}, writer="ChunkExecution")
+        claim(info, CHUNK, {"steps": steps, "replan": self.replan.clone(), "obs_history": self.obs_history.clone()},
+              writer="ChunkExecution")
         set_timing(info, "env_s", time.perf_counter() - t0)
         return obs, total, term, trunc, info

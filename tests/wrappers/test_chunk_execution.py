@@ -158,3 +158,17 @@ def test_chunk_execution_rejects_a_chunk_of_the_wrong_shape(shape):
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"chunk must be \(2, 4, A\)"):
         env.step(torch.zeros(shape))
+
+
+def test_chunk_execution_publishes_a_copy_of_the_observation_history_in_the_contract():
+    """info["eve"]["chunk"]["obs_history"] is what the policy conditions on, and a copy: a later partial
+    reset (which writes rows of the attribute in place) leaves a published history unchanged."""
+    env = ChunkExecution(FakeChunkEnv(num_envs=2), chunk_size=4, n_action_steps=2, n_obs_steps=2)
+    _, info = env.reset(seed=0)
+    assert torch.equal(info["eve"]["chunk"]["obs_history"], env.obs_history)
+    _, _, _, _, info = env.step(distinct_chunk(2, 4))
+    published = info["eve"]["chunk"]["obs_history"]
+    before = published.clone()
+    assert published.shape == (2, 2, 2) and torch.equal(published, env.obs_history)
+    env.reset(options={"env_idx": [0]})
+    assert not torch.equal(env.obs_history, before) and torch.equal(published, before)
