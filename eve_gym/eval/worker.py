@@ -8,6 +8,8 @@ from __future__ import annotations
 import collections
 import logging
 
+from eve_gym.wrappers._util import find_wrapper
+
 __all__ = ["close_runtimes"]
 
 logger = logging.getLogger(__name__)
@@ -41,31 +43,27 @@ class _FaultCounter:
         return self.inner.record(output, meta) if self.inner is not None else None
 
 
-def _wrapper(env, name: str):
-    while env is not None:
-        if type(env).__name__ == name:
-            return env
-        env = getattr(env, "env", None)
-    return None
-
-
 def _instrument(rt) -> None:
     """Hooks fault counters into a built runtime (the verifier ensemble's audit slot)."""
-    ens = _wrapper(rt.env, "VerifierEnsemble")
+    from eve_gym.wrappers import VerifierEnsemble
+
+    ens = find_wrapper(rt.env, VerifierEnsemble)
     if ens is not None and not isinstance(ens.audit, _FaultCounter):
         ens.audit = _FaultCounter(ens.audit)
 
 
 def _episode_faults(rt) -> dict[str, int]:
     """This episode's counted faults (verifier abstentions by kind, non-finite policy chunks); resets them."""
+    from eve_gym.wrappers import CandidateSampling, GuidedIncorporation, VerifierEnsemble
+
     faults: dict[str, int] = {}
-    ens = _wrapper(rt.env, "VerifierEnsemble")
+    ens = find_wrapper(rt.env, VerifierEnsemble)
     if ens is not None and isinstance(ens.audit, _FaultCounter):
         faults.update(ens.audit.counts)
         ens.audit.counts.clear()
-    for wrapper, attr in (("CandidateSampling", "num_nonfinite_candidates"),
-                          ("GuidedIncorporation", "num_nonfinite_guided")):
-        w = _wrapper(rt.env, wrapper)
+    for wrapper, attr in ((CandidateSampling, "num_nonfinite_candidates"),
+                          (GuidedIncorporation, "num_nonfinite_guided")):
+        w = find_wrapper(rt.env, wrapper)
         n = int(getattr(w, attr).sum()) if w is not None and hasattr(w, attr) else 0
         if n:
             faults[attr[4:]] = n

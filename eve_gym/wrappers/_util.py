@@ -1,9 +1,10 @@
-"""Small helpers shared by the wrappers (tensor coercion, partial-reset indices, timing)."""
+"""Small helpers shared by the wrappers (tensor coercion, partial-reset indices, timing, finding a wrapper)."""
 from __future__ import annotations
 
+import gymnasium as gym
 import torch
 
-__all__ = ["as_bool", "reset_index", "set_timing"]
+__all__ = ["as_bool", "find_wrapper", "reset_index", "set_timing"]
 
 
 def as_bool(x, num_envs: int) -> torch.Tensor:
@@ -25,6 +26,23 @@ def reset_index(options: dict | None, num_envs: int) -> torch.Tensor:
             idx = idx.nonzero().reshape(-1)
         return idx.long()
     return torch.arange(num_envs)
+
+
+def find_wrapper(env: gym.Env, cls: type) -> gym.Env | None:
+    """The outermost wrapper of type ``cls`` in ``env``'s chain (``env`` itself included), or None.
+
+    Example:
+        >>> from eve_gym.testing import FakeChunkEnv
+        >>> from eve_gym.wrappers import ChunkExecution, CandidateSampling
+        >>> env = ChunkExecution(FakeChunkEnv(), chunk_size=4, n_action_steps=2)
+        >>> find_wrapper(env, ChunkExecution) is env, find_wrapper(env, CandidateSampling)
+        (True, None)
+    """
+    while env is not None:
+        if isinstance(env, cls):
+            return env
+        env = getattr(env, "env", None)
+    return None
 
 
 def set_timing(info: dict, name: str, seconds: float) -> None:
