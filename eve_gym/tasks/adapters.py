@@ -255,17 +255,16 @@ register_task(TaskAdapter("CloseDrawer-v1", "push the drawer closed", "close", 2
 
 
 def _fetch_oracle(state: dict):
-    """Fetch subtasks: the object (or handle) until the subtask condition holds, then the rest TCP."""
-    if state.get("subtask_condition"):
-        return state["ee_rest"], (-1.0 if state["is_grasped"] else 1.0), "return-to-rest"
-    if state["is_grasped"] and state.get("goal") is not None:
-        return state["goal"], -1.0, "carry"
-    return state["obj"], 1.0, "reach"
+    """Fetch subtasks: the expert's phases (approach, grasp, lift / pull, ...; eve_gym.tasks.fetch_oracle)."""
+    from eve_gym.tasks.fetch_oracle import fetch_oracle
+
+    return fetch_oracle(state)
 
 
 def _fetch_extra(env, b: int) -> dict:
-    return {"ee_rest": _np(env.ee_rest_world_pos[b]).astype(np.float64),
-            "subtask_condition": bool(_np(env.evaluate()["subtask_condition"])[b])}
+    from eve_gym.tasks.fetch_oracle import fetch_extra_state
+
+    return fetch_extra_state(env, b)
 
 
 for _id, _text, _sub, _target, _goal in (
@@ -276,6 +275,7 @@ for _id, _text, _sub, _target, _goal in (
     register_task(TaskAdapter(_id, _text, _sub, 200, _target, _goal, camera="fetch_head", goal_radius=0.15,
                               oracle=_fetch_oracle, extra_state=_fetch_extra,
                               articulation=_sub in ("open", "close"),
+                              object_name="red cube" if _target == "cube" else None,
                               env_kwargs={"robot_uids": "fetch"}))
 
 

@@ -189,6 +189,12 @@ class OracleVerifier:
         extr = inp.camera_params[self.camera]["extrinsic_cv"]
         costs = primitive_costs(inp.tcp_pose[:3], extr, np.asarray(target), want,
                                 inp.state.get("gripper_open"), self.magnitude_m)
+        h = int(inp.meta.get("chunk_size", inp.candidates.shape[1] if inp.candidates is not None else 16))
+        mobile = getattr(inp.primitive_mapper, "mobile_displacements", None)
+        if mobile is not None:  # a mobile base (Fetch): base / torso primitives, scored by their modelled TCP motion
+            tcp, tgt = np.asarray(inp.tcp_pose[:3], np.float64), np.asarray(target, np.float64)
+            grip0 = costs["none"] - float(np.linalg.norm(tcp - tgt))
+            costs.update({k: float(np.linalg.norm(tcp + d - tgt)) + grip0 for k, d in mobile(h).items()})
         names = list(costs)
         values = np.array([costs[n] for n in names])
         best = int(np.argmin(values))
@@ -202,9 +208,11 @@ class OracleVerifier:
         reason = f"oracle: task error {costs['none']:.3f} m; best {names[best]} -> {costs[names[best]]:.3f} m"
         if name == "none":
             return abstain(self.name, "abstain", reasoning=reason, raw_reply="oracle chose none")
-        disp, grip = primitive_displacement(name, extr, self.magnitude_m)
-        h = int(inp.meta.get("chunk_size", inp.candidates.shape[1] if inp.candidates is not None else 16))
-        traj, mask = inp.primitive_mapper(disp, grip, h)
+        if name in PRIMITIVES:
+            disp, grip = primitive_displacement(name, extr, self.magnitude_m)
+            traj, mask = inp.primitive_mapper(disp, grip, h)
+        else:
+            traj, mask = inp.primitive_mapper.mobile(name, h)
         return VerifierOutput(self.name, np.asarray(traj, np.float32), mask=np.asarray(mask, bool),
-                              choice=list(PRIMITIVES).index(name), choice_label=name, reasoning=reason,
+                              choice=names.index(name) - 1, choice_label=name, reasoning=reason,
                               raw_reply=f"oracle chose {name}")
