@@ -17,13 +17,30 @@ from eve_gym.policies.configuration import PolicyConfig, load_config
 from eve_gym.policies.normalize import MinMaxNormalizer
 from eve_gym.policies.unet1d import ConditionalUnet1D
 
-__all__ = ["GenerativeChunkPolicy", "CheckpointError", "SamplingOptions", "parse_sampling"]
+__all__ = ["GenerativeChunkPolicy", "CheckpointError", "Guidance", "SamplingOptions", "parse_sampling"]
 
 logger = logging.getLogger(__name__)
 
 
 class CheckpointError(ValueError):
     """A checkpoint folder is missing files or does not match its config."""
+
+
+@dataclass(frozen=True)
+class Guidance:
+    """What ``_integrate`` steers toward during a guided re-denoising (built by ``guided_sample``).
+
+    Attributes:
+        reference: (B, H, A) float, the reference z in the normalised action space.
+        scale: the paper's beta_k / gamma (>= 0).
+        steps: guide only the last n denoising steps (None = all).
+        mask: (B, H, A) float 0/1 of the entries the reference defines, or None (all).
+    """
+
+    reference: torch.Tensor
+    scale: float
+    steps: int | None = None
+    mask: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -112,7 +129,8 @@ class GenerativeChunkPolicy(nn.Module):
     """Base class: a UNet denoiser over normalised chunks, conditioned on O flat observations.
 
     Subclasses implement ``_integrate(cond, x, guidance, generator, stochastic=None)`` (the
-    written-out denoising loop; ``stochastic`` is ``(mix, mix_steps, rows (N,) bool, generator)`` of
+    written-out denoising loop; ``guidance`` is a :class:`Guidance` or None; ``stochastic`` is
+    ``(mix, mix_steps, rows (N,) bool, generator)`` of
     :class:`SamplingOptions`, or None) and ``compute_loss(obs, actions, generator)``. A subclass
     names the ``config.json`` ``policy_type`` it loads (``class DiffusionPolicy(GenerativeChunkPolicy,
     policy_type="diffusion")``); defining it registers it for :meth:`from_pretrained`.
@@ -256,7 +274,7 @@ class GenerativeChunkPolicy(nn.Module):
         x = x.reshape(b, h, a)
         z = self.action_normalizer.normalize(reference.float())
         m = None if mask is None else mask.to(x.dtype)
-        guidance = (z, guidance_scale, guidance_steps, m)
+        guidance = Guidance(reference=z, scale=guidance_scale, steps=guidance_steps, mask=m)
         x = self._integrate(self.encode_obs(obs_history), x, guidance, generator)
         actions = self.action_normalizer.unnormalize(x)
         if m is None:

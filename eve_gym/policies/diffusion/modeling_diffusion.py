@@ -50,12 +50,11 @@ class DiffusionPolicy(GenerativeChunkPolicy, policy_type="diffusion"):
         sched = self.infer_scheduler
         sched.set_timesteps(self.config.num_inference_steps)
         timesteps = sched.timesteps
-        guided = guided_step_mask(len(timesteps), guidance[2] if guidance else None)
+        guided = guided_step_mask(len(timesteps), guidance.steps if guidance else None)
         for i, t in enumerate(timesteps):
             eps = self.net(x, t.expand(x.shape[0]), cond)
             if guidance is not None and guided[i]:
-                z, scale, _, mask = guidance
-                eps = guided_epsilon(eps, x, z, scale, mask)
+                eps = guided_epsilon(eps, x, guidance.reference, guidance.scale, guidance.mask)
             kwargs = {"generator": generator} if isinstance(sched, DDPMScheduler) else {"eta": 0.0}
             x = sched.step(eps, t, x, **kwargs).prev_sample
         return x

@@ -23,7 +23,7 @@ import torch.nn.functional as F
 
 from eve_gym.ops.guidance import guided_step_mask, guided_velocity, rtc_guidance_weight, stochastic_flow_step
 from eve_gym.policies.configuration import PolicyConfig
-from eve_gym.policies.modeling import GenerativeChunkPolicy
+from eve_gym.policies.modeling import GenerativeChunkPolicy, Guidance
 
 __all__ = ["FlowMatchingPolicy"]
 
@@ -49,18 +49,17 @@ class FlowMatchingPolicy(GenerativeChunkPolicy, policy_type="flow_matching"):
 
     def _integrate(self, cond, x, guidance, generator, stochastic=None):
         n = self.config.num_inference_steps
-        guided = guided_step_mask(n, guidance[2] if guidance else None)
+        guided = guided_step_mask(n, guidance.steps if guidance else None)
         dt = 1.0 / n
         for i in range(n):
             tau = i * dt
             t_in = torch.full((x.shape[0],), tau * TIME_SCALE, device=x.device)
-            if guidance is not None and guided[i] and guidance[1] != 0 and self.guidance_mode == "rtc":
+            if guidance is not None and guided[i] and guidance.scale != 0 and self.guidance_mode == "rtc":
                 v = self._rtc_velocity(cond, x, tau, t_in, guidance)
             else:
                 v = self.net(x, t_in, cond)
                 if guidance is not None and guided[i]:
-                    z, scale, _, mask = guidance
-                    v = guided_velocity(v, x, tau, z, scale, mask)
+                    v = guided_velocity(v, x, tau, guidance.reference, guidance.scale, guidance.mask)
             if stochastic is not None and i < stochastic[1]:
                 mix, _, rows, gen = stochastic
                 xi = torch.randn(x.shape, generator=gen, device=x.device)
@@ -70,8 +69,8 @@ class FlowMatchingPolicy(GenerativeChunkPolicy, policy_type="flow_matching"):
                 x = x + dt * v
         return x
 
-    def _rtc_velocity(self, cond, x, tau, t_in, guidance):
-        z, scale, _, mask = guidance
+    def _rtc_velocity(self, cond, x, tau, t_in, guidance: Guidance):
+        z, scale, mask = guidance.reference, guidance.scale, guidance.mask
         with torch.enable_grad():
             xg = x.detach().requires_grad_(True)
             v = self.net(xg, t_in, cond)
