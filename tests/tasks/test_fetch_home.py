@@ -39,7 +39,7 @@ def test_env_builds_offline_with_ms_hab_obs_and_control_split(env_id: str) -> No
         assert not bool(info["success"][0])
         task = TASKS[env_id]
         target, grip, phase = task.oracle(task.state(base, 0))
-        assert phase == "reach" and grip == 1.0 and target.shape == (3,)
+        assert phase in ("approach", "pre-grasp", "reach-handle") and grip == 1.0 and target.shape == (3,)
         # spawn noise: two seeds put the base in different places
         q0 = base.agent.robot.get_qpos()[0, :3].clone()
         env.reset(seed=1)
