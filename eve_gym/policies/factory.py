@@ -73,5 +73,9 @@ def load_policy(name_or_path: str):
         from eve_gym.policies.sb3 import load_sb3_policy  # an SB3 agent saved as safetensors + JSON
 
         return load_sb3_policy(path)
+    if (path / "vision.json").is_file():  # a pixel-conditioned policy (eve_gym.policies.vision)
+        from eve_gym.policies.vision import load_pixel_policy
+
+        return load_pixel_policy(path)
     _register_policy_classes()
     return GenerativeChunkPolicy.from_pretrained(path)

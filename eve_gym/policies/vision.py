@@ -1,0 +1,295 @@
+"""Pixel-conditioned chunk policies: a small CNN image encoder plus proprioception, same ChunkPolicy contract.
+
+The steering stack keeps observations as one flat (B, O, D) history (``ChunkExecution``), so an image
+observation travels flattened: :class:`FlatPixelObs` turns a ManiSkill ``obs_mode="rgb"`` dict into
+``[proprioception (P) | image (H * W * 3, uint8 values as float)]`` with the layout in a
+:class:`PixelLayout`. A pixel policy (:class:`PixelDiffusionPolicy`, :class:`PixelFlowMatchingPolicy`)
+splits that vector again in ``encode_obs``: the proprioception is min-max normalised as in the state
+policies (``config.obs_keep`` are its indices), the image goes through :class:`SpatialSoftmaxEncoder`
+(Diffusion Policy's ResNet-lite idea, kept to a few conv layers for the CPU), and the condition is
+the concatenation over the O steps. ``sample`` encodes each env's images once and repeats the
+condition over the K candidates, so K costs no extra image encoding.
+
+Checkpoints: ``config.json`` + ``model.safetensors`` as for every policy, plus ``vision.json`` (the
+layout and the encoder size); :func:`load_pixel_policy` reads them, and
+:func:`eve_gym.policies.factory.load_policy` does when ``vision.json`` is present.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from eve_gym.policies.configuration import PolicyConfig, load_config
+from eve_gym.policies.normalize import MinMaxNormalizer
+from eve_gym.policies.unet1d import ConditionalUnet1D
+
+__all__ = ["FlatPixelObs", "PixelDiffusionPolicy", "PixelFlowMatchingPolicy", "PixelLayout",
+           "SpatialSoftmaxEncoder", "fit_normalizers", "load_pixel_demos", "load_pixel_policy", "make_pixel_policy"]
+
+PROPRIO_KEYS = ("agent/qpos", "agent/qvel", "extra/tcp_pose")
+
+
+@dataclass(frozen=True)
+class PixelLayout:
+    """Where the proprioception and the image sit in a flat pixel observation.
+
+    Attributes:
+        proprio_dim: P, the leading entries (qpos, qvel, tcp_pose: 25 on the Panda).
+        image_shape: (H, W, C) of the image that follows, row-major, values 0..255.
+        camera: the sensor the image comes from.
+    """
+
+    proprio_dim: int
+    image_shape: tuple[int, int, int]
+    camera: str = "policy_camera"
+
+    @property
+    def image_dim(self) -> int:
+        h, w, c = self.image_shape
+        return h * w * c
+
+    @property
+    def dim(self) -> int:
+        return self.proprio_dim + self.image_dim
+
+    def split(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(..., D) -> proprio (..., P) and images (..., C, H, W) in [0, 1]."""
+        if obs.shape[-1] != self.dim:
+            raise ValueError(f"pixel observation must have {self.dim} entries (P {self.proprio_dim} + "
+                             f"image {self.image_shape}), got {obs.shape[-1]}")
+        h, w, c = self.image_shape
+        img = obs[..., self.proprio_dim:].reshape(*obs.shape[:-1], h, w, c)
+        return obs[..., :self.proprio_dim], img.movedim(-1, -3) / 255.0
+
+    def flatten(self, obs: dict) -> torch.Tensor:
+        """A ManiSkill rgb-mode obs dict (batched) -> (B, D) float32."""
+        rgb = torch.as_tensor(obs["sensor_data"][self.camera]["rgb"])
+        n = rgb.shape[0]
+        parts = [torch.as_tensor(obs[k.split("/")[0]][k.split("/")[1]]).float().reshape(n, -1) for k in PROPRIO_KEYS]
+        if tuple(rgb.shape[1:]) != tuple(self.image_shape):
+            raise ValueError(f"camera {self.camera!r} gives {tuple(rgb.shape[1:])}, the layout says {self.image_shape}")
+        flat = torch.cat(parts + [rgb.reshape(rgb.shape[0], -1).float()], dim=1)
+        if flat.shape[1] != self.dim:
+            raise ValueError(f"proprioception has {flat.shape[1] - self.image_dim} entries, the layout says "
+                             f"{self.proprio_dim}")
+        return flat
+
+    def to_dict(self) -> dict:
+        return {"proprio_dim": self.proprio_dim, "image_shape": list(self.image_shape), "camera": self.camera}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PixelLayout:
+        shape = tuple(int(x) for x in d["image_shape"])
+        return cls(int(d["proprio_dim"]), shape, str(d.get("camera", "policy_camera")))
+
+
+class FlatPixelObs(gym.ObservationWrapper):
+    """A ManiSkill env in ``obs_mode="rgb"`` (dict observations) as flat pixel observations (B, D).
+
+    Example (needs a SimplerEnv-style task, :mod:`eve_gym.tasks.simpler`)::
+
+        env = FlatPixelObs(make_env("PutCubeOnPlate-v1", obs_mode="rgb", control_mode="pd_ee_delta_pos"))
+        obs, info = env.reset(seed=0)   # (1, 25 + 64 * 64 * 3)
+    """
+
+    def __init__(self, env: gym.Env, camera: str = "policy_camera") -> None:
+        super().__init__(env)
+        sensor = env.unwrapped._sensors[camera]
+        h, w = int(sensor.camera.get_height()), int(sensor.camera.get_width())
+        agent = env.unwrapped.agent.robot
+        p = 2 * len(agent.get_qpos()[0]) + 7
+        self.layout = PixelLayout(p, (h, w, 3), camera)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.layout.dim,), np.float32)
+
+    def observation(self, observation):
+        return self.layout.flatten(observation)
+
+
+class SpatialSoftmaxEncoder(nn.Module):
+    """(N, C, H, W) images in [0, 1] -> (N, F) features: a small conv stack, then spatial soft-argmax.
+
+    Four 3x3 convolutions (GroupNorm, ReLU; the 2nd and 3rd with stride 2), a 1x1 convolution to
+    ``num_keypoints`` maps, a spatial softmax giving each map's expected (x, y) (Levine et al. 2016;
+    Diffusion Policy's image encoder), and a linear layer to ``feature_dim``.
+
+    Example:
+        >>> enc = SpatialSoftmaxEncoder(feature_dim=16, channels=8, num_keypoints=4)
+        >>> enc(torch.rand(2, 3, 32, 32)).shape
+        torch.Size([2, 16])
+    """
+
+    def __init__(self, in_channels: int = 3, feature_dim: int = 64, channels: int = 32, num_keypoints: int = 16):
+        super().__init__()
+
+        def block(c_in: int, c_out: int, stride: int) -> list[nn.Module]:
+            return [nn.Conv2d(c_in, c_out, 3, stride, 1), nn.GroupNorm(min(8, c_out), c_out), nn.ReLU()]
+
+        c = channels
+        self.conv = nn.Sequential(*block(in_channels, c, 1), *block(c, c, 2), *block(c, 2 * c, 2),
+                                  *block(2 * c, 2 * c, 1), nn.Conv2d(2 * c, num_keypoints, 1))
+        self.out = nn.Linear(2 * num_keypoints, feature_dim)
+        self.feature_dim = feature_dim
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        maps = self.conv(img * 2.0 - 1.0)
+        n, k, h, w = maps.shape
+        attn = torch.softmax(maps.reshape(n, k, h * w), dim=-1).reshape(n, k, h, w)
+        ys = torch.linspace(-1, 1, h, device=img.device)
+        xs = torch.linspace(-1, 1, w, device=img.device)
+        kx = (attn.sum(dim=2) * xs).sum(-1)
+        ky = (attn.sum(dim=3) * ys).sum(-1)
+        return self.out(torch.cat([kx, ky], dim=-1))
+
+
+class _PixelConditioning:
+    """Mixin placed before a concrete :class:`~eve_gym.policies.modeling.GenerativeChunkPolicy`."""
+
+    def _init_pixel(self, layout: PixelLayout, encoder: dict) -> None:
+        cfg = self.config
+        if list(cfg.obs_keep) != list(range(layout.proprio_dim)) or cfg.obs_dim_raw != layout.dim:
+            raise ValueError(f"a pixel policy's config needs obs_keep = range({layout.proprio_dim}) (the "
+                             f"proprioception) and obs_dim_raw = {layout.dim}, got {len(cfg.obs_keep)} kept of "
+                             f"{cfg.obs_dim_raw}")
+        self.layout, self.encoder_config = layout, dict(encoder)
+        self.image_encoder = SpatialSoftmaxEncoder(layout.image_shape[2], **self.encoder_config)
+        cond = (layout.proprio_dim + self.image_encoder.feature_dim) * cfg.n_obs_steps
+        self.net = ConditionalUnet1D(cfg.action_dim, cond, down_dims=tuple(cfg.down_dims),
+                                     step_embed_dim=cfg.step_embed_dim, kernel_size=cfg.kernel_size,
+                                     n_groups=cfg.n_groups)
+
+    def encode_obs(self, obs_history: torch.Tensor) -> torch.Tensor:
+        """(B, O, D_raw) flat pixel observations -> (B, O * (P + F)) condition."""
+        if obs_history.ndim != 3 or obs_history.shape[1] != self.config.n_obs_steps:
+            raise ValueError(f"`obs_history` must be (B, {self.config.n_obs_steps}, D), got "
+                             f"{tuple(obs_history.shape)}")
+        proprio, img = self.layout.split(obs_history.float())
+        b, o = proprio.shape[:2]
+        feat = self.image_encoder(img.reshape(b * o, *img.shape[2:])).reshape(b, o, -1)
+        return torch.cat([self.obs_normalizer.normalize(proprio), feat], dim=-1).flatten(1)
+
+    def save_pretrained(self, folder) -> None:
+        super().save_pretrained(folder)
+        Path(folder, "vision.json").write_text(json.dumps(
+            {"layout": self.layout.to_dict(), "encoder": self.encoder_config, "policy_type": self.config.policy_type},
+            indent=2))
+
+
+def _classes():
+    from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from eve_gym.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
+
+    return DiffusionPolicy, FlowMatchingPolicy
+
+
+DiffusionPolicy, FlowMatchingPolicy = _classes()
+
+
+class PixelDiffusionPolicy(_PixelConditioning, DiffusionPolicy):
+    """Diffusion Policy over chunks, conditioned on images and proprioception (see the module docs)."""
+
+    def __init__(self, config: PolicyConfig, layout: PixelLayout, encoder: dict | None = None, *args, **kwargs):
+        DiffusionPolicy.__init__(self, config, *args, **kwargs)
+        self._init_pixel(layout, encoder or {})
+
+
+class PixelFlowMatchingPolicy(_PixelConditioning, FlowMatchingPolicy):
+    """Flow matching over chunks, conditioned on images and proprioception (see the module docs)."""
+
+    def __init__(self, config: PolicyConfig, layout: PixelLayout, encoder: dict | None = None, *args, **kwargs):
+        FlowMatchingPolicy.__init__(self, config, *args, **kwargs)
+        self._init_pixel(layout, encoder or {})
+
+
+def make_pixel_policy(layout: PixelLayout, *, policy_type: str = "diffusion", encoder: dict | None = None,
+                      obs_normalizer: MinMaxNormalizer | None = None,
+                      action_normalizer: MinMaxNormalizer | None = None, **config) -> _PixelConditioning:
+    """A pixel policy for ``layout``; ``config`` are :class:`PolicyConfig` fields (sizes, schedule...).
+
+    Example:
+        >>> lay = PixelLayout(5, (16, 16, 3))
+        >>> enc = {"feature_dim": 8, "channels": 4, "num_keypoints": 2}
+        >>> pol = make_pixel_policy(lay, action_dim=2, action_low=[-1, -1], action_high=[1, 1], down_dims=[8, 16],
+        ...                         num_inference_steps=2, encoder=enc)
+        >>> pol.sample(torch.rand(3, 2, lay.dim) * 255, 4).shape
+        torch.Size([3, 4, 16, 2])
+    """
+    cfg = PolicyConfig(policy_type=policy_type, obs_dim_raw=layout.dim, obs_keep=list(range(layout.proprio_dim)),
+                       **config)
+    cls = {"diffusion": PixelDiffusionPolicy, "flow_matching": PixelFlowMatchingPolicy}[cfg.policy_type]
+    return cls(cfg, layout, encoder, obs_normalizer, action_normalizer)
+
+
+def load_pixel_policy(folder) -> _PixelConditioning:
+    """Loads a pixel policy checkpoint folder (``config.json``, ``model.safetensors``, ``vision.json``)."""
+    from safetensors.torch import load_file
+
+    from eve_gym.policies.modeling import CheckpointError
+
+    folder = Path(folder)
+    for name in ("config.json", "model.safetensors", "vision.json"):
+        if not (folder / name).is_file():
+            raise CheckpointError(f"pixel checkpoint {folder} is missing {name}")
+    cfg = load_config(folder / "config.json")
+    vis = json.loads((folder / "vision.json").read_text())
+    layout = PixelLayout.from_dict(vis["layout"])
+    cls = {"diffusion": PixelDiffusionPolicy, "flow_matching": PixelFlowMatchingPolicy}[cfg.policy_type]
+    model = cls(cfg, layout, vis.get("encoder", {}))
+    state = load_file(str(folder / "model.safetensors"))
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as e:
+        raise CheckpointError(f"{folder}/model.safetensors does not match config.json + vision.json: "
+                              f"{str(e).splitlines()[0]}") from None
+    model.eval()
+    card = folder / "card.json"
+    model.card = json.loads(card.read_text()) if card.is_file() else {}
+    model.checkpoint_dir = str(folder)
+    return model
+
+
+def load_pixel_demos(files, *, n_obs_steps: int, chunk_size: int, camera: str = "policy_camera",
+                     num_demos: int | None = None, gripper_index: int | None = -1):
+    """Training windows from rgb demos (``eve-demos --obs-mode rgb``): obs are flat pixel observations.
+
+    Returns ``(DemoDataset, PixelLayout)``; windows as :func:`eve_gym.policies.dataset.load_demos`.
+    """
+    import h5py
+
+    from eve_gym.policies.dataset import DemoDataset, _episode_windows
+
+    obs_all, act_all, n, layout = [], [], 0, None
+    for f in files:
+        with h5py.File(f, "r") as h5:
+            for key in sorted(h5.keys(), key=lambda k: int(k.split("_")[-1])):
+                if num_demos is not None and n >= num_demos:
+                    break
+                g = h5[key]
+                if "success" in g and not bool(np.asarray(g["success"])[-1]):
+                    continue
+                rgb = np.asarray(g[f"obs/sensor_data/{camera}/rgb"])
+                prop = np.concatenate([np.asarray(g[f"obs/{k}"], np.float32) for k in PROPRIO_KEYS], axis=1)
+                layout = layout or PixelLayout(prop.shape[1], tuple(rgb.shape[1:]), camera)
+                flat = np.concatenate([prop, rgb.reshape(rgb.shape[0], -1).astype(np.float32)], axis=1)
+                o, a = _episode_windows(flat[:-1], np.asarray(g["actions"], np.float32), n_obs_steps, chunk_size,
+                                        gripper_index)
+                obs_all.append(o)
+                act_all.append(a)
+                n += 1
+    if n == 0:
+        raise ValueError(f"no successful rgb demos in {[str(f) for f in files]}")
+    data = DemoDataset(torch.from_numpy(np.concatenate(obs_all)), torch.from_numpy(np.concatenate(act_all)), n)
+    return data, layout
+
+
+def fit_normalizers(data, layout: PixelLayout, *, obs_min_range: float = 0.05, action_min_range: float = 0.05):
+    """Min-max normalisers of the proprioception and the actions of a pixel dataset (as eve-train does)."""
+    obs_n = MinMaxNormalizer.fit(data.obs[:, -1, :layout.proprio_dim], min_range=obs_min_range)
+    act_n = MinMaxNormalizer.fit(data.actions.reshape(-1, data.actions.shape[-1]), min_range=action_min_range)
+    return obs_n, act_n
+

@@ -1,0 +1,101 @@
+"""Pixel-conditioned chunk policies (eve_gym.policies.vision) on fake data, and the flat pixel obs on a real env."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from eve_gym.policies.vision import PixelLayout, SpatialSoftmaxEncoder, fit_normalizers, make_pixel_policy
+
+LAYOUT = PixelLayout(4, (16, 16, 3))
+ENC = {"feature_dim": 16, "channels": 8, "num_keypoints": 4}
+SMALL = dict(action_dim=2, action_low=[-1.0, -1.0], action_high=[1.0, 1.0], down_dims=[16, 32], chunk_size=8,
+             n_action_steps=4, n_obs_steps=2, num_inference_steps=4, step_embed_dim=16, n_groups=4)
+
+
+def _scene(left: torch.Tensor) -> torch.Tensor:
+    """(N, O, D) flat pixel obs: a white square on the left (left=True) or right of a black image."""
+    n = left.shape[0]
+    img = torch.zeros(n, 16, 16, 3)
+    img[left, 4:12, 1:6] = 255.0
+    img[~left, 4:12, 10:15] = 255.0
+    flat = torch.cat([torch.zeros(n, LAYOUT.proprio_dim), img.reshape(n, -1)], 1)
+    return flat[:, None].repeat(1, 2, 1)
+
+
+def test_spatial_softmax_features_follow_where_the_content_is():
+    torch.manual_seed(0)
+    enc = SpatialSoftmaxEncoder(**ENC)
+    left, right = LAYOUT.split(_scene(torch.tensor([True, False]))[:, 0])[1]
+    with torch.no_grad():
+        f = enc(torch.stack([left, right]))
+    assert f.shape == (2, 16) and float((f[0] - f[1]).abs().max()) > 1e-3
+
+
+@pytest.mark.parametrize("policy_type", ["diffusion", "flow_matching"])
+def test_pixel_policy_learns_an_image_only_rule_and_round_trips_through_load_policy(policy_type, tmp_path):
+    import eve_gym
+
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    left = torch.rand(256, generator=g) < 0.5
+    obs = _scene(left)
+    actions = torch.zeros(256, 8, 2)
+    actions[:, :, 0] = torch.where(left, 0.8, -0.8)[:, None]  # the action is read off the image only
+    data = type("D", (), {"obs": obs, "actions": actions})
+    obs_n, act_n = fit_normalizers(data, LAYOUT)
+    policy = make_pixel_policy(LAYOUT, policy_type=policy_type, encoder=ENC, obs_normalizer=obs_n,
+                               action_normalizer=act_n, **SMALL)
+    opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
+    policy.train()
+    for _ in range(120):
+        idx = torch.randint(0, 256, (64,), generator=g)
+        loss = policy.compute_loss(obs[idx], actions[idx], generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    policy.eval()
+    test = _scene(torch.tensor([True, False]))
+    chunks = policy.sample(test, 8, generator=torch.Generator().manual_seed(1))
+    assert tuple(chunks.shape) == (2, 8, 8, 2)
+    mean_x = chunks[..., 0].mean(dim=(1, 2))
+    assert float(mean_x[0]) > 0.3 and float(mean_x[1]) < -0.3, mean_x  # left image -> +x, right -> -x
+    guided = policy.guided_sample(test, torch.zeros(2, 8, 2), guidance_scale=0.0,
+                                  noise=torch.randn(2, 8, 2, generator=torch.Generator().manual_seed(2)))
+    plain = policy.sample(test, 1, noise=torch.randn(2, 1, 8, 2, generator=torch.Generator().manual_seed(2)))
+    torch.testing.assert_close(guided.actions, plain[:, 0])  # guidance 0 is the unguided path
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = eve_gym.load_policy(str(tmp_path / "ckpt"))
+    assert type(loaded) is type(policy) and loaded.layout == LAYOUT
+    again = loaded.sample(test, 8, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(again, chunks)
+
+
+def test_bad_pixel_observations_are_refused_with_the_sizes_named():
+    policy = make_pixel_policy(LAYOUT, encoder=ENC, **SMALL)
+    with pytest.raises(ValueError, match=r"must have 772 entries"):
+        policy.sample(torch.zeros(1, 2, 42), 2)
+
+
+@pytest.mark.sim
+def test_flat_pixel_obs_carries_the_policy_camera_through_chunk_execution():
+    from eve_gym.envs import make_env
+    from eve_gym.policies.vision import FlatPixelObs
+    from eve_gym.wrappers.chunk_execution import ChunkExecution
+
+    raw = make_env("PutCubeOnPlate-v1", obs_mode="rgb", control_mode="pd_ee_delta_pos", max_episode_steps=160)
+    env = FlatPixelObs(raw)
+    try:
+        lay = env.layout
+        assert lay.proprio_dim == 25 and lay.image_shape == (64, 64, 3)
+        ref, _ = raw.reset(seed=0)
+        chunked = ChunkExecution(env, chunk_size=4, n_action_steps=2, n_obs_steps=2)
+        obs, _ = chunked.reset(seed=0)
+        assert tuple(chunked.obs_history.shape) == (1, 2, lay.dim)
+        proprio, img = lay.split(obs)
+        torch.testing.assert_close(img[0].movedim(0, -1) * 255.0, ref["sensor_data"]["policy_camera"]["rgb"][0].float())
+        torch.testing.assert_close(proprio[0, :9], ref["agent"]["qpos"][0].float())
+        chunked.step(torch.zeros(1, 4, 4))
+        assert tuple(chunked.obs_history.shape) == (1, 2, lay.dim)
+    finally:
+        env.close()
