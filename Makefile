@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-fast lint bench
+.PHONY: setup demo test test-fast lint format-check bench
 setup:
 	bash scripts/setup.sh
 
@@ -21,6 +21,10 @@ test-fast: setup
 
 lint: setup
 	$(VENV)/bin/ruff check eve_gym tests benchmarks scripts
+
+## ruff format --check on the files already formatted (.ci/formatted.txt; the rest follows file by file).
+format-check: setup
+	$(VENV)/bin/ruff format --check $$(grep -v '^#' .ci/formatted.txt)
 
 bench: setup
 	$(PY) benchmarks/run_all.py

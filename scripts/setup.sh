@@ -60,8 +60,8 @@ P="$VENV/bin/python -m pip"
 $P install -q --upgrade pip
 # torch first and pinned: 2.13.0 is a CPU wheel on this machine's disk; anything unpinned pulls CUDA builds.
 $P install -q "torch==2.13.0" "numpy<2"
-# the extras the test suite needs: test tools, and Ray for the --executor ray tests
-$P install -q -e ".[test,ray]"
+# the extras the test suite needs: test tools and every optional part (Ray, SB3, reports, videos, demos, remote)
+$P install -q -e ".[test,all]"
 # sapien requires opencv-python, we want the headless build; both ship cv2/, so the headless wheel
 # (same version) is reinstalled last and owns cv2/. pip check still lists nothing: both are installed.
 $P install -q --force-reinstall --no-deps "opencv-python-headless==4.11.0.86"

@@ -3,6 +3,7 @@
 The options are those of :class:`eve_gym.eval.calibrate.CalibrateConfig`; the procedure is
 :func:`eve_gym.eval.calibrate.calibrate`.
 """
+
 from __future__ import annotations
 
 import logging

@@ -1,4 +1,5 @@
 """``eve-serve-policy``: serve a checkpoint over openpi's websocket protocol (:mod:`eve_gym.policies.serve`)."""
+
 from __future__ import annotations
 
 import asyncio
@@ -41,8 +42,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.policy.startswith(("ws://", "wss://")):
         raise SystemExit(f"eve-serve-policy: --policy must be a checkpoint, not a server url: {args.policy!r}")
     torch.set_num_threads(args.torch_threads)
-    server = serve.PolicyServer(load_policy(args.policy), name=args.policy, host=args.host, port=args.port,
-                          seed=args.seed)
+    server = serve.PolicyServer(
+        load_policy(args.policy), name=args.policy, host=args.host, port=args.port, seed=args.seed
+    )
 
     async def run() -> None:
         task = asyncio.create_task(server.serve())

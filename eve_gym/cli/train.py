@@ -3,6 +3,7 @@
 The options are those of :class:`eve_gym.policies.train.TrainConfig`; the training loop is
 :func:`eve_gym.policies.train.train`.
 """
+
 from __future__ import annotations
 
 import logging

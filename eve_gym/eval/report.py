@@ -43,6 +43,7 @@ Example:
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import math
 import os
@@ -393,7 +394,10 @@ def write_report(
             title = f"{task}: {base_arm} → {arm} (n = {sum(counts.values())} paired episodes)"
             # NOTE: not stem.with_suffix(): task names such as "PickCube-v1@qpos0.2" contain dots
             html, png = stem.parent / f"{stem.name}.html", stem.parent / f"{stem.name}.png"
-            sankey.write_sankey_html(counts, html, title, from_arm=base_arm, to_arm=arm)
+            if importlib.util.find_spec("plotly") is not None:
+                sankey.write_sankey_html(counts, html, title, from_arm=base_arm, to_arm=arm)
+            else:  # an optional part: pip install "eve_gym[report]"
+                logger.warning("plotly is not installed (pip install 'eve_gym[report]'): no Sankey HTML %s", html)
             sankey.write_sankey_png(counts, png, title, from_arm=base_arm, to_arm=arm)
     logger.info("wrote the report of %d records to %s", len(records), run.out_dir)
     return summary

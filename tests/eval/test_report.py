@@ -351,3 +351,20 @@ def test_write_report_keeps_dotted_task_names_in_sankey_file_names(tmp_path):
     write_report(tmp_path)
     names = sorted(p.name for p in (tmp_path / "sankey").iterdir())
     assert names == ["PickCube-v1_qpos0.2__base_to_eve.html", "PickCube-v1_qpos0.2__base_to_eve.png"]
+
+
+def test_write_report_without_plotly_draws_the_png_and_says_how_to_get_the_html(tmp_path, monkeypatch, caplog):
+    """plotly is the optional `report` extra: without it the Sankey PNG is still drawn and a warning names the fix."""
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "plotly" else real(name, *a))
+    run = RunDirectory(tmp_path)
+    run.write_manifest({"config": {}})
+    for arm, ok in (("base", False), ("eve", True)):
+        run.append(make_record(arm=arm, task="T", episode_id=0, seed=0, success_once=ok,
+                               failure_label="straightforward_success" if ok else "cant_grasp_failure"))
+    with caplog.at_level("WARNING"):
+        write_report(tmp_path)
+    assert sorted(p.name for p in (tmp_path / "sankey").iterdir()) == ["T__base_to_eve.png"]
+    assert "eve_gym[report]" in caplog.text

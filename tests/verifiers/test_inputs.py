@@ -1,4 +1,5 @@
 """The verifier input (eve_gym.verifiers.inputs): candidates read from the contract, rendered, decoded."""
+
 from __future__ import annotations
 
 from types import SimpleNamespace
@@ -13,8 +14,16 @@ from eve_gym.verifiers.inputs import build_verifier_input, make_context_fn, prim
 
 
 def _meta(**kw):
-    fields = dict(control_mode="pd_joint_delta_pos", action_low=[-2.0], action_high=[2.0], chunk_size=4,
-                  action_offset=1, n_action_steps=2, action_dim=1, gripper_index=None)
+    fields = dict(
+        control_mode="pd_joint_delta_pos",
+        action_low=[-2.0],
+        action_high=[2.0],
+        chunk_size=4,
+        action_offset=1,
+        n_action_steps=2,
+        action_dim=1,
+        gripper_index=None,
+    )
     return SimpleNamespace(metadata=SimpleNamespace(**{**fields, **kw}))
 
 
@@ -25,8 +34,14 @@ def test_a_task_without_a_camera_gets_the_candidates_and_the_chunk_bookkeeping()
     inp = make_context_fn(policy, GYM_TASKS["Pendulum-v1"])(None, 1, info, step=7)
     np.testing.assert_array_equal(inp.candidates, chunks[1].numpy())
     assert inp.images == {} and inp.paths is None and inp.primitive_mapper is None
-    assert inp.meta == {"env_idx": 1, "task": "Pendulum-v1", "step": 7, "chunk_size": 4, "action_offset": 1,
-                        "n_action_steps": 2}
+    assert inp.meta == {
+        "env_idx": 1,
+        "task": "Pendulum-v1",
+        "step": 7,
+        "chunk_size": 4,
+        "action_offset": 1,
+        "n_action_steps": 2,
+    }
 
 
 def test_a_task_that_defines_context_fn_builds_its_own_input():
@@ -36,8 +51,7 @@ def test_a_task_that_defines_context_fn_builds_its_own_input():
 
 
 def test_the_primitive_mapper_fills_only_the_rows_executed_next():
-    policy = _meta(control_mode="pd_ee_delta_pos", action_dim=4, gripper_index=-1, chunk_size=8,
-                   n_action_steps=4)
+    policy = _meta(control_mode="pd_ee_delta_pos", action_dim=4, gripper_index=-1, chunk_size=8, n_action_steps=4)
     mapper = primitive_mapper_factory(policy)(np.zeros(9), np.r_[0.0, 0, 0, 1, 0, 0, 0])
     traj, mask = mapper(np.array([0.0, 0.0, 0.02]), 1.0, 8)
     assert mask[1:5, :3].all() and mask[1:5, 3].all() and not mask[0].any() and not mask[5:].any()
@@ -58,13 +72,25 @@ def test_verifier_input_from_a_real_env_renders_and_decodes():
     keep = [i for i in range(42) if not 9 <= i < 18]
     policy = DiffusionPolicy(PolicyConfig(obs_dim_raw=42, obs_keep=keep, down_dims=[8, 16], num_inference_steps=2))
     task = TASKS["PickCube-v1"]
-    env = make_steered(make_env("PickCube-v1", control_mode="pd_ee_delta_pos", max_episode_steps=20,
-                                sensor_size=128), policy, task=task, num_candidates=6, triggers=("never",))
+    env = make_steered(
+        make_env("PickCube-v1", control_mode="pd_ee_delta_pos", max_episode_steps=20, sensor_size=128),
+        policy,
+        task=task,
+        num_candidates=6,
+        triggers=("never",),
+    )
     try:
         _, info = env.reset(seed=0)
         decoder = make_path_decoder("pd_ee_delta_pos", gain=EE_DELTA_POS_GAIN)
-        inp = build_verifier_input(task, env.unwrapped, 0, info, policy=policy, decoder=decoder,
-                                   mapper_factory=primitive_mapper_factory(policy))
+        inp = build_verifier_input(
+            task,
+            env.unwrapped,
+            0,
+            info,
+            policy=policy,
+            decoder=decoder,
+            mapper_factory=primitive_mapper_factory(policy),
+        )
         img = inp.images["base_camera"]
         assert img.shape == (128, 128, 3) and img.dtype == np.uint8 and img.std() > 5
         assert inp.camera_params["base_camera"]["extrinsic_cv"].shape == (3, 4)
