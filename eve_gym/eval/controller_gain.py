@@ -52,6 +52,25 @@ def _window_errors(
     return np.asarray(errs)
 
 
+def _least_squares_gain(cmds: list[np.ndarray], deltas: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, float]:
+    """All commanded steps ``c``, realised steps ``d`` and ``gain = sum(c . d) / sum(c . c)``."""
+    c, d = np.concatenate(cmds), np.concatenate(deltas)
+    return c, d, float((c * d).sum() / (c * c).sum())
+
+
+def _fit_report(c: np.ndarray, d: np.ndarray, gain: float, errs: np.ndarray, env_id: str,
+                control_mode: str) -> dict[str, Any]:
+    return {
+        "gain": gain,
+        "cosine": float((c * d).sum() / np.linalg.norm(c) / np.linalg.norm(d)),
+        "median_error_m": float(np.median(errs)),
+        "max_error_m": float(errs.max()),
+        "num_steps": int(len(c)),
+        "env_id": env_id,
+        "control_mode": control_mode,
+    }
+
+
 def calibrate_ee_gain(
     env_id: str = "PickCube-v1",
     control_mode: str = "pd_ee_delta_pos",
@@ -137,8 +156,7 @@ def calibrate_ee_gain(
             quats.append(quat)
     finally:
         env.close()
-    c, d = np.concatenate(cmds), np.concatenate(deltas)
-    gain = float((c * d).sum() / (c * c).sum())
+    c, d, gain = _least_squares_gain(cmds, deltas)
 
     def predict(ep: int, s: int) -> np.ndarray:
         p = integrate_ee_delta_pos(
@@ -147,15 +165,7 @@ def calibrate_ee_gain(
         return p[-1]
 
     errs = _window_errors(paths, predict, window)
-    return {
-        "gain": gain,
-        "cosine": float((c * d).sum() / np.linalg.norm(c) / np.linalg.norm(d)),
-        "median_error_m": float(np.median(errs)),
-        "max_error_m": float(errs.max()),
-        "num_steps": int(len(c)),
-        "env_id": env_id,
-        "control_mode": control_mode,
-    }
+    return _fit_report(c, d, gain, errs, env_id, control_mode)
 
 
 def calibrate_joint_gain(
@@ -229,8 +239,7 @@ def calibrate_joint_gain(
             bases.append(base)
     finally:
         env.close()
-    c, d = np.concatenate(cmds), np.concatenate(deltas)
-    gain = float((c * d).sum() / (c * c).sum())
+    c, d, gain = _least_squares_gain(cmds, deltas)
 
     def predict(ep: int, s: int) -> np.ndarray:
         p = kin.tcp_path_from_joint_deltas(
@@ -239,12 +248,4 @@ def calibrate_joint_gain(
         return p[-1]
 
     errs = _window_errors(tcps, predict, window)
-    return {
-        "gain": gain,
-        "cosine": float((c * d).sum() / np.linalg.norm(c) / np.linalg.norm(d)),
-        "median_error_m": float(np.median(errs)),
-        "max_error_m": float(errs.max()),
-        "num_steps": int(len(c)),
-        "env_id": env_id,
-        "control_mode": "pd_joint_delta_pos",
-    }
+    return _fit_report(c, d, gain, errs, env_id, "pd_joint_delta_pos")
