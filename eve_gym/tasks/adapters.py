@@ -300,9 +300,9 @@ def get_task(name: str) -> tuple[TaskAdapter, dict]:
 
 def make_task_env(name: str, control_mode: str, **kwargs) -> tuple[TaskAdapter, Any]:
     """Builds ``"<env id>[@<shift>]"`` for a controller: the task's horizon and kwargs, the shift's
-    kwargs and wrappers. ``kwargs`` go to :func:`eve_gym.envs.make_env` (``render_mode``,
+    kwargs and wrappers. ``kwargs`` go to :func:`eve_gym.sim.build_env` (``render_mode``,
     ``sensor_size``, ``max_episode_steps`` to replace the task's horizon, ...). Returns ``(task, env)``."""
-    from eve_gym.envs import make_env
+    from eve_gym.sim import build_env
     from eve_gym.tasks.gym_tasks import is_gym_task, make_gym_task_env
     from eve_gym.tasks.shifts import apply_shift, env_kwargs, sized_env_id
 
@@ -311,6 +311,6 @@ def make_task_env(name: str, control_mode: str, **kwargs) -> tuple[TaskAdapter, 
     task, shift = get_task(name)
     env_id = sized_env_id(task.env_id, shift["object_scale"]) if "object_scale" in shift else task.env_id
     horizon = kwargs.pop("max_episode_steps", None) or task.horizon
-    env = make_env(env_id, control_mode=control_mode, max_episode_steps=horizon,
+    env = build_env(env_id, control_mode=control_mode, max_episode_steps=horizon,
                    **{**task.env_kwargs, **env_kwargs(shift), **kwargs})
     return task, apply_shift(env, shift, task)

@@ -2,7 +2,7 @@
 
 They need downloads that this project cannot make (ReplicaCAD / ReplicaCADRearrange / YCB for
 MS-HAB through the ``mshab`` package; ``bridge_v2_real2sim`` for SimplerEnv). Where those are
-installed the adapters build the envs with the same ``make_env`` as the offline tasks and the
+installed the adapters build the envs with the same ``build_env`` as the offline tasks and the
 steered stack needs no change (camera, instruction and subtask come from the adapter); where they
 are not, building raises an error that names what is missing.
 
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import importlib.util
 
-from eve_gym.envs import MissingAssetError, make_env
+from eve_gym.sim import MissingAssetError, build_env
 from eve_gym.tasks.adapters import TaskAdapter, register_task
 
 __all__ = ["MSHAB_TASKS", "SIMPLER_TASKS", "make_external_env"]
@@ -57,7 +57,7 @@ def make_external_env(env_id: str, **kwargs):
         raise KeyError(f"{env_id!r} is not an external task; known: {sorted(MSHAB_TASKS) + sorted(SIMPLER_TASKS)}")
     task = MSHAB_TASKS.get(env_id) or SIMPLER_TASKS[env_id]
     kwargs.setdefault("max_episode_steps", task.horizon)
-    return make_env(env_id, **kwargs)
+    return build_env(env_id, **kwargs)
 
 
 __all__ += ["MissingAssetError"]
