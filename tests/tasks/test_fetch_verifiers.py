@@ -81,6 +81,38 @@ def test_context_fn_decodes_fetch_candidates_on_the_head_camera() -> None:
         env.close()
 
 
+@pytest.mark.sim
+def test_oracle_pivot_drives_the_base_when_the_cube_is_out_of_reach() -> None:
+    """With the base 0.5 m further back the phase is "approach", and the decoded base motion makes
+    the oracle Pivot pick the candidate that drives forward over the arm's best reach."""
+    task, env = make_task_env("FetchPick-v1", "pd_joint_delta_pos", render_mode=None)
+    try:
+        env.reset(seed=0)
+        u = env.unwrapped
+        q = u.agent.robot.get_qpos().clone()
+        q[0, 0] -= 0.5 * torch.cos(q[0, 2])
+        q[0, 1] -= 0.5 * torch.sin(q[0, 2])
+        u.agent.robot.set_qpos(q)
+        state = _state(task, env)
+        target, _, phase = task.oracle(state)
+        assert phase == "approach"
+        qn = q[0].numpy().astype(np.float64)
+        mapper = FetchPrimitiveMapper(qn, u.agent.robot.pose.raw_pose[0].numpy(), action_offset=1, n_action_steps=15)
+        step = target - state["tcp"]
+        reach, _ = mapper(step * min(1.0, 0.15 / np.linalg.norm(step)), 1.0, 16)
+        drive = np.zeros((16, 13), np.float32)
+        drive[:, BASE_FORWARD_ROW] = 0.5
+        chunks = np.stack([np.zeros((16, 13), np.float32), reach, drive])
+        chunks[:, :, GRIPPER_ROW] = 1.0
+        inp = make_context_fn(_FetchPolicy(), task)(u, 0, _info(chunks), step=0)
+        heading = np.array([np.cos(qn[2]), np.sin(qn[2])])
+        assert (inp.paths[2, -1, :2] - inp.paths[2, 0, :2]) @ heading > 0.2  # the decoder moves the base
+        out = verify(OracleVerifier("pivot", target_fn=task.oracle, num_paths=3, camera="fetch_head"), inp)
+        assert out.choice == 2 and "phase approach" in out.reasoning, out.reasoning
+    finally:
+        env.close()
+
+
 def test_oracle_primitive_scores_the_mobile_primitives() -> None:
     """Given a Fetch mapper, the oracle Primitive also weighs base and torso primitives by the TCP
     motion the model predicts, and answers with that primitive's one-row chunk."""
