@@ -159,7 +159,6 @@ def _in_order(seen: list[str], wanted: list[str]) -> bool:
 
 
 @pytest.mark.sim
-@pytest.mark.slow
 @pytest.mark.parametrize("env_id, wanted", [
     ("FetchPick-v1", ["pre-grasp", "descend", "grasp", "lift", "return-to-rest"]),
     ("FetchOpen-v1", ["reach-handle", "descend", "grasp", "pull", "retreat", "return-to-rest"]),
