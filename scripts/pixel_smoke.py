@@ -5,8 +5,10 @@
 Records ``--demos`` rgb expert demos of ``--env`` (``eve-demos --obs-mode rgb``; kept if present under
 ``--demo-dir``), trains :class:`eve_gym.policies.vision.PixelDiffusionPolicy` (or flow matching) for
 ``--budget-s`` CPU seconds, saves it under ``--out``, times one K = 40 replan, and runs
-``--episodes`` closed-loop episodes through FlatPixelObs + ChunkExecution (the steering stack's
-observation path). A smoke run: it checks that the pieces fit and measures their cost, not success.
+``--episodes`` closed-loop episodes on the task's ``...Pixels-v1`` id through ChunkExecution (the
+steering stack's observation path). A smoke run: it checks that the pieces fit and measures their
+cost, not success. The checkpoint runs in ``eve-eval --tasks PutCubeOnPlatePixels-v1@<variant>
+--policy outputs/pixel_smoke``.
 """
 from __future__ import annotations
 
@@ -34,13 +36,15 @@ def main(argv: list[str] | None = None) -> None:
 
     from eve_gym.policies.demos import generate_demos
     from eve_gym.policies.vision import fit_normalizers, load_pixel_demos, make_pixel_policy
+    from eve_gym.tasks.simpler import pixel_id
 
     t0 = time.process_time()
     files = generate_demos(a.env, a.demos, ["pd_ee_delta_pos"], a.demo_dir, obs_mode="rgb")
     demo_cpu = time.process_time() - t0
     data, layout = load_pixel_demos(files, n_obs_steps=2, chunk_size=16, num_demos=a.demos)
     obs_n, act_n = fit_normalizers(data, layout)
-    policy = make_pixel_policy(layout, policy_type=a.policy_type, env_id=a.env, control_mode="pd_ee_delta_pos",
+    policy = make_pixel_policy(layout, policy_type=a.policy_type, env_id=pixel_id(a.env),
+                               control_mode="pd_ee_delta_pos",
                                action_dim=4, action_low=[-1.0] * 4, action_high=[1.0] * 4, n_obs_steps=2,
                                chunk_size=16, n_action_steps=8, down_dims=[32, 64, 128],
                                encoder={"feature_dim": 64, "channels": 16, "num_keypoints": 16},
@@ -64,11 +68,9 @@ def main(argv: list[str] | None = None) -> None:
     policy.save_pretrained(a.out)
 
     from eve_gym.envs import make_env
-    from eve_gym.policies.vision import FlatPixelObs
     from eve_gym.wrappers.chunk_execution import ChunkExecution
 
-    env = ChunkExecution(FlatPixelObs(make_env(a.env, obs_mode="rgb", control_mode="pd_ee_delta_pos",
-                                               max_episode_steps=160)),
+    env = ChunkExecution(make_env(pixel_id(a.env), control_mode="pd_ee_delta_pos", max_episode_steps=160),
                          chunk_size=16, n_action_steps=8, action_offset=1, n_obs_steps=2)
     c1 = time.process_time()
     env.reset(seed=1000)

@@ -70,6 +70,7 @@ from mani_skill.utils.structs.pose import Pose
 from eve_gym.tasks.adapters import TaskAdapter, _pick_then, register_task
 
 __all__ = [
+    "PIXEL_IDS",
     "POLICY_CAMERA",
     "POLICY_IMAGE_SIZE",
     "SIMPLER_IDS",
@@ -81,6 +82,7 @@ __all__ = [
     "StackGreenOnYellowEnv",
     "expert_action",
     "generate_simpler_demos",
+    "pixel_id",
     "scripted_policy",
 ]
 
@@ -173,6 +175,10 @@ class SimplerTabletopEnv(BaseEnv):
     clearance: float = 0.05
     """The expert carries the source this far above the place point before lowering it."""
     target_name: str = "target"
+    flat_pixels: bool = False
+    """The ``...Pixels-v1`` ids: observe the policy camera and proprioception as one flat vector
+    (:class:`eve_gym.policies.vision.PixelLayout`), whatever ``obs_mode`` was asked, so a pixel policy
+    runs in the steering stack (whose history is a flat (B, O, D) tensor) with no wrapper added."""
 
     def __init__(self, *args, robot_uids: str = "panda", robot_init_qpos_noise: float = 0.02,
                  visual_variants: dict | None = None, policy_image_size: int = POLICY_IMAGE_SIZE,
@@ -187,7 +193,18 @@ class SimplerTabletopEnv(BaseEnv):
         if flat:  # make_env's sensor_size (width/height for all cameras) is meant for the verifier camera
             sc[VERIFIER_CAMERA] = {**flat, **sc.get(VERIFIER_CAMERA, {})}
         self._grasp_streak = None
+        self.pixel_layout = None
+        if self.flat_pixels:
+            from eve_gym.policies.vision import PixelLayout
+
+            kwargs["obs_mode"] = "rgb"
+            self.pixel_layout = PixelLayout(25, (self.policy_image_size,) * 2 + (3,), POLICY_CAMERA)
         super().__init__(*args, robot_uids=robot_uids, sensor_configs=sc, **kwargs)
+
+    def _flatten_raw_obs(self, obs):
+        if self.pixel_layout is not None:
+            return self.pixel_layout.flatten(obs)
+        return super()._flatten_raw_obs(obs)
 
     @property
     def cube_half_size(self) -> float:
@@ -544,6 +561,21 @@ _CLASSES = {"PutCubeOnPlate-v1": PutCubeOnPlateEnv, "PutSphereInBasket-v1": PutS
             "StackGreenOnYellow-v1": StackGreenOnYellowEnv}
 
 
+def pixel_id(env_id: str) -> str:
+    """``"PutCubeOnPlate-v1"`` -> ``"PutCubeOnPlatePixels-v1"``, the same task observed as flat pixels."""
+    name, _, version = env_id.rpartition("-v")
+    return f"{name}Pixels-v{version}"
+
+
+PIXEL_IDS = tuple(pixel_id(i) for i in SIMPLER_IDS)
+for _id, _cls in list(_CLASSES.items()):
+    _pix = type(_cls.__name__.replace("Env", "PixelsEnv"), (_cls,), {
+        "flat_pixels": True, "__module__": __name__,
+        "__doc__": f"{_id} observed as flat pixels (policy camera + proprioception; see SimplerTabletopEnv)."})
+    register_env(pixel_id(_id), max_episode_steps=160)(_pix)
+    globals()[_pix.__name__] = _pix
+
+
 # ---------------------------------------------------------------------- expert
 GAIN_M_PER_STEP = 0.0392
 """Realised TCP motion per control step for a unit ``pd_ee_delta_pos`` command (FINDINGS: 0.392 x 0.1 m)."""
@@ -663,8 +695,7 @@ class ScriptedChunkPolicy:
         w = float(guidance_scale) / (1.0 + float(guidance_scale))
         m = torch.ones_like(ref) if mask is None else torch.as_tensor(mask).float()
         actions = nominal + w * m * (ref - nominal)
-        dist = ((actions - ref).pow(2) * m).sum(dim=(1, 2)).div(m.sum(dim=(1, 2)).clamp_min(1)).sqrt()
-        return GuidedSampleOutput(actions=actions, max_abs=actions.abs().amax(dim=(1, 2)), ref_distance=dist)
+        return GuidedSampleOutput(actions=actions, max_abs=actions.abs().amax(dim=(1, 2)))
 
 
 def scripted_policy(env_id: str, **kwargs) -> ScriptedChunkPolicy:
@@ -737,6 +768,7 @@ for _id, _cls, _obj, _goal, _radius in (
         ("PutCubeOnPlate-v1", PutCubeOnPlateEnv, "red cube", "plate", 0.08),
         ("PutSphereInBasket-v1", PutSphereInBasketEnv, "blue ball", "yellow basket", 0.06),
         ("StackGreenOnYellow-v1", StackGreenOnYellowEnv, "green block", "yellow block", 0.04)):
-    register_task(TaskAdapter(_id, _cls.instruction, "place", 160, "source", "target", camera=VERIFIER_CAMERA,
-                              goal_radius=_radius, oracle=_simpler_oracle(_cls), extra_state=_simpler_extra,
-                              object_name=_obj, goal_name=_goal))
+    for _task_id in (_id, pixel_id(_id)):
+        register_task(TaskAdapter(_task_id, _cls.instruction, "place", 160, "source", "target",
+                                  camera=VERIFIER_CAMERA, goal_radius=_radius, oracle=_simpler_oracle(_cls),
+                                  extra_state=_simpler_extra, object_name=_obj, goal_name=_goal))

@@ -78,6 +78,34 @@ def test_bad_pixel_observations_are_refused_with_the_sizes_named():
 
 
 @pytest.mark.sim
+@pytest.mark.slow
+def test_a_pixel_policy_runs_in_the_eval_runner_on_a_pixels_task_with_a_visual_variant(tmp_path):
+    from eve_gym.eval.config import EvalConfig
+    from eve_gym.eval.presets import ARMS
+    from eve_gym.eval.records import validate_record
+    from eve_gym.eval.runner import ArmRuntime, run_episode
+    from eve_gym.tasks.simpler import PIXEL_IDS
+
+    torch.manual_seed(0)
+    lay = PixelLayout(25, (64, 64, 3))
+    policy = make_pixel_policy(lay, encoder=ENC, env_id=PIXEL_IDS[0], **{**SMALL, "action_dim": 4,
+                               "action_low": [-1.0] * 4, "action_high": [1.0] * 4})
+    policy.save_pretrained(tmp_path / "pix")
+    name = f"{PIXEL_IDS[0]}@light1"
+    cfg = EvalConfig(tasks=(name,), arms=(ARMS["always"],), episodes=1, num_candidates=4, audit=False,
+                     policy=str(tmp_path / "pix"), max_episode_steps=12)
+    rt = ArmRuntime(name, ARMS["always"], cfg, None)
+    try:
+        assert tuple(rt.env.reset(seed=0)[0].shape) == (1, lay.dim)
+        rec = run_episode(rt, 0)
+    finally:
+        rt.close()
+    assert rec["error"] is None, rec["error"]
+    validate_record(rec)
+    assert rec["length"] == 12 and rec["verifier_calls"] > 0  # the oracle verifiers steered it
+
+
+@pytest.mark.sim
 def test_flat_pixel_obs_carries_the_policy_camera_through_chunk_execution():
     from eve_gym.envs import make_env
     from eve_gym.policies.vision import FlatPixelObs
@@ -97,5 +125,10 @@ def test_flat_pixel_obs_carries_the_policy_camera_through_chunk_execution():
         torch.testing.assert_close(proprio[0, :9], ref["agent"]["qpos"][0].float())
         chunked.step(torch.zeros(1, 4, 4))
         assert tuple(chunked.obs_history.shape) == (1, 2, lay.dim)
+        pixels = make_env("PutCubeOnPlatePixels-v1", control_mode="pd_ee_delta_pos", max_episode_steps=160)
+        try:  # the ...Pixels-v1 id observes the same vector without the wrapper
+            torch.testing.assert_close(pixels.reset(seed=0)[0], env.reset(seed=0)[0])
+        finally:
+            pixels.close()
     finally:
         env.close()
