@@ -103,10 +103,11 @@ for _p in RANDOM_P:
 SHIFTED = ("PickCube-v1@qpos0.1", "PushCube-v1@qpos0.1")
 
 PRESETS: dict[str, EvalConfig] = {
-    # make demo: a few minutes on 2 cores
-    # (the oracle ensemble verifying at every replan: where steering is measured to help, docs/results.md)
-    "demo": EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(BASE, ARMS["always"]), episodes=16, workers=2,
-                       videos=1),
+    # make demo: a few minutes on 2 cores. Base, the frontier's recommendation when calls are dear (Pivot
+    # asked every other replan, its answer held between: 27 % of the calls, 86 % of the gain on
+    # PickCube-v1@qpos0.1, docs/results.md "When to ask") and the oracle ensemble at every replan
+    "demo": EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(BASE, ARMS["always_pivot_hold"], ARMS["always"]),
+                       episodes=16, workers=2, videos=1),
     # Table-1-style comparison: each verifier with the calibrated STAC trigger, and verifying at every replan
     "table1": EvalConfig(tasks=SHIFTED, arms=(BASE, PIVOT, PRIMITIVE, ENSEMBLE, ARMS["always_pivot"],
                                               ARMS["always_primitive"], ARMS["always"]), episodes=100, workers=2),
@@ -152,7 +153,8 @@ PRESETS: dict[str, EvalConfig] = {
                                                 *[ARMS[f"first{n}"] for n in FIRST_N],
                                                 *[ARMS[f"budget{m}"] for m in BUDGETS],
                                                 ARMS["budget6_disp"], ARMS["dispersion"], ARMS["dispersion0.5"],
-                                                ARMS["progress"]),
+                                                ARMS["progress"], ARMS["always_pivot"], ARMS["always_hold"],
+                                                ARMS["always_pivot_hold"], ARMS["random0.5_pivot_hold"]),
                            episodes=100, workers=2),
     "cost": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["always"], ARMS["fixed_rate"]),
                        episodes=100, workers=2),

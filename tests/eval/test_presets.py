@@ -48,12 +48,16 @@ def test_frontier_preset_has_the_controls_and_the_budget_sweeps():
     assert by["first6"].triggers == ("first_n",) and by["first6"].first_n == 6
     assert by["budget8"].triggers == ("budget",) and by["budget8"].budget == 8
     assert by["fixed_rate3"].triggers == ("fixed_rate",) and by["fixed_rate3"].every == 3
-    # every steered arm differs from the every-replan ensemble only in when it asks
+    # every steered arm differs from the every-replan ensemble (or, for the Pivot-alone arms, from Pivot at
+    # every replan) only in when it asks and how long an answer is held
     trigger_fields = {"name", "triggers", "mode", "every", "threshold_scale", "random_p", "first_n", "budget",
-                      "budget_quantile", "budget_score", "dispersion_scale"}
-    ref = {k: v for k, v in vars(ARMS["always"]).items() if k not in trigger_fields}
+                      "budget_quantile", "budget_score", "dispersion_scale", "min_gap", "hold"}
+    refs = {v: {k: x for k, x in vars(ARMS[v]).items() if k not in trigger_fields} for v in ("always", "always_pivot")}
     for a in cfg.arms[1:]:
+        ref = refs["always_pivot" if "pivot" in a.name else "always"]
         assert {k: v for k, v in vars(a).items() if k not in trigger_fields} == ref, a.name
+    assert by["always_pivot_hold"].min_gap == 1 and by["always_pivot_hold"].hold == 1
+    assert by["random0.5_pivot_hold"].min_gap == 0 and by["random0.5_pivot_hold"].hold == 1
 
 
 def test_alg1_is_the_papers_per_step_calibrated_ensemble_with_every_field_pinned():
