@@ -21,15 +21,28 @@ def command(manifest: dict) -> list[str]:
 
 def run_section(folder: Path, title: str, note: str = "") -> str:
     man = json.loads((folder / "manifest.json").read_text())
-    seeds = man.get("seeds") or []
     out = [f"### {title}", ""]
     if note:
         out += [note, ""]
-    out += ["Commands (in this order, same output folder; `--resume` adds arms on the same seeds):", "", "```bash"]
-    out += command(man)
+    if "merged_from" in man:  # an `eve-eval merge` of several runs: each input's commands, then the merge
+        runs = [m["manifest"] for m in man["merged_from"] if m.get("manifest")]
+        out += ["Commands (each input run, then `eve-eval merge` of them, the first record of an episode kept; "
+                f"{man['merge_stats']['duplicates']} duplicates, {man['merge_stats']['conflicts']} conflicts):", "",
+                "```bash"]
+        for m in runs:
+            out += command(m)
+        out += ["eve-eval merge " + " ".join(m["path"] for m in man["merged_from"]) + " --out <folder>"]
+        seeds = sorted({s for m in runs for s in (m.get("seeds") or [])})
+        commits = ", ".join(dict.fromkeys(f"`{str(m.get('git_commit'))[:10]}`" for m in runs))
+    else:
+        out += ["Commands (in this order, same output folder; `--resume` adds arms on the same seeds):", "",
+                "```bash"]
+        out += command(man)
+        seeds = man.get("seeds") or []
+        commits = f"`{str(man.get('git_commit'))[:10]}`"
     table = (folder / "summary.txt").read_text().rstrip()
     out += ["```", "", f"Seeds {seeds[0]}..{seeds[-1]} (episode i uses seed {seeds[0]} + i), git commit "
-            f"`{str(man.get('git_commit'))[:10]}`.", "", "```", table, "```", ""]
+            f"{commits}.", "", "```", table, "```", ""]
     return "\n".join(out)
 
 

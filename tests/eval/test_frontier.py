@@ -78,5 +78,5 @@ def test_frontier_pairs_an_arm_with_the_random_arm_of_its_own_kind(frontier, tmp
     held = rows["always_pivot_hold"]
     assert held["family"] == "reference hold" and held["matched_random"] == "random0.2"
     assert held["kind_random"] == "random0.5_pivot_hold" and held["vs_kind_random"]["rescued"] == 4
-    assert rows["always"]["kind_random"] is None  # no kind: the matched random arm is its control
+    assert rows["always"]["kind_random"] == "random0.2"  # the ensemble arms are paired with the ensemble random arm
     assert frontier.kind("random0.5_pivot_hold") == "_pivot_hold" and frontier.kind("base") is None
