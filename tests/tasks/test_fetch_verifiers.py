@@ -134,6 +134,53 @@ def test_oracle_primitive_scores_the_mobile_primitives() -> None:
         assert out.mask.any(0).nonzero()[0].tolist() == [rows]
 
 
+class _NoisyFetchPolicy(_FetchPolicy):
+    """A ChunkPolicy on Fetch's 13 rows: arm noise, gripper open, head / torso / base still."""
+
+    def sample(self, obs_history, num_samples, *, generator=None, noise=None):
+        b, m = obs_history.shape[0], self.metadata
+        out = torch.zeros(b, num_samples, m.chunk_size, m.action_dim)
+        out[..., :7] = 0.3 * torch.randn(b, num_samples, m.chunk_size, 7, generator=generator)
+        out[..., GRIPPER_ROW] = 1.0
+        return out
+
+    def guided_sample(self, obs_history, reference, *, guidance_scale, guidance_steps=None, mask=None,
+                      generator=None, noise=None):
+        from eve_gym.policies.base import GuidedSampleOutput
+
+        x = self.sample(obs_history, 1, generator=generator)[:, 0]
+        mk = torch.ones_like(x) if mask is None else mask.to(x.dtype)
+        out = x + guidance_scale / (1.0 + guidance_scale) * mk * (reference - x)
+        return GuidedSampleOutput(actions=out, max_abs=out.abs().amax((1, 2)))
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_steered_fetch_stack_logs_fetch_phases() -> None:
+    """The whole stack (make_steered, both oracles, every replan) on FetchPick-v1: each intervention
+    is logged with a Fetch Pick phase and both oracles' answers, none of them an error."""
+    from eve_gym.stack import make_steered
+    from eve_gym.wrappers import nominal_chunk
+    from eve_gym.wrappers.verifier_ensemble import intervention_log
+
+    task, env = make_task_env("FetchPick-v1", "pd_joint_delta_pos")
+    verifiers = [OracleVerifier(m, target_fn=task.oracle, camera="fetch_head") for m in ("pivot", "primitive")]
+    env = make_steered(env, _NoisyFetchPolicy(), verifiers=verifiers, task=task, num_candidates=4,
+                       triggers=("always",))
+    try:
+        _, info = env.reset(seed=0)
+        _, _, _, _, info = env.step(nominal_chunk(info))
+        log = intervention_log(env)
+        assert len(log) == 2
+        for entry in log:
+            assert entry["phase"] in FETCH_PHASES["pick"], entry
+            assert set(entry["choice"]) == {"oracle-pivot", "oracle-primitive"}, entry
+        outputs = env.get_wrapper_attr("last_outputs")[0]
+        assert all(o.error is None for o in outputs), [o.error for o in outputs]
+    finally:
+        env.close()
+
+
 def _phases(env_id: str, steps: int = 200, every: int = 2) -> list[str]:
     """The oracle's phase along the scripted expert's rollout (consecutive repeats collapsed)."""
     from eve_gym.tasks.fetch_expert import FetchExpert
