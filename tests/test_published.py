@@ -146,3 +146,15 @@ def test_camera_shift_leaves_the_state_policies_episodes_unchanged(env):
 
     nominal, cam = episodes(env), episodes(f"{env}@cam0.05")
     assert len(nominal) >= 30 and cam == nominal
+
+
+def test_phase_diagnosis_is_regenerated_by_its_commands():
+    """docs/results/diagnosis/phases.md: each command's output block equals what it prints on the committed records."""
+    text = (RESULTS / "diagnosis" / "phases.md").read_text()
+    blocks = re.findall(r"`(python scripts/diagnose_phases\.py [^`]+)`\n\n```\n(.*?)```", text, flags=re.S)
+    assert len(blocks) >= 4
+    for command, block in blocks:
+        proc = subprocess.run([sys.executable, *command.split()[1:]], cwd=ROOT, capture_output=True, text=True,
+                              timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert _norm(proc.stdout) == _norm(block), command
