@@ -68,6 +68,19 @@ def test_weights_that_do_not_match_the_verifiers_are_refused():
         ArmConfig("p", verifiers=("pivot", "primitive"), weights=(float("nan"), 1.0))
 
 
+def test_arm_weights_are_a_mapping_by_verifier_kind_and_a_pair_is_converted():
+    from eve_gym.eval.runner import _verifiers
+    from eve_gym.tasks import TASKS
+
+    arm = ArmConfig("m", verifiers=("pivot", "primitive"), weights={"pivot": 0.25, "primitive": 0.75})
+    assert arm.weights == {"pivot": 0.25, "primitive": 0.75}
+    assert ArmConfig("p", verifiers=("pivot", "primitive"), weights=(0.25, 0.75)).weights == arm.weights
+    with pytest.raises(ValueError, match=r"`weights` .* has no entry for \['primitive'\]"):
+        ArmConfig("q", verifiers=("pivot", "primitive"), weights={"pivot": 1.0})
+    _, weights = _verifiers(arm, EvalConfig(tasks=("PickCube-v1",), arms=(arm,)), TASKS["PickCube-v1"], 0)
+    assert weights == {"oracle-pivot": 0.25, "oracle-primitive": 0.75}
+
+
 @pytest.mark.parametrize("field", ["min_gap", "hold"])
 @pytest.mark.parametrize("value", [-1, 1.5, True])
 def test_a_bad_hold_or_min_gap_is_refused(field, value):

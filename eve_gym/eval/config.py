@@ -2,10 +2,33 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Literal
 
 __all__ = ["ArmConfig", "VerifierBackendConfig", "EvalConfig"]
+
+
+def _weights_by_kind(arm: str, weights) -> dict[str, float]:
+    """``{verifier kind: weight}`` from a mapping, or from a ``(pivot, primitive)`` pair (the old form).
+
+    Example:
+        >>> _weights_by_kind("a", (0.3, 0.7))
+        {'pivot': 0.3, 'primitive': 0.7}
+    """
+    if not isinstance(weights, Mapping):
+        pair = tuple(weights)
+        if len(pair) != 2:
+            raise ValueError(f"arm {arm!r}: `weights` must map verifier names to weights, or be a (pivot, "
+                             f"primitive) pair, got {weights}")
+        weights = dict(zip(("pivot", "primitive"), pair))
+    try:
+        out = {str(k): float(v) for k, v in weights.items()}
+    except (TypeError, ValueError):
+        out = {}
+    if not out or not all(math.isfinite(w) and w >= 0 for w in out.values()):
+        raise ValueError(f"arm {arm!r}: `weights` must be finite numbers >= 0, got {dict(weights)}")
+    return out
 
 
 @dataclass(frozen=True)
@@ -15,7 +38,8 @@ class ArmConfig:
     Attributes:
         name: the arm's label in records and tables ("base" is the unsteered reference).
         verifiers: which verifiers to ask: subset of ("pivot", "primitive"); empty = unsteered.
-        weights: per-verifier weights (``pivot``, ``primitive``) for the aggregation.
+        weights: aggregation weight of each verifier kind, ``{"pivot": 0.3, "primitive": 0.7}``; a
+            ``(pivot, primitive)`` pair is accepted and converted.
         incorporation: "guided", "average", "override" or "select".
         guidance_scale, guidance_steps: guided incorporation (scale 0 = plain re-sampling control).
         triggers: detectors composed with any-of: "stac", "progress", "fixed_rate", "always", "never",
@@ -29,7 +53,7 @@ class ArmConfig:
 
     name: str = "base"
     verifiers: tuple[str, ...] = ()
-    weights: tuple[float, float] = (0.3, 0.7)
+    weights: Mapping[str, float] = field(default_factory=lambda: {"pivot": 0.3, "primitive": 0.7})
     incorporation: Literal["guided", "average", "override", "select"] = "guided"
     guidance_scale: float = 2.0
     guidance_steps: int | None = 6
@@ -66,13 +90,13 @@ class ArmConfig:
                              f"{self.verifiers}")
         if not 1 <= self.num_paths <= 64:
             raise ValueError(f"`num_paths` must be in 1..64 (the VLM Pivot draws at most 7), got {self.num_paths}")
-        if len(self.weights) != 2 or not all(math.isfinite(w) and w >= 0 for w in self.weights):
-            raise ValueError(f"arm {self.name!r}: `weights` must be two finite numbers >= 0 (pivot, primitive), "
-                             f"got {self.weights}")
-        used = dict(zip(("pivot", "primitive"), self.weights))
-        if self.verifiers and not bad and sum(used[v] for v in self.verifiers) <= 0:
+        object.__setattr__(self, "weights", _weights_by_kind(self.name, self.weights))
+        missing = [] if bad else [v for v in self.verifiers if v not in self.weights]
+        if missing:
+            raise ValueError(f"arm {self.name!r}: `weights` {self.weights} has no entry for {missing}")
+        if self.verifiers and not bad and sum(self.weights[v] for v in self.verifiers) <= 0:
             raise ValueError(f"arm {self.name!r}: `weights` {self.weights} give zero weight to its verifiers "
-                             f"{self.verifiers} (weights are (pivot, primitive))")
+                             f"{self.verifiers}")
         if self.guidance_steps is not None and self.guidance_steps < 1:
             raise ValueError(f"arm {self.name!r}: `guidance_steps` must be >= 1 or None, got {self.guidance_steps}")
         if not math.isfinite(self.guidance_scale) or self.guidance_scale < 0:

@@ -77,8 +77,7 @@ def _verifiers(arm: ArmConfig, cfg: EvalConfig, task, seed: int, env=None, polic
             vs.append(PivotVerifier(client, num_paths=arm.num_paths, camera=task.camera, seed=seed)
                       if kind == "pivot" else PrimitiveVerifier(client, camera=task.camera, seed=seed))
             names.append(vs[-1].name)
-    w = dict(zip(("pivot", "primitive"), arm.weights))
-    weights = {n: w[k] for n, k in zip(names, arm.verifiers)}
+    weights = {n: arm.weights[k] for n, k in zip(names, arm.verifiers)}
     return vs, weights
 
 

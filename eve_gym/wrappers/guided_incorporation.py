@@ -7,7 +7,7 @@ import time
 import gymnasium as gym
 import torch
 
-from eve_gym.keys import CANDIDATES, INCORPORATION, VERIFIERS, claim
+from eve_gym.keys import CANDIDATES, CHUNK, INCORPORATION, VERIFIERS, claim
 from eve_gym.ops.incorporation import average, masked_rms, override, select_nearest, shift_reference
 from eve_gym.wrappers._util import reset_index, set_timing
 
@@ -49,7 +49,8 @@ class GuidedIncorporation(gym.Wrapper):
     chunk instead, and the replan does not count as an intervention.
 
     Reads:
-        info["eve"]["verifiers"]: ``reference``, ``mask``, ``_reference``; info["eve"]["candidates"].
+        info["eve"]["verifiers"]: ``reference``, ``mask``, ``_reference``; info["eve"]["candidates"];
+        info["eve"]["chunk"]["obs_history"] (B, O, D), what the guided re-denoising conditions on.
     Writes:
         info["eve"]["incorporation"] (about the chunk just executed): ``applied`` (B,) bool;
         ``ref_distance``, ``nominal_distance``, ``max_abs`` (B,) float (NaN where not applied);
@@ -85,6 +86,7 @@ class GuidedIncorporation(gym.Wrapper):
         v0.1.0: a partial reset keeps the other envs' pending references.
         v0.1.0: a non-finite steered chunk falls back to the nominal chunk (``num_nonfinite``).
         v0.2.0: ``hold``: an answer keeps guiding the next replans, shifted (``held``, ``num_held``).
+        v0.2.0: the observation history is read from ``info["eve"]["chunk"]`` (the contract).
     """
 
     def __init__(self, env: gym.Env, policy, *, method: str = "guided", guidance_scale: float = 1.0,
@@ -171,7 +173,7 @@ class GuidedIncorporation(gym.Wrapper):
     def _incorporate(self, nominal: torch.Tensor, p: dict, idx: torch.Tensor):
         ref, mask = p["reference"][idx].nan_to_num(0.0), p["mask"][idx]
         if self.method == "guided":
-            hist = self.env.get_wrapper_attr("obs_history")[idx]
+            hist = p["obs_history"][idx]
             out = self.policy.guided_sample(hist, ref, guidance_scale=self.guidance_scale,
                                             guidance_steps=self.guidance_steps, mask=mask,
                                             generator=self.generator)
@@ -196,6 +198,7 @@ class GuidedIncorporation(gym.Wrapper):
         v, c = info["eve"][VERIFIERS], info["eve"][CANDIDATES]
         new = {"has_ref": v["_reference"].clone(), "reference": v["reference"].clone(),
                "mask": v["mask"].clone(), "candidates": c["chunks"].clone(),
+               "obs_history": info["eve"][CHUNK]["obs_history"],
                "held": torch.zeros(self.num_envs, dtype=torch.bool)}
         if idx is not None:  # a (partial) reset: a new episode holds only its own first answer
             self.held_age[idx] = torch.where(new["has_ref"][idx], 0, self.hold + 1)

@@ -14,7 +14,8 @@ from eve_gym.keys import CANDIDATES, STAC, VERIFIERS, claim
 from eve_gym.ops.aggregation import aggregate
 from eve_gym.seeding import reseed_all
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, aclose_clients
-from eve_gym.wrappers._util import reset_index, set_timing
+from eve_gym.wrappers._util import find_wrapper, reset_index, set_timing
+from eve_gym.wrappers.stac_monitor import STACMonitor
 
 __all__ = ["VerifierEnsemble", "intervention_log"]
 
@@ -26,7 +27,7 @@ class VerifierEnsemble(gym.Wrapper):
 
     Inputs (camera images rendered on demand, camera parameters, decoded candidate paths, the
     primitive mapper, privileged state for an oracle) come from ``context_fn(env, env_idx, info)``,
-    normally :meth:`eve_gym.tasks.TaskAdapter.verifier_input`; images are rendered only at
+    normally :func:`eve_gym.verifiers.inputs.make_context_fn`'s; images are rendered only at
     interventions. All (env, verifier) calls of one replan run concurrently in one event loop, so an
     ensemble costs its slowest verifier, not the sum. The answers are blended by
     :func:`eve_gym.ops.aggregation.aggregate` with per-verifier ``weights``; if every verifier
@@ -77,6 +78,7 @@ class VerifierEnsemble(gym.Wrapper):
         v0.1.0: an answer that is not a VerifierOutput, or not (H, A), is that verifier's abstention.
         v0.1.0: ``intervention_log`` (phase, choices, reference-to-nominal distance per intervention).
         v0.1.0: ``reset(seed=...)`` re-seeds every verifier that has ``reseed`` (eve_gym.seeding).
+        v0.2.0: the STACMonitor inside is found by type; input-build errors are kept apart from the inputs.
     """
 
     def __init__(self, env: gym.Env, verifiers: Sequence, *, context_fn: Callable,
@@ -94,7 +96,7 @@ class VerifierEnsemble(gym.Wrapper):
             raise ValueError(f"`weights` has no entry for {missing}; got {sorted(weights)}")
         if timeout_s <= 0:
             raise ValueError(f"`timeout_s` must be > 0, got {timeout_s}")
-        if not env.has_wrapper_attr("threshold"):
+        if find_wrapper(env, STACMonitor) is None:
             raise TypeError("VerifierEnsemble must wrap a stack that contains STACMonitor (it reads "
                             "info['eve']['stac']['triggered'])")
         super().__init__(env)
@@ -197,13 +199,14 @@ class VerifierEnsemble(gym.Wrapper):
     def _run_all(self, envs: list[int], info: dict) -> dict[int, list[VerifierOutput]]:
         shape = tuple(info["eve"][CANDIDATES]["chunks"].shape[2:])
         inputs: dict[int, VerifierInput | None] = {}
+        errors: dict[int, str] = {}  # env -> why its input could not be built
         for env_i in envs:
             try:
                 inputs[env_i] = self.context_fn(self.env.unwrapped, env_i, info)
             except Exception as e:  # noqa: BLE001 - a broken context must not end the evaluation
                 logger.exception("building the verifier input for env %d failed", env_i)
                 inputs[env_i] = None
-                inputs[f"err{env_i}"] = f"{type(e).__name__}: {e}"  # type: ignore[index]
+                errors[env_i] = f"{type(e).__name__}: {e}"
         self._last_inputs = inputs
 
         async def one(v, inp: VerifierInput | None, err: str | None) -> VerifierOutput:
@@ -223,7 +226,7 @@ class VerifierEnsemble(gym.Wrapper):
         async def run() -> list[list[VerifierOutput]]:
             try:
                 return list(await asyncio.gather(*[
-                    asyncio.gather(*[one(v, inputs[e], inputs.get(f"err{e}")) for v in self.verifiers])
+                    asyncio.gather(*[one(v, inputs[e], errors.get(e)) for v in self.verifiers])
                     for e in envs]))
             finally:
                 await aclose_clients(self.verifiers)

@@ -63,7 +63,7 @@ def test_frontier_preset_has_the_controls_and_the_budget_sweeps():
 def test_alg1_is_the_papers_per_step_calibrated_ensemble_with_every_field_pinned():
     a = ARMS["alg1"]
     assert (a.verifiers, a.weights, a.incorporation, a.guidance_scale, a.guidance_steps) == (
-        ("pivot", "primitive"), (0.3, 0.7), "guided", 2.0, 6)
+        ("pivot", "primitive"), {"pivot": 0.3, "primitive": 0.7}, "guided", 2.0, 6)
     assert (a.triggers, a.mode, a.threshold_scale, a.num_paths, a.oracle_error_rate) == (
         ("stac",), "per_step", 1.0, 5, 0.0)
 

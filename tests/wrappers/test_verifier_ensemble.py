@@ -212,6 +212,19 @@ def test_verifier_ensemble_without_stac_monitor_fails_at_construction():
         VerifierEnsemble(env, [FakeVerifier("a")], context_fn=context)
 
 
+def test_verifier_ensemble_finds_the_stac_monitor_by_type_not_by_an_attribute_name():
+    import gymnasium as gym
+
+    class Thresholded(gym.Wrapper):  # has the attribute STACMonitor has, is not one
+        threshold = 0.0
+
+    env = CandidateSampling(ChunkExecution(FakeChunkEnv(), chunk_size=H, n_action_steps=N_ACT),
+                            ScriptedPolicy(chunk_size=H, n_action_steps=N_ACT), num_candidates=K)
+    with pytest.raises(TypeError, match="contains STACMonitor"):
+        VerifierEnsemble(Thresholded(env), [FakeVerifier("a")], context_fn=context)
+    VerifierEnsemble(gym.Wrapper(make([FakeVerifier("a")]).env), [FakeVerifier("b")], context_fn=context)
+
+
 @pytest.mark.parametrize(
     ("verifiers", "kwargs", "match"),
     [
