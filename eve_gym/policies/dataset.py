@@ -49,6 +49,23 @@ def _episode_windows(obs: np.ndarray, act: np.ndarray, n_obs: int, horizon: int,
     return np.stack(o_list), np.stack(a_list)
 
 
+def successful_episodes(files, num_demos: int | None = None):
+    """Yields the h5 group of each successful episode of ``files`` (ManiSkill trajectory files), in
+    file order then ``traj_<i>`` order, at most ``num_demos`` of them (None: all); the files stay open
+    while their groups are read."""
+    n = 0
+    for f in files:
+        with h5py.File(f, "r") as h5:
+            for key in sorted(h5.keys(), key=lambda k: int(k.split("_")[-1])):
+                if num_demos is not None and n >= num_demos:
+                    return
+                g = h5[key]
+                if "success" in g and not bool(np.asarray(g["success"])[-1]):
+                    continue
+                yield g
+                n += 1
+
+
 def load_demos(files: list[str | Path], *, n_obs_steps: int, chunk_size: int, num_demos: int | None = None,
                is_grasped_index: int | None = None, gripper_index: int | None = -1) -> DemoDataset:
     """Loads successful demos from ManiSkill trajectory files into training windows.
@@ -63,22 +80,15 @@ def load_demos(files: list[str | Path], *, n_obs_steps: int, chunk_size: int, nu
         gripper_index: action dim of the gripper (for end padding), None if none.
     """
     obs_all, act_all, n = [], [], 0
-    for f in files:
-        with h5py.File(f, "r") as h5:
-            for key in sorted(h5.keys(), key=lambda k: int(k.split("_")[-1])):
-                if num_demos is not None and n >= num_demos:
-                    break
-                g = h5[key]
-                if "success" in g and not bool(np.asarray(g["success"])[-1]):
-                    continue
-                obs = np.asarray(g["obs"], dtype=np.float32)
-                act = np.asarray(g["actions"], dtype=np.float32)
-                if is_grasped_index is not None and obs.shape[0] > 1:
-                    obs[0, is_grasped_index] = obs[1, is_grasped_index]
-                o, a = _episode_windows(obs[:-1], act, n_obs_steps, chunk_size, gripper_index)
-                obs_all.append(o)
-                act_all.append(a)
-                n += 1
+    for g in successful_episodes(files, num_demos):
+        obs = np.asarray(g["obs"], dtype=np.float32)
+        act = np.asarray(g["actions"], dtype=np.float32)
+        if is_grasped_index is not None and obs.shape[0] > 1:
+            obs[0, is_grasped_index] = obs[1, is_grasped_index]
+        o, a = _episode_windows(obs[:-1], act, n_obs_steps, chunk_size, gripper_index)
+        obs_all.append(o)
+        act_all.append(a)
+        n += 1
     if n == 0:
         raise ValueError(f"no successful demos in {[str(f) for f in files]}")
     logger.info("loaded %d demos, %d windows", n, sum(len(o) for o in obs_all))

@@ -259,28 +259,19 @@ def load_pixel_demos(files, *, n_obs_steps: int, chunk_size: int, camera: str = 
 
     Returns ``(DemoDataset, PixelLayout)``; windows as :func:`eve_gym.policies.dataset.load_demos`.
     """
-    import h5py
-
-    from eve_gym.policies.dataset import DemoDataset, _episode_windows
+    from eve_gym.policies.dataset import DemoDataset, _episode_windows, successful_episodes
 
     obs_all, act_all, n, layout = [], [], 0, None
-    for f in files:
-        with h5py.File(f, "r") as h5:
-            for key in sorted(h5.keys(), key=lambda k: int(k.split("_")[-1])):
-                if num_demos is not None and n >= num_demos:
-                    break
-                g = h5[key]
-                if "success" in g and not bool(np.asarray(g["success"])[-1]):
-                    continue
-                rgb = np.asarray(g[f"obs/sensor_data/{camera}/rgb"])
-                prop = np.concatenate([np.asarray(g[f"obs/{k}"], np.float32) for k in PROPRIO_KEYS], axis=1)
-                layout = layout or PixelLayout(prop.shape[1], tuple(rgb.shape[1:]), camera)
-                flat = np.concatenate([prop, rgb.reshape(rgb.shape[0], -1).astype(np.float32)], axis=1)
-                o, a = _episode_windows(flat[:-1], np.asarray(g["actions"], np.float32), n_obs_steps, chunk_size,
-                                        gripper_index)
-                obs_all.append(o)
-                act_all.append(a)
-                n += 1
+    for g in successful_episodes(files, num_demos):
+        rgb = np.asarray(g[f"obs/sensor_data/{camera}/rgb"])
+        prop = np.concatenate([np.asarray(g[f"obs/{k}"], np.float32) for k in PROPRIO_KEYS], axis=1)
+        layout = layout or PixelLayout(prop.shape[1], tuple(rgb.shape[1:]), camera)
+        flat = np.concatenate([prop, rgb.reshape(rgb.shape[0], -1).astype(np.float32)], axis=1)
+        o, a = _episode_windows(flat[:-1], np.asarray(g["actions"], np.float32), n_obs_steps, chunk_size,
+                                gripper_index)
+        obs_all.append(o)
+        act_all.append(a)
+        n += 1
     if n == 0:
         raise ValueError(f"no successful rgb demos in {[str(f) for f in files]}")
     data = DemoDataset(torch.from_numpy(np.concatenate(obs_all)), torch.from_numpy(np.concatenate(act_all)), n)
