@@ -202,6 +202,23 @@ def _check_resume_matches(meta: dict, expect: dict, path: Path) -> None:
         raise ResumeError(f"{path} was written for another model ({detail}); use another --out or delete it")
 
 
+def gripper_index(env, space) -> int | None:
+    """The gripper's action dim from the agent's controller layout (ManiSkill's combined controller: arm,
+    gripper, body, base in order); -1 when it is the last dim (the Panda), None when there is no gripper.
+
+    Fetch's pd_joint_delta_pos is arm 7, gripper 1, body 3, base 2: index 7 (the last dim is the base's yaw).
+    """
+    ctrls = getattr(getattr(env.unwrapped.agent, "controller", None), "controllers", None)
+    if not ctrls:
+        return -1
+    offset = 0
+    for name, c in ctrls.items():
+        if "gripper" in name:
+            return -1 if offset == space.shape[0] - 1 else offset
+        offset += math.prod(c.single_action_space.shape)
+    return None
+
+
 def _env_facts(cfg: TrainConfig) -> dict:
     from eve_gym.envs import make_env, state_layout
 
@@ -210,11 +227,12 @@ def _env_facts(cfg: TrainConfig) -> dict:
     layout = state_layout(env)
     space = env.unwrapped.single_action_space
     raw_dim = sum(s.stop - s.start for s in layout.values())
+    grip = gripper_index(env, space)
     env.close()
     drop = set(range(layout["agent/qvel"].start, layout["agent/qvel"].stop)) if cfg.drop_qvel else set()
     grasp = layout.get("extra/is_grasped")
     return {"obs_dim_raw": raw_dim, "obs_keep": [i for i in range(raw_dim) if i not in drop],
-            "is_grasped_index": grasp.start if grasp else None,
+            "is_grasped_index": grasp.start if grasp else None, "gripper_index": grip,
             "action_low": [float(x) for x in space.low], "action_high": [float(x) for x in space.high]}
 
 
@@ -229,7 +247,7 @@ def _build(cfg: TrainConfig, facts: dict, data):
                         action_high=facts["action_high"], n_obs_steps=cfg.n_obs_steps,
                         chunk_size=cfg.chunk_size, n_action_steps=cfg.n_action_steps,
                         down_dims=list(cfg.down_dims), num_inference_steps=cfg.num_inference_steps,
-                        gripper_index=-1)
+                        gripper_index=facts.get("gripper_index", -1))
     keep = torch.tensor(pcfg.obs_keep)
     obs_n = MinMaxNormalizer.fit(data.obs[:, -1][:, keep], min_range=pcfg.obs_min_range)
     act_n = MinMaxNormalizer.fit(data.actions.reshape(-1, pcfg.action_dim), min_range=pcfg.action_min_range)
@@ -256,7 +274,7 @@ def train(cfg: TrainConfig) -> Path:
                                 f"run `eve-demos --env {cfg.env_id} --control-mode {cfg.control_mode}`")
     facts = _env_facts(cfg)
     data = load_demos(files, n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size, num_demos=cfg.num_demos,
-                      is_grasped_index=facts["is_grasped_index"])
+                      is_grasped_index=facts["is_grasped_index"], gripper_index=facts["gripper_index"])
     torch.manual_seed(cfg.seed)
     model = _build(cfg, facts, data)
     opt = torch.optim.AdamW(model.net.parameters(), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)
