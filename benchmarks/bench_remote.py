@@ -53,7 +53,7 @@ class Zero:
         return torch.zeros(obs.shape[0], k, meta.chunk_size, meta.action_dim)
     def guided_sample(self, obs, ref, *, guidance_scale, guidance_steps=None, mask=None, generator=None, noise=None):
         b = obs.shape[0]
-        return GuidedSampleOutput(torch.zeros_like(ref), torch.zeros(b), torch.zeros(b))
+        return GuidedSampleOutput(torch.zeros_like(ref), torch.zeros(b))
 server = PolicyServer(Zero(), name="zero").start()
 print(f"eve-serve-policy: serving zero on {server.url}", flush=True)
 threading.Event().wait()

@@ -51,15 +51,17 @@ def pairwise_mean(x: np.ndarray) -> float:
 
 def guided_ratios(policy, hist, reference: np.ndarray, scales, steps, generator) -> dict:
     """``guided_w<w>``: distance of a guided re-sample to ``reference`` (H, A) over the unguided one's."""
+    from eve_gym.ops.incorporation import masked_rms
+
     z = torch.as_tensor(reference, dtype=torch.float32)[None]
     m = policy.metadata
     noise = torch.randn((1, m.chunk_size, m.action_dim), generator=generator)
     base = policy.guided_sample(hist, z, guidance_scale=0.0, guidance_steps=steps, noise=noise)
-    d0 = float(base.ref_distance[0])
+    d0 = float(masked_rms(base.actions, z)[0])
     out = {"guided_d0": d0}
     for w in scales:
         g = policy.guided_sample(hist, z, guidance_scale=float(w), guidance_steps=steps, noise=noise)
-        out[f"guided_w{w:g}"] = float(g.ref_distance[0]) / max(d0, 1e-9)
+        out[f"guided_w{w:g}"] = float(masked_rms(g.actions, z)[0]) / max(d0, 1e-9)
     return out
 
 

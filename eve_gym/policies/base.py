@@ -48,12 +48,13 @@ class GuidedSampleOutput:
         actions: (B, H, A) float32, the guided chunk in env action units (not clipped).
         max_abs: (B,) float32, largest |value| of the guided sample in normalised units; values far
             above 1 mean guidance diverged (silent once the env clips actions).
-        ref_distance: (B,) float32, RMS distance to the reference over the guided entries, in env units.
+
+    The distance to the reference is measured where it is used (``GuidedIncorporation``,
+    ``eve_gym.ops.incorporation.masked_rms``), for every incorporation method alike.
     """
 
     actions: torch.Tensor
     max_abs: torch.Tensor
-    ref_distance: torch.Tensor
 
 
 @runtime_checkable

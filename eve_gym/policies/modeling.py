@@ -277,11 +277,7 @@ class GenerativeChunkPolicy(nn.Module):
         guidance = Guidance(reference=z, scale=guidance_scale, steps=guidance_steps, mask=m)
         x = self._integrate(self.encode_obs(obs_history), x, guidance, generator)
         actions = self.action_normalizer.unnormalize(x)
-        if m is None:
-            dist = (actions - reference).pow(2).mean(dim=(1, 2)).sqrt()
-        else:
-            dist = ((actions - reference).pow(2) * m).sum(dim=(1, 2)).div(m.sum(dim=(1, 2)).clamp_min(1)).sqrt()
-        return GuidedSampleOutput(actions=actions, max_abs=x.abs().amax(dim=(1, 2)), ref_distance=dist)
+        return GuidedSampleOutput(actions=actions, max_abs=x.abs().amax(dim=(1, 2)))
 
     def _integrate(self, cond, x, guidance, generator, stochastic=None):  # pragma: no cover - abstract
         raise NotImplementedError

@@ -175,8 +175,7 @@ class RemoteChunkPolicy:
         reply = self._call(req, generator)
         dev = obs_history.device
         return GuidedSampleOutput(actions=self._actions(reply, (b, h, a)).to(dev),
-                                  max_abs=self._actions(reply, (b,), wire.MAX_ABS).to(dev),
-                                  ref_distance=self._actions(reply, (b,), wire.REF_DISTANCE).to(dev))
+                                  max_abs=self._actions(reply, (b,), wire.MAX_ABS).to(dev))
 
     def _sample_by_infer(self, hist: np.ndarray, k: int, generator: torch.Generator | None) -> torch.Tensor:
         shape = (self.metadata.chunk_size, self.metadata.action_dim)

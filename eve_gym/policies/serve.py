@@ -152,7 +152,6 @@ class PolicyServer:
                                             generator=generator, noise=noise)
             reply[wire.ACTIONS] = _np(out.actions)
             reply[wire.MAX_ABS] = _np(out.max_abs)
-            reply[wire.REF_DISTANCE] = _np(out.ref_distance)
         if wire.GENERATOR_STATE in req:
             reply[wire.GENERATOR_STATE] = generator.get_state().numpy()
         return reply

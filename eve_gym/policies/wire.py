@@ -21,7 +21,7 @@ __all__ = [
     "META_PROTOCOL", "META_SERVER_ID", "META_POLICY", "META_METADATA", "META_METHODS", "META_RNG",
     "META_CALIBRATION", "META_CARD",
     "OBS_STATE", "METHOD", "NUM_SAMPLES", "REFERENCE", "MASK", "GUIDANCE_SCALE", "GUIDANCE_STEPS",
-    "GENERATOR_STATE", "SEED", "NOISE", "ACTIONS", "MAX_ABS", "REF_DISTANCE", "SERVER_TIMING",
+    "GENERATOR_STATE", "SEED", "NOISE", "ACTIONS", "MAX_ABS", "SERVER_TIMING",
     "RNG_GENERATOR_STATE", "RNG_SEED",
 ]
 
@@ -53,7 +53,6 @@ NOISE = "eve/noise"                     # float32 initial noise: (B, K, H, A) "s
 # -- reply map
 ACTIONS = "actions"                     # float32: (H, A) plain infer, (B, K, H, A) sample, (B, H, A) guided
 MAX_ABS = "eve/max_abs"                 # float32 (B,) guided sample's largest |value| in normalised units
-REF_DISTANCE = "eve/ref_distance"       # float32 (B,) RMS distance to the reference (env units)
 SERVER_TIMING = "server_timing"         # map {"infer_ms": float}, as openpi's server
 # GENERATOR_STATE is echoed in the reply: the generator's state after the request.
 

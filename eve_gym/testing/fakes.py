@@ -91,5 +91,4 @@ class ScriptedPolicy:
         frac = guidance_scale / (1.0 + guidance_scale)
         mk = torch.ones_like(x) if mask is None else mask.to(x.dtype)
         out = x + frac * mk * (reference - x)
-        dist = ((out - reference).pow(2) * mk).sum((1, 2)).div(mk.sum((1, 2)).clamp_min(1)).sqrt()
-        return GuidedSampleOutput(actions=out, max_abs=out.abs().amax((1, 2)), ref_distance=dist)
+        return GuidedSampleOutput(actions=out, max_abs=out.abs().amax((1, 2)))

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from eve_gym.ops.incorporation import masked_rms
 from eve_gym.policies import factory
 from eve_gym.policies.configuration import PolicyConfig
 from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
@@ -217,8 +218,9 @@ def test_shipped_checkpoint_guidance_converges_up_to_five(name, guidance_steps):
     z = torch.clamp(nominal + 0.3, torch.tensor(cfg.action_low), torch.tensor(cfg.action_high))
     noise = torch.randn(4, cfg.chunk_size, cfg.action_dim, generator=torch.Generator().manual_seed(1))
     dists = [
-        policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps, noise=noise)
-        .ref_distance.mean()
+        masked_rms(policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps,
+                                        noise=noise).actions, z)
+        .mean()
         .item()
         for w in (0.0, 1.0, 2.0, 5.0)
     ]

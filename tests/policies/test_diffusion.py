@@ -10,6 +10,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from eve_gym.ops.incorporation import masked_rms
 from eve_gym.policies.base import GuidedSampleOutput
 from eve_gym.policies.configuration import PolicyConfig
 from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
@@ -119,9 +120,7 @@ def test_guided_sample_shapes_and_dtypes(scheduler):
     out = make_policy(scheduler).guided_sample(obs, z, guidance_scale=2.0, guidance_steps=6, generator=gen())
     assert isinstance(out, GuidedSampleOutput)
     assert out.actions.shape == (3, H, A) and out.actions.dtype == torch.float32
-    for leaf in (out.max_abs, out.ref_distance):
-        assert leaf.shape == (3,) and leaf.dtype == torch.float32
-    torch.testing.assert_close(out.ref_distance, (out.actions - z).pow(2).mean(dim=(1, 2)).sqrt())
+    assert out.max_abs.shape == (3,) and out.max_abs.dtype == torch.float32
 
 
 def test_guided_sample_generator_replays_exactly():
@@ -173,7 +172,6 @@ def test_guided_no_guided_steps_or_all_false_mask_is_unguided_bitwise(scheduler)
     )
     assert torch.equal(zero_steps.actions, unguided)
     assert torch.equal(no_mask.actions, unguided)
-    assert torch.equal(no_mask.ref_distance, torch.zeros(4))
 
 
 # Stable range, measured (mean RMS distance to z over 8 envs; unguided = 7.75, these random weights
@@ -190,8 +188,9 @@ STABLE_SCALES = [0.0, 0.5, 1.0, 2.0, 3.0, 5.0]
 def test_guided_ddim_distance_shrinks_as_scale_grows(guidance_steps):
     policy, (obs, z, noise) = make_policy(), inputs()
     dists = [
-        policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps, noise=noise)
-        .ref_distance.mean()
+        masked_rms(policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps,
+                                        noise=noise).actions, z)
+        .mean()
         .item()
         for w in STABLE_SCALES
     ]
@@ -204,8 +203,8 @@ def test_guided_ddpm_distance_shrinks_as_scale_grows():
     2 0.34, 5 0.105; it diverges sooner than DDIM (w = 10: 62, farther than unguided)."""
     policy, (obs, z, _) = make_policy("ddpm"), inputs()
     dists = [
-        policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=6, generator=gen())
-        .ref_distance.mean()
+        masked_rms(policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=6, generator=gen()).actions, z)
+        .mean()
         .item()
         for w in (0.0, 1.0, 2.0, 5.0)
     ]
@@ -216,10 +215,10 @@ def test_guided_ddim_diverges_when_all_steps_are_guided_strongly():
     """Pins the divergence documented above: guiding all 10 DDIM steps at w = 10 ends farther from z
     than the unguided sample, and w = 20 blows up (|x| ~ 1e5 in normalised units)."""
     policy, (obs, z, noise) = make_policy(), inputs()
-    unguided = policy.guided_sample(obs, z, guidance_scale=0.0, noise=noise).ref_distance.mean()
+    unguided = masked_rms(policy.guided_sample(obs, z, guidance_scale=0.0, noise=noise).actions, z).mean()
     at_10 = policy.guided_sample(obs, z, guidance_scale=10.0, noise=noise)
     at_20 = policy.guided_sample(obs, z, guidance_scale=20.0, noise=noise)
-    assert at_10.ref_distance.mean() > unguided
+    assert masked_rms(at_10.actions, z).mean() > unguided
     assert at_20.max_abs.max() > 1e3
 
 
@@ -228,10 +227,8 @@ def test_guided_mask_distance_counts_masked_entries_only():
     mask = torch.zeros(3, H, A, dtype=torch.bool)
     mask[:, :, 0] = True
     out = policy.guided_sample(obs, z, guidance_scale=3.0, guidance_steps=6, mask=mask, noise=noise)
-    expected = (out.actions - z)[:, :, 0].pow(2).mean(dim=1).sqrt()
-    torch.testing.assert_close(out.ref_distance, expected)
     unguided = policy.guided_sample(obs, z, guidance_scale=0.0, mask=mask, noise=noise)
-    assert (out.ref_distance < unguided.ref_distance).all()
+    assert (masked_rms(out.actions, z, mask) < masked_rms(unguided.actions, z, mask)).all()
 
 
 @pytest.mark.parametrize(

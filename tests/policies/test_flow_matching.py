@@ -10,6 +10,7 @@ import pytest
 import torch
 from torch import nn
 
+from eve_gym.ops.incorporation import masked_rms
 from eve_gym.policies.configuration import PolicyConfig
 from eve_gym.policies.flow_matching.modeling_flow_matching import TIME_SCALE, FlowMatchingPolicy
 
@@ -104,7 +105,7 @@ def test_guided_velocity_pulls_constant_flow_to_reference():
     policy.net = ConstantVelocity(0.0)
     _, z, noise = inputs(2)
     out = policy.guided_sample(torch.zeros(2, N_OBS, D_RAW), z, guidance_scale=5.0, noise=noise)
-    assert (out.ref_distance < 0.1 * (noise - z).pow(2).mean(dim=(1, 2)).sqrt()).all()
+    assert (masked_rms(out.actions, z) < 0.1 * (noise - z).pow(2).mean(dim=(1, 2)).sqrt()).all()
 
 
 # --------------------------------------------------------------------------------------------
@@ -117,7 +118,7 @@ def test_guided_sample_shapes_and_dtypes(mode):
     obs, z, _ = inputs(3)
     out = make_policy(mode).guided_sample(obs, z, guidance_scale=1.0, guidance_steps=6, generator=gen())
     assert out.actions.shape == (3, H, A) and out.actions.dtype == torch.float32
-    assert out.max_abs.shape == (3,) and out.ref_distance.shape == (3,)
+    assert out.max_abs.shape == (3,)
 
 
 # NOTE: RTC's vector-Jacobian product through these random weights amplifies float32 roundoff (the
@@ -162,8 +163,9 @@ def test_guided_modes_differ():
 def test_guided_eve_distance_shrinks_as_scale_grows(guidance_steps):
     policy, (obs, z, noise) = make_policy("eve"), inputs()
     dists = [
-        policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps, noise=noise)
-        .ref_distance.mean()
+        masked_rms(policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps,
+                                        noise=noise).actions, z)
+        .mean()
         .item()
         for w in (0.0, 0.5, 1.0, 2.0, 5.0, 10.0)
     ]
@@ -178,8 +180,9 @@ def test_guided_eve_distance_shrinks_as_scale_grows(guidance_steps):
 def test_guided_rtc_pulls_toward_reference(guidance_steps):
     policy, (obs, z, noise) = make_policy("rtc"), inputs()
     dists = [
-        policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps, noise=noise)
-        .ref_distance.mean()
+        masked_rms(policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps,
+                                        noise=noise).actions, z)
+        .mean()
         .item()
         for w in (0.0, 0.5, 1.0)
     ]
@@ -189,8 +192,8 @@ def test_guided_rtc_pulls_toward_reference(guidance_steps):
 
 def test_guided_rtc_diverges_at_large_scale():
     policy, (obs, z, noise) = make_policy("rtc"), inputs()
-    unguided = policy.guided_sample(obs, z, guidance_scale=0.0, noise=noise).ref_distance.mean()
-    assert policy.guided_sample(obs, z, guidance_scale=8.0, noise=noise).ref_distance.mean() > 10 * unguided
+    unguided = masked_rms(policy.guided_sample(obs, z, guidance_scale=0.0, noise=noise).actions, z).mean()
+    assert masked_rms(policy.guided_sample(obs, z, guidance_scale=8.0, noise=noise).actions, z).mean() > 10 * unguided
 
 
 @pytest.mark.parametrize(("mode", "scale"), [("eve", 5.0), ("rtc", 1.0)])
@@ -200,9 +203,7 @@ def test_guided_mask_pulls_masked_entries(mode, scale):
     mask[:, :8] = True
     guided = policy.guided_sample(obs, z, guidance_scale=scale, mask=mask, noise=noise)
     unguided = policy.guided_sample(obs, z, guidance_scale=0.0, mask=mask, noise=noise)
-    expected = (guided.actions - z)[:, :8].pow(2).mean(dim=(1, 2)).sqrt()
-    torch.testing.assert_close(guided.ref_distance, expected)
-    assert guided.ref_distance.mean() < 0.5 * unguided.ref_distance.mean()
+    assert masked_rms(guided.actions, z, mask).mean() < 0.5 * masked_rms(unguided.actions, z, mask).mean()
 
 
 def test_compute_loss_is_finite_scalar_and_seeded():

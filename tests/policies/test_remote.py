@@ -192,7 +192,7 @@ def test_remote_candidates_and_guided_samples_equal_in_process(served, local):
         kw = dict(guidance_scale=2.0, guidance_steps=4, mask=mask)
         got = remote.guided_sample(hist, ref, generator=g_remote, **kw)
         want = local.guided_sample(hist, ref, generator=g_local, **kw)
-        for name in ("actions", "max_abs", "ref_distance"):
+        for name in ("actions", "max_abs"):
             torch.testing.assert_close(getattr(got, name), getattr(want, name), rtol=0, atol=0)
         assert not torch.equal(got.actions, local.guided_sample(hist, ref, generator=torch.Generator().manual_seed(9),
                                                                 guidance_scale=0.0).actions)
