@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -32,6 +32,10 @@ from eve_gym.ops.fetch_decoder import fetch_context_parts, is_fetch
 from eve_gym.ops.panda import JOINT_DELTA_POS_GAIN, PandaKinematics
 from eve_gym.ops.path_decoder import make_path_decoder
 from eve_gym.verifiers.base import CONTEXT_SUFFIX, VerifierInput
+
+if TYPE_CHECKING:
+    from eve_gym.policies.base import ChunkPolicy
+    from eve_gym.tasks.adapters import TaskAdapter
 
 __all__ = ["CONTEXT_SUFFIX", "PRIMITIVE_REACH_M", "ContextFn", "build_verifier_input", "candidates_input",
            "frame_view", "make_context_fn", "primitive_mapper_factory", "render_view"]
@@ -60,7 +64,7 @@ def _chunk_meta(meta, task, b: int, step: int | None) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- primitive mapping
-def primitive_mapper_factory(policy, kinematics: PandaKinematics | None = None):
+def primitive_mapper_factory(policy: ChunkPolicy, kinematics: PandaKinematics | None = None):
     """Returns ``factory(qpos, base_pose) -> mapper(displacement, gripper_cmd, H) -> (traj, mask)``.
 
     The displacement is spread over the rows that will be executed next,
@@ -90,7 +94,7 @@ def primitive_mapper_factory(policy, kinematics: PandaKinematics | None = None):
 
 
 # ---------------------------------------------------------------------- the context function
-def make_context_fn(policy, task) -> ContextFn:
+def make_context_fn(policy: ChunkPolicy, task) -> ContextFn:
     """``context_fn(unwrapped_env, env_idx, info, step=None) -> VerifierInput`` for ``task`` and ``policy``.
 
     Builds the path decoder (calibrated gain; Panda FK for joint control) and the primitive mapper
@@ -119,7 +123,7 @@ def make_context_fn(policy, task) -> ContextFn:
     return context_fn
 
 
-def candidates_input(task, policy, b: int, info: dict, *, step: int | None = None) -> VerifierInput:
+def candidates_input(task, policy: ChunkPolicy, b: int, info: dict, *, step: int | None = None) -> VerifierInput:
     """The input of a task without a camera: the candidates and the chunk bookkeeping (no images)."""
     meta = policy.metadata
     return VerifierInput(
@@ -129,7 +133,7 @@ def candidates_input(task, policy, b: int, info: dict, *, step: int | None = Non
         meta=_chunk_meta(meta, task, b, step))
 
 
-def build_verifier_input(task, env, b: int, info: dict, *, policy, decoder, mapper_factory,
+def build_verifier_input(task: TaskAdapter, env, b: int, info: dict, *, policy: ChunkPolicy, decoder, mapper_factory,
                          step: int | None = None) -> VerifierInput:
     """Everything a verifier may use about env ``b`` now; renders the camera on demand.
 
