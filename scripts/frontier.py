@@ -115,7 +115,7 @@ def frontier(data: dict[str, dict[str, dict[int, dict]]], *, base: str = "base",
                 r["matched_random"] = m["arm"]
                 r["vs_random"] = _paired(arms[r["arm"]], arms[m["arm"]])
                 same = [x for x in randoms if kind(x["arm"]) == kind(r["arm"])]
-                if same and kind(r["arm"]) is not None:  # the control of the same kind (verifiers, hold), closest in calls
+                if same and kind(r["arm"]) is not None:  # same kind (verifiers, hold), closest in calls
                     m = min(same, key=lambda x: abs(x["calls_per_ep"] - r["calls_per_ep"]))
                     r["kind_random"] = m["arm"]
                     r["vs_kind_random"] = _paired(arms[r["arm"]], arms[m["arm"]])
