@@ -90,33 +90,55 @@ def generate_fetch_demos(env_id: str, num: int, out: str | Path = "demos", *, se
         RuntimeError: If fewer than ``num`` episodes succeed within ``max_tries`` seeds
             (default ``3 * num``); the successful ones are still saved.
     """
-    import gymnasium as gym
-    from mani_skill.utils.wrappers.record import RecordEpisode
-
     import eve_gym.tasks.fetch_home  # noqa: F401  (registers the Fetch envs)
     from eve_gym.tasks.fetch_expert import FetchExpert
 
+    def episode(env, seed: int) -> bool:
+        env.reset(seed=seed)
+        expert = FetchExpert(env)
+        succeeded = False
+        for _ in range(getattr(env.spec, "max_episode_steps", None) or 200):
+            *_, info = env.step(expert.act())
+            succeeded |= bool(info["success"][0])
+        return succeeded
+
+    return record_scripted_demos(env_id, out, episode, num=num, obs_mode="state", control_mode="pd_joint_delta_pos",
+                                 source_desc="eve_gym.tasks.fetch_expert.FetchExpert", seed_offset=seed_offset,
+                                 max_tries=max_tries)
+
+
+def record_scripted_demos(env_id: str, out, episode, *, num: int, obs_mode: str, control_mode: str,
+                          source_desc: str, seed_offset: int = 0, max_tries: int | None = None,
+                          max_episode_steps: int | None = None) -> Path:
+    """Records ``num`` successful episodes of a scripted expert through ManiSkill's ``RecordEpisode``.
+
+    ``episode(env, seed) -> bool`` runs one episode from ``env.reset(seed=seed)`` and says whether it
+    succeeded; only successful ones are saved, to
+    ``<out>/<env_id>/motionplanning/trajectory.<obs_mode>.<control_mode>.physx_cpu.h5`` (where
+    :func:`demo_files` looks). Seeds ``seed_offset, seed_offset + 1, ...``; an existing file is kept.
+
+    Raises:
+        RuntimeError: If fewer than ``num`` episodes succeed within ``max_tries`` seeds
+            (default ``3 * num``); the successful ones are still saved.
+    """
+    import gymnasium as gym
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
     folder = Path(out) / env_id / "motionplanning"
-    name = "trajectory.state.pd_joint_delta_pos.physx_cpu"
+    name = f"trajectory.{obs_mode}.{control_mode}.physx_cpu"
     path = folder / f"{name}.h5"
     if path.exists():
         return path
-    env = gym.make(env_id, obs_mode="state", control_mode="pd_joint_delta_pos", sim_backend="cpu",
-                   render_backend="cpu")
+    env = gym.make(env_id, obs_mode=obs_mode, control_mode=control_mode, sim_backend="cpu", render_backend="cpu",
+                   **({"max_episode_steps": max_episode_steps} if max_episode_steps else {}))
     env = RecordEpisode(env, str(folder), save_trajectory=True, trajectory_name=name, save_video=False,
-                        save_on_reset=False, record_reward=True, source_type="scripted",
-                        source_desc="eve_gym.tasks.fetch_expert.FetchExpert")
+                        save_on_reset=False, record_reward=True, source_type="scripted", source_desc=source_desc)
     kept, tries = 0, 0
     max_tries = 3 * num if max_tries is None else int(max_tries)
     try:
         while kept < num and tries < max_tries:
-            env.reset(seed=seed_offset + tries)
+            succeeded = bool(episode(env, seed_offset + tries))
             tries += 1
-            expert = FetchExpert(env)
-            succeeded = False
-            for _ in range(getattr(env.spec, "max_episode_steps", None) or 200):
-                *_, info = env.step(expert.act())
-                succeeded |= bool(info["success"][0])
             env.flush_trajectory(save=succeeded)
             kept += succeeded
             logger.info("%s seed %d: success=%s (%d/%d kept)", env_id, seed_offset + tries - 1, succeeded, kept, num)

@@ -717,40 +717,14 @@ def generate_simpler_demos(env_id: str, num: int, out="demos", *, obs_mode: str 
         RuntimeError: fewer than ``num`` successes within ``max_tries`` seeds (default 3 num); the
             successful ones are still saved.
     """
-    import logging
-    from pathlib import Path
+    from eve_gym.policies.demos import record_scripted_demos
 
-    import gymnasium as gym
-    from mani_skill.utils.wrappers.record import RecordEpisode
-
-    log = logging.getLogger(__name__)
     if env_id not in _CLASSES:
         raise KeyError(f"{env_id!r} is not a SimplerEnv-style task; known: {sorted(_CLASSES)}")
-    folder = Path(out) / env_id / "motionplanning"
-    name = f"trajectory.{obs_mode}.pd_ee_delta_pos.physx_cpu"
-    path = folder / f"{name}.h5"
-    if path.exists():
-        return path
-    env = gym.make(env_id, obs_mode=obs_mode, control_mode="pd_ee_delta_pos", sim_backend="cpu",
-                   render_backend="cpu", max_episode_steps=horizon)
-    env = RecordEpisode(env, str(folder), save_trajectory=True, trajectory_name=name, save_video=False,
-                        save_on_reset=False, record_reward=True, source_type="scripted",
-                        source_desc="eve_gym.tasks.simpler.expert_action")
-    kept, tries = 0, 0
-    max_tries = 3 * num if max_tries is None else int(max_tries)
-    try:
-        while kept < num and tries < max_tries:
-            res = run_expert_episode(env, seed_offset + tries, horizon)
-            tries += 1
-            env.flush_trajectory(save=res["success_once"])
-            kept += res["success_once"]
-            log.info("%s seed %d: success=%s (%d/%d kept)", env_id, seed_offset + tries - 1, res["success_once"],
-                     kept, num)
-    finally:
-        env.close()
-    if kept < num:
-        raise RuntimeError(f"only {kept}/{num} expert episodes of {env_id} succeeded in {tries} seeds ({path})")
-    return path
+    return record_scripted_demos(env_id, out, lambda env, seed: run_expert_episode(env, seed, horizon)["success_once"],
+                                 num=num, obs_mode=obs_mode, control_mode="pd_ee_delta_pos",
+                                 source_desc="eve_gym.tasks.simpler.expert_action", seed_offset=seed_offset,
+                                 max_tries=max_tries, max_episode_steps=horizon)
 
 
 # ---------------------------------------------------------------------- task adapters
