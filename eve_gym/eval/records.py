@@ -85,6 +85,7 @@ import numpy as np
 import eve_gym
 
 __all__ = [
+    "COST_FIELDS",
     "EPISODES_NAME",
     "LATENCY_FIELDS",
     "MANIFEST_NAME",
@@ -167,17 +168,10 @@ class EpisodeRecord(_EpisodeRecordBase, total=False):
 RECORD_FIELDS: tuple[str, ...] = tuple(_EpisodeRecordBase.__annotations__)
 """The required fields of an :class:`EpisodeRecord`, in schema order."""
 
-_INT_FIELDS = (
-    "episode_id",
-    "seed",
-    "length",
-    "triggers",
-    "interventions",
-    "verifier_calls",
-    "abstentions",
-    "fallbacks",
-    "diverged",
-)
+COST_FIELDS: tuple[str, ...] = ("triggers", "interventions", "verifier_calls", "abstentions", "fallbacks", "diverged")
+"""Per-episode cost counters of an :class:`EpisodeRecord` (their means per episode are a summary's ``cost``)."""
+
+_INT_FIELDS = ("episode_id", "seed", "length", *COST_FIELDS)
 _FLOAT_FIELDS = ("return", "stac_max", "stac_cum", "wall_s")
 _BOOL_FIELDS = ("success_once", "success_at_end")
 _STR_FIELDS = ("arm", "task", "subtask", "failure_label")

@@ -55,7 +55,7 @@ import numpy as np
 
 from eve_gym.eval.metrics import auroc, mcnemar_exact, percentiles, summarize_arm
 from eve_gym.eval.outcomes import ERROR_LABEL, is_success, label_is_success, label_order, outcome_label
-from eve_gym.eval.records import LATENCY_FIELDS, EpisodeRecord, RunDirectory, record_key
+from eve_gym.eval.records import COST_FIELDS, LATENCY_FIELDS, EpisodeRecord, RunDirectory, record_key
 
 __all__ = [
     "COST_FIELDS",
@@ -76,15 +76,6 @@ logger = logging.getLogger(__name__)
 MIN_POWERED_N = 75
 """Below this many episodes per arm the table warns that the comparison is under-powered."""
 
-COST_FIELDS: tuple[str, ...] = (
-    "triggers",
-    "interventions",
-    "verifier_calls",
-    "abstentions",
-    "fallbacks",
-    "diverged",
-)
-"""Per-episode counters whose means per episode go into ``cost``."""
 
 
 def _group(records: Iterable[EpisodeRecord]) -> dict[str, dict[str, dict[int, EpisodeRecord]]]:
