@@ -22,10 +22,10 @@ __all__ = ["demo_files", "generate_demos"]
 logger = logging.getLogger(__name__)
 
 
-def demo_files(out: str | Path, env_id: str, control_mode: str) -> list[Path]:
-    """The converted demo files for ``env_id`` in ``control_mode`` (replay may shard them)."""
+def demo_files(out: str | Path, env_id: str, control_mode: str, obs_mode: str = "state") -> list[Path]:
+    """The converted demo files for ``env_id`` in ``control_mode`` and ``obs_mode`` (replay may shard them)."""
     folder = Path(out) / env_id / "motionplanning"
-    return sorted(folder.glob(f"trajectory.state.{control_mode}.physx_cpu*.h5"))
+    return sorted(folder.glob(f"trajectory.{obs_mode}.{control_mode}.physx_cpu*.h5"))
 
 
 def _run(cmd: list[str]) -> None:

@@ -44,6 +44,11 @@ class TrainConfig:
     control_mode: str = "pd_ee_delta_pos"
     """Controller of the demos and of the policy (pd_ee_delta_pos trains far better than delta_pose here)."""
     policy_type: Literal["diffusion", "flow_matching"] = "diffusion"
+    obs_mode: Literal["state", "rgb"] = "state"
+    """``rgb``: a pixel-conditioned policy (``eve_gym.policies.vision``) on ``eve-demos --obs-mode rgb`` demos of a
+    SimplerEnv-style task (policy camera + proprioception), evaluated on the task's ``...Pixels-v1`` id."""
+    encoder_channels: int = 16
+    """(rgb) width of the image encoder's first conv layers (SpatialSoftmaxEncoder ``channels``)."""
     demos_dir: str = "demos"
     """Where eve-demos wrote the converted demos."""
     num_demos: int | None = None
@@ -219,6 +224,29 @@ def gripper_index(env, space) -> int | None:
     return None
 
 
+PIXEL_ENCODER = {"feature_dim": 64, "num_keypoints": 16}
+"""The image encoder of ``obs_mode="rgb"`` policies (its ``channels`` is ``TrainConfig.encoder_channels``)."""
+
+
+def eval_env_id(cfg: TrainConfig) -> str:
+    """The env a trained policy is evaluated on: the task itself, or its flat-pixel id for ``obs_mode="rgb"``."""
+    if cfg.obs_mode == "state":
+        return cfg.env_id
+    from eve_gym.tasks.simpler import SIMPLER_IDS, pixel_id
+
+    if cfg.env_id not in SIMPLER_IDS:
+        raise ValueError(f"obs_mode='rgb' trains on SimplerEnv-style tasks {list(SIMPLER_IDS)}, got {cfg.env_id!r}")
+    return pixel_id(cfg.env_id)
+
+
+def _trainable(model) -> list[torch.nn.Parameter]:
+    """The parameters the optimiser and the EMA follow: the denoiser, and the image encoder of a pixel policy."""
+    params = list(model.net.parameters())
+    if hasattr(model, "image_encoder"):
+        params += list(model.image_encoder.parameters())
+    return params
+
+
 def _env_facts(cfg: TrainConfig) -> dict:
     from eve_gym.envs import make_env, state_layout
 
@@ -236,11 +264,24 @@ def _env_facts(cfg: TrainConfig) -> dict:
             "action_low": [float(x) for x in space.low], "action_high": [float(x) for x in space.high]}
 
 
-def _build(cfg: TrainConfig, facts: dict, data):
+def _build(cfg: TrainConfig, facts: dict, data, layout=None):
     from eve_gym.policies.configuration import PolicyConfig
     from eve_gym.policies.factory import get_policy_class
     from eve_gym.policies.normalize import MinMaxNormalizer
 
+    if layout is not None:  # obs_mode="rgb": image + proprioception
+        from eve_gym.policies.vision import fit_normalizers, make_pixel_policy
+
+        obs_n, act_n = fit_normalizers(data, layout)
+        return make_pixel_policy(layout, policy_type=cfg.policy_type, env_id=eval_env_id(cfg),
+                                 control_mode=cfg.control_mode, action_dim=len(facts["action_low"]),
+                                 action_low=facts["action_low"], action_high=facts["action_high"],
+                                 n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size,
+                                 n_action_steps=cfg.n_action_steps, down_dims=list(cfg.down_dims),
+                                 num_inference_steps=cfg.num_inference_steps,
+                                 gripper_index=facts.get("gripper_index", -1),
+                                 encoder={**PIXEL_ENCODER, "channels": cfg.encoder_channels},
+                                 obs_normalizer=obs_n, action_normalizer=act_n)
     pcfg = PolicyConfig(policy_type=cfg.policy_type, env_id=cfg.env_id, control_mode=cfg.control_mode,
                         obs_dim_raw=facts["obs_dim_raw"], obs_keep=facts["obs_keep"],
                         action_dim=len(facts["action_low"]), action_low=facts["action_low"],
@@ -268,18 +309,27 @@ def train(cfg: TrainConfig) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
-    files = demo_files(cfg.demos_dir, cfg.env_id, cfg.control_mode)
+    eval_id = eval_env_id(cfg)
+    files = demo_files(cfg.demos_dir, cfg.env_id, cfg.control_mode, obs_mode=cfg.obs_mode)
     if not files:
-        raise FileNotFoundError(f"no demos for {cfg.env_id} / {cfg.control_mode} under {cfg.demos_dir}: "
-                                f"run `eve-demos --env {cfg.env_id} --control-mode {cfg.control_mode}`")
+        raise FileNotFoundError(f"no {cfg.obs_mode} demos for {cfg.env_id} / {cfg.control_mode} under "
+                                f"{cfg.demos_dir}: run `eve-demos --env {cfg.env_id} --control-mode "
+                                f"{cfg.control_mode} --obs-mode {cfg.obs_mode}`")
     facts = _env_facts(cfg)
-    data = load_demos(files, n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size, num_demos=cfg.num_demos,
-                      is_grasped_index=facts["is_grasped_index"], gripper_index=facts["gripper_index"])
+    layout = None
+    if cfg.obs_mode == "rgb":
+        from eve_gym.policies.vision import load_pixel_demos
+
+        data, layout = load_pixel_demos(files, n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size,
+                                        num_demos=cfg.num_demos, gripper_index=facts["gripper_index"])
+    else:
+        data = load_demos(files, n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size, num_demos=cfg.num_demos,
+                          is_grasped_index=facts["is_grasped_index"], gripper_index=facts["gripper_index"])
     torch.manual_seed(cfg.seed)
-    model = _build(cfg, facts, data)
-    opt = torch.optim.AdamW(model.net.parameters(), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)
+    model = _build(cfg, facts, data, layout)
+    opt = torch.optim.AdamW(_trainable(model), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)
     sched = get_cosine_schedule_with_warmup(opt, cfg.warmup_steps, cfg.iterations)
-    ema = EMAModel(model.net.parameters(), power=cfg.ema_power, use_ema_warmup=True)
+    ema = EMAModel(_trainable(model), power=cfg.ema_power, use_ema_warmup=True)
     gen = torch.Generator().manual_seed(cfg.seed)
     state = {"iteration": 0, "history": [], "best": -1.0, "wall_s": 0.0}
     facts_now = {"policy_type": cfg.policy_type, "env_id": cfg.env_id, "control_mode": cfg.control_mode,
@@ -300,7 +350,7 @@ def train(cfg: TrainConfig) -> Path:
                               f"{str(e).splitlines()[0]}") from None
         state = meta["state"]
         logger.info("resumed at iteration %d from %s", state["iteration"], out / RESUME_NAME)
-    ema_model = _build(cfg, facts, data)
+    ema_model = _build(cfg, facts, data, layout)
     t0 = time.time() - state["wall_s"]
     bar = tqdm(range(state["iteration"], cfg.iterations), initial=state["iteration"], total=cfg.iterations,
                desc=f"train {cfg.env_id} {cfg.policy_type}")
@@ -311,15 +361,15 @@ def train(cfg: TrainConfig) -> Path:
         loss.backward()
         opt.step()
         sched.step()
-        ema.step(model.net.parameters())
+        ema.step(_trainable(model))
         if it % 50 == 0:
             bar.set_postfix(loss=f"{loss.item():.4f}", best=state["best"])
         done = it + 1
         if done % cfg.eval_every == 0 or done == cfg.iterations:
             ema_model.load_state_dict(model.state_dict())
-            ema.copy_to(ema_model.net.parameters())
+            ema.copy_to(_trainable(ema_model))
             ema_model.eval()
-            res = evaluate_policy(ema_model, cfg.env_id, num_episodes=cfg.eval_episodes, seed=cfg.eval_seed,
+            res = evaluate_policy(ema_model, eval_id, num_episodes=cfg.eval_episodes, seed=cfg.eval_seed,
                                   max_episode_steps=cfg.max_episode_steps)
             state["history"].append({"iteration": done, "success_rate": res["success_rate"],
                                      "loss": float(loss.item()), "wall_s": time.time() - t0})
@@ -343,7 +393,7 @@ def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Pat
 
     best = out / "best"
     policy = load_policy(str(best))
-    res = evaluate_policy(policy, cfg.env_id, num_episodes=cfg.final_eval_episodes, seed=cfg.final_eval_seed,
+    res = evaluate_policy(policy, eval_env_id(cfg), num_episodes=cfg.final_eval_episodes, seed=cfg.final_eval_seed,
                           max_episode_steps=cfg.max_episode_steps, progress=True)
     k, n = sum(res["success_once"]), cfg.final_eval_episodes
     lo, hi = wilson_interval(k, n)
@@ -352,7 +402,7 @@ def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Pat
             "train_config": dataclasses.asdict(cfg), "seed": cfg.seed, "num_demos": num_demos,
             "iterations": cfg.iterations, "best_iteration": state.get("best_iteration"),
             "wall_time_s": round(state["wall_s"], 1), "history": state["history"],
-            "num_params": sum(p.numel() for p in policy.net.parameters()),
+            "num_params": sum(p.numel() for p in _trainable(policy)),
             "eval": {"episodes": n, "seed": cfg.final_eval_seed, "max_episode_steps": cfg.max_episode_steps,
                      "successes": k, "success_rate": k / n, "wilson95": [lo, hi],
                      "mean_length": sum(res["lengths"]) / n}}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -132,3 +134,38 @@ def test_flat_pixel_obs_carries_the_policy_camera_through_chunk_execution():
             pixels.close()
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_eve_train_trains_a_pixel_policy_on_rgb_demos_and_writes_a_pixel_card(tmp_path):
+    """``eve-train --obs-mode rgb``: rgb demos of a SimplerEnv-style task in, a pixel checkpoint out (vision.json,
+    the encoder's weights trained, not only the denoiser's), evaluated on the task's flat-pixel id."""
+    from eve_gym.policies.demos import demo_files, generate_demos
+    from eve_gym.policies.factory import load_policy
+    from eve_gym.policies.train import TrainConfig, train
+    from eve_gym.tasks.simpler import SIMPLER_IDS, pixel_id
+
+    env_id = SIMPLER_IDS[0]
+    generate_demos(env_id, 2, ["pd_ee_delta_pos"], tmp_path / "demos", obs_mode="rgb")
+    assert demo_files(tmp_path / "demos", env_id, "pd_ee_delta_pos", obs_mode="rgb")
+    assert not demo_files(tmp_path / "demos", env_id, "pd_ee_delta_pos")  # the state glob does not take rgb files
+    cfg = TrainConfig(env_id=env_id, obs_mode="rgb", demos_dir=str(tmp_path / "demos"), iterations=4, batch_size=8,
+                      warmup_steps=1, down_dims=[8, 16], encoder_channels=4, eval_every=4, eval_episodes=1,
+                      final_eval_episodes=1, max_episode_steps=8, num_threads=1, out=str(tmp_path / "run"))
+    best = train(cfg)
+    assert (best / "vision.json").is_file()
+    policy = load_policy(str(best))
+    assert policy.config.env_id == pixel_id(env_id) and hasattr(policy, "image_encoder")
+    card = json.loads((best / "card.json").read_text())
+    assert card["eval"]["episodes"] == 1 and card["num_params"] > sum(p.numel() for p in policy.net.parameters())
+    # the encoder was trained (optimiser and EMA follow it): its weights left those it starts from with this seed
+    from eve_gym.policies.train import _build, _env_facts
+    from eve_gym.policies.vision import load_pixel_demos
+
+    facts = _env_facts(cfg)
+    data, layout = load_pixel_demos(demo_files(cfg.demos_dir, env_id, cfg.control_mode, obs_mode="rgb"),
+                                    n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size)
+    torch.manual_seed(cfg.seed)
+    start = _build(cfg, facts, data, layout)
+    assert any(not torch.equal(a, b) for a, b in zip(policy.image_encoder.state_dict().values(),
+                                                      start.image_encoder.state_dict().values()))
