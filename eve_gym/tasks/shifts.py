@@ -14,8 +14,11 @@ A shift is written after the task id: ``"PickCube-v1@qpos0.2"``. Several combine
 | ``fric<f>`` | object friction coefficient (static and dynamic) set to f (default 0.3) | :class:`SceneShift` |
 | ``goal<d>`` | goal marker moved d metres in a random horizontal direction (goal-marker tasks) | :class:`SceneShift` |
 | ``cam<s>`` | verifier camera moved by N(0, s) metres per axis and turned N(0, s) radians | :class:`SceneShift` |
+| ``basexy<s>`` | Fetch base spawn noise U(-s, s) m on x and y (default 0.1) | env kwarg ``base_xy_noise`` |
+| ``baseyaw<s>`` | Fetch base spawn noise U(-s, s) rad on yaw (default 0.3) | env kwarg ``base_yaw_noise`` |
 | ``light``, ``tabletex``, ``bg``, ``distract``, ``pcam`` | SimplerEnv-style visual variants | ``visual_variants`` |
 
+``basexy`` and ``baseyaw`` apply to the Fetch subtasks only (:mod:`eve_gym.tasks.fetch_home`).
 The last row (lighting, table texture, background, distractors, policy camera pose) applies to the
 SimplerEnv-style tasks only; :mod:`eve_gym.tasks.simpler` documents each.
 
@@ -34,10 +37,11 @@ import torch
 
 __all__ = ["ActionPerturbation", "SceneShift", "parse_shift", "apply_shift", "env_kwargs", "sized_env_id"]
 
-_TOKEN = re.compile(r"^(qpos|anoise|delay|tabletex|table|size|mass|fric|goal|cam|light|bg|distract|pcam)(-?[0-9.]+)$")
+_TOKEN = re.compile(r"^(qpos|anoise|delay|tabletex|table|size|mass|fric|goal|cam|light|bg|distract|pcam|basexy|baseyaw)"
+                    r"(-?[0-9.]+)$")
 _KEYS = {"qpos": "robot_init_qpos_noise", "anoise": "action_noise", "delay": "action_delay",
          "table": "table_height", "size": "object_scale", "mass": "mass_scale", "fric": "friction",
-         "goal": "goal_offset", "cam": "camera_jitter",
+         "goal": "goal_offset", "cam": "camera_jitter", "basexy": "base_xy_noise", "baseyaw": "base_yaw_noise",
          **{k: "visual_" + k for k in ("light", "tabletex", "bg", "distract", "pcam")}}  # eve_gym.tasks.simpler
 _SCENE_KEYS = ("table_height", "mass_scale", "friction", "goal_offset", "camera_jitter")
 
@@ -307,7 +311,7 @@ def apply_shift(env: gym.Env, shift: dict, task=None) -> gym.Env:
 
 def env_kwargs(shift: dict) -> dict:
     """The ``gym.make`` keyword parts of ``shift``."""
-    out = {k: v for k, v in shift.items() if k == "robot_init_qpos_noise"}
+    out = {k: v for k, v in shift.items() if k in ("robot_init_qpos_noise", "base_xy_noise", "base_yaw_noise")}
     visual = {k[len("visual_"):]: v for k, v in shift.items() if k.startswith("visual_")}
     if visual:  # only the SimplerEnv-style tasks (eve_gym.tasks.simpler) take this kwarg
         out["visual_variants"] = visual

@@ -139,3 +139,31 @@ def test_action_noise_is_the_same_for_the_same_episode_seed():
         env.close()
     torch.testing.assert_close(actions[0], actions[1])
     assert not torch.allclose(actions[0], actions[2], atol=1e-4)
+
+
+@pytest.mark.sim
+def test_fetch_base_spawn_noise_widens_the_base_pose_and_is_refused_on_a_panda_task():
+    """``basexy`` / ``baseyaw`` reach FetchHomeEnv's spawn: with 0 the base sits at the nominal standoff (x, y, yaw
+    the same for every seed); with noise the spread follows the value; same seed, same pose."""
+    assert parse_shift("basexy0.3+baseyaw0.6") == {"base_xy_noise": 0.3, "base_yaw_noise": 0.6}
+
+    def base_poses(name, seeds=(0, 1, 2, 3, 4, 5)):
+        task, env = make_task_env(name, "pd_joint_delta_pos", render_mode=None)
+        try:
+            out = []
+            for s in seeds:
+                env.reset(seed=s, options=dict(reconfigure=True))
+                out.append(env.unwrapped.agent.robot.get_qpos()[0, :3].numpy().copy())
+            return np.stack(out)
+        finally:
+            env.close()
+
+    still = base_poses("FetchPick-v1@basexy0+baseyaw0")
+    wide = base_poses("FetchPick-v1@basexy0.3+baseyaw0.6")
+    again = base_poses("FetchPick-v1@basexy0.3+baseyaw0.6", seeds=(0,))
+    assert np.allclose(wide[0], again[0])
+    # per seed, the noisy base's offset from the noise-free one (the same seed places the same target)
+    assert np.abs(wide - still)[:, :2].max() > 0.05 and np.abs(wide - still)[:, :2].max() <= 0.3 * np.sqrt(2) + 1e-6
+    assert np.abs(wide - still)[:, 2].max() > 0.1 and np.abs(wide - still)[:, 2].max() <= 0.6 + 1e-6
+    with pytest.raises(ValueError, match="does not apply to PickCube-v1"):
+        make_task_env("PickCube-v1@basexy0.1", MODE, render_mode=None)
