@@ -96,6 +96,9 @@ for _name in ("always", "always_pivot", "ceiling"):
 # and *how*; random0.5_pivot_hold asks about as often as always_pivot_hold).
 for _trig, _kw in (("always", {"triggers": ("always",)}), ("event", {"triggers": ("event",)})):
     ARMS[f"{_trig}_pivot_hold"] = dataclasses.replace(PIVOT, name=f"{_trig}_pivot_hold", min_gap=1, hold=1, **_kw)
+# Pivot at every replan while the task's key event (the grasp) does not hold, never while it holds (a grasp is not
+# steered): every PickCube rescue starts before the grasp (docs/results.md, per-phase diagnosis)
+ARMS["event_pivot"] = dataclasses.replace(PIVOT, name="event_pivot", triggers=("event",))
 for _p in RANDOM_P:
     ARMS[f"random{_p:g}_pivot_hold"] = dataclasses.replace(PIVOT, name=f"random{_p:g}_pivot_hold",
                                                            triggers=("random",), random_p=_p, hold=1)
