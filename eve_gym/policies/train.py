@@ -412,7 +412,7 @@ def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Pat
         f"- success: {k}/{n} = {k / n:.2f} (Wilson 95% [{lo:.2f}, {hi:.2f}]), seeds {cfg.final_eval_seed}.."
         f"{cfg.final_eval_seed + n - 1}, horizon {cfg.max_episode_steps} steps\n"
         f"- trained: {cfg.iterations} iterations (best at {state.get('best_iteration')}), batch {cfg.batch_size}, "
-        f"{num_demos} motion-planning demos, seed {cfg.seed}, wall {state['wall_s'] / 60:.1f} min on 2 CPU cores\n"
+        f"{num_demos} demos ({cfg.demos_dir}), seed {cfg.seed}, wall {state['wall_s'] / 60:.1f} min on 2 CPU cores\n"
         f"- command: `{card['command']}`\n")
     logger.info("final: %d/%d success", k, n)
     return best

@@ -172,7 +172,8 @@ def test_load_policy_unknown_name():
 
 # The checkpoints the README's table and the task defaults name; `make test` (and CI) fails when one
 # does not ship (no silent pass on an empty folder).
-EXPECTED = ["PickCube-v1-diffusion", "PickCube-v1-flow", "PickCube-v1-joint-diffusion", "PushCube-v1-diffusion",
+EXPECTED = ["FetchPick-v1-flow", "PickCube-v1-diffusion", "PickCube-v1-flow", "PickCube-v1-joint-diffusion",
+            "PushCube-v1-diffusion",
             "StackCube-v1-diffusion"]
 
 
@@ -215,7 +216,12 @@ def test_shipped_checkpoint_guidance_converges_up_to_five(name, guidance_steps):
     u = torch.rand(4, 1, len(policy.obs_keep), generator=torch.Generator().manual_seed(0))
     obs[..., policy.obs_keep] = norm.low + (norm.high - norm.low) * u  # inside the training range
     nominal = policy.sample(obs, 1, generator=torch.Generator().manual_seed(0))[:, 0]
-    z = torch.clamp(nominal + 0.3, torch.tensor(cfg.action_low), torch.tensor(cfg.action_high))
+    # the reference stays inside the demos' action range (a verifier's answer does: a candidate, or a nudge of the
+    # arm rows); on FetchPick-v1-flow the head and torso rows span +-0.025 in the demos, and +0.3 there (12 of their
+    # ranges off) made w = 1, 2 move samples away (0.310 -> 0.316, 0.325), w = 5 toward (0.241)
+    lo = torch.maximum(torch.tensor(cfg.action_low), policy.action_normalizer.low)
+    hi = torch.minimum(torch.tensor(cfg.action_high), policy.action_normalizer.high)
+    z = torch.clamp(nominal + 0.3, lo, hi)
     noise = torch.randn(4, cfg.chunk_size, cfg.action_dim, generator=torch.Generator().manual_seed(1))
     dists = [
         masked_rms(policy.guided_sample(obs, z, guidance_scale=w, guidance_steps=guidance_steps,
