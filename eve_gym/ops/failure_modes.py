@@ -589,71 +589,70 @@ def _place_label(events: list[str], succeeded: bool, signals: _Signals) -> str:
 # Open and close.
 
 
-def _open_checks(succ: np.ndarray, signals: _Signals, exceeded: np.ndarray) -> _Checks:
-    qmin, span = _joint_range(signals)
-    slightly_open = signals["handle_active_joint_qpos"] > qmin + 0.1 * span
+def _articulation_checks(succ: np.ndarray, signals: _Signals, exceeded: np.ndarray, *, goal: str, goal_signal: str,
+                         away: str, partly: np.ndarray, partly_name: str) -> _Checks:
+    """Open and close share MS-HAB's events: contact, the goal state reached (``signals[goal_signal]``), success,
+    excessive force, the joint ``partly`` moved the goal's way, and back ``away`` from it (when ``partly`` ends)."""
     return [
         ("contact", _rises(_contacts(signals))),
-        ("opened", _rises(signals["articulation_open"].astype(bool))),
+        (goal, _rises(signals[goal_signal].astype(bool))),
         ("success", _rises(succ)),
         (EXCEEDED_FORCE_LIMIT, exceeded),
-        ("slightly_opened", _rises(slightly_open)),
-        ("closed", _rises(~slightly_open, before=True)),
+        (partly_name, _rises(partly)),
+        (away, _rises(~partly, before=True)),
     ]
 
 
-def _open_label(events: list[str], succeeded: bool, signals: _Signals) -> str:
-    last_opened, last_closed = _last(events, "opened"), _last(events, "closed")
-    last_slightly = _last(events, "slightly_opened")
-    if succeeded:
-        if EXCEEDED_FORCE_LIMIT in events:
-            return "success_then_excessive_collisions"
-        return "dubious_success" if last_closed > last_opened else "open_success"
-    if EXCEEDED_FORCE_LIMIT in events:
-        return "excessive_collision_failure"
-    if "contact" not in events:
-        return "cant_reach_articulation_failure"
-    if last_closed > last_opened and last_closed > last_slightly:
-        return "closed_after_open_failure"
-    if last_slightly > last_opened:
-        return "slightly_open_failure"
-    if "opened" in events:
-        return "too_slow_failure"
-    return "cant_open_failure"
+def _open_checks(succ: np.ndarray, signals: _Signals, exceeded: np.ndarray) -> _Checks:
+    qmin, span = _joint_range(signals)
+    slightly_open = signals["handle_active_joint_qpos"] > qmin + 0.1 * span
+    return _articulation_checks(succ, signals, exceeded, goal="opened", goal_signal="articulation_open", away="closed",
+                                partly=slightly_open, partly_name="slightly_opened")
 
 
 def _close_checks(succ: np.ndarray, signals: _Signals, exceeded: np.ndarray) -> _Checks:
     _, span = _joint_range(signals)
     qpos = signals["handle_active_joint_qpos"]
     slightly_closed = qpos < qpos[0] - 0.05 * span
-    return [
-        ("contact", _rises(_contacts(signals))),
-        ("closed", _rises(signals["articulation_closed"].astype(bool))),
-        ("success", _rises(succ)),
-        (EXCEEDED_FORCE_LIMIT, exceeded),
-        ("slightly_closed", _rises(slightly_closed)),
-        ("opened", _rises(~slightly_closed, before=True)),
-    ]
+    return _articulation_checks(succ, signals, exceeded, goal="closed", goal_signal="articulation_closed",
+                                away="opened", partly=slightly_closed, partly_name="slightly_closed")
 
 
-def _close_label(events: list[str], succeeded: bool, signals: _Signals) -> str:
-    last_opened, last_closed = _last(events, "opened"), _last(events, "closed")
-    last_slightly = _last(events, "slightly_closed")
+def _articulation_label(events: list[str], succeeded: bool, *, goal: str, away: str, partly_name: str,
+                        labels: tuple[str, str, str, str], partly_needs_after_away: bool) -> str:
+    """MS-HAB's open / close labels as one decision list. ``labels``: (success, reversed after reaching the goal,
+    partly done, never done) failure names. The two differ by names and by one test: a close counts as partly
+    done only when its partial close came after the last re-opening too (``partly_needs_after_away``), an open
+    whenever its partial open came after the last full open."""
+    success, reversed_, partly, never = labels
+    last_goal, last_away, last_partly = _last(events, goal), _last(events, away), _last(events, partly_name)
     if succeeded:
         if EXCEEDED_FORCE_LIMIT in events:
             return "success_then_excessive_collisions"
-        return "dubious_success" if last_opened > last_closed else "closed_success"
+        return "dubious_success" if last_away > last_goal else success
     if EXCEEDED_FORCE_LIMIT in events:
         return "excessive_collision_failure"
     if "contact" not in events:
         return "cant_reach_articulation_failure"
-    if last_opened > last_closed and last_opened > last_slightly:
-        return "open_after_closing_failure"
-    if last_slightly > last_closed and last_slightly > last_opened:
-        return "slightly_closed_failure"
-    if "closed" in events:
+    if last_away > last_goal and last_away > last_partly:
+        return reversed_
+    if last_partly > last_goal and (not partly_needs_after_away or last_partly > last_away):
+        return partly
+    if goal in events:
         return "too_slow_failure"
-    return "cant_close_failure"
+    return never
+
+
+def _open_label(events: list[str], succeeded: bool, signals: _Signals) -> str:
+    return _articulation_label(events, succeeded, goal="opened", away="closed", partly_name="slightly_opened",
+                               labels=("open_success", "closed_after_open_failure", "slightly_open_failure",
+                                       "cant_open_failure"), partly_needs_after_away=False)
+
+
+def _close_label(events: list[str], succeeded: bool, signals: _Signals) -> str:
+    return _articulation_label(events, succeeded, goal="closed", away="opened", partly_name="slightly_closed",
+                               labels=("closed_success", "open_after_closing_failure", "slightly_closed_failure",
+                                       "cant_close_failure"), partly_needs_after_away=True)
 
 
 _SUBTASKS = {
