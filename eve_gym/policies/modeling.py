@@ -17,7 +17,8 @@ from eve_gym.policies.configuration import PolicyConfig, load_config
 from eve_gym.policies.normalize import MinMaxNormalizer
 from eve_gym.policies.unet1d import ConditionalUnet1D
 
-__all__ = ["GenerativeChunkPolicy", "CheckpointError", "Guidance", "SamplingOptions", "parse_sampling"]
+__all__ = ["GenerativeChunkPolicy", "CheckpointError", "Guidance", "SamplingOptions", "StochasticSteps",
+           "parse_sampling"]
 
 logger = logging.getLogger(__name__)
 
@@ -41,6 +42,24 @@ class Guidance:
     scale: float
     steps: int | None = None
     mask: torch.Tensor | None = None
+
+
+@dataclass(frozen=True)
+class StochasticSteps:
+    """The stochastic part of a ``sample`` call, as ``_integrate`` reads it (built from :class:`SamplingOptions`).
+
+    Attributes:
+        mix: the share of re-drawn noise in each stochastic step (``SamplingOptions.mix``).
+        steps: how many of the first integration steps are stochastic (``SamplingOptions.mix_steps``).
+        rows: (N,) bool, the flattened candidates that explore (candidate 0 of each env stays nominal when
+            ``keep_nominal``).
+        generator: the child generator the extra noise comes from (:func:`child_generator`).
+    """
+
+    mix: float
+    steps: int
+    rows: torch.Tensor
+    generator: torch.Generator | None
 
 
 @dataclass(frozen=True)
@@ -129,9 +148,8 @@ class GenerativeChunkPolicy(nn.Module):
     """Base class: a UNet denoiser over normalised chunks, conditioned on O flat observations.
 
     Subclasses implement ``_integrate(cond, x, guidance, generator, stochastic=None)`` (the
-    written-out denoising loop; ``guidance`` is a :class:`Guidance` or None; ``stochastic`` is
-    ``(mix, mix_steps, rows (N,) bool, generator)`` of
-    :class:`SamplingOptions`, or None) and ``compute_loss(obs, actions, generator)``. A subclass
+    written-out denoising loop; ``guidance`` is a :class:`Guidance` or None; ``stochastic`` a
+    :class:`StochasticSteps` or None) and ``compute_loss(obs, actions, generator)``. A subclass
     names the ``config.json`` ``policy_type`` it loads (``class DiffusionPolicy(GenerativeChunkPolicy,
     policy_type="diffusion")``); defining it registers it for :meth:`from_pretrained`.
     """
@@ -243,8 +261,8 @@ class GenerativeChunkPolicy(nn.Module):
         x = x.reshape(b * k, h, a)
         cond = self.encode_obs(obs_history).repeat_interleave(k, dim=0)
         if explore is not None and opts.mix > 0 and opts.mix_steps > 0:
-            x = self._integrate(cond, x, None, generator,
-                                stochastic=(opts.mix, opts.mix_steps, explore, child_generator(generator)))
+            steps = StochasticSteps(opts.mix, opts.mix_steps, explore, child_generator(generator))
+            x = self._integrate(cond, x, None, generator, stochastic=steps)
         else:
             x = self._integrate(cond, x, None, generator)
         return self.action_normalizer.unnormalize(x).reshape(b, k, h, a)
@@ -279,7 +297,8 @@ class GenerativeChunkPolicy(nn.Module):
         actions = self.action_normalizer.unnormalize(x)
         return GuidedSampleOutput(actions=actions, max_abs=x.abs().amax(dim=(1, 2)))
 
-    def _integrate(self, cond, x, guidance, generator, stochastic=None):  # pragma: no cover - abstract
+    def _integrate(self, cond, x, guidance, generator,
+                   stochastic: StochasticSteps | None = None):  # pragma: no cover - abstract
         raise NotImplementedError
 
     def compute_loss(self, obs_history: torch.Tensor, actions: torch.Tensor,

@@ -23,7 +23,7 @@ import torch.nn.functional as F
 
 from eve_gym.ops.guidance import guided_step_mask, guided_velocity, rtc_guidance_weight, stochastic_flow_step
 from eve_gym.policies.configuration import PolicyConfig
-from eve_gym.policies.modeling import GenerativeChunkPolicy, Guidance
+from eve_gym.policies.modeling import GenerativeChunkPolicy, Guidance, StochasticSteps
 
 __all__ = ["FlowMatchingPolicy"]
 
@@ -47,7 +47,7 @@ class FlowMatchingPolicy(GenerativeChunkPolicy, policy_type="flow_matching"):
     def __init__(self, config: PolicyConfig, *args, **kwargs) -> None:
         super().__init__(config, *args, **kwargs)
 
-    def _integrate(self, cond, x, guidance, generator, stochastic=None):
+    def _integrate(self, cond, x, guidance, generator, stochastic: StochasticSteps | None = None):
         n = self.config.num_inference_steps
         guided = guided_step_mask(n, guidance.steps if guidance else None)
         dt = 1.0 / n
@@ -60,11 +60,10 @@ class FlowMatchingPolicy(GenerativeChunkPolicy, policy_type="flow_matching"):
                 v = self.net(x, t_in, cond)
                 if guidance is not None and guided[i]:
                     v = guided_velocity(v, x, tau, guidance.reference, guidance.scale, guidance.mask)
-            if stochastic is not None and i < stochastic[1]:
-                mix, _, rows, gen = stochastic
-                xi = torch.randn(x.shape, generator=gen, device=x.device)
-                step = stochastic_flow_step(x, v, tau, tau + dt, xi, mix)
-                x = torch.where(rows[:, None, None], step, x + dt * v)
+            if stochastic is not None and i < stochastic.steps:
+                xi = torch.randn(x.shape, generator=stochastic.generator, device=x.device)
+                step = stochastic_flow_step(x, v, tau, tau + dt, xi, stochastic.mix)
+                x = torch.where(stochastic.rows[:, None, None], step, x + dt * v)
             else:
                 x = x + dt * v
         return x
