@@ -273,3 +273,18 @@ def test_the_base_class_loads_registered_types_only_and_load_policy_registers_th
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert "error: unknown policy_type 'flow_matching'; known: []" in out and "load_policy" in out
     assert out.strip().endswith("FlowMatchingPolicy")
+
+
+@pytest.mark.sim
+def test_fetch_joint_space_card_holds_on_its_first_evaluation_seeds():
+    """FetchPick-v1-flow's card says 98/100 on seeds 1000..1099 (horizon 200): its first two seeds succeed, through
+    the 13-D joint-space controller, with the checkpoint's gripper row (7) from the controller layout."""
+    from eve_gym.policies.rollout import evaluate_policy
+
+    card = json.loads((factory.CHECKPOINT_DIR / "FetchPick-v1-flow" / "card.json").read_text())["eval"]
+    assert (card["successes"], card["episodes"], card["seed"]) == (98, 100, 1000)
+    policy = factory.load_policy(factory.default_checkpoint("FetchPick-v1"))
+    assert policy.metadata.control_mode == "pd_joint_delta_pos" and policy.config.gripper_index == 7
+    res = evaluate_policy(policy, "FetchPick-v1", num_episodes=2, seed=card["seed"],
+                          max_episode_steps=card["max_episode_steps"])
+    assert res["success_once"] == [True, True], res
