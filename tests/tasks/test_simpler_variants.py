@@ -95,5 +95,6 @@ def test_shift_tokens_reach_the_env_and_bad_values_are_refused_with_the_field_na
     for bad, field in (("distract5", "distract"), ("tabletex1.5", "tabletex"), ("bg2", "bg")):
         with pytest.raises(ValueError, match=rf"visual_variants\[.{field}.\]"):
             make_task_env(f"PutCubeOnPlate-v1@{bad}", "pd_ee_delta_pos")
-    with pytest.raises(TypeError, match="visual_variants"):  # not a SimplerEnv-style task
+    # not a SimplerEnv-style task: refused with the token, the env and the kwarg named (was gym.make's TypeError)
+    with pytest.raises(ValueError, match=r"shift 'light1' does not apply to PickCube-v1 .*visual_variants"):
         make_task_env("PickCube-v1@light1", "pd_ee_delta_pos")
