@@ -327,9 +327,10 @@ def train(cfg: TrainConfig) -> Path:
                           is_grasped_index=facts["is_grasped_index"], gripper_index=facts["gripper_index"])
     torch.manual_seed(cfg.seed)
     model = _build(cfg, facts, data, layout)
-    opt = torch.optim.AdamW(_trainable(model), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)
+    params = _trainable(model)  # the same tensors for the whole run: built once, not per iteration
+    opt = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)
     sched = get_cosine_schedule_with_warmup(opt, cfg.warmup_steps, cfg.iterations)
-    ema = EMAModel(_trainable(model), power=cfg.ema_power, use_ema_warmup=True)
+    ema = EMAModel(params, power=cfg.ema_power, use_ema_warmup=True)
     gen = torch.Generator().manual_seed(cfg.seed)
     state = {"iteration": 0, "history": [], "best": -1.0, "wall_s": 0.0}
     facts_now = {"policy_type": cfg.policy_type, "env_id": cfg.env_id, "control_mode": cfg.control_mode,
@@ -361,7 +362,7 @@ def train(cfg: TrainConfig) -> Path:
         loss.backward()
         opt.step()
         sched.step()
-        ema.step(_trainable(model))
+        ema.step(params)
         if it % 50 == 0:
             bar.set_postfix(loss=f"{loss.item():.4f}", best=state["best"])
         done = it + 1

@@ -312,12 +312,14 @@ def make_task_env(name: str, control_mode: str, **kwargs) -> tuple[TaskAdapter, 
     shift_name = name.partition("@")[2]
     env_id = sized_env_id(task.env_id, shift["object_scale"]) if "object_scale" in shift else task.env_id
     horizon = kwargs.pop("max_episode_steps", None) or task.horizon
+    shift_kwargs = env_kwargs(shift)
     try:
         env = build_env(env_id, control_mode=control_mode, max_episode_steps=horizon,
-                        **{**task.env_kwargs, **env_kwargs(shift), **kwargs})
+                        **{**task.env_kwargs, **shift_kwargs, **kwargs})
     except TypeError as e:  # a shift token whose env kwarg this env does not take (basexy on a Panda task, ...)
-        if "unexpected keyword argument" not in str(e) or not env_kwargs(shift):
+        refused = [k for k in shift_kwargs if f"unexpected keyword argument '{k}'" in str(e)]
+        if not refused:  # some other TypeError: not the shift's doing
             raise
         raise ValueError(f"shift {shift_name!r} does not apply to {env_id} (its env kwargs "
-                         f"{sorted(env_kwargs(shift))} are not all accepted: {e})") from None
+                         f"{refused} are not accepted: {e})") from None
     return task, apply_shift(env, shift, task)

@@ -44,6 +44,7 @@ _KEYS = {"qpos": "robot_init_qpos_noise", "anoise": "action_noise", "delay": "ac
          "goal": "goal_offset", "cam": "camera_jitter", "basexy": "base_xy_noise", "baseyaw": "base_yaw_noise",
          **{k: "visual_" + k for k in ("light", "tabletex", "bg", "distract", "pcam")}}  # eve_gym.tasks.simpler
 _SCENE_KEYS = ("table_height", "mass_scale", "friction", "goal_offset", "camera_jitter")
+_ENV_KEYS = ("robot_init_qpos_noise", "base_xy_noise", "base_yaw_noise")  # passed to gym.make as they are
 
 
 def parse_shift(spec: str) -> dict:
@@ -311,7 +312,7 @@ def apply_shift(env: gym.Env, shift: dict, task=None) -> gym.Env:
 
 def env_kwargs(shift: dict) -> dict:
     """The ``gym.make`` keyword parts of ``shift``."""
-    out = {k: v for k, v in shift.items() if k in ("robot_init_qpos_noise", "base_xy_noise", "base_yaw_noise")}
+    out = {k: v for k, v in shift.items() if k in _ENV_KEYS}
     visual = {k[len("visual_"):]: v for k, v in shift.items() if k.startswith("visual_")}
     if visual:  # only the SimplerEnv-style tasks (eve_gym.tasks.simpler) take this kwarg
         out["visual_variants"] = visual
