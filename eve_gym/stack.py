@@ -16,18 +16,27 @@ from eve_gym.wrappers import (
     VerifierEnsemble,
 )
 
-__all__ = ["make_steered"]
+__all__ = ["RECOMMENDED_SCHEDULE", "make_steered"]
 
 logger = logging.getLogger(__name__)
 
+#: what ``make_steered`` does when no ``triggers`` are given: ask at most every other replan (the "always"
+#: trigger with a one-replan refractory gap) and let each answer's unexpired half guide the replan between
+#: (reference hold 1). The measured reason (docs/results.md, "When to ask"): no informed trigger (STAC at
+#: any threshold, progress, dispersion, budgets, front-loading) beat a blind schedule at the same number of
+#: calls, and this regular schedule with the hold beat its random-timing control (PickCube-v1@qpos0.1, Pivot:
+#: 83/100 against 67/100, p = 0.0037) at about a quarter of the every-replan calls.
+RECOMMENDED_SCHEDULE: dict = {"triggers": ("always",), "min_gap": 1, "hold": 1}
+
 
 def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, num_candidates: int = 40,
-                 threshold: float = 0.0, mode: str = "cumulative", triggers: Sequence[str] = ("stac",),
+                 threshold: float = 0.0, mode: str = "cumulative", triggers: Sequence[str] | None = None,
                  every: int = 4, gamma: float | str | None = None, action_dims: Sequence[int] | None = None,
                  weights: Mapping[str, float] | None = None, incorporation: str = "guided",
                  guidance_scale: float = 1.0, guidance_steps: int | None = None, average_weight: float = 0.5,
                  track_events: bool = True, audit=None, seed: int = 0,
-                 trigger_options: Mapping[str, object] | None = None, hold: int = 0) -> gym.Env:
+                 trigger_options: Mapping[str, object] | None = None, hold: int | None = None,
+                 min_gap: int | None = None) -> gym.Env:
     """Wraps ``env`` (a batched ManiSkill3 env) and ``policy`` (a ChunkPolicy) into the EVE stack.
 
     Order, innermost first: EpisodeOutcome -> ChunkExecution -> CandidateSampling -> STACMonitor
@@ -39,11 +48,29 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
     :class:`~eve_gym.wrappers.STACMonitor` (``random_p``, ``first_n``, ``budget``, ``budget_quantile``,
     ``budget_score``, ``dispersion_threshold``, ``min_gap``); its random trigger is seeded from ``seed``;
     the "event" trigger asks before ``task.key_event`` holds. ``hold``: replans an answer keeps guiding,
-    shifted (:class:`~eve_gym.wrappers.GuidedIncorporation`).
+    shifted (:class:`~eve_gym.wrappers.GuidedIncorporation`); ``min_gap``: replans the trigger stays
+    silent after it fired.
+
+    Defaults: with ``triggers=None`` the stack follows :data:`RECOMMENDED_SCHEDULE` (ask every other
+    replan, hold each answer one replan; ``hold`` and ``min_gap`` default to 1). With ``triggers``
+    given, ``hold`` and ``min_gap`` default to 0, so ``triggers=("always",)`` asks at every replan
+    and ``triggers=("stac",), mode="per_step"`` with the calibrated threshold is the paper's
+    Algorithm 1.
 
     Returns:
         The outermost wrapper: ``reset`` / ``step(chunk (B, H, A))`` with ``info["eve"]`` filled.
     """
+    if triggers is None:
+        triggers = RECOMMENDED_SCHEDULE["triggers"]
+        hold = RECOMMENDED_SCHEDULE["hold"] if hold is None else hold
+        min_gap = RECOMMENDED_SCHEDULE["min_gap"] if min_gap is None else min_gap
+    triggers = tuple(triggers)
+    hold = 0 if hold is None else hold
+    options = dict(trigger_options or {})
+    if min_gap is not None:
+        if options.get("min_gap", min_gap) != min_gap:
+            raise ValueError(f"`min_gap` {min_gap} and trigger_options['min_gap'] {options['min_gap']} disagree")
+        options["min_gap"] = min_gap
     meta = policy.metadata
     if task is None:
         from eve_gym.tasks.adapters import TASKS
@@ -62,7 +89,7 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
         action_dims = [i for i in range(meta.action_dim) if i != meta.gripper_index % meta.action_dim]
     env = STACMonitor(env, threshold=threshold, n_action_steps=meta.n_action_steps, mode=mode, gamma=gamma,
                       action_dims=action_dims, triggers=triggers, every=every, progress_fn=progress_fn,
-                      event_fn=event_fn, action_offset=meta.action_offset, seed=seed, **dict(trigger_options or {}))
+                      event_fn=event_fn, action_offset=meta.action_offset, seed=seed, **options)
     if not verifiers:
         return env
     context_fn = make_context_fn(policy, task)

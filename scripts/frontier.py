@@ -30,6 +30,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+if str(ROOT / "scripts") not in sys.path:
+    sys.path.insert(0, str(ROOT / "scripts"))
 
 from eve_gym.eval.metrics import mcnemar_exact  # noqa: E402
 
@@ -244,10 +246,16 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--full", default="always", help="the every-replan arm whose gain and calls are the 100 %%")
     ap.add_argument("--arms", nargs="*", default=None, help="only these arms (base and --full are kept)")
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--label", nargs="*", default=[], metavar="RECORDED=SHOWN",
+                    help="show a recorded arm under another name, e.g. ensemble=alg1 (folders recorded before "
+                         "2026-12-16, when the STAC-triggered ensemble was named ensemble)")
     args = ap.parse_args(argv)
-    data = load(args.folders)
+    from tables import parse_labels
+
+    labels = parse_labels(args.label)
+    data = {t: {labels.get(a, a): e for a, e in arms.items()} for t, arms in load(args.folders).items()}
     if args.arms:
-        keep = set(args.arms) | {args.base, args.full}
+        keep = {labels.get(a, a) for a in args.arms} | {args.base, args.full}
         data = {t: {a: e for a, e in arms.items() if a in keep} for t, arms in data.items()}
     table = frontier(data, base=args.base, full=args.full)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -19,19 +19,35 @@ def command(manifest: dict) -> list[str]:
     return cmds
 
 
+def merged_commands(man: dict) -> tuple[list[str], list[dict]]:
+    """(commands, the run manifests) of a merge, depth first: a merged input's own inputs and merge come first."""
+    cmds: list[str] = []
+    runs: list[dict] = []
+    for m in man["merged_from"]:
+        inner = m.get("manifest")
+        if not inner:
+            continue
+        if "merged_from" in inner:
+            c, r = merged_commands(inner)
+            cmds, runs = cmds + c, runs + r
+        else:
+            cmds += command(inner)
+            runs.append(inner)
+    cmds.append("eve-eval merge " + " ".join(m["path"] for m in man["merged_from"]) + " --out <folder>")
+    return cmds, runs
+
+
 def run_section(folder: Path, title: str, note: str = "") -> str:
     man = json.loads((folder / "manifest.json").read_text())
     out = [f"### {title}", ""]
     if note:
         out += [note, ""]
     if "merged_from" in man:  # an `eve-eval merge` of several runs: each input's commands, then the merge
-        runs = [m["manifest"] for m in man["merged_from"] if m.get("manifest")]
+        cmds, runs = merged_commands(man)
         out += ["Commands (each input run, then `eve-eval merge` of them, the first record of an episode kept; "
-                f"{man['merge_stats']['duplicates']} duplicates, {man['merge_stats']['conflicts']} conflicts):", "",
-                "```bash"]
-        for m in runs:
-            out += command(m)
-        out += ["eve-eval merge " + " ".join(m["path"] for m in man["merged_from"]) + " --out <folder>"]
+                f"{man['merge_stats']['duplicates']} duplicates, {man['merge_stats']['conflicts']} conflicts "
+                "in the last merge):", "", "```bash"]
+        out += cmds
         seeds = sorted({s for m in runs for s in (m.get("seeds") or [])})
         commits = ", ".join(dict.fromkeys(f"`{str(m.get('git_commit'))[:10]}`" for m in runs))
     else:
@@ -75,9 +91,11 @@ if __name__ == "__main__":
             folders = [RES / f for f in t["folders"] if (RES / f / "summary.json").is_file()]
             if not folders:
                 continue
-            render = renderers[t["kind"]](folders, t["arms"])
+            labels = t.get("labels") or {}
+            render = renderers[t["kind"]](folders, t["arms"], **({"labels": labels} if labels else {}))
             cmd = (f"python scripts/tables.py {t['kind']} " + " ".join(f"docs/results/{f}" for f in t["folders"])
-                   + " --arms " + " ".join(t["arms"]))
+                   + " --arms " + " ".join(t["arms"])
+                   + ("" if not labels else " --label " + " ".join(f"{k}={v}" for k, v in labels.items())))
             parts += [f"## {spec['heading']}", ""] if spec.get("heading") else []
             parts += [f"### {spec['title']}", "", spec.get("note", ""), "", f"`{cmd}` (from the run sections below):",
                       "", render, ""]

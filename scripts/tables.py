@@ -82,8 +82,12 @@ def grid_table(folders: list[Path], arms: list[str]) -> str:
     return "\n".join(lines)
 
 
-def arm_table(folders: list[Path], arms: list[str], tasks: list[str] | None = None) -> str:
+def arm_table(folders: list[Path], arms: list[str], tasks: list[str] | None = None,
+              labels: dict[str, str] | None = None) -> str:
+    """``labels``: the name a row shows for a recorded arm (``{"ensemble": "alg1"}``: folders recorded before
+    2026-12-16, when the STAC-triggered ensemble was named ``ensemble``)."""
     best = collect(folders)
+    labels = labels or {}
     tasks = tasks or sorted({t for t, _ in best})
 
     def cell(row: dict | None) -> str:
@@ -100,8 +104,19 @@ def arm_table(folders: list[Path], arms: list[str], tasks: list[str] | None = No
     for a in arms:
         if not any((t, a) in best for t in tasks):
             continue  # an arm that no folder ran
-        lines.append(f"| `{a}` | " + " | ".join(cell(best.get((t, a))) for t in tasks) + " |")
+        lines.append(f"| `{labels.get(a, a)}` | " + " | ".join(cell(best.get((t, a))) for t in tasks) + " |")
     return "\n".join(lines)
+
+
+def parse_labels(items: list[str]) -> dict[str, str]:
+    """``["ensemble=alg1"]`` -> ``{"ensemble": "alg1"}``."""
+    out = {}
+    for item in items:
+        recorded, sep, shown = item.partition("=")
+        if not sep or not recorded or not shown:
+            raise SystemExit(f"--label wants RECORDED=SHOWN, got {item!r}")
+        out[recorded] = shown
+    return out
 
 
 def main() -> None:
@@ -110,13 +125,15 @@ def main() -> None:
     ap.add_argument("folders", nargs="+", type=Path)
     ap.add_argument("--arms", nargs="+", default=["base"])
     ap.add_argument("--tasks", nargs="+", default=None)
+    ap.add_argument("--label", nargs="*", default=[], metavar="RECORDED=SHOWN",
+                    help="show a recorded arm under another name (arms tables), e.g. ensemble=alg1")
     args = ap.parse_args()
     if args.kind == "shifts":
         print(shift_table(args.folders, args.arms))
     elif args.kind == "grid":
         print(grid_table(args.folders, args.arms))
     else:
-        print(arm_table(args.folders, args.arms, args.tasks))
+        print(arm_table(args.folders, args.arms, args.tasks, labels=parse_labels(args.label)))
 
 
 if __name__ == "__main__":

@@ -52,8 +52,8 @@ def _fails(argv: list[str], capsys, monkeypatch) -> str:
     # a policy whose config.json is for another observation size (trained on PushCube-v1)
     (["--tasks", "PickCube-v1", "--arms", "base", "--policy", "PushCube-v1-diffusion"], "--policy",
      "observation dim 35 (the task gives 42)"),
-    # a threshold file made for another K (the shipped calibration is K = 40; ensemble uses STAC)
-    (["--tasks", "PickCube-v1", "--arms", "base", "ensemble", "--num-candidates", "8"], "--num-candidates", "K=40"),
+    # a threshold file made for another K (the shipped calibration is K = 40; alg1 uses STAC)
+    (["--tasks", "PickCube-v1", "--arms", "base", "alg1", "--num-candidates", "8"], "--num-candidates", "K=40"),
 ])
 def test_bad_input_is_one_line_and_exit_2_before_any_env(argv, field, value, tmp_path, capsys, monkeypatch):
     line = _fails([*argv, "--out", str(tmp_path / "run")], capsys, monkeypatch)
@@ -114,11 +114,11 @@ def test_a_threshold_file_for_another_policy_or_k_is_refused(tmp_path, calibrati
         cal = json.loads((policy / "calibration.json").read_text())
         cal["policy"] = policy.name
         (policy / "calibration.json").write_text(json.dumps(cal))
-    cfg = EvalConfig(tasks=("PickCube-v1",), arms=(ARMS["base"], ARMS["ensemble"]), policy=str(policy),
+    cfg = EvalConfig(tasks=("PickCube-v1",), arms=(ARMS["base"], ARMS["alg1"]), policy=str(policy),
                      episodes=1, out=str(tmp_path / "out"))
     with pytest.raises(ConfigError, match=match):
         preflight(cfg, check_network=False)
-    preflight(EvalConfig(tasks=("PickCube-v1",), arms=(ARMS["base"], ARMS["ensemble"]), policy=str(policy),
+    preflight(EvalConfig(tasks=("PickCube-v1",), arms=(ARMS["base"], ARMS["alg1"]), policy=str(policy),
                          episodes=1, stac_threshold=0.05, out=str(tmp_path / "out")), check_network=False)
 
 

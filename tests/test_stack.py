@@ -191,3 +191,27 @@ def test_make_steered_needs_a_task_adapter_for_an_unknown_env(policy):
 
     with pytest.raises(ValueError, match="no task adapter for this env: pass `task=`"):
         make_steered(FakeChunkEnv(), policy, verifiers=[object()])
+
+
+def test_make_steered_defaults_to_the_recommended_schedule(base_env, policy, oracles):
+    """No `triggers`: ask at replans 0, 2, 4 (every other one), each answer held one replan (RECOMMENDED_SCHEDULE);
+    `triggers=("always",)` alone still asks at every replan with no hold."""
+    from eve_gym.stack import RECOMMENDED_SCHEDULE
+
+    task, verifiers = oracles
+    assert RECOMMENDED_SCHEDULE == {"triggers": ("always",), "min_gap": 1, "hold": 1}
+    for kwargs, fired, hold in (({}, [True, False, True], 1), ({"triggers": ("always",)}, [True, True, True], 0)):
+        env = make_steered(base_env, policy, verifiers=verifiers[:1], task=task, num_candidates=4, **kwargs)
+        assert env.get_wrapper_attr("hold") == hold and env.get_wrapper_attr("min_gap") == hold
+        _, info = env.reset(seed=0)  # info of reset and of each step: the decision for the chunk to execute next
+        seen, held = [], []
+        for i in range(3):
+            seen.append(bool(info["eve"]["stac"]["triggered"][0]))
+            held.append(bool(info["eve"]["incorporation"]["applied"][0]))
+            if i < 2:
+                _, _, _, _, info = env.step(nominal_chunk(info))
+        assert seen == fired, kwargs
+        assert held[1:] == [True, True], kwargs  # with the hold the silent replan is still guided
+    with pytest.raises(ValueError, match="disagree"):
+        make_steered(base_env, policy, verifiers=verifiers[:1], task=task, num_candidates=4, min_gap=1,
+                     trigger_options={"min_gap": 2})

@@ -10,7 +10,15 @@ __all__ = ["PRESETS", "get_preset", "ARMS"]
 BASE = ArmConfig("base", triggers=("never",))
 PIVOT = ArmConfig("pivot", verifiers=("pivot",), weights=(1.0, 0.0))
 PRIMITIVE = ArmConfig("primitive", verifiers=("primitive",), weights=(0.0, 1.0))
-ENSEMBLE = ArmConfig("ensemble", verifiers=("pivot", "primitive"))
+#: the template of the STAC-triggered ensemble ablations below (the ArmConfig defaults: per-step STAC at the
+#: calibrated threshold, guided incorporation); each derived arm has its own name
+_STAC_ENSEMBLE = ArmConfig("stac_ensemble", verifiers=("pivot", "primitive"))
+#: the ``ensemble`` arm: both verifiers on the schedule the frontier recommends (docs/results.md "When to ask":
+#: no informed trigger beat a blind schedule at the same number of calls; asking every other replan and letting
+#: the answer's unexpired half guide the replan between beat its random-timing control on PickCube-v1). Until
+#: 2026-12-16 ``ensemble`` was the STAC-triggered arm, now ``alg1``: the committed run folders from before keep the
+#: old name with the old configuration in their manifest.json.
+ENSEMBLE = ArmConfig("ensemble", verifiers=("pivot", "primitive"), triggers=("always",), min_gap=1, hold=1)
 #: the EVE paper's Algorithm 1 as measured here, every field pinned so that it stays the same arm when
 #: the defaults (or the ``ensemble`` arm) change: the oracle ensemble (pivot 0.3, primitive 0.7), guided
 #: incorporation (scale 2, last 6 steps), asked when this replan's STAC score >= the calibrated per-step
@@ -29,44 +37,44 @@ DISPERSION_SCALES = (1.0, 0.75, 0.5)
 #: arms selectable by name with --arms
 ARMS: dict[str, ArmConfig] = {a.name: a for a in [
     BASE, PIVOT, PRIMITIVE, ENSEMBLE,
-    dataclasses.replace(ENSEMBLE, name="resample", guidance_scale=0.0),
-    dataclasses.replace(ENSEMBLE, name="override", incorporation="override"),
-    dataclasses.replace(ENSEMBLE, name="average", incorporation="average"),
-    dataclasses.replace(ENSEMBLE, name="select", incorporation="select"),
-    dataclasses.replace(ENSEMBLE, name="always", triggers=("always",)),
+    dataclasses.replace(_STAC_ENSEMBLE, name="resample", guidance_scale=0.0),
+    dataclasses.replace(_STAC_ENSEMBLE, name="override", incorporation="override"),
+    dataclasses.replace(_STAC_ENSEMBLE, name="average", incorporation="average"),
+    dataclasses.replace(_STAC_ENSEMBLE, name="select", incorporation="select"),
+    dataclasses.replace(_STAC_ENSEMBLE, name="always", triggers=("always",)),
     # same order of calls as the per-step STAC ensemble (~2-3 interventions per 19 replans)
-    dataclasses.replace(ENSEMBLE, name="fixed_rate", triggers=("fixed_rate",), every=6),
-    dataclasses.replace(ENSEMBLE, name="progress", triggers=("progress",)),
-    dataclasses.replace(ENSEMBLE, name="stac_or_progress", triggers=("stac", "progress")),
-    dataclasses.replace(ENSEMBLE, name="cumulative", mode="cumulative"),
-    *[dataclasses.replace(ENSEMBLE, name=f"w{w:g}", guidance_scale=w) for w in (0.5, 1, 5, 10)],
+    dataclasses.replace(_STAC_ENSEMBLE, name="fixed_rate", triggers=("fixed_rate",), every=6),
+    dataclasses.replace(_STAC_ENSEMBLE, name="progress", triggers=("progress",)),
+    dataclasses.replace(_STAC_ENSEMBLE, name="stac_or_progress", triggers=("stac", "progress")),
+    dataclasses.replace(_STAC_ENSEMBLE, name="cumulative", mode="cumulative"),
+    *[dataclasses.replace(_STAC_ENSEMBLE, name=f"w{w:g}", guidance_scale=w) for w in (0.5, 1, 5, 10)],
     *[dataclasses.replace(PIVOT, name=f"paths{n}", num_paths=n) for n in (3, 7)],
-    *[dataclasses.replace(ENSEMBLE, name=f"pivot{p:g}", weights=(p, 1 - p)) for p in (0.1, 0.5, 0.7)],
-    *[dataclasses.replace(ENSEMBLE, name=f"err{e:g}", oracle_error_rate=e) for e in (0.25, 0.5, 1.0)],
+    *[dataclasses.replace(_STAC_ENSEMBLE, name=f"pivot{p:g}", weights=(p, 1 - p)) for p in (0.1, 0.5, 0.7)],
+    *[dataclasses.replace(_STAC_ENSEMBLE, name=f"err{e:g}", oracle_error_rate=e) for e in (0.25, 0.5, 1.0)],
     # trigger-threshold ablation: the calibrated threshold times 0.5 / 0.75, per-step and cumulative
-    *[dataclasses.replace(ENSEMBLE, name=f"thr{t:g}", threshold_scale=t) for t in (0.5, 0.75)],
-    *[dataclasses.replace(ENSEMBLE, name=f"cumulative_thr{t:g}", mode="cumulative", threshold_scale=t)
+    *[dataclasses.replace(_STAC_ENSEMBLE, name=f"thr{t:g}", threshold_scale=t) for t in (0.5, 0.75)],
+    *[dataclasses.replace(_STAC_ENSEMBLE, name=f"cumulative_thr{t:g}", mode="cumulative", threshold_scale=t)
       for t in (0.25, 0.5, 0.75)],
     # when to ask (issue 13): the blind controls, front-loading, a per-episode budget, chunk dispersion
     ALG1,
-    *[dataclasses.replace(ENSEMBLE, name=f"random{p:g}", triggers=("random",), random_p=p) for p in RANDOM_P],
-    *[dataclasses.replace(ENSEMBLE, name=f"first{n}", triggers=("first_n",), first_n=n) for n in FIRST_N],
-    *[dataclasses.replace(ENSEMBLE, name=f"fixed_rate{e}", triggers=("fixed_rate",), every=e) for e in FIXED_EVERY],
-    *[dataclasses.replace(ENSEMBLE, name=f"budget{m}", triggers=("budget",), budget=m) for m in BUDGETS],
-    *[dataclasses.replace(ENSEMBLE, name=f"budget{m}_disp", triggers=("budget",), budget=m, budget_score="dispersion")
+    *[dataclasses.replace(_STAC_ENSEMBLE, name=f"random{p:g}", triggers=("random",), random_p=p) for p in RANDOM_P],
+    *[dataclasses.replace(_STAC_ENSEMBLE, name=f"first{n}", triggers=("first_n",), first_n=n) for n in FIRST_N],
+    *[dataclasses.replace(_STAC_ENSEMBLE, name=f"fixed_rate{e}", triggers=("fixed_rate",), every=e) for e in FIXED_EVERY],
+    *[dataclasses.replace(_STAC_ENSEMBLE, name=f"budget{m}", triggers=("budget",), budget=m) for m in BUDGETS],
+    *[dataclasses.replace(_STAC_ENSEMBLE, name=f"budget{m}_disp", triggers=("budget",), budget=m, budget_score="dispersion")
       for m in BUDGETS],
-    *[dataclasses.replace(ENSEMBLE, name="dispersion" if d == 1 else f"dispersion{d:g}", triggers=("dispersion",),
+    *[dataclasses.replace(_STAC_ENSEMBLE, name="dispersion" if d == 1 else f"dispersion{d:g}", triggers=("dispersion",),
                           dispersion_scale=d) for d in DISPERSION_SCALES],
     # ask at most every other replan, the last answer's unexpired half guiding the replan between (hold)
-    dataclasses.replace(ENSEMBLE, name="always_hold", triggers=("always",), min_gap=1, hold=1),
+    dataclasses.replace(_STAC_ENSEMBLE, name="always_hold", triggers=("always",), min_gap=1, hold=1),
     # the event trigger: ask before the task's key event (the grasp), every replan / every other with hold
-    dataclasses.replace(ENSEMBLE, name="event", triggers=("event",)),
-    dataclasses.replace(ENSEMBLE, name="event_hold", triggers=("event",), min_gap=1, hold=1),
+    dataclasses.replace(_STAC_ENSEMBLE, name="event", triggers=("event",)),
+    dataclasses.replace(_STAC_ENSEMBLE, name="event_hold", triggers=("event",), min_gap=1, hold=1),
     # matched-budget blind controls for the held arms: Bernoulli asks, the same hold between them
-    *[dataclasses.replace(ENSEMBLE, name=f"random{p:g}_hold", triggers=("random",), random_p=p, hold=1)
+    *[dataclasses.replace(_STAC_ENSEMBLE, name=f"random{p:g}_hold", triggers=("random",), random_p=p, hold=1)
       for p in RANDOM_P],
-    dataclasses.replace(ENSEMBLE, name="steps_all", guidance_steps=None),
-    dataclasses.replace(ENSEMBLE, name="steps2", guidance_steps=2),
+    dataclasses.replace(_STAC_ENSEMBLE, name="steps_all", guidance_steps=None),
+    dataclasses.replace(_STAC_ENSEMBLE, name="steps2", guidance_steps=2),
     # oracle best-of-K ceiling: the oracle scores all K candidates at every replan, the best is executed
     ArmConfig("ceiling", verifiers=("pivot",), weights=(1.0, 0.0), incorporation="select", triggers=("always",),
               num_paths=40),
@@ -112,10 +120,10 @@ PRESETS: dict[str, EvalConfig] = {
     "demo": EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(BASE, ARMS["always_pivot_hold"], ARMS["always"]),
                        episodes=16, workers=2, videos=1),
     # Table-1-style comparison: each verifier with the calibrated STAC trigger, and verifying at every replan
-    "table1": EvalConfig(tasks=SHIFTED, arms=(BASE, PIVOT, PRIMITIVE, ENSEMBLE, ARMS["always_pivot"],
+    "table1": EvalConfig(tasks=SHIFTED, arms=(BASE, PIVOT, PRIMITIVE, ALG1, ARMS["always_pivot"],
                                               ARMS["always_primitive"], ARMS["always"]), episodes=100, workers=2),
     # the first measured effect of steering and its controls (issue 7)
-    "steering": EvalConfig(tasks=SHIFTED, arms=(BASE, ENSEMBLE, ARMS["cumulative"], ARMS["resample"],
+    "steering": EvalConfig(tasks=SHIFTED, arms=(BASE, ALG1, ARMS["cumulative"], ARMS["resample"],
                                                 ARMS["fixed_rate"], ARMS["always"], ARMS["ceiling"]),
                            episodes=100, workers=2),
     # base-policy success per task and shift variant (issue 6): base arm only, K = 8 to keep it cheap
@@ -138,7 +146,7 @@ PRESETS: dict[str, EvalConfig] = {
     "oracle_error": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, *[ARMS[f"always{a}"] for a in (
         "", "_err0.25", "_err0.5", "_err1")]), episodes=100, workers=2),
     # trigger threshold and mode, and the other detectors (calibrated thresholds from the checkpoint)
-    "triggers": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["thr0.75"], ARMS["thr0.5"], ARMS["cumulative"],
+    "triggers": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ALG1, ARMS["thr0.75"], ARMS["thr0.5"], ARMS["cumulative"],
                                                     ARMS["cumulative_thr0.75"], ARMS["cumulative_thr0.5"],
                                                     ARMS["cumulative_thr0.25"],
                                                     ARMS["progress"], ARMS["stac_or_progress"], ARMS["fixed_rate"]),
@@ -159,7 +167,7 @@ PRESETS: dict[str, EvalConfig] = {
                                                 ARMS["progress"], ARMS["always_pivot"], ARMS["always_hold"],
                                                 ARMS["always_pivot_hold"], ARMS["random0.5_pivot_hold"]),
                            episodes=100, workers=2),
-    "cost": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ENSEMBLE, ARMS["always"], ARMS["fixed_rate"]),
+    "cost": EvalConfig(tasks=SHIFTED[:1], arms=(BASE, ALG1, ENSEMBLE, ARMS["always"], ARMS["fixed_rate"]),
                        episodes=100, workers=2),
     # the worked example outside ManiSkill (docs/any_env.md): an SB3 SAC agent on Pendulum-v1, heavier pendulum
     "pendulum": EvalConfig(tasks=("Pendulum-v1@mass3",), arms=(BASE, *[ARMS[f"rollout_{m}"] for m in (

@@ -240,12 +240,12 @@ register_task(TaskAdapter("StackCube-v1", "pick up the red cube and stack it on 
 register_task(TaskAdapter("PlaceSphere-v1", "pick up the blue ball and place it in the small bin", "place", 150,
                           "obj", "bin", goal_radius=0.03, oracle=_place_sphere_oracle,
                           extra_state=_place_sphere_extra, object_name="blue ball", goal_name="small bin"))
-register_task(TaskAdapter("PushCube-v1", "push the cube into the red and white target region", "place", 100,
+register_task(TaskAdapter("PushCube-v1", "push the blue cube into the red and white target region", "place", 100,
                           "obj", "goal_region", goal_radius=0.1, oracle=_push_oracle(1.0),
-                          object_name="cube", goal_name="red and white target region"))
-register_task(TaskAdapter("PullCube-v1", "pull the cube back into the red and white target region", "place", 100,
+                          object_name="blue cube", goal_name="red and white target region"))
+register_task(TaskAdapter("PullCube-v1", "pull the blue cube back into the red and white target region", "place", 100,
                           "obj", "goal_region", goal_radius=0.1, oracle=_push_oracle(-1.0),
-                          object_name="cube", goal_name="red and white target region"))
+                          object_name="blue cube", goal_name="red and white target region"))
 
 
 register_task(TaskAdapter("OpenDrawer-v1", "open the drawer by pulling its handle", "open", 200, "drawer", None,

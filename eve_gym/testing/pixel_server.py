@@ -13,8 +13,10 @@ How it answers (`PixelPolicy`):
    `PALETTE`; Primitive: `PRIMITIVE_MARKS`), the gripper's black dot, the goal marker or its
    border arrow (green), and the task's object by the colour word the instruction gives it
    ("red cube": red pixels; border arrows toward objects are red too).
-3. Target: a point above the object (image-up), until the gripper dot is over it; then the
-   object; once the dot lies on the object, the goal.
+3. Target: for pick-and-place instructions, a point above the object (image-up), until the
+   gripper dot is over it; then the object; once the dot lies on the object, the goal. For push
+   and pull instructions ("push the blue cube into the red and white target region"), the contact
+   point on the object's far side from the goal, until the gripper dot is there; then the goal.
 4. Pivot: the path whose end disc is nearest the target in the image. Primitive: "Gripper
    Close" when the gripper dot is on the object's centre; else the nudge whose disc is nearest
    the target, if it brings the gripper at least `min_gain_px` closer; else "none". Mobile-style
@@ -34,6 +36,8 @@ Example:
 
 Change logs:
     0.1.0: first version.
+    0.2.0: push and pull instructions (contact point behind the object, then the goal); a red and
+        white target region as the goal; drawn marker colours kept out of the object's mask.
 """
 
 from __future__ import annotations
@@ -81,7 +85,7 @@ def colour_mask(image: np.ndarray, colour: str | tuple[int, int, int], tol: int 
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
     if isinstance(colour, str):
         tests = {
-            "red": (r > 90) & (g < 70) & (b < 70) & (r > 2 * g + 30),
+            "red": (r > 90) & (r > 2 * g + 30) & (r > 2 * b + 30),
             "green": (g > 110) & (g > r + 60) & (g > b + 60),
             "blue": (b > 110) & (b > r + 60) & (b > g + 40),
             "yellow": (r > 170) & (g > 150) & (b < 90),
@@ -151,6 +155,42 @@ def find_start(image: np.ndarray, radius: int, near: np.ndarray | None = None) -
     return best
 
 
+def _filled(mask: np.ndarray) -> np.ndarray:
+    """`mask` with every component's outer contour filled (a ring becomes a disc)."""
+    m = mask.astype(np.uint8)
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    out = np.zeros_like(m)
+    cv2.drawContours(out, contours, -1, 1, thickness=-1)
+    return out.astype(bool)
+
+
+def _push_target(obj: tuple[np.ndarray, float], goal: np.ndarray,
+                 grip: np.ndarray | None) -> tuple[np.ndarray, str]:
+    """Push or pull: the contact point on the object's far side from the goal, until the gripper is there; then the goal.
+
+    `obj` is (centre, size px). The gripper counts as in place when it lies behind the object
+    (at least 0.4 size back along the goal direction) and within 0.5 size of the push line.
+
+    Example:
+        >>> t, kind = _push_target((np.array([100.0, 100.0]), 20.0), np.array([100.0, 200.0]), None)
+        >>> t.tolist(), kind
+        ([100.0, 82.0], 'contact point behind the object')
+    """
+    centre, size = obj
+    d = goal - centre
+    dist = float(np.linalg.norm(d))
+    if dist < 1e-6:
+        return goal, "goal"
+    d = d / dist
+    contact = centre - 0.9 * size * d
+    if grip is not None:
+        rel = grip - centre
+        along, across = float(rel @ d), abs(float(rel[0] * d[1] - rel[1] * d[0]))
+        if along <= -0.4 * size and across <= 0.5 * size:
+            return goal, "goal"
+    return contact, "contact point behind the object"
+
+
 def decode_request(request: dict[str, Any]) -> tuple[list[np.ndarray], str, dict[str, Any] | None]:
     """(RGB images, prompt text, JSON schema or None) of one chat-completions request."""
     images, text = [], ""
@@ -173,6 +213,12 @@ def decode_request(request: dict[str, Any]) -> tuple[list[np.ndarray], str, dict
 
 
 _COLOUR_WORDS = ("red", "green", "blue", "yellow")
+
+
+def _task_kind(prompt: str) -> str:
+    """"push" for push and pull instructions (the gripper drives the object along the table), else "pick"."""
+    m = re.search(r"The task is:\s*(.+)", prompt)
+    return "push" if m and re.match(r"\s*(push|pull)\b", m.group(1).lower()) else "pick"
 
 
 def _task_colours(prompt: str) -> tuple[str | None, str | None]:
@@ -212,20 +258,31 @@ class PixelPolicy:
         return self._pivot(image, prompt, [o for o in options if o in PALETTE])
 
     # ------------------------------------------------------------------ scene
-    def _scene(self, image: np.ndarray, prompt: str, near: np.ndarray | None) -> dict[str, Any]:
+    def _scene(self, image: np.ndarray, prompt: str, near: np.ndarray | None,
+               drawn: tuple[tuple[int, int, int], ...] = ()) -> dict[str, Any]:
+        """Object, goal and gripper dot in the image; `drawn`: marker colours to keep out of the object's mask."""
         radius = marker_radius(min(image.shape[:2]))
         obj_word, goal_word = _task_colours(prompt)
-        obj = _blob_box(colour_mask(image, obj_word)) if obj_word in ("red", "blue", "yellow") else None
+        obj = None
+        if obj_word in ("red", "blue", "yellow"):
+            mask = colour_mask(image, obj_word)
+            for rgb in drawn:  # a blue cube under blue paths: the drawn pixels are not the cube
+                mask &= ~colour_mask(image, rgb, tol=45)
+            obj = _blob_box(mask)
         goal_mask = colour_mask(image, GOAL_RGB, tol=60)
         if goal_word == "green":
             goal_mask |= colour_mask(image, "green")
+        elif goal_word == "red" and obj_word != "red":  # a red and white target: fill its outer ring
+            goal_mask |= _filled(colour_mask(image, "red"))
         goal = blob_centre(goal_mask, min_area=6)
         grip = find_start(image, radius, near)
-        return {"radius": radius, "object": obj, "goal": goal, "grip": grip}
+        return {"radius": radius, "object": obj, "goal": goal, "grip": grip, "kind": _task_kind(prompt)}
 
     @staticmethod
     def _target(scene: dict[str, Any]) -> tuple[np.ndarray | None, str]:
         obj, goal, grip = scene["object"], scene["goal"], scene["grip"]
+        if scene.get("kind") == "push" and obj is not None and goal is not None:
+            return _push_target(obj, goal, grip)
         if obj is not None and grip is not None and np.linalg.norm(grip - obj[0]) <= 0.6 * obj[1]:
             return (goal, "goal") if goal is not None else (None, "none")
         if obj is not None:  # reach above it first, then straight down onto it
@@ -247,7 +304,7 @@ class PixelPolicy:
         ends = {c: find_disc(image, PALETTE[c], radius) for c in colours}
         found = {c: e for c, e in ends.items() if e is not None}
         centre = np.mean(list(found.values()), axis=0) if found else None
-        scene = self._scene(image, prompt, centre)
+        scene = self._scene(image, prompt, centre, drawn=tuple(PALETTE[c] for c in colours))
         target, kind = self._target(scene)
         if target is None or not found:
             return self._reply("none", f"pixel: no target or no path ends found (ends: {sorted(found)})",
@@ -264,7 +321,8 @@ class PixelPolicy:
         tips = {n: find_disc(image, rgb, radius) for n, (_, rgb, _) in PRIMITIVE_MARKS.items()}
         pairs = [("Nudge Left", "Nudge Right"), ("Nudge Up", "Nudge Down"), ("Nudge Forward", "Retreat")]
         mids = [(tips[a] + tips[b]) / 2 for a, b in pairs if tips[a] is not None and tips[b] is not None]
-        scene = self._scene(image, prompt, np.mean(mids, axis=0) if mids else None)
+        scene = self._scene(image, prompt, np.mean(mids, axis=0) if mids else None,
+                            drawn=tuple(rgb for _, rgb, _ in PRIMITIVE_MARKS.values()))
         centre = scene["grip"] if scene["grip"] is not None else (np.mean(mids, axis=0) if mids else None)
         scene["grip"] = centre
         target, kind = self._target(scene)

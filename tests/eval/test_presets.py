@@ -68,6 +68,23 @@ def test_alg1_is_the_papers_per_step_calibrated_ensemble_with_every_field_pinned
         ("stac",), "per_step", 1.0, 5, 0.0)
 
 
+def test_ensemble_arm_is_the_recommended_schedule_and_alg1_keeps_the_old_stac_arm():
+    """`ensemble` asks both verifiers every other replan with the hold (eve_gym.stack.RECOMMENDED_SCHEDULE, the
+    same arm as `always_hold`); the STAC-triggered ensemble it was until 2026-12-16 is `alg1`, field for field."""
+    from eve_gym.eval.config import ArmConfig
+    from eve_gym.stack import RECOMMENDED_SCHEDULE
+
+    e = ARMS["ensemble"]
+    assert (e.triggers, e.min_gap, e.hold) == tuple(RECOMMENDED_SCHEDULE[k] for k in ("triggers", "min_gap", "hold"))
+    assert {k: v for k, v in vars(e).items() if k != "name"} == {
+        k: v for k, v in vars(ARMS["always_hold"]).items() if k != "name"}
+    old = ArmConfig("alg1", verifiers=("pivot", "primitive"))  # the old ENSEMBLE: the ArmConfig defaults
+    assert old == ARMS["alg1"]
+    for name in ("table1", "steering", "triggers"):  # the presets that measure the paper's trigger use alg1
+        names = [a.name for a in get_preset(name).arms]
+        assert "alg1" in names and "ensemble" not in names, name
+
+
 class _Policy:
     def __init__(self, folder):
         self.checkpoint_dir = str(folder)

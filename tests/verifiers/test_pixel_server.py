@@ -80,6 +80,35 @@ def test_pivot_answer_is_the_path_ending_nearest_the_target(with_schema) -> None
     assert reply["chosen_trajectory"] == "blue" and "goal" in reply["reasoning"]
 
 
+PUSH = "The task is: push the blue cube into the red and white target region"
+
+
+def _push_scene(cube_uv=(150, 80)) -> np.ndarray:
+    """A wooden table, a shaded blue cube and a red and white target below it (PushCube-v1 from above)."""
+    img = np.full((SIZE, SIZE, 3), (200, 120, 75), np.uint8)
+    for r, colour in ((60, (205, 70, 75)), (45, (230, 230, 230)), (30, (205, 70, 75)), (15, (230, 230, 230))):
+        cv2.circle(img, (150, 220), r, colour, -1)
+    u, v = cube_uv
+    img[v - 14 : v + 14, u - 14 : u + 14] = (40, 70, 170)
+    return img
+
+
+def test_push_prompts_target_the_contact_point_behind_the_object_then_the_goal() -> None:
+    """Push and pull: reach the cube's far side from the goal first (the cube is not grasped), then drive it
+    to the target; the blue drawn paths are not taken for the blue cube."""
+    colours = path_colours(3)
+    # the target is below the cube (image +v), so the contact point is above it: about (148, 55)
+    ends = [(150, 56), (190, 80), (110, 130)]
+    image = draw_paths(_push_scene(), _fan((200, 40), ends), colours)
+    reply = json.loads(PixelPolicy().answer(_request(image, PUSH, pivot_schema(colours))))
+    assert reply["chosen_trajectory"] == "blue" and "contact point" in reply["reasoning"], reply
+    # with the gripper dot behind the cube on the push line, the target is the goal: the path toward it wins
+    ends = [(150, 30), (220, 60), (140, 180)]
+    image = draw_paths(_push_scene(), _fan((150, 58), ends), colours)
+    reply = json.loads(PixelPolicy().answer(_request(image, PUSH, pivot_schema(colours))))
+    assert reply["chosen_trajectory"] == "yellow" and "goal" in reply["reasoning"], reply
+
+
 def test_pivot_answer_none_when_nothing_is_drawn() -> None:
     reply = json.loads(PixelPolicy().answer(_request(_scene(), TASK, pivot_schema(path_colours(3)))))
     assert reply["chosen_trajectory"] == "none"
