@@ -1,4 +1,4 @@
-"""Legibility against agreement: does the image-only verifier agree with the oracle more often when the image is legible?
+"""Legibility against agreement: does the image-only verifier agree with the oracle more where the image is legible?
 
 Reads the per-call audit records that ``scripts/legibility_run.py --pixel`` writes (each pixel probe
 call carries the image's legibility figures and both choices: the pixel server's, through the VLM

@@ -166,7 +166,7 @@ def _filled(mask: np.ndarray) -> np.ndarray:
 
 def _push_target(obj: tuple[np.ndarray, float], goal: np.ndarray,
                  grip: np.ndarray | None) -> tuple[np.ndarray, str]:
-    """Push or pull: the contact point on the object's far side from the goal, until the gripper is there; then the goal.
+    """Push or pull: the contact point behind the object (seen from the goal) until the gripper is there; then the goal.
 
     `obj` is (centre, size px). The gripper counts as in place when it lies behind the object
     (at least 0.4 size back along the goal direction) and within 0.5 size of the push line.
