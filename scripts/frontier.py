@@ -30,8 +30,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
-if str(ROOT / "scripts") not in sys.path:
-    sys.path.insert(0, str(ROOT / "scripts"))
 
 from eve_gym.eval.metrics import mcnemar_exact  # noqa: E402
 
@@ -41,37 +39,60 @@ FAMILIES = (("base", r"^base$"), ("every replan", r"^always$"), ("random (blind)
             ("one verifier, every replan", r"^always_(pivot|primitive)$"),
             ("fixed rate (blind)", r"^fixed_rate"), ("first n (blind)", r"^first\d"),
             ("budget", r"^budget"), ("dispersion", r"^dispersion"), ("STAC cumulative", r"^cumulative"),
-            ("STAC per-step", r"^(alg1|ensemble|thr)"), ("progress", r"^progress"), ("other", r".*"))
+            ("STAC per-step", r"^(alg1|thr)"), ("progress", r"^progress"), ("other", r".*"))
 BLIND = ("random (blind)", "fixed rate (blind)", "first n (blind)")
 #: an arm name is <trigger><kind>: the kind (verifiers, hold: "_pivot_hold") pairs an arm with the random arms
 #: of the same kind, the control that differs from it only in *when* it asks
 TRIGGER_PREFIX = re.compile(r"^(always|event|random[\d.]+|first\d+|fixed_rate\d*|budget\d+|dispersion[\d.]*|"
-                            r"cumulative(?:_thr[\d.]+)?|thr[\d.]+|ensemble|alg1)")
+                            r"cumulative(?:_thr[\d.]+)?|thr[\d.]+|alg1)")
+#: arms named for what they are, not how they ask: the name of the same arm in the trigger-prefix scheme
+#: (``ensemble`` is ``always_hold`` since 2026-12-16; records from before show it as ``alg1`` with --label)
+ALIASES = {"ensemble": "always_hold"}
 
 
 def kind(arm: str) -> str | None:
     """The part of an arm name after its trigger (``always_pivot_hold`` -> ``_pivot_hold``); None if no trigger."""
+    arm = ALIASES.get(arm, arm)
     m = TRIGGER_PREFIX.match(arm)
     return arm[m.end():] if m else None
 
 
 def family(arm: str) -> str:
+    arm = ALIASES.get(arm, arm)
     return next(name for name, pat in FAMILIES if re.search(pat, arm))
 
 
-def load(folders: list[Path]) -> dict[str, dict[str, dict[int, dict]]]:
-    """task -> arm -> episode_id -> record, the first folder holding a key winning; errors dropped."""
+def load(folders: list[Path], labels: dict[str, dict[str, str]] | None = None) -> dict[str, dict[str, dict[int, dict]]]:
+    """task -> arm -> episode_id -> record, the first folder holding a key winning; errors dropped.
+
+    ``labels``: folder name ("" = every folder) -> {recorded arm name: the name to show} (``--label``).
+    """
     from eve_gym.eval.records import RunDirectory
 
+    labels = labels or {}
     out: dict[str, dict[str, dict[int, dict]]] = {}
     for folder in folders:
         records = RunDirectory(folder).read_records()
         if not records:
             raise SystemExit(f"{folder}: no episodes.jsonl records")
+        names = {**labels.get("", {}), **labels.get(Path(folder).name, {})}
         for r in records:
             if r.get("error"):
                 continue
-            out.setdefault(r["task"], {}).setdefault(r["arm"], {}).setdefault(int(r["episode_id"]), r)
+            arm = names.get(r["arm"], r["arm"])
+            out.setdefault(r["task"], {}).setdefault(arm, {}).setdefault(int(r["episode_id"]), r)
+    return out
+
+
+def parse_labels(items: list[str]) -> dict[str, dict[str, str]]:
+    """``["steering_X:ensemble=alg1", "a=b"]`` -> ``{"steering_X": {"ensemble": "alg1"}, "": {"a": "b"}}``."""
+    out: dict[str, dict[str, str]] = {}
+    for item in items:
+        scope, _, rename = item.rpartition(":")
+        recorded, sep, shown = rename.partition("=")
+        if not sep or not recorded or not shown:
+            raise SystemExit(f"--label wants [FOLDER:]RECORDED=SHOWN, got {item!r}")
+        out.setdefault(scope, {})[recorded] = shown
     return out
 
 
@@ -246,16 +267,16 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--full", default="always", help="the every-replan arm whose gain and calls are the 100 %%")
     ap.add_argument("--arms", nargs="*", default=None, help="only these arms (base and --full are kept)")
     ap.add_argument("--no-plots", action="store_true")
-    ap.add_argument("--label", nargs="*", default=[], metavar="RECORDED=SHOWN",
-                    help="show a recorded arm under another name, e.g. ensemble=alg1 (folders recorded before "
-                         "2026-12-16, when the STAC-triggered ensemble was named ensemble)")
+    ap.add_argument("--label", nargs="*", default=[], metavar="[FOLDER:]RECORDED=SHOWN",
+                    help="show a recorded arm under another name, in one folder (its name) or in all, e.g. "
+                         "steering_PickCube-v1_qpos0.1:ensemble=alg1 (folders recorded before 2026-12-16, when the "
+                         "STAC-triggered ensemble was named ensemble)")
     args = ap.parse_args(argv)
-    from tables import parse_labels
-
     labels = parse_labels(args.label)
-    data = {t: {labels.get(a, a): e for a, e in arms.items()} for t, arms in load(args.folders).items()}
+    data = load(args.folders, labels)
     if args.arms:
-        keep = {labels.get(a, a) for a in args.arms} | {args.base, args.full}
+        shown = {v for names in labels.values() for v in names.values()}
+        keep = set(args.arms) | shown | {args.base, args.full}
         data = {t: {a: e for a, e in arms.items() if a in keep} for t, arms in data.items()}
     table = frontier(data, base=args.base, full=args.full)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -114,10 +114,10 @@ for _p in RANDOM_P:
 SHIFTED = ("PickCube-v1@qpos0.1", "PushCube-v1@qpos0.1")
 
 PRESETS: dict[str, EvalConfig] = {
-    # make demo: a few minutes on 2 cores. Base, the frontier's recommendation when calls are dear (Pivot
-    # asked every other replan, its answer held between: 27 % of the calls, 86 % of the gain on
-    # PickCube-v1@qpos0.1, docs/results.md "When to ask") and the oracle ensemble at every replan
-    "demo": EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(BASE, ARMS["always_pivot_hold"], ARMS["always"]),
+    # make demo: a few minutes on 2 cores. Base, the default (`ensemble`: the schedule the frontier recommends,
+    # both verifiers every other replan, the answer held between; docs/results.md "When to ask") and the oracle
+    # ensemble at every replan
+    "demo": EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(BASE, ENSEMBLE, ARMS["always"]),
                        episodes=16, workers=2, videos=1),
     # Table-1-style comparison: each verifier with the calibrated STAC trigger, and verifying at every replan
     "table1": EvalConfig(tasks=SHIFTED, arms=(BASE, PIVOT, PRIMITIVE, ALG1, ARMS["always_pivot"],

@@ -80,3 +80,20 @@ def test_frontier_pairs_an_arm_with_the_random_arm_of_its_own_kind(frontier, tmp
     assert held["kind_random"] == "random0.5_pivot_hold" and held["vs_kind_random"]["rescued"] == 4
     assert rows["always"]["kind_random"] == "random0.2"  # the ensemble arms are paired with the ensemble random arm
     assert frontier.kind("random0.5_pivot_hold") == "_pivot_hold" and frontier.kind("base") is None
+
+
+def test_labels_rename_an_arm_in_the_named_folder_only(frontier, tmp_path):
+    """`--label FOLDER:ensemble=alg1`: the STAC-triggered ensemble recorded as `ensemble` before 2026-12-16 is shown
+    as `alg1`, while `ensemble` recorded in another folder (the recommended schedule) keeps its name."""
+    old = write_run(tmp_path / "old", {"base": (10, 0), "ensemble": (11, 2)})
+    new = write_run(tmp_path / "new", {"ensemble": (25, 12)})
+    labels = frontier.parse_labels(["old:ensemble=alg1"])
+    assert labels == {"old": {"ensemble": "alg1"}}
+    data = frontier.load([old, new], labels)[TASK]
+    assert sorted(data) == ["alg1", "base", "ensemble"]
+    assert sum(r["success_once"] for r in data["alg1"].values()) == 11
+    assert sum(r["success_once"] for r in data["ensemble"].values()) == 25
+    assert frontier.family("ensemble") == "reference hold" and frontier.kind("ensemble") == "_hold"
+    assert frontier.family("alg1") == "STAC per-step"
+    with pytest.raises(SystemExit, match="RECORDED=SHOWN"):
+        frontier.parse_labels(["ensemble"])
