@@ -2,8 +2,9 @@
 
 Prints, over the episodes the pixel run has finished: success of the base arm and the oracle
 `always` arm (from the oracle run) and of the pixel `always` arm, each k/n with its Wilson 95%
-interval, the paired difference to base with its exact McNemar p (rescued/lost), and the share of
-the oracle's gain the pixel verifier reaches.
+interval, the paired difference to base with its exact McNemar p (rescued/lost), the share of
+the oracle's gain the pixel verifier reaches, and the legibility of the images it answered (the
+pixel run's ``summary.json["legibility"]``).
 
     python scripts/pixel_compare.py outputs/pixel/PickCube-v1_qpos0.1 docs/results/steering_PickCube-v1_qpos0.1
 """
@@ -55,6 +56,15 @@ def main(argv: list[str] | None = None) -> None:
     gain = rates[f"oracle {a.arm}"] - rates["base"]
     if gain > 0:
         print(f"pixel reaches {(rates[f'pixel {a.arm}'] - rates['base']) / gain:.2f} of the oracle's gain")
+    summary = Path(a.pixel_run, "summary.json")
+    legibility = json.loads(summary.read_text()).get("legibility", {}) if summary.is_file() else {}
+    for _task, arms in legibility.items():  # what the images it answered carried (summary.json["legibility"])
+        for kind, leg in arms.get(a.arm, {}).items():
+            print(f"legibility {kind:9} {leg['calls']} calls: end markers >= 20 px apart in "
+                  f"{leg['frac_separation_ok']:.2f} (mean / min smallest separation "
+                  f"{leg['mean_min_end_separation_px']:.1f} / {leg['min_min_end_separation_px']:.1f} px), "
+                  f"named objects in frame {leg['frac_all_named_in_frame']:.3f}, mean shortest path "
+                  f"{leg['mean_min_path_length_px']:.0f} px, mean min visible {leg['mean_min_visible']:.2f}")
 
 
 if __name__ == "__main__":

@@ -158,3 +158,16 @@ def test_phase_diagnosis_is_regenerated_by_its_commands():
                               timeout=300)
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert _norm(proc.stdout) == _norm(block), command
+
+
+def test_pixel_verifier_results_are_regenerated_by_their_commands():
+    """docs/results/pixel/pixel.md: each command's output block equals what it prints on the committed records."""
+    text = (RESULTS / "pixel" / "pixel.md").read_text()
+    blocks = re.findall(r"`(python scripts/(?:pixel_compare|legibility_agreement)\.py [^`]+)`\n\n```\n(.*?)```",
+                        text, flags=re.S)
+    assert len(blocks) >= 2
+    for command, block in blocks:
+        proc = subprocess.run([sys.executable, *command.split()[1:]], cwd=ROOT, capture_output=True, text=True,
+                              timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert _norm(proc.stdout) == _norm(block), command
