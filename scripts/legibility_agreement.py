@@ -8,6 +8,10 @@ writes the table (Markdown), the numbers (JSON) and a figure (PNG) under ``--out
 
     python scripts/legibility_agreement.py outputs/legibility/PickCube-v1_qpos0.1_pixel \
         outputs/legibility/PushCube-v1_qpos0.1_pixel --out docs/results/legibility_agreement
+    python scripts/legibility_agreement.py docs/results/legibility_agreement   # again, from its calls.jsonl
+
+``--out`` also gets ``calls.jsonl``: each call's legibility figures and both choices, no images (what
+the second form reads back).
 
 Binned figures: ``min_end_separation_px`` (the smallest distance between two drawn end markers, on
 the 512 px frame), ``min_visible`` (the smallest fraction of a drawn path in front of the rendered
@@ -40,6 +44,11 @@ def load_calls(folders: list[Path]) -> dict[str, dict[str, list[dict]]]:
     """task -> probe -> the legibility dicts (with ``agree``) of its calls."""
     out: dict[str, dict[str, list[dict]]] = {}
     for folder in folders:
+        if (Path(folder) / "calls.jsonl").is_file():  # the compact per-call file this script writes (committed)
+            for line in (Path(folder) / "calls.jsonl").read_text().splitlines():
+                r = json.loads(line)
+                out.setdefault(r["task"], {}).setdefault(r["probe"], []).append(r["legibility"])
+            continue
         for f in sorted(Path(folder).glob("verifier_calls/*/verifier_calls.jsonl")):
             task = f.parent.name.rsplit("__", 1)[0]
             for line in f.read_text().splitlines():
@@ -145,7 +154,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("folders", nargs="+", type=Path, help="output folders of scripts/legibility_run.py --pixel")
     ap.add_argument("--out", type=Path, default=None, help="write legibility_agreement.{md,json,png} here")
     a = ap.parse_args(argv)
-    res = summarise(load_calls(a.folders))
+    calls = load_calls(a.folders)
+    res = summarise(calls)
     command = "python scripts/legibility_agreement.py " + " ".join(str(f) for f in a.folders) + (
         f" --out {a.out}" if a.out else "")
     text = markdown(res, command)
@@ -154,6 +164,12 @@ def main(argv: list[str] | None = None) -> dict:
         a.out.mkdir(parents=True, exist_ok=True)
         (a.out / "legibility_agreement.md").write_text(text + "\n")
         (a.out / "legibility_agreement.json").write_text(json.dumps(res, indent=2) + "\n")
+        keep = ("min_end_separation_px", "min_path_separation_px", "min_path_length_px", "min_visible", "num_paths",
+                "all_named_in_frame", "pixel_choice", "oracle_choice", "agree", "oracle_in_drawn")
+        if not (a.out / "calls.jsonl").is_file() or all(f != a.out for f in a.folders):
+            (a.out / "calls.jsonl").write_text("".join(
+                json.dumps({"task": t, "probe": pr, "legibility": {k: c.get(k) for k in keep}}) + "\n"
+                for t, probes in sorted(calls.items()) for pr, cs in sorted(probes.items()) for c in cs))
         plot(res, a.out / "legibility_agreement.png")
     return res
 

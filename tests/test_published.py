@@ -171,3 +171,16 @@ def test_pixel_verifier_results_are_regenerated_by_their_commands():
                               timeout=300)
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert _norm(proc.stdout) == _norm(block), command
+
+
+def test_legibility_agreement_is_regenerated_from_its_committed_calls():
+    """docs/results/legibility_agreement: the table its command prints from calls.jsonl is the committed one."""
+    folder = RESULTS / "legibility_agreement"
+    text = (folder / "legibility_agreement.md").read_text()
+    command = text.splitlines()[0].strip("`")
+    assert command.startswith("python scripts/legibility_agreement.py docs/results/legibility_agreement")
+    proc = subprocess.run([sys.executable, "scripts/legibility_agreement.py", str(folder)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    body = lambda s: _norm("\n".join(s.splitlines()[1:]))  # noqa: E731 - the first line is the command itself
+    assert body(proc.stdout) == body(text)
