@@ -173,6 +173,7 @@ def test_load_policy_unknown_name():
 # The checkpoints the README's table and the task defaults name; `make test` (and CI) fails when one
 # does not ship (no silent pass on an empty folder).
 EXPECTED = ["FetchPick-v1-flow", "PickCube-v1-diffusion", "PickCube-v1-flow", "PushCube-v1-diffusion",
+            "PushCube-v1-flow",
             "StackCube-v1-diffusion"]
 
 
