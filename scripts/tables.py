@@ -17,13 +17,18 @@ import re
 from pathlib import Path
 
 
-def collect(folders: list[Path]) -> dict[tuple[str, str], dict]:
-    """(task, arm) -> that arm's summary row (success, paired, cost) from the first of ``folders`` that has it."""
+def collect(folders: list[Path], labels: dict[str, str] | None = None) -> dict[tuple[str, str], dict]:
+    """(task, arm) -> that arm's summary row (success, paired, cost) from the first of ``folders`` that has it.
+
+    ``labels`` renames recorded arms ({"ensemble": "alg1"}), so a renamed arm and one recorded under the new name
+    fill the same row."""
+    labels = labels or {}
     best: dict[tuple[str, str], dict] = {}
     for folder in folders:
         summary = json.loads((Path(folder) / "summary.json").read_text())
         for task, arms in summary["per_task"].items():
-            for arm, row in arms.items():
+            for recorded, row in arms.items():
+                arm = labels.get(recorded, recorded)
                 n = row["success"]["n"]
                 if n and (task, arm) not in best:
                     base = arms.get("base", {}).get("success")
@@ -86,8 +91,9 @@ def arm_table(folders: list[Path], arms: list[str], tasks: list[str] | None = No
               labels: dict[str, str] | None = None) -> str:
     """``labels``: the name a row shows for a recorded arm (``{"ensemble": "alg1"}``: folders recorded before
     2026-12-16, when the STAC-triggered ensemble was named ``ensemble``)."""
-    best = collect(folders)
     labels = labels or {}
+    best = collect(folders, labels)
+    arms = list(dict.fromkeys(labels.get(a, a) for a in arms))
     tasks = tasks or sorted({t for t, _ in best})
 
     def cell(row: dict | None) -> str:
@@ -104,7 +110,7 @@ def arm_table(folders: list[Path], arms: list[str], tasks: list[str] | None = No
     for a in arms:
         if not any((t, a) in best for t in tasks):
             continue  # an arm that no folder ran
-        lines.append(f"| `{labels.get(a, a)}` | " + " | ".join(cell(best.get((t, a))) for t in tasks) + " |")
+        lines.append(f"| `{a}` | " + " | ".join(cell(best.get((t, a))) for t in tasks) + " |")
     return "\n".join(lines)
 
 
