@@ -55,7 +55,12 @@ def successful_episodes(files, num_demos: int | None = None):
     while their groups are read."""
     n = 0
     for f in files:
-        with h5py.File(f, "r") as h5:
+        try:
+            h5file = h5py.File(f, "r")
+        except OSError as e:  # a truncated or corrupt file (a demo run killed mid-write): name it, say the fix
+            raise ValueError(f"{f}: not a readable HDF5 demo file ({e}); move it away or regenerate it with "
+                             "eve-demos") from e
+        with h5file as h5:
             for key in sorted(h5.keys(), key=lambda k: int(k.split("_")[-1])):
                 if num_demos is not None and n >= num_demos:
                     return

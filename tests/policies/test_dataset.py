@@ -140,3 +140,13 @@ def test_no_successful_demos_raises(tmp_path):
     path = write_h5(tmp_path / "fail.h5", [episode(3, 0.0, success=False)])
     with pytest.raises(ValueError, match="no successful demos"):
         load_demos([path], n_obs_steps=2, chunk_size=4)
+
+
+def test_a_corrupt_demo_file_is_named_with_the_fix(tmp_path):
+    """A truncated h5 (a demo run killed mid-write: FetchOpen-v1's first demo file was one) is a ValueError naming
+    the file, not h5py's bare OSError from inside the loader."""
+    good = write_h5(tmp_path / "a.h5", [episode(6, 0.0)])
+    bad = tmp_path / "b.h5"
+    bad.write_bytes(good.read_bytes()[:600])  # the header survives, the objects do not
+    with pytest.raises(ValueError, match=r"b\.h5: not a readable HDF5 demo file .*eve-demos"):
+        load_demos([good, bad], n_obs_steps=2, chunk_size=4, is_grasped_index=GRASP)
