@@ -148,29 +148,26 @@ def test_camera_shift_leaves_the_state_policies_episodes_unchanged(env):
     assert len(nominal) >= 30 and cam == nominal
 
 
-def test_phase_diagnosis_is_regenerated_by_its_commands():
-    """docs/results/diagnosis/phases.md: each command's output block equals what it prints on the committed records."""
-    text = (RESULTS / "diagnosis" / "phases.md").read_text()
-    blocks = re.findall(r"`(python scripts/diagnose_phases\.py [^`]+)`\n\n```\n(.*?)```", text, flags=re.S)
-    assert len(blocks) >= 4
+def _check_command_blocks(path: Path, scripts: str, at_least: int) -> None:
+    """Each `python scripts/<scripts>.py ...` line of ``path`` is followed by a block equal to what it prints."""
+    text = path.read_text()
+    blocks = re.findall(rf"`(python scripts/(?:{scripts})\.py [^`]+)`\n\n```\n(.*?)```", text, flags=re.S)
+    assert len(blocks) >= at_least
     for command, block in blocks:
         proc = subprocess.run([sys.executable, *command.split()[1:]], cwd=ROOT, capture_output=True, text=True,
                               timeout=300)
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert _norm(proc.stdout) == _norm(block), command
+
+
+def test_phase_diagnosis_is_regenerated_by_its_commands():
+    """docs/results/diagnosis/phases.md: each command's output block equals what it prints on the committed records."""
+    _check_command_blocks(RESULTS / "diagnosis" / "phases.md", "diagnose_phases", 4)
 
 
 def test_pixel_verifier_results_are_regenerated_by_their_commands():
     """docs/results/pixel/pixel.md: each command's output block equals what it prints on the committed records."""
-    text = (RESULTS / "pixel" / "pixel.md").read_text()
-    blocks = re.findall(r"`(python scripts/(?:pixel_compare|legibility_agreement)\.py [^`]+)`\n\n```\n(.*?)```",
-                        text, flags=re.S)
-    assert len(blocks) >= 2
-    for command, block in blocks:
-        proc = subprocess.run([sys.executable, *command.split()[1:]], cwd=ROOT, capture_output=True, text=True,
-                              timeout=300)
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        assert _norm(proc.stdout) == _norm(block), command
+    _check_command_blocks(RESULTS / "pixel" / "pixel.md", "pixel_compare", 2)
 
 
 def test_legibility_agreement_is_regenerated_from_its_committed_calls():
