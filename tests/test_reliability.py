@@ -81,6 +81,20 @@ def test_arm_weights_are_a_mapping_by_verifier_kind_and_a_pair_is_converted():
     assert weights == {"oracle-pivot": 0.25, "oracle-primitive": 0.75}
 
 
+def test_the_primitive_nudge_length_reaches_both_primitive_verifiers():
+    from eve_gym.eval.config import VerifierBackendConfig
+    from eve_gym.eval.runner import _verifiers
+    from eve_gym.tasks import TASKS
+
+    arm = ArmConfig("m", verifiers=("primitive",), weights=(0.0, 1.0), primitive_magnitude_m=0.025)
+    for backend in ("oracle", "vlm"):
+        cfg = EvalConfig(tasks=("PickCube-v1",), arms=(arm,), verifier=VerifierBackendConfig(backend=backend))
+        (v,), _ = _verifiers(arm, cfg, TASKS["PickCube-v1"], 0)
+        assert v.magnitude_m == 0.025, backend
+    with pytest.raises(ValueError, match="`primitive_magnitude_m` must be > 0"):
+        ArmConfig("m", verifiers=("primitive",), weights=(0.0, 1.0), primitive_magnitude_m=0.0)
+
+
 @pytest.mark.parametrize("field", ["min_gap", "hold"])
 @pytest.mark.parametrize("value", [-1, 1.5, True])
 def test_a_bad_hold_or_min_gap_is_refused(field, value):

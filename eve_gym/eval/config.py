@@ -64,6 +64,8 @@ class ArmConfig:
     oracle_error_rate: float = 0.0
     oracle_margin_m: float = 0.0
     """Oracle Pivot answers "none" unless a drawn path beats the nominal chunk by this much (0: never)."""
+    primitive_magnitude_m: float = 0.05
+    """Length of a Primitive nudge (oracle and VLM Primitive verifiers alike)."""
     threshold_scale: float = 1.0
     """Multiplies the calibrated threshold (trigger-threshold ablation)."""
     random_p: float = 0.5
@@ -90,6 +92,8 @@ class ArmConfig:
                              f"{self.verifiers}")
         if not 1 <= self.num_paths <= 64:
             raise ValueError(f"`num_paths` must be in 1..64 (the VLM Pivot draws at most 7), got {self.num_paths}")
+        if not self.primitive_magnitude_m > 0:
+            raise ValueError(f"`primitive_magnitude_m` must be > 0, got {self.primitive_magnitude_m}")
         object.__setattr__(self, "weights", _weights_by_kind(self.name, self.weights))
         missing = [] if bad else [v for v in self.verifiers if v not in self.weights]
         if missing:

@@ -98,6 +98,11 @@ for _name in ("resample", "pivot", "primitive", "average", "override", "select",
 for _name in ("always", "always_pivot", "ceiling"):
     ARMS[f"{_name}_gated"] = dataclasses.replace(ARMS[_name], name=f"{_name}_gated", oracle_margin_m=0.005)
 
+# The Primitive with a shorter nudge (2.5 cm instead of 5): on PushCube the oracle Primitive's reposition answers
+# point the right way (toward the point behind the cube) and still lose episodes (docs/results.md, flow PushCube)
+for _name in ("always", "always_primitive"):
+    ARMS[f"{_name}_m0.025"] = dataclasses.replace(ARMS[_name], name=f"{_name}_m0.025", primitive_magnitude_m=0.025)
+
 # Pivot alone (one call per ask, ~half the ensemble's calls at every replan), with the reference hold:
 # asked every other replan (always), before the grasp (event), and the matched-budget random controls
 # with the same verifier and hold, Bernoulli(p) asks with no gap (the control isolates *when* from *whom*

@@ -58,7 +58,7 @@ def _verifiers(arm: ArmConfig, cfg: EvalConfig, task, seed: int, env=None, polic
         for kind in arm.verifiers:
             vs.append(OracleVerifier(kind, target_fn=task.oracle, num_paths=arm.num_paths, camera=task.camera,
                                      error_rate=arm.oracle_error_rate, pivot_margin_m=arm.oracle_margin_m,
-                                     seed=seed))
+                                     magnitude_m=arm.primitive_magnitude_m, seed=seed))
             names.append(f"oracle-{kind}")
     else:
         from eve_gym.verifiers.client import VLMClient
@@ -75,7 +75,8 @@ def _verifiers(arm: ArmConfig, cfg: EvalConfig, task, seed: int, env=None, polic
             client = VLMClient(urls, model, timeout_s=v.vlm_timeout_s,
                                max_concurrency=v.vlm_max_concurrency, image_size=v.image_size)
             vs.append(PivotVerifier(client, num_paths=arm.num_paths, camera=task.camera, seed=seed)
-                      if kind == "pivot" else PrimitiveVerifier(client, camera=task.camera, seed=seed))
+                      if kind == "pivot" else PrimitiveVerifier(client, camera=task.camera,
+                                                                magnitude_m=arm.primitive_magnitude_m, seed=seed))
             names.append(vs[-1].name)
     weights = {n: arm.weights[k] for n, k in zip(names, arm.verifiers)}
     return vs, weights
