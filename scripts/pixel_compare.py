@@ -60,11 +60,13 @@ def main(argv: list[str] | None = None) -> None:
     legibility = json.loads(summary.read_text()).get("legibility", {}) if summary.is_file() else {}
     for _task, arms in legibility.items():  # what the images it answered carried (summary.json["legibility"])
         for kind, leg in arms.get(a.arm, {}).items():
-            print(f"legibility {kind:9} {leg['calls']} calls: end markers >= 20 px apart in "
-                  f"{leg['frac_separation_ok']:.2f} (mean / min smallest separation "
-                  f"{leg['mean_min_end_separation_px']:.1f} / {leg['min_min_end_separation_px']:.1f} px), "
-                  f"named objects in frame {leg['frac_all_named_in_frame']:.3f}, mean shortest path "
-                  f"{leg['mean_min_path_length_px']:.0f} px, mean min visible {leg['mean_min_visible']:.2f}")
+            print(
+                f"legibility {kind:9} {leg['calls']} calls: end markers >= 20 px apart in "
+                f"{leg['frac_separation_ok']:.2f} (mean / min smallest separation "
+                f"{leg['mean_min_end_separation_px']:.1f} / {leg['min_min_end_separation_px']:.1f} px), "
+                f"named objects in frame {leg['frac_all_named_in_frame']:.3f}, mean shortest path "
+                f"{leg['mean_min_path_length_px']:.0f} px, mean min visible {leg['mean_min_visible']:.2f}"
+            )
 
 
 if __name__ == "__main__":
