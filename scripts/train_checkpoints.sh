@@ -2,6 +2,7 @@
 # Retrains every shipped checkpoint (two queues in parallel, one thread each, ~1.5 h on 2 cores).
 # Demos first: eve-demos --env PickCube-v1 --env PushCube-v1 --env StackCube-v1 --env PullCube-v1
 #              eve-demos --env FetchPick-v1 --num 150 --out demos
+#              eve-demos --env FetchOpen-v1 --num 86 --seed-offset 64 --out outputs/demos_open_b
 # Resumable: rerun the same script after an interruption. Then `scripts/ship_checkpoints.sh`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -10,10 +11,12 @@ queue_a() {
   $T --env-id PickCube-v1 --iterations 5000 --eval-every 1250 --eval-episodes 10 --max-episode-steps 150 --out runs/train/PickCube-v1-diffusion
   $T --env-id PushCube-v1 --iterations 5000 --eval-every 1250 --eval-episodes 10 --max-episode-steps 100 --out runs/train/PushCube-v1-diffusion
   $T --env-id PickCube-v1 --policy-type flow_matching --iterations 5000 --eval-every 1250 --eval-episodes 10 --max-episode-steps 150 --out runs/train/PickCube-v1-flow
+  $T --env-id PushCube-v1 --policy-type flow_matching --iterations 5000 --lr 1e-3 --eval-every 1250 --eval-episodes 10 --max-episode-steps 100 --out runs/train/PushCube-v1-flow
 }
 queue_b() {
   $T --env-id StackCube-v1 --iterations 10000 --eval-every 2500 --eval-episodes 10 --max-episode-steps 250 --out runs/train/StackCube-v1-diffusion
   $T --env-id FetchPick-v1 --control-mode pd_joint_delta_pos --policy-type flow_matching --demos-dir demos --max-episode-steps 200 --iterations 6000 --lr 1e-3 --eval-every 1500 --eval-episodes 10 --out runs/train/FetchPick-v1-flow
+  $T --env-id FetchOpen-v1 --control-mode pd_joint_delta_pos --policy-type flow_matching --demos-dir outputs/demos_open_b --max-episode-steps 200 --iterations 6000 --lr 1e-3 --eval-every 1500 --eval-episodes 10 --out runs/train/FetchOpen-v1-flow
 }
 mkdir -p runs/train
 queue_a > runs/train/queue_a.log 2>&1 &

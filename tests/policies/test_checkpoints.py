@@ -172,9 +172,8 @@ def test_load_policy_unknown_name():
 
 # The checkpoints the README's table and the task defaults name; `make test` (and CI) fails when one
 # does not ship (no silent pass on an empty folder).
-EXPECTED = ["FetchPick-v1-flow", "PickCube-v1-diffusion", "PickCube-v1-flow", "PushCube-v1-diffusion",
-            "PushCube-v1-flow",
-            "StackCube-v1-diffusion"]
+EXPECTED = ["FetchOpen-v1-flow", "FetchPick-v1-flow", "PickCube-v1-diffusion", "PickCube-v1-flow",
+            "PushCube-v1-diffusion", "PushCube-v1-flow", "StackCube-v1-diffusion"]
 
 
 def test_shipped_checkpoints_are_the_documented_ones():
@@ -277,15 +276,18 @@ def test_the_base_class_loads_registered_types_only_and_load_policy_registers_th
 
 
 @pytest.mark.sim
-def test_fetch_joint_space_card_holds_on_its_first_evaluation_seeds():
-    """FetchPick-v1-flow's card says 98/100 on seeds 1000..1099 (horizon 200): its first two seeds succeed, through
-    the 13-D joint-space controller, with the checkpoint's gripper row (7) from the controller layout."""
+@pytest.mark.parametrize("env_id, successes", [("FetchPick-v1", 98), ("FetchOpen-v1", 97)])
+def test_fetch_joint_space_card_holds_on_its_first_evaluation_seeds(env_id, successes):
+    """FetchPick-v1-flow's card says 98/100 and FetchOpen-v1-flow's 97/100 on seeds 1000..1099 (horizon 200): the
+    first two seeds succeed, through the 13-D joint-space controller, with the checkpoint's gripper row (7) from the
+    controller layout."""
     from eve_gym.policies.rollout import evaluate_policy
 
-    card = json.loads((factory.CHECKPOINT_DIR / "FetchPick-v1-flow" / "card.json").read_text())["eval"]
-    assert (card["successes"], card["episodes"], card["seed"]) == (98, 100, 1000)
-    policy = factory.load_policy(factory.default_checkpoint("FetchPick-v1"))
+    name = factory.default_checkpoint(env_id)
+    card = json.loads((factory.CHECKPOINT_DIR / name / "card.json").read_text())["eval"]
+    assert (card["successes"], card["episodes"], card["seed"]) == (successes, 100, 1000)
+    policy = factory.load_policy(name)
     assert policy.metadata.control_mode == "pd_joint_delta_pos" and policy.config.gripper_index == 7
-    res = evaluate_policy(policy, "FetchPick-v1", num_episodes=2, seed=card["seed"],
+    res = evaluate_policy(policy, env_id, num_episodes=2, seed=card["seed"],
                           max_episode_steps=card["max_episode_steps"])
     assert res["success_once"] == [True, True], res
