@@ -22,10 +22,10 @@ logger = logging.getLogger(__name__)
 
 #: what ``make_steered`` does when no ``triggers`` are given: ask at most every other replan (the "always"
 #: trigger with a one-replan refractory gap) and let each answer's unexpired half guide the replan between
-#: (reference hold 1). The measured reason (docs/results.md, "When to ask"): no informed trigger (STAC at
-#: any threshold, progress, dispersion, budgets, front-loading) beat a blind schedule at the same number of
-#: calls, and this regular schedule with the hold beat its random-timing control (PickCube-v1@qpos0.1, Pivot:
-#: 83/100 against 67/100, p = 0.0037) at about a quarter of the every-replan calls.
+#: (reference hold 1). The measured reason (docs/results.md, "When to ask"): no informed trigger measured (STAC
+#: per-step and cumulative at several thresholds, STAC or progress, front-loading, the grasp event) beat a blind
+#: schedule at the same number of calls, and this regular schedule with the hold beat its random-timing control
+#: (PickCube-v1@qpos0.1, Pivot: 83/100 against 67/100, p = 0.0037) at about a quarter of the every-replan calls.
 RECOMMENDED_SCHEDULE: dict = {"triggers": ("always",), "min_gap": 1, "hold": 1}
 
 
