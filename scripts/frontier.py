@@ -33,6 +33,10 @@ if str(ROOT) not in sys.path:
 
 from eve_gym.eval.metrics import mcnemar_exact  # noqa: E402
 
+if str(ROOT / "scripts") not in sys.path:
+    sys.path.insert(0, str(ROOT / "scripts"))
+from tables import folder_labels, parse_labels  # noqa: E402  (the one --label syntax, shared with tables.py)
+
 #: trigger family of an arm name (colour and legend of the plot); first match wins
 FAMILIES = (("base", r"^base$"), ("every replan", r"^always$"), ("random (blind)", r"^random"),
             ("reference hold", r"^(always|event).*_hold$"), ("event (before the grasp)", r"^event"),
@@ -65,34 +69,22 @@ def family(arm: str) -> str:
 def load(folders: list[Path], labels: dict[str, dict[str, str]] | None = None) -> dict[str, dict[str, dict[int, dict]]]:
     """task -> arm -> episode_id -> record, the first folder holding a key winning; errors dropped.
 
-    ``labels``: folder name ("" = every folder) -> {recorded arm name: the name to show} (``--label``).
+    ``labels``: folder name ("" = every folder) -> {recorded arm name: the name to show} (``--label``,
+    :func:`tables.parse_labels`).
     """
     from eve_gym.eval.records import RunDirectory
 
-    labels = labels or {}
     out: dict[str, dict[str, dict[int, dict]]] = {}
     for folder in folders:
         records = RunDirectory(folder).read_records()
         if not records:
             raise SystemExit(f"{folder}: no episodes.jsonl records")
-        names = {**labels.get("", {}), **labels.get(Path(folder).name, {})}
+        names = folder_labels(labels, folder)
         for r in records:
             if r.get("error"):
                 continue
             arm = names.get(r["arm"], r["arm"])
             out.setdefault(r["task"], {}).setdefault(arm, {}).setdefault(int(r["episode_id"]), r)
-    return out
-
-
-def parse_labels(items: list[str]) -> dict[str, dict[str, str]]:
-    """``["steering_X:ensemble=alg1", "a=b"]`` -> ``{"steering_X": {"ensemble": "alg1"}, "": {"a": "b"}}``."""
-    out: dict[str, dict[str, str]] = {}
-    for item in items:
-        scope, _, rename = item.rpartition(":")
-        recorded, sep, shown = rename.partition("=")
-        if not sep or not recorded or not shown:
-            raise SystemExit(f"--label wants [FOLDER:]RECORDED=SHOWN, got {item!r}")
-        out.setdefault(scope, {})[recorded] = shown
     return out
 
 

@@ -72,8 +72,6 @@ def binned(calls: list[dict], key: str) -> list[dict]:
     for i in range(len(edges)):
         hi = edges[i + 1] if i + 1 < len(edges) else float("inf")
         sel = [c for c in calls if c.get(key) is not None and edges[i] <= float(c[key]) < hi]
-        if key == "min_visible" and i == len(edges) - 1:
-            sel = [c for c in calls if c.get(key) is not None and float(c[key]) >= edges[i]]
         k, n = sum(bool(c["agree"]) for c in sel), len(sel)
         lo, up = wilson_interval(k, n) if n else (None, None)
         rows.append({"index": i, "bin": bin_label(edges, i), "calls": n, "agree": k, "rate": k / n if n else None,

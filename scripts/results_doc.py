@@ -92,7 +92,7 @@ if __name__ == "__main__":
             if not folders:
                 continue
             labels = t.get("labels") or {}
-            render = renderers[t["kind"]](folders, t["arms"], **({"labels": labels} if labels else {}))
+            render = renderers[t["kind"]](folders, t["arms"], **({"labels": {"": labels}} if labels else {}))
             cmd = (f"python scripts/tables.py {t['kind']} " + " ".join(f"docs/results/{f}" for f in t["folders"])
                    + " --arms " + " ".join(t["arms"])
                    + ("" if not labels else " --label " + " ".join(f"{k}={v}" for k, v in labels.items())))

@@ -17,18 +17,37 @@ import re
 from pathlib import Path
 
 
-def collect(folders: list[Path], labels: dict[str, str] | None = None) -> dict[tuple[str, str], dict]:
+def parse_labels(items: list[str]) -> dict[str, dict[str, str]]:
+    """``--label`` values: ``["steering_X:ensemble=alg1", "a=b"]`` -> ``{"steering_X": {"ensemble": "alg1"}, "": {"a":
+    "b"}}`` (folder name, "" = every folder -> {recorded arm name: the name to show})."""
+    out: dict[str, dict[str, str]] = {}
+    for item in items:
+        scope, _, rename = item.rpartition(":")
+        recorded, sep, shown = rename.partition("=")
+        if not sep or not recorded or not shown:
+            raise SystemExit(f"--label wants [FOLDER:]RECORDED=SHOWN, got {item!r}")
+        out.setdefault(scope, {})[recorded] = shown
+    return out
+
+
+def folder_labels(labels: dict[str, dict[str, str]] | None, folder: Path | str) -> dict[str, str]:
+    """The renames that apply in ``folder``: those for every folder, then those for this one."""
+    labels = labels or {}
+    return {**labels.get("", {}), **labels.get(Path(folder).name, {})}
+
+
+def collect(folders: list[Path], labels: dict[str, dict[str, str]] | None = None) -> dict[tuple[str, str], dict]:
     """(task, arm) -> that arm's summary row (success, paired, cost) from the first of ``folders`` that has it.
 
-    ``labels`` renames recorded arms ({"ensemble": "alg1"}), so a renamed arm and one recorded under the new name
-    fill the same row."""
-    labels = labels or {}
+    ``labels`` (:func:`parse_labels`) renames recorded arms (``ensemble`` -> ``alg1``), so a renamed arm and one
+    recorded under the new name fill the same row."""
     best: dict[tuple[str, str], dict] = {}
     for folder in folders:
+        names = folder_labels(labels, folder)
         summary = json.loads((Path(folder) / "summary.json").read_text())
         for task, arms in summary["per_task"].items():
             for recorded, row in arms.items():
-                arm = labels.get(recorded, recorded)
+                arm = names.get(recorded, recorded)
                 n = row["success"]["n"]
                 if n and (task, arm) not in best:
                     base = arms.get("base", {}).get("success")
@@ -88,12 +107,12 @@ def grid_table(folders: list[Path], arms: list[str]) -> str:
 
 
 def arm_table(folders: list[Path], arms: list[str], tasks: list[str] | None = None,
-              labels: dict[str, str] | None = None) -> str:
-    """``labels``: the name a row shows for a recorded arm (``{"ensemble": "alg1"}``: folders recorded before
-    2026-12-16, when the STAC-triggered ensemble was named ``ensemble``)."""
-    labels = labels or {}
+              labels: dict[str, dict[str, str]] | None = None) -> str:
+    """``labels`` (:func:`parse_labels`): the name a row shows for a recorded arm (``ensemble=alg1``: folders
+    recorded before 2026-12-16, when the STAC-triggered ensemble was named ``ensemble``)."""
     best = collect(folders, labels)
-    arms = list(dict.fromkeys(labels.get(a, a) for a in arms))
+    shown = {k: v for names in (labels or {}).values() for k, v in names.items()}
+    arms = list(dict.fromkeys(shown.get(a, a) for a in arms))
     tasks = tasks or sorted({t for t, _ in best})
 
     def cell(row: dict | None) -> str:
@@ -114,25 +133,15 @@ def arm_table(folders: list[Path], arms: list[str], tasks: list[str] | None = No
     return "\n".join(lines)
 
 
-def parse_labels(items: list[str]) -> dict[str, str]:
-    """``["ensemble=alg1"]`` -> ``{"ensemble": "alg1"}``."""
-    out = {}
-    for item in items:
-        recorded, sep, shown = item.partition("=")
-        if not sep or not recorded or not shown:
-            raise SystemExit(f"--label wants RECORDED=SHOWN, got {item!r}")
-        out[recorded] = shown
-    return out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("kind", choices=["shifts", "arms", "grid"])
     ap.add_argument("folders", nargs="+", type=Path)
     ap.add_argument("--arms", nargs="+", default=["base"])
     ap.add_argument("--tasks", nargs="+", default=None)
-    ap.add_argument("--label", nargs="*", default=[], metavar="RECORDED=SHOWN",
-                    help="show a recorded arm under another name (arms tables), e.g. ensemble=alg1")
+    ap.add_argument("--label", nargs="*", default=[], metavar="[FOLDER:]RECORDED=SHOWN",
+                    help="show a recorded arm under another name (arms tables), in one folder or in all, e.g. "
+                         "ensemble=alg1")
     args = ap.parse_args()
     if args.kind == "shifts":
         print(shift_table(args.folders, args.arms))

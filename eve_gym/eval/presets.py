@@ -10,9 +10,6 @@ __all__ = ["PRESETS", "get_preset", "ARMS"]
 BASE = ArmConfig("base", triggers=("never",))
 PIVOT = ArmConfig("pivot", verifiers=("pivot",), weights=(1.0, 0.0))
 PRIMITIVE = ArmConfig("primitive", verifiers=("primitive",), weights=(0.0, 1.0))
-#: the template of the STAC-triggered ensemble ablations below (the ArmConfig defaults: per-step STAC at the
-#: calibrated threshold, guided incorporation); each derived arm has its own name
-_STAC_ENS = ArmConfig("stac_ensemble", verifiers=("pivot", "primitive"))
 #: the ``ensemble`` arm: both verifiers on the schedule the frontier recommends (docs/results.md "When to ask":
 #: no informed trigger beat a blind schedule at the same number of calls; asking every other replan and letting
 #: the answer's unexpired half guide the replan between beat its random-timing control on PickCube-v1). Until
@@ -22,7 +19,8 @@ ENSEMBLE = ArmConfig("ensemble", verifiers=("pivot", "primitive"), triggers=("al
 #: the EVE paper's Algorithm 1 as measured here, every field pinned so that it stays the same arm when
 #: the defaults (or the ``ensemble`` arm) change: the oracle ensemble (pivot 0.3, primitive 0.7), guided
 #: incorporation (scale 2, last 6 steps), asked when this replan's STAC score >= the calibrated per-step
-#: threshold (the 0.95 quantile of successful nominal episodes' maximum per-replan score)
+#: threshold (the 0.95 quantile of successful nominal episodes' maximum per-replan score). The template of
+#: the STAC-triggered and trigger ablations below (each replaces what it varies and its name).
 ALG1 = ArmConfig("alg1", verifiers=("pivot", "primitive"), weights=(0.3, 0.7), incorporation="guided",
                  guidance_scale=2.0, guidance_steps=6, triggers=("stac",), mode="per_step", every=2, num_paths=5,
                  oracle_error_rate=0.0, threshold_scale=1.0)
@@ -37,44 +35,44 @@ DISPERSION_SCALES = (1.0, 0.75, 0.5)
 #: arms selectable by name with --arms
 ARMS: dict[str, ArmConfig] = {a.name: a for a in [
     BASE, PIVOT, PRIMITIVE, ENSEMBLE,
-    dataclasses.replace(_STAC_ENS, name="resample", guidance_scale=0.0),
-    dataclasses.replace(_STAC_ENS, name="override", incorporation="override"),
-    dataclasses.replace(_STAC_ENS, name="average", incorporation="average"),
-    dataclasses.replace(_STAC_ENS, name="select", incorporation="select"),
-    dataclasses.replace(_STAC_ENS, name="always", triggers=("always",)),
+    dataclasses.replace(ALG1, name="resample", guidance_scale=0.0),
+    dataclasses.replace(ALG1, name="override", incorporation="override"),
+    dataclasses.replace(ALG1, name="average", incorporation="average"),
+    dataclasses.replace(ALG1, name="select", incorporation="select"),
+    dataclasses.replace(ALG1, name="always", triggers=("always",)),
     # same order of calls as the per-step STAC ensemble (~2-3 interventions per 19 replans)
-    dataclasses.replace(_STAC_ENS, name="fixed_rate", triggers=("fixed_rate",), every=6),
-    dataclasses.replace(_STAC_ENS, name="progress", triggers=("progress",)),
-    dataclasses.replace(_STAC_ENS, name="stac_or_progress", triggers=("stac", "progress")),
-    dataclasses.replace(_STAC_ENS, name="cumulative", mode="cumulative"),
-    *[dataclasses.replace(_STAC_ENS, name=f"w{w:g}", guidance_scale=w) for w in (0.5, 1, 5, 10)],
+    dataclasses.replace(ALG1, name="fixed_rate", triggers=("fixed_rate",), every=6),
+    dataclasses.replace(ALG1, name="progress", triggers=("progress",)),
+    dataclasses.replace(ALG1, name="stac_or_progress", triggers=("stac", "progress")),
+    dataclasses.replace(ALG1, name="cumulative", mode="cumulative"),
+    *[dataclasses.replace(ALG1, name=f"w{w:g}", guidance_scale=w) for w in (0.5, 1, 5, 10)],
     *[dataclasses.replace(PIVOT, name=f"paths{n}", num_paths=n) for n in (3, 7)],
-    *[dataclasses.replace(_STAC_ENS, name=f"pivot{p:g}", weights=(p, 1 - p)) for p in (0.1, 0.5, 0.7)],
-    *[dataclasses.replace(_STAC_ENS, name=f"err{e:g}", oracle_error_rate=e) for e in (0.25, 0.5, 1.0)],
+    *[dataclasses.replace(ALG1, name=f"pivot{p:g}", weights=(p, 1 - p)) for p in (0.1, 0.5, 0.7)],
+    *[dataclasses.replace(ALG1, name=f"err{e:g}", oracle_error_rate=e) for e in (0.25, 0.5, 1.0)],
     # trigger-threshold ablation: the calibrated threshold times 0.5 / 0.75, per-step and cumulative
-    *[dataclasses.replace(_STAC_ENS, name=f"thr{t:g}", threshold_scale=t) for t in (0.5, 0.75)],
-    *[dataclasses.replace(_STAC_ENS, name=f"cumulative_thr{t:g}", mode="cumulative", threshold_scale=t)
+    *[dataclasses.replace(ALG1, name=f"thr{t:g}", threshold_scale=t) for t in (0.5, 0.75)],
+    *[dataclasses.replace(ALG1, name=f"cumulative_thr{t:g}", mode="cumulative", threshold_scale=t)
       for t in (0.25, 0.5, 0.75)],
     # when to ask (issue 13): the blind controls, front-loading, a per-episode budget, chunk dispersion
     ALG1,
-    *[dataclasses.replace(_STAC_ENS, name=f"random{p:g}", triggers=("random",), random_p=p) for p in RANDOM_P],
-    *[dataclasses.replace(_STAC_ENS, name=f"first{n}", triggers=("first_n",), first_n=n) for n in FIRST_N],
-    *[dataclasses.replace(_STAC_ENS, name=f"fixed_rate{e}", triggers=("fixed_rate",), every=e) for e in FIXED_EVERY],
-    *[dataclasses.replace(_STAC_ENS, name=f"budget{m}", triggers=("budget",), budget=m) for m in BUDGETS],
-    *[dataclasses.replace(_STAC_ENS, name=f"budget{m}_disp", triggers=("budget",), budget=m, budget_score="dispersion")
+    *[dataclasses.replace(ALG1, name=f"random{p:g}", triggers=("random",), random_p=p) for p in RANDOM_P],
+    *[dataclasses.replace(ALG1, name=f"first{n}", triggers=("first_n",), first_n=n) for n in FIRST_N],
+    *[dataclasses.replace(ALG1, name=f"fixed_rate{e}", triggers=("fixed_rate",), every=e) for e in FIXED_EVERY],
+    *[dataclasses.replace(ALG1, name=f"budget{m}", triggers=("budget",), budget=m) for m in BUDGETS],
+    *[dataclasses.replace(ALG1, name=f"budget{m}_disp", triggers=("budget",), budget=m, budget_score="dispersion")
       for m in BUDGETS],
-    *[dataclasses.replace(_STAC_ENS, name="dispersion" if d == 1 else f"dispersion{d:g}", triggers=("dispersion",),
+    *[dataclasses.replace(ALG1, name="dispersion" if d == 1 else f"dispersion{d:g}", triggers=("dispersion",),
                           dispersion_scale=d) for d in DISPERSION_SCALES],
     # ask at most every other replan, the last answer's unexpired half guiding the replan between (hold)
-    dataclasses.replace(_STAC_ENS, name="always_hold", triggers=("always",), min_gap=1, hold=1),
+    dataclasses.replace(ALG1, name="always_hold", triggers=("always",), min_gap=1, hold=1),
     # the event trigger: ask before the task's key event (the grasp), every replan / every other with hold
-    dataclasses.replace(_STAC_ENS, name="event", triggers=("event",)),
-    dataclasses.replace(_STAC_ENS, name="event_hold", triggers=("event",), min_gap=1, hold=1),
+    dataclasses.replace(ALG1, name="event", triggers=("event",)),
+    dataclasses.replace(ALG1, name="event_hold", triggers=("event",), min_gap=1, hold=1),
     # matched-budget blind controls for the held arms: Bernoulli asks, the same hold between them
-    *[dataclasses.replace(_STAC_ENS, name=f"random{p:g}_hold", triggers=("random",), random_p=p, hold=1)
+    *[dataclasses.replace(ALG1, name=f"random{p:g}_hold", triggers=("random",), random_p=p, hold=1)
       for p in RANDOM_P],
-    dataclasses.replace(_STAC_ENS, name="steps_all", guidance_steps=None),
-    dataclasses.replace(_STAC_ENS, name="steps2", guidance_steps=2),
+    dataclasses.replace(ALG1, name="steps_all", guidance_steps=None),
+    dataclasses.replace(ALG1, name="steps2", guidance_steps=2),
     # oracle best-of-K ceiling: the oracle scores all K candidates at every replan, the best is executed
     ArmConfig("ceiling", verifiers=("pivot",), weights=(1.0, 0.0), incorporation="select", triggers=("always",),
               num_paths=40),

@@ -215,16 +215,20 @@ def decode_request(request: dict[str, Any]) -> tuple[list[np.ndarray], str, dict
 _COLOUR_WORDS = ("red", "green", "blue", "yellow")
 
 
+def _task_line(prompt: str) -> str:
+    """The instruction of the prompt's "The task is: ..." line, lower case ("" without one)."""
+    m = re.search(r"The task is:\s*(.+)", prompt)
+    return m.group(1).strip().lower() if m else ""
+
+
 def _task_kind(prompt: str) -> str:
     """"push" for push and pull instructions (the gripper drives the object along the table), else "pick"."""
-    m = re.search(r"The task is:\s*(.+)", prompt)
-    return "push" if m and re.match(r"\s*(push|pull)\b", m.group(1).lower()) else "pick"
+    return "push" if re.match(r"(push|pull)\b", _task_line(prompt)) else "pick"
 
 
 def _task_colours(prompt: str) -> tuple[str | None, str | None]:
     """(object colour word, goal colour word) from the prompt's "The task is: ..." line."""
-    m = re.search(r"The task is:\s*(.+)", prompt)
-    words = re.findall(r"\b(" + "|".join(_COLOUR_WORDS) + r")\b", m.group(1).lower()) if m else []
+    words = re.findall(r"\b(" + "|".join(_COLOUR_WORDS) + r")\b", _task_line(prompt))
     obj = words[0] if words else None
     goal = words[1] if len(words) > 1 else None
     return obj, goal
