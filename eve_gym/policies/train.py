@@ -28,7 +28,7 @@ from typing import Any, Literal
 
 import torch
 
-__all__ = ["RESUME_NAME", "ResumeError", "TrainConfig", "load_resume", "save_resume", "train"]
+__all__ = ["RESUME_NAME", "ResumeError", "TrainConfig", "load_resume", "replan_seconds", "save_resume", "train"]
 
 RESUME_NAME = "resume.json"
 
@@ -49,6 +49,9 @@ class TrainConfig:
     SimplerEnv-style task (policy camera + proprioception), evaluated on the task's ``...Pixels-v1`` id."""
     encoder_channels: int = 16
     """(rgb) width of the image encoder's first conv layers (SpatialSoftmaxEncoder ``channels``)."""
+    image_shift: int = 4
+    """(rgb) random-shift augmentation: each training window's images move by up to this many pixels
+    (``eve_gym.policies.vision.random_shift``; 0 = none)."""
     demos_dir: str = "demos"
     """Where eve-demos wrote the converted demos."""
     num_demos: int | None = None
@@ -318,7 +321,7 @@ def train(cfg: TrainConfig) -> Path:
     facts = _env_facts(cfg)
     layout = None
     if cfg.obs_mode == "rgb":
-        from eve_gym.policies.vision import load_pixel_demos
+        from eve_gym.policies.vision import load_pixel_demos, random_shift
 
         data, layout = load_pixel_demos(files, n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size,
                                         num_demos=cfg.num_demos, gripper_index=facts["gripper_index"])
@@ -357,7 +360,10 @@ def train(cfg: TrainConfig) -> Path:
                desc=f"train {cfg.env_id} {cfg.policy_type}")
     for it in bar:
         idx = torch.randint(0, len(data), (cfg.batch_size,), generator=gen)
-        loss = model.compute_loss(data.obs[idx], data.actions[idx], generator=gen)
+        obs = data.obs[idx]
+        if layout is not None and cfg.image_shift > 0:
+            obs = random_shift(obs, layout, cfg.image_shift, gen)
+        loss = model.compute_loss(obs, data.actions[idx], generator=gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -387,6 +393,24 @@ def train(cfg: TrainConfig) -> Path:
     return _final_card(cfg, out, data.num_episodes, state)
 
 
+def replan_seconds(policy, num_candidates: int = 40, reps: int = 5) -> float:
+    """Median wall seconds of one replan's batched sample of ``num_candidates`` chunks (after one warm-up call).
+
+    The observation is zeros of the policy's raw shape: sampling cost does not depend on its values.
+    """
+    cfg = policy.config
+    obs = torch.zeros(1, cfg.n_obs_steps, cfg.obs_dim_raw)
+    gen = torch.Generator().manual_seed(0)
+    times = []
+    with torch.no_grad():
+        for i in range(reps + 1):
+            t = time.perf_counter()
+            policy.sample(obs, num_candidates, generator=gen)
+            if i:
+                times.append(time.perf_counter() - t)
+    return sorted(times)[len(times) // 2]
+
+
 def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Path:
     from eve_gym.eval.metrics import wilson_interval
     from eve_gym.policies.factory import load_policy
@@ -404,6 +428,7 @@ def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Pat
             "iterations": cfg.iterations, "best_iteration": state.get("best_iteration"),
             "wall_time_s": round(state["wall_s"], 1), "history": state["history"],
             "num_params": sum(p.numel() for p in _trainable(policy)),
+            "replan_s_k40": round(replan_seconds(policy), 4), "torch_threads": cfg.num_threads,
             "eval": {"episodes": n, "seed": cfg.final_eval_seed, "max_episode_steps": cfg.max_episode_steps,
                      "successes": k, "success_rate": k / n, "wilson95": [lo, hi],
                      "mean_length": sum(res["lengths"]) / n}}
@@ -413,7 +438,10 @@ def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Pat
         f"- success: {k}/{n} = {k / n:.2f} (Wilson 95% [{lo:.2f}, {hi:.2f}]), seeds {cfg.final_eval_seed}.."
         f"{cfg.final_eval_seed + n - 1}, horizon {cfg.max_episode_steps} steps\n"
         f"- trained: {cfg.iterations} iterations (best at {state.get('best_iteration')}), batch {cfg.batch_size}, "
-        f"{num_demos} demos ({cfg.demos_dir}), seed {cfg.seed}, wall {state['wall_s'] / 60:.1f} min on 2 CPU cores\n"
+        f"{num_demos} demos ({cfg.demos_dir}), seed {cfg.seed}, wall {state['wall_s'] / 60:.1f} min, "
+        f"{cfg.num_threads} torch thread(s) on a 2-core CPU machine\n"
+        f"- sampling: {card['replan_s_k40']:.3f} s per replan of 40 candidates (median of 5, {cfg.num_threads} "
+        f"thread(s))\n"
         f"- command: `{card['command']}`\n")
     logger.info("final: %d/%d success", k, n)
     return best

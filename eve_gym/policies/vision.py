@@ -30,7 +30,8 @@ from eve_gym.policies.normalize import MinMaxNormalizer
 from eve_gym.policies.unet1d import ConditionalUnet1D
 
 __all__ = ["FlatPixelObs", "PixelDiffusionPolicy", "PixelFlowMatchingPolicy", "PixelLayout",
-           "SpatialSoftmaxEncoder", "fit_normalizers", "load_pixel_demos", "load_pixel_policy", "make_pixel_policy"]
+           "SpatialSoftmaxEncoder", "fit_normalizers", "load_pixel_demos", "load_pixel_policy", "make_pixel_policy",
+           "random_shift"]
 
 PROPRIO_KEYS = ("agent/qpos", "agent/qvel", "extra/tcp_pose")
 
@@ -87,6 +88,41 @@ class PixelLayout:
     def from_dict(cls, d: dict) -> PixelLayout:
         shape = tuple(int(x) for x in d["image_shape"])
         return cls(int(d["proprio_dim"]), shape, str(d.get("camera", "policy_camera")))
+
+
+def random_shift(obs: torch.Tensor, layout: PixelLayout, pad: int,
+                 generator: torch.Generator | None = None) -> torch.Tensor:
+    """Random-shift augmentation of flat pixel observation windows (DrQ's; Diffusion Policy's random crop).
+
+    Each window's images are padded by ``pad`` pixels (edge replication) and cropped back to their size at
+    one random offset in [0, 2 * pad] per axis, the same offset for all O frames of the window (so the
+    motion between frames is kept). The proprioception is unchanged. ``pad = 0`` returns ``obs`` itself.
+
+    Args:
+        obs: (B, O, D) flat pixel observations (``layout``), image values 0..255.
+        layout: where the image sits in D.
+        pad: the largest shift, in pixels.
+        generator: the offsets' random source (training's own generator keeps a run seeded).
+
+    Example:
+        >>> lay = PixelLayout(1, (4, 4, 1))
+        >>> obs = torch.cat([torch.zeros(1, 1, 1), torch.arange(16.).reshape(1, 1, 16)], -1)
+        >>> random_shift(obs, lay, 1, torch.Generator().manual_seed(0)).shape
+        torch.Size([1, 1, 17])
+    """
+    if pad <= 0:
+        return obs
+    if obs.ndim != 3:
+        raise ValueError(f"`obs` must be (B, O, D) windows, got {tuple(obs.shape)}")
+    b, o, _ = obs.shape
+    h, w, c = layout.image_shape
+    p = layout.proprio_dim
+    img = obs[..., p:].reshape(b, o, h, w, c).permute(0, 1, 4, 2, 3).reshape(b, o * c, h, w)
+    padded = torch.nn.functional.pad(img, (pad, pad, pad, pad), mode="replicate")
+    offsets = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator).tolist()
+    crops = torch.stack([padded[i, :, dy:dy + h, dx:dx + w] for i, (dy, dx) in enumerate(offsets)])
+    crops = crops.reshape(b, o, c, h, w).permute(0, 1, 3, 4, 2).reshape(b, o, h * w * c)
+    return torch.cat([obs[..., :p], crops], dim=-1)
 
 
 class FlatPixelObs(gym.ObservationWrapper):

@@ -45,10 +45,15 @@ def _box(link: Any, centre: tuple[float, ...], half: tuple[float, ...], color: A
     )
 
 
-def build_drawer_cabinet(scene: Any, name: str = "cabinet") -> Articulation:
+DRAWER_DAMPING = 5.0
+"""The drawer joint's passive damping (N s/m) unless a shift sets it (``ddamp<s>`` scales it)."""
+
+
+def build_drawer_cabinet(scene: Any, name: str = "cabinet", *, damping: float = DRAWER_DAMPING) -> Articulation:
     """Builds a fixed box cabinet with one drawer on a prismatic joint (q = 0 shut, TRAVEL open).
 
-    The drawer link carries the handle; its joint moves it along the cabinet's -x axis.
+    The drawer link carries the handle; its joint moves it along the cabinet's -x axis, resisted by
+    the joint's passive ``damping`` (N s/m).
     """
     builder = scene.create_articulation_builder()
     builder.initial_pose = sapien.Pose(p=[CABINET_XY[0], CABINET_XY[1], 0.0])
@@ -90,7 +95,7 @@ def build_drawer_cabinet(scene: Any, name: str = "cabinet") -> Articulation:
         pose_in_parent=turn,
         pose_in_child=turn,
         friction=0.0,
-        damping=5.0,
+        damping=float(damping),
     )
     return builder.build(name=name, fix_root_link=True)
 

@@ -47,7 +47,12 @@ from mani_skill.utils.building.ground import build_ground
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 
-from eve_gym.tasks.drawer import HANDLE_GRASP_LOCAL, DrawerQuantities, build_drawer_cabinet
+from eve_gym.tasks.drawer import (
+    DRAWER_DAMPING,
+    HANDLE_GRASP_LOCAL,
+    DrawerQuantities,
+    build_drawer_cabinet,
+)
 
 __all__ = [
     "ARM_QPOS_IDX",
@@ -111,13 +116,15 @@ class FetchHomeEnv(DrawerQuantities, BaseEnv):
 
     def __init__(self, *args: Any, robot_uids: str = "fetch", robot_init_qpos_noise: float = ARM_QPOS_NOISE,
                  base_xy_noise: float = BASE_XY_NOISE, base_yaw_noise: float = BASE_YAW_NOISE,
+                 drawer_damping_scale: float = 1.0,
                  **kwargs: Any) -> None:
         for name, value in (("robot_init_qpos_noise", robot_init_qpos_noise), ("base_xy_noise", base_xy_noise),
-                            ("base_yaw_noise", base_yaw_noise)):
+                            ("base_yaw_noise", base_yaw_noise), ("drawer_damping_scale", drawer_damping_scale)):
             if not float(value) >= 0:
                 raise ValueError(f"`{name}` must be >= 0, got {value!r}")
         self.robot_init_qpos_noise = float(robot_init_qpos_noise)
         self.base_xy_noise, self.base_yaw_noise = float(base_xy_noise), float(base_yaw_noise)
+        self.drawer_damping = DRAWER_DAMPING * float(drawer_damping_scale)
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
     # ------------------------------------------------------------------ scene
@@ -141,7 +148,7 @@ class FetchHomeEnv(DrawerQuantities, BaseEnv):
                                      SIDE_TABLE_HALF, [0.45, 0.3, 0.2, 1])
         self.cube = _box_actor(self.scene, "cube", (*CUBE_XY, COUNTER_TOP + CUBE_HALF), (CUBE_HALF,) * 3,
                                [0.85, 0.1, 0.1, 1], static=False)
-        self.cabinet = build_drawer_cabinet(self.scene)
+        self.cabinet = build_drawer_cabinet(self.scene, damping=self.drawer_damping)
         self.drawer = self.cabinet.links_map["drawer"]
         self.drawer_joint = self.cabinet.joints_map["drawer_joint"]
         builder = self.scene.create_actor_builder()

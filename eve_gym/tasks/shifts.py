@@ -16,9 +16,11 @@ A shift is written after the task id: ``"PickCube-v1@qpos0.2"``. Several combine
 | ``cam<s>`` | verifier camera moved by N(0, s) metres per axis and turned N(0, s) radians | :class:`SceneShift` |
 | ``basexy<s>`` | Fetch base spawn noise U(-s, s) m on x and y (default 0.1) | env kwarg ``base_xy_noise`` |
 | ``baseyaw<s>`` | Fetch base spawn noise U(-s, s) rad on yaw (default 0.3) | env kwarg ``base_yaw_noise`` |
+| ``ddamp<s>`` | Fetch drawer joint damping times s (default 5 N s/m) | env kwarg ``drawer_damping_scale`` |
 | ``light``, ``tabletex``, ``bg``, ``distract``, ``pcam`` | SimplerEnv-style visual variants | ``visual_variants`` |
 
-``basexy`` and ``baseyaw`` apply to the Fetch subtasks only (:mod:`eve_gym.tasks.fetch_home`).
+``basexy``, ``baseyaw`` and ``ddamp`` apply to the Fetch subtasks only
+(:mod:`eve_gym.tasks.fetch_home`).
 The last row (lighting, table texture, background, distractors, policy camera pose) applies to the
 SimplerEnv-style tasks only; :mod:`eve_gym.tasks.simpler` documents each.
 
@@ -37,14 +39,16 @@ import torch
 
 __all__ = ["ActionPerturbation", "SceneShift", "parse_shift", "apply_shift", "env_kwargs", "sized_env_id"]
 
-_TOKEN = re.compile(r"^(qpos|anoise|delay|tabletex|table|size|mass|fric|goal|cam|light|bg|distract|pcam|basexy|baseyaw)"
-                    r"(-?[0-9.]+)$")
+_TOKEN = re.compile(r"^(qpos|anoise|delay|tabletex|table|size|mass|fric|goal|cam|light|bg|distract|pcam|basexy|baseyaw"
+                    r"|ddamp)(-?[0-9.]+)$")
 _KEYS = {"qpos": "robot_init_qpos_noise", "anoise": "action_noise", "delay": "action_delay",
          "table": "table_height", "size": "object_scale", "mass": "mass_scale", "fric": "friction",
          "goal": "goal_offset", "cam": "camera_jitter", "basexy": "base_xy_noise", "baseyaw": "base_yaw_noise",
+         "ddamp": "drawer_damping_scale",
          **{k: "visual_" + k for k in ("light", "tabletex", "bg", "distract", "pcam")}}  # eve_gym.tasks.simpler
 _SCENE_KEYS = ("table_height", "mass_scale", "friction", "goal_offset", "camera_jitter")
-_ENV_KEYS = ("robot_init_qpos_noise", "base_xy_noise", "base_yaw_noise")  # passed to gym.make as they are
+# passed to gym.make as they are
+_ENV_KEYS = ("robot_init_qpos_noise", "base_xy_noise", "base_yaw_noise", "drawer_damping_scale")
 
 
 def parse_shift(spec: str) -> dict:

@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-from eve_gym.policies.vision import PixelLayout, SpatialSoftmaxEncoder, fit_normalizers, make_pixel_policy
+from eve_gym.policies.vision import PixelLayout, SpatialSoftmaxEncoder, fit_normalizers, make_pixel_policy, random_shift
 
 LAYOUT = PixelLayout(4, (16, 16, 3))
 ENC = {"feature_dim": 16, "channels": 8, "num_keypoints": 4}
@@ -32,6 +32,32 @@ def test_spatial_softmax_features_follow_where_the_content_is():
     with torch.no_grad():
         f = enc(torch.stack([left, right]))
     assert f.shape == (2, 16) and float((f[0] - f[1]).abs().max()) > 1e-3
+
+
+def test_random_shift_moves_each_windows_frames_together_and_keeps_the_proprioception():
+    lay = PixelLayout(3, (8, 8, 3))
+    b, o = 16, 2
+    img = torch.zeros(b, o, 8, 8, 3)
+    img[:, :, 3, 4, :] = 255.0  # one bright pixel at row 3, column 4 in every frame
+    img[:, 1, 0, 0, 1] = 7.0  # a mark that only the second frame carries (the frames differ)
+    proprio = torch.arange(b * o * 3, dtype=torch.float32).reshape(b, o, 3)
+    obs = torch.cat([proprio, img.reshape(b, o, -1)], -1)
+    out = random_shift(obs, lay, 2, torch.Generator().manual_seed(0))
+    assert out.shape == obs.shape and torch.equal(out[..., :3], proprio)
+    shifted = out[..., 3:].reshape(b, o, 8, 8, 3)
+    moves = set()
+    for i in range(b):
+        where = [tuple(torch.nonzero(shifted[i, t, :, :, 0] == 255.0)[0].tolist()) for t in range(o)]
+        assert where[0] == where[1]  # the same offset for both frames of a window
+        dy, dx = where[0][0] - 3, where[0][1] - 4
+        assert -2 <= dy <= 2 and -2 <= dx <= 2 and float(shifted[i, 0].sum()) == 255.0 * 3
+        moves.add((dy, dx))
+    assert len(moves) > 4  # offsets differ between windows
+    again = random_shift(obs, lay, 2, torch.Generator().manual_seed(0))
+    assert torch.equal(out, again)  # seeded by the generator
+    assert random_shift(obs, lay, 0) is obs
+    with pytest.raises(ValueError, match="windows"):
+        random_shift(obs[0], lay, 2)
 
 
 @pytest.mark.parametrize("policy_type", ["diffusion", "flow_matching"])
@@ -158,6 +184,8 @@ def test_eve_train_trains_a_pixel_policy_on_rgb_demos_and_writes_a_pixel_card(tm
     assert policy.config.env_id == pixel_id(env_id) and hasattr(policy, "image_encoder")
     card = json.loads((best / "card.json").read_text())
     assert card["eval"]["episodes"] == 1 and card["num_params"] > sum(p.numel() for p in policy.net.parameters())
+    assert card["replan_s_k40"] > 0 and card["train_config"]["image_shift"] == 4  # the card says what sampling costs
+    assert "s per replan of 40 candidates" in (best / "README.md").read_text()
     # the encoder was trained (optimiser and EMA follow it): its weights left those it starts from with this seed
     from eve_gym.policies.train import _build, _env_facts
     from eve_gym.policies.vision import load_pixel_demos

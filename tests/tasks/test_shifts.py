@@ -167,3 +167,31 @@ def test_fetch_base_spawn_noise_widens_the_base_pose_and_is_refused_on_a_panda_t
     assert np.abs(wide - still)[:, 2].max() > 0.1 and np.abs(wide - still)[:, 2].max() <= 0.6 + 1e-6
     with pytest.raises(ValueError, match="does not apply to PickCube-v1"):
         make_task_env("PickCube-v1@basexy0.1", MODE, render_mode=None)
+
+
+@pytest.mark.sim
+def test_drawer_damping_shift_slows_a_sliding_drawer_and_is_refused_on_a_panda_task():
+    """``ddamp`` reaches the Fetch cabinet's drawer joint: a drawer set sliding at 0.3 m/s travels 4.3 cm in 10 steps
+    nominally (damping 5 N s/m) and under half that with 10x the damping; a Panda task refuses it."""
+    assert parse_shift("ddamp10+qpos0.1") == {"drawer_damping_scale": 10.0, "robot_init_qpos_noise": 0.1}
+
+    def travel(name):
+        task, env = make_task_env(name, "pd_joint_delta_pos", render_mode=None)
+        try:
+            env.reset(seed=0, options=dict(reconfigure=True))
+            u = env.unwrapped
+            qpos, qvel = u.cabinet.get_qpos().clone(), u.cabinet.get_qvel().clone()
+            qpos[:, 0], qvel[:, 0] = 0.05, 0.3
+            u.cabinet.set_qpos(qpos)
+            u.cabinet.set_qvel(qvel)
+            for _ in range(10):
+                env.step(torch.zeros(1, 13))
+            return float(u.drawer_qpos[0]) - 0.05
+        finally:
+            env.close()
+
+    nominal, damped, again = travel("FetchOpen-v1"), travel("FetchOpen-v1@ddamp10"), travel("FetchOpen-v1@ddamp1")
+    assert nominal > 0.03 and damped < 0.5 * nominal  # measured 0.043 m and 0.009 m
+    assert again == pytest.approx(nominal, abs=1e-6)  # ddamp1 is the nominal drawer
+    with pytest.raises(ValueError, match="does not apply to PickCube-v1"):
+        make_task_env("PickCube-v1@ddamp2", MODE, render_mode=None)
