@@ -79,10 +79,13 @@ class EvalArgs:
     """With --executor ray: a running cluster (HOST:PORT or "auto"); None starts a local one."""
     max_consecutive_errors: int | None = None
     """Stop after this many failed episodes in a row (default 10)."""
+    max_episode_steps: int | None = None
+    """Episode horizon in env steps (default: the task's own, ``TaskAdapter.horizon``)."""
 
 
 _COUNTS = {"episodes": 1, "workers": 1, "num_candidates": 2, "videos": 0, "seed": 0, "num_shards": 1,
-           "shard_id": 0, "image_size": 28, "sensor_size": 16, "guidance_steps": 1, "max_consecutive_errors": 1}
+           "shard_id": 0, "image_size": 28, "sensor_size": 16, "guidance_steps": 1, "max_consecutive_errors": 1,
+           "max_episode_steps": 1}
 
 
 def _flag(name: str) -> str:
@@ -125,7 +128,8 @@ def _resolve(args: EvalArgs):
         except ValueError as e:
             raise ConfigError(f"--sampling: {e}") from None
     over = {k: getattr(args, k) for k in ("tasks", "episodes", "seed", "out", "workers", "policy", "sampling",
-                                          "stac_threshold", "num_candidates", "videos", "max_consecutive_errors")
+                                          "stac_threshold", "num_candidates", "videos", "max_consecutive_errors",
+                                          "max_episode_steps")
             if getattr(args, k) is not None}
     if args.arms is not None:
         unknown = [a for a in args.arms if a not in ARMS]

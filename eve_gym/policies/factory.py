@@ -10,7 +10,8 @@ CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 #: task -> shipped checkpoint used when none is named.
 DEFAULTS = {"PickCube-v1": "PickCube-v1-diffusion", "PushCube-v1": "PushCube-v1-diffusion",
             "StackCube-v1": "StackCube-v1-diffusion", "FetchPick-v1": "FetchPick-v1-flow",
-            "FetchOpen-v1": "FetchOpen-v1-flow", "Pendulum-v1": "Pendulum-v1-sac"}
+            "FetchOpen-v1": "FetchOpen-v1-flow", "Pendulum-v1": "Pendulum-v1-sac",
+            "PutCubeOnPlatePixels-v1": "PutCubeOnPlate-v1-pixel-flow"}
 
 
 def available_checkpoints() -> list[str]:

@@ -33,13 +33,16 @@ def _outcomes(out: Path) -> dict:
 def test_cli_smoke_subprocess_prints_table(tmp_path):
     out = tmp_path / "smoke"
     proc = subprocess.run([sys.executable, "-m", "eve_gym.cli.eval", "--preset", "smoke", "--episodes", "1",
-                           "--out", str(out)], capture_output=True, text=True, timeout=900, stdin=subprocess.DEVNULL)
+                           "--max-episode-steps", "24", "--out", str(out)], capture_output=True, text=True, timeout=900,
+                          stdin=subprocess.DEVNULL)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Wilson 95%" in proc.stdout and "always" in proc.stdout
     for name in ("manifest.json", "episodes.jsonl", "summary.json", "summary.txt"):
         assert (out / name).is_file(), name
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["config"]["episodes"] == 1 and "git_commit" in manifest
+    assert manifest["config"]["max_episode_steps"] == 24  # --max-episode-steps replaces the task's horizon
+    assert all(r["length"] <= 24 for r in RunDirectory(out).read_records())
     calls = list((out / "verifier_calls").rglob("verifier_calls.jsonl"))
     assert calls and calls[0].read_text().strip(), "the steered arm's verifier calls were not recorded"
 
