@@ -8,6 +8,7 @@ horizontal offset at that step; then the medians for successes and failures.
 
     .venv/bin/python scripts/fetch_grasp_probe.py --task FetchPick-v1@qpos1.0 --episodes 20
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,7 +49,7 @@ def main() -> None:
         best, ever_grasp, success, done = (np.inf, 0.0, 0.0), False, False, False
         while not done:
             chunk = policy.sample(torch.stack(list(hist), dim=1), 1, generator=g)[:, 0]
-            for a in chunk[:, meta.action_offset:meta.action_offset + meta.n_action_steps].unbind(1):
+            for a in chunk[:, meta.action_offset : meta.action_offset + meta.n_action_steps].unbind(1):
                 obs, _, term, trunc, info = env.step(a)
                 hist.append(obs)
                 tcp = u.agent.tcp.pose
@@ -63,15 +64,20 @@ def main() -> None:
                     done = True
                     break
         rows.append((seed, success, ever_grasp, *best))
-        print(f"seed {seed}: success {int(success)} grasped {int(ever_grasp)} closest {best[0] * 100:.1f} cm, "
-              f"tilt {best[1]:.0f} deg, xy offset {best[2] * 100:.1f} cm", flush=True)
+        print(
+            f"seed {seed}: success {int(success)} grasped {int(ever_grasp)} closest {best[0] * 100:.1f} cm, "
+            f"tilt {best[1]:.0f} deg, xy offset {best[2] * 100:.1f} cm",
+            flush=True,
+        )
     env.close()
     for name, keep in (("successes", True), ("failures", False)):
         sel = [r for r in rows if r[1] == keep]
         if sel:
             med = np.median(np.array([r[3:] for r in sel]), axis=0)
-            print(f"{name} ({len(sel)}): median closest {med[0] * 100:.1f} cm, tilt {med[1]:.0f} deg, "
-                  f"xy offset {med[2] * 100:.1f} cm; grasped in {sum(r[2] for r in sel)}")
+            print(
+                f"{name} ({len(sel)}): median closest {med[0] * 100:.1f} cm, tilt {med[1]:.0f} deg, "
+                f"xy offset {med[2] * 100:.1f} cm; grasped in {sum(r[2] for r in sel)}"
+            )
 
 
 if __name__ == "__main__":

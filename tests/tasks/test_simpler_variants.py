@@ -98,3 +98,36 @@ def test_shift_tokens_reach_the_env_and_bad_values_are_refused_with_the_field_na
     # not a SimplerEnv-style task: refused with the token, the env and the kwarg named (was gym.make's TypeError)
     with pytest.raises(ValueError, match=r"shift 'light1' does not apply to PickCube-v1 .*visual_variants"):
         make_task_env("PickCube-v1@light1", "pd_ee_delta_pos")
+
+
+def test_the_verifier_camera_sees_the_policy_cameras_frame_under_the_variants():
+    """Pivot draws on ``base_camera`` (rendered by the verifier input's ``render_view``): under a moved policy camera
+    and changed light it shares the policy camera's pose and field of view, and its image, shrunk to 64 x 64, is the
+    policy's image up to resampling (far closer to it than the nominal scene's image is)."""
+    import cv2
+
+    from eve_gym.tasks.simpler import VERIFIER_CAMERA
+    from eve_gym.verifiers.inputs import render_view
+
+    def frames(**variants):
+        env = _env(**variants)
+        try:
+            obs, _ = env.reset(seed=5)
+            u = env.unwrapped
+            pol, ver = u._sensors[POLICY_CAMERA].get_params(), u._sensors[VERIFIER_CAMERA].get_params()
+            images = {POLICY_CAMERA: obs["sensor_data"][POLICY_CAMERA]["rgb"][0].numpy(),
+                      VERIFIER_CAMERA: render_view(u, VERIFIER_CAMERA)["rgb"]}
+            return pol, ver, images
+        finally:
+            env.close()
+
+    pol, ver, img = frames(pcam=0.03, light=1.0)
+    assert torch.allclose(pol["extrinsic_cv"], ver["extrinsic_cv"], atol=1e-6)
+    p, v = pol["intrinsic_cv"][0], ver["intrinsic_cv"][0]
+    scale = img[VERIFIER_CAMERA].shape[1] / img[POLICY_CAMERA].shape[1]
+    assert torch.allclose(v[:2, :2], p[:2, :2] * scale, rtol=1e-4)  # the same field of view
+    small = cv2.resize(img[VERIFIER_CAMERA], img[POLICY_CAMERA].shape[:2][::-1], interpolation=cv2.INTER_AREA)
+    same = np.abs(small.astype(np.int16) - img[POLICY_CAMERA]).mean()
+    _, _, nominal = frames()
+    other = np.abs(nominal[POLICY_CAMERA].astype(np.int16) - img[POLICY_CAMERA]).mean()
+    assert same < 0.25 * other, (same, other)
