@@ -127,6 +127,27 @@ def test_episode_outcome_labels_on_a_real_env_reproduce_the_committed_records(tm
         assert r["subtask"] == "pick" and r["events"] == w["events"]
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("folder, task, seed, labels", [
+    ("steering_FetchOpen-v1_ddamp30", "FetchOpen-v1@ddamp30", 1003, ["slightly_open_failure", "open_success"]),
+    ("steering_FetchPick-v1_qpos1.0", "FetchPick-v1@qpos1.0", 1005, ["cant_grasp_failure", "straightforward_success"]),
+])
+def test_fetch_outcome_labels_of_the_trained_policies_reproduce_the_committed_records(tmp_path, folder, task, seed,
+                                                                                      labels):
+    """MS-HAB labels from real rollouts of the shipped joint-space Fetch policies (base arm, K = 40): two committed
+    episodes per subtask, one failure and one success, replay to the same label, length and events."""
+    committed = [json.loads(line) for line in (ROOT / "docs/results" / folder / "episodes.jsonl").open()]
+    want = {r["seed"]: r for r in committed if r["arm"] == "base"}
+    assert [want[s]["failure_label"] for s in (seed, seed + 1)] == labels
+    cfg = EvalConfig(tasks=(task,), arms=(ARMS["base"],), episodes=2, seed=seed, num_candidates=40, workers=1,
+                     audit=False, out=str(tmp_path / "run"))
+    for r in _run(cfg):
+        w = want[r["seed"]]
+        assert r["error"] is None
+        assert (r["failure_label"], r["success_once"], r["length"], r["events"]) == (
+            w["failure_label"], w["success_once"], w["length"], w["events"]), r["seed"]
+
+
 # ------------------------------------------------------------------ eve-eval --verifiers vlm
 @pytest.mark.vlm
 @pytest.mark.slow
