@@ -17,14 +17,9 @@ import collections
 import numpy as np
 import torch
 
+from eve_gym.ops.rotations import rotate
 from eve_gym.policies.factory import load_policy
 from eve_gym.tasks.adapters import make_task_env
-
-
-def _quat_x_axis(q: np.ndarray) -> np.ndarray:
-    """The x axis of the rotation of a wxyz quaternion."""
-    w, x, y, z = q
-    return np.array([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)])
 
 
 def main() -> None:
@@ -56,7 +51,8 @@ def main() -> None:
                 p, cube = tcp.p[0].numpy(), u.cube.pose.p[0].numpy()
                 d = float(np.linalg.norm(p - cube))
                 if d < best[0]:
-                    tilt = np.degrees(np.arccos(np.clip(-_quat_x_axis(tcp.q[0].numpy())[2], -1, 1)))
+                    approach = rotate(tcp.q[0].numpy(), np.array([1.0, 0.0, 0.0]))  # the gripper link's x axis
+                    tilt = np.degrees(np.arccos(np.clip(-approach[2], -1, 1)))
                     best = (d, float(tilt), float(np.linalg.norm(p[:2] - cube[:2])))
                 ever_grasp |= bool(u.agent.is_grasping(u.cube)[0])
                 success |= bool(info["success"][0])
