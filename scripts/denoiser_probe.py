@@ -1,10 +1,13 @@
 """Probe a trained chunk policy on its own training windows: does it reproduce the demos' actions?
 
     python scripts/denoiser_probe.py outputs/train/FetchPick-v1-diffusion/best --demos-dir outputs/demos
+    python scripts/denoiser_probe.py outputs/train/PutCubeOnPlate-v1-pixel-diffusion-b/best \\
+        --demos-dir outputs/pix_demos600 --windows 64    # a pixel policy: its rgb demos
 
 Prints, on ``--windows`` windows spread over the first ``--num-demos`` successful demos: the sampled chunks'
 largest |action| against the demos' (in env units: a policy whose samples leave the demos' range by far is
-broken, whatever its loss), their mean absolute error to the demo chunk, and, for a diffusion policy, the
+broken, whatever its loss), their mean absolute error to the demo chunk (in all and per action dim), the spread
+of the samples of one window (std over the samples, averaged), and, for a diffusion policy, the
 noise-prediction MSE per action dim at several diffusion steps t (at t = T - 1 the noisy sample is almost
 pure noise, so predicting it is nearly the identity: a large error there means an under-trained denoiser,
 which DDIM's first steps then amplify by 1 / sqrt(alpha_bar)).
@@ -34,11 +37,23 @@ def main(argv: list[str] | None = None) -> dict:
 
     policy = load_policy(a.checkpoint)
     cfg = policy.config
-    files = demo_files(a.demos_dir, cfg.env_id, cfg.control_mode)
+    pixel = hasattr(policy, "image_encoder")  # a pixel policy (eve-train --obs-mode rgb) reads rgb demos
+    env_id = cfg.env_id
+    if pixel:  # trained on the rgb demos of the task, evaluated (and named in its config) as its ...Pixels-v1 id
+        from eve_gym.tasks.simpler import SIMPLER_IDS, pixel_id
+
+        env_id = {pixel_id(i): i for i in SIMPLER_IDS}.get(env_id, env_id)
+    files = demo_files(a.demos_dir, env_id, cfg.control_mode, obs_mode="rgb" if pixel else "state")
     if not files:
-        raise SystemExit(f"no {cfg.env_id} / {cfg.control_mode} demos under {a.demos_dir}")
-    data = load_demos(files, n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size, num_demos=a.num_demos,
-                      gripper_index=cfg.gripper_index)
+        raise SystemExit(f"no {env_id} / {cfg.control_mode} demos under {a.demos_dir}")
+    if pixel:
+        from eve_gym.policies.vision import load_pixel_demos
+
+        data, _ = load_pixel_demos(files, n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size,
+                                   num_demos=a.num_demos, gripper_index=cfg.gripper_index)
+    else:
+        data = load_demos(files, n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size, num_demos=a.num_demos,
+                          gripper_index=cfg.gripper_index)
     idx = np.linspace(0, len(data) - 1, a.windows).astype(int)
     obs, act = data.obs[idx], data.actions[idx].numpy()
     with torch.no_grad():
@@ -46,7 +61,9 @@ def main(argv: list[str] | None = None) -> dict:
     out = {"checkpoint": a.checkpoint, "policy_type": cfg.policy_type, "windows": int(len(idx)),
            "demo_abs_max": float(np.abs(act).max()), "sample_abs_max": float(np.abs(s).max()),
            "sample_frac_outside_demo_range": float((np.abs(s) > np.abs(act).max() + 0.05).mean()),
-           "mean_abs_error": float(np.abs(s - act[:, None]).mean())}
+           "mean_abs_error": float(np.abs(s - act[:, None]).mean()),
+           "mean_abs_error_per_dim": [round(float(v), 4) for v in np.abs(s - act[:, None]).mean(axis=(0, 1, 2))],
+           "sample_spread": float(s.std(axis=1).mean())}
     if cfg.policy_type == "diffusion":
         mse = {}
         with torch.no_grad():
