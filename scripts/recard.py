@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(1)
     from eve_gym.eval.metrics import wilson_interval
     from eve_gym.policies.factory import load_policy
-    from eve_gym.policies.train import TrainConfig, eval_env_id, replan_seconds
+    from eve_gym.policies.train import TrainConfig, card_readme, eval_env_id, replan_seconds
 
     folder = Path(a.checkpoint)
     card_path, config_path = folder / "card.json", folder / "config.json"
@@ -186,6 +186,7 @@ def main(argv: list[str] | None = None) -> dict:
         "before": before,
         "eval_before": old,
         "command": command,
+        "threads": 1,
     }
     card["eval"] = {
         "episodes": n,
@@ -198,22 +199,8 @@ def main(argv: list[str] | None = None) -> dict:
     }
     card["replan_s_k40"] = round(replan_seconds(load_policy(str(folder))), 4)
     card_path.write_text(json.dumps(card, indent=2))
-    t = card["train_config"]
+    (folder / "README.md").write_text(card_readme(card))
     inf = card["inference"]
-    (folder / "README.md").write_text(
-        f"# {card['policy_type']} policy for {card['env_id']} ({card['control_mode']})\n\n"
-        f"- success: {k}/{n} = {k / n:.2f} (Wilson 95% [{lo:.2f}, {hi:.2f}]), seeds {seed0}..{seed0 + n - 1}, "
-        f"horizon {horizon} steps\n"
-        f"- inference: {inf['scheduler']}, {inf['num_inference_steps']} steps (trained with {before['scheduler']}, "
-        f"{before['num_inference_steps']} steps at its periodic evaluations"
-        + (f", then {old['successes']}/{old['episodes']} on these seeds" if old.get("successes") is not None else "")
-        + f"); set by `{command}`\n"
-        f"- trained: {card['iterations']} iterations (best at {card['best_iteration']}), batch {t['batch_size']}, "
-        f"{card['num_demos']} demos ({t['demos_dir']}), seed {card['seed']}, wall {card['wall_time_s'] / 60:.1f} min, "
-        f"{card['torch_threads']} torch thread(s) on a 2-core CPU machine\n"
-        f"- sampling: {card['replan_s_k40']:.3f} s per replan of 40 candidates (median of 5, 1 thread)\n"
-        f"- command: `{card['command']}`\n"
-    )
     print(
         json.dumps(
             {

@@ -52,6 +52,11 @@ class TrainConfig:
     image_shift: int = 4
     """(rgb) random-shift augmentation: each training window's images move by up to this many pixels
     (``eve_gym.policies.vision.random_shift``; 0 = none)."""
+    init_encoder: str | None = None
+    """(rgb) start the image encoder from this pixel checkpoint's encoder (same camera layout and encoder size), e.g.
+    the flow variant's, instead of from random weights; the denoiser always starts fresh."""
+    freeze_encoder: bool = False
+    """(rgb, with ``init_encoder``) keep the started encoder fixed: only the denoiser is trained."""
     demos_dir: str = "demos"
     """Where eve-demos wrote the converted demos."""
     num_demos: int | None = None
@@ -242,12 +247,42 @@ def eval_env_id(cfg: TrainConfig) -> str:
     return pixel_id(cfg.env_id)
 
 
-def _trainable(model) -> list[torch.nn.Parameter]:
-    """The parameters the optimiser and the EMA follow: the denoiser, and the image encoder of a pixel policy."""
+def _trainable(model, freeze_encoder: bool = False) -> list[torch.nn.Parameter]:
+    """The parameters the optimiser and the EMA follow: the denoiser, and the image encoder of a pixel policy
+    unless it is frozen."""
     params = list(model.net.parameters())
-    if hasattr(model, "image_encoder"):
+    if hasattr(model, "image_encoder") and not freeze_encoder:
         params += list(model.image_encoder.parameters())
     return params
+
+
+def check_encoder_options(cfg: TrainConfig) -> None:
+    """Raises ValueError on ``init_encoder`` / ``freeze_encoder`` settings that cannot apply (before any work)."""
+    if cfg.freeze_encoder and not cfg.init_encoder:
+        raise ValueError("`freeze_encoder` keeps a started encoder fixed; it needs `init_encoder` (a random "
+                         "encoder would stay random)")
+    if cfg.init_encoder is None:
+        return
+    if cfg.obs_mode != "rgb":
+        raise ValueError(f"`init_encoder` starts a pixel policy's image encoder; obs_mode is {cfg.obs_mode!r}")
+    if not Path(cfg.init_encoder, "vision.json").is_file():
+        raise ValueError(f"`init_encoder` {cfg.init_encoder} is not a pixel checkpoint (no vision.json)")
+
+
+def init_image_encoder(model, folder: str | os.PathLike[str]) -> None:
+    """Copies the image encoder of the pixel checkpoint ``folder`` into ``model`` (a pixel policy).
+
+    Raises ValueError naming what differs when the camera layout or the encoder's size is not ``model``'s.
+    """
+    from eve_gym.policies.vision import load_pixel_policy
+
+    source = load_pixel_policy(folder)
+    if source.layout != model.layout:
+        raise ValueError(f"`init_encoder` {folder} sees {source.layout}, this policy {model.layout}")
+    if source.encoder_config != model.encoder_config:
+        raise ValueError(f"`init_encoder` {folder} has encoder {source.encoder_config}, this policy "
+                         f"{model.encoder_config}")
+    model.image_encoder.load_state_dict(source.image_encoder.state_dict())
 
 
 def _env_facts(cfg: TrainConfig) -> dict:
@@ -308,6 +343,7 @@ def train(cfg: TrainConfig) -> Path:
     from eve_gym.policies.demos import demo_files
     from eve_gym.policies.rollout import evaluate_policy
 
+    check_encoder_options(cfg)
     torch.set_num_threads(cfg.num_threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -330,7 +366,11 @@ def train(cfg: TrainConfig) -> Path:
                           is_grasped_index=facts["is_grasped_index"], gripper_index=facts["gripper_index"])
     torch.manual_seed(cfg.seed)
     model = _build(cfg, facts, data, layout)
-    params = _trainable(model)  # the same tensors for the whole run: built once, not per iteration
+    if cfg.init_encoder:
+        init_image_encoder(model, cfg.init_encoder)
+    if cfg.freeze_encoder:
+        model.image_encoder.requires_grad_(False)
+    params = _trainable(model, cfg.freeze_encoder)  # the same tensors for the whole run: built once, not per iteration
     opt = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)
     sched = get_cosine_schedule_with_warmup(opt, cfg.warmup_steps, cfg.iterations)
     ema = EMAModel(params, power=cfg.ema_power, use_ema_warmup=True)
@@ -339,6 +379,8 @@ def train(cfg: TrainConfig) -> Path:
     facts_now = {"policy_type": cfg.policy_type, "env_id": cfg.env_id, "control_mode": cfg.control_mode,
                  "action_dim": model.config.action_dim, "obs_dim": model.config.obs_dim,
                  "chunk_size": cfg.chunk_size, "n_obs_steps": cfg.n_obs_steps, "down_dims": list(cfg.down_dims)}
+    if cfg.freeze_encoder:  # another parameter list for the optimiser and the EMA (absent: older runs resume)
+        facts_now["freeze_encoder"] = True
     resumed = load_resume(out)
     if resumed is not None:
         ck, meta = resumed
@@ -374,7 +416,7 @@ def train(cfg: TrainConfig) -> Path:
         done = it + 1
         if done % cfg.eval_every == 0 or done == cfg.iterations:
             ema_model.load_state_dict(model.state_dict())
-            ema.copy_to(_trainable(ema_model))
+            ema.copy_to(_trainable(ema_model, cfg.freeze_encoder))
             ema_model.eval()
             res = evaluate_policy(ema_model, eval_id, num_episodes=cfg.eval_episodes, seed=cfg.eval_seed,
                                   max_episode_steps=cfg.max_episode_steps)
@@ -411,6 +453,40 @@ def replan_seconds(policy, num_candidates: int = 40, reps: int = 5) -> float:
     return sorted(times)[len(times) // 2]
 
 
+def card_readme(card: dict) -> str:
+    """The ``README.md`` of a checkpoint, from its ``card.json`` (written by eve-train and scripts/recard.py).
+
+    An ``inference`` block (the sampler set after training) and a started image encoder get a line each.
+    """
+    t, ev = card["train_config"], card["eval"]
+    k, n, seed = ev["successes"], ev["episodes"], ev["seed"]
+    lo, hi = ev["wilson95"]
+    lines = [f"# {card['policy_type']} policy for {card['env_id']} ({card['control_mode']})", "",
+             f"- success: {k}/{n} = {k / n:.2f} (Wilson 95% [{lo:.2f}, {hi:.2f}]), seeds {seed}..{seed + n - 1}, "
+             f"horizon {ev['max_episode_steps']} steps"]
+    inf = card.get("inference")
+    if inf:
+        before, old = inf["before"], inf.get("eval_before") or {}
+        lines.append(f"- inference: {inf['scheduler']}, {inf['num_inference_steps']} steps (trained with "
+                     f"{before['scheduler']}, {before['num_inference_steps']} steps at its periodic evaluations"
+                     + (f", then {old['successes']}/{old['episodes']} on these seeds"
+                        if old.get("successes") is not None else "")
+                     + f"); set by `{inf['command']}`")
+    threads = card.get("torch_threads", t.get("num_threads"))
+    lines.append(f"- trained: {card['iterations']} iterations (best at {card['best_iteration']}), batch "
+                 f"{t['batch_size']}, {card['num_demos']} demos ({t['demos_dir']}), seed {card['seed']}, wall "
+                 f"{card['wall_time_s'] / 60:.1f} min, {threads} torch thread(s) on a 2-core CPU machine")
+    if t.get("init_encoder"):
+        lines.append(f"- image encoder started from `{t['init_encoder']}`"
+                     + (" and kept fixed (only the denoiser trained)" if t.get("freeze_encoder") else
+                        ", then trained with the denoiser"))
+    sampling_threads = (inf or {}).get("threads", threads)
+    lines.append(f"- sampling: {card['replan_s_k40']:.3f} s per replan of 40 candidates (median of 5, "
+                 f"{sampling_threads} thread(s))")
+    lines.append(f"- command: `{card['command']}`")
+    return "\n".join(lines) + "\n"
+
+
 def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Path:
     from eve_gym.eval.metrics import wilson_interval
     from eve_gym.policies.factory import load_policy
@@ -433,15 +509,6 @@ def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Pat
                      "successes": k, "success_rate": k / n, "wilson95": [lo, hi],
                      "mean_length": sum(res["lengths"]) / n}}
     (best / "card.json").write_text(json.dumps(card, indent=2))
-    (best / "README.md").write_text(
-        f"# {cfg.policy_type} policy for {cfg.env_id} ({cfg.control_mode})\n\n"
-        f"- success: {k}/{n} = {k / n:.2f} (Wilson 95% [{lo:.2f}, {hi:.2f}]), seeds {cfg.final_eval_seed}.."
-        f"{cfg.final_eval_seed + n - 1}, horizon {cfg.max_episode_steps} steps\n"
-        f"- trained: {cfg.iterations} iterations (best at {state.get('best_iteration')}), batch {cfg.batch_size}, "
-        f"{num_demos} demos ({cfg.demos_dir}), seed {cfg.seed}, wall {state['wall_s'] / 60:.1f} min, "
-        f"{cfg.num_threads} torch thread(s) on a 2-core CPU machine\n"
-        f"- sampling: {card['replan_s_k40']:.3f} s per replan of 40 candidates (median of 5, {cfg.num_threads} "
-        f"thread(s))\n"
-        f"- command: `{card['command']}`\n")
+    (best / "README.md").write_text(card_readme(card))
     logger.info("final: %d/%d success", k, n)
     return best

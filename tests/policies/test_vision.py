@@ -99,6 +99,64 @@ def test_pixel_policy_learns_an_image_only_rule_and_round_trips_through_load_pol
     torch.testing.assert_close(again, chunks)
 
 
+def test_init_image_encoder_copies_a_checkpoints_encoder_and_refuses_another_layout_or_size(tmp_path):
+    """``eve-train --init-encoder``: the image encoder starts from another pixel checkpoint's (e.g. the flow variant's
+    for a diffusion one) and nothing else does; another camera layout or encoder size is refused by name."""
+    from eve_gym.policies.train import TrainConfig, check_encoder_options, init_image_encoder
+
+    torch.manual_seed(0)
+    source = make_pixel_policy(LAYOUT, policy_type="flow_matching", encoder=ENC, **SMALL)
+    source.save_pretrained(tmp_path / "flow")
+    torch.manual_seed(1)
+    target = make_pixel_policy(LAYOUT, policy_type="diffusion", encoder=ENC, **SMALL)
+    net_before = {k: v.clone() for k, v in target.net.state_dict().items()}
+    assert any(not torch.equal(a, b) for a, b in zip(target.image_encoder.state_dict().values(),
+                                                      source.image_encoder.state_dict().values()))
+    init_image_encoder(target, tmp_path / "flow")
+    for (k, a), b in zip(target.image_encoder.state_dict().items(), source.image_encoder.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert all(torch.equal(v, net_before[k]) for k, v in target.net.state_dict().items())  # the denoiser is its own
+    other_layout = make_pixel_policy(PixelLayout(4, (8, 8, 3)), encoder=ENC, **SMALL)
+    with pytest.raises(ValueError, match="sees"):
+        init_image_encoder(other_layout, tmp_path / "flow")
+    wider = make_pixel_policy(LAYOUT, encoder={**ENC, "channels": 4}, **SMALL)
+    with pytest.raises(ValueError, match="has encoder"):
+        init_image_encoder(wider, tmp_path / "flow")
+    # settings that cannot apply are refused before any work
+    with pytest.raises(ValueError, match="needs `init_encoder`"):
+        check_encoder_options(TrainConfig(obs_mode="rgb", freeze_encoder=True))
+    with pytest.raises(ValueError, match="obs_mode is 'state'"):
+        check_encoder_options(TrainConfig(init_encoder=str(tmp_path / "flow")))
+    with pytest.raises(ValueError, match="no vision.json"):
+        check_encoder_options(TrainConfig(obs_mode="rgb", init_encoder=str(tmp_path)))
+    check_encoder_options(TrainConfig(obs_mode="rgb", init_encoder=str(tmp_path / "flow"), freeze_encoder=True))
+
+
+def test_card_readme_writes_the_inference_and_encoder_lines_only_when_the_card_has_them():
+    """One README format for eve-train's card and scripts/recard.py's re-evaluated one."""
+    from eve_gym.policies.train import card_readme
+
+    card = {"policy_type": "diffusion", "env_id": "PutCubeOnPlate-v1", "control_mode": "pd_ee_delta_pos",
+            "train_config": {"batch_size": 64, "demos_dir": "d", "num_threads": 1, "init_encoder": None},
+            "eval": {"episodes": 100, "seed": 1000, "max_episode_steps": 100, "successes": 61,
+                     "wilson95": [0.51, 0.70]},
+            "iterations": 8000, "best_iteration": 6000, "num_demos": 600, "seed": 0, "wall_time_s": 1500.0,
+            "torch_threads": 1, "replan_s_k40": 0.1234, "command": "eve-train --x"}
+    text = card_readme(card)
+    assert text.startswith("# diffusion policy for PutCubeOnPlate-v1 (pd_ee_delta_pos)\n\n")
+    assert "- success: 61/100 = 0.61 (Wilson 95% [0.51, 0.70]), seeds 1000..1099, horizon 100 steps\n" in text
+    assert "batch 64, 600 demos (d), seed 0, wall 25.0 min" in text and "0.123 s per replan" in text
+    assert "inference:" not in text and "image encoder" not in text
+    card["train_config"].update(init_encoder="ckpt/flow", freeze_encoder=True)
+    card["inference"] = {"scheduler": "ddpm", "num_inference_steps": 100, "threads": 1, "command": "recard x",
+                         "before": {"scheduler": "ddim", "num_inference_steps": 10},
+                         "eval_before": {"successes": 3, "episodes": 100}}
+    text = card_readme(card)
+    assert ("- inference: ddpm, 100 steps (trained with ddim, 10 steps at its periodic evaluations, then 3/100 on "
+            "these seeds); set by `recard x`\n") in text
+    assert "- image encoder started from `ckpt/flow` and kept fixed (only the denoiser trained)\n" in text
+
+
 def test_bad_pixel_observations_are_refused_with_the_sizes_named():
     policy = make_pixel_policy(LAYOUT, encoder=ENC, **SMALL)
     with pytest.raises(ValueError, match=r"must have 772 entries"):
@@ -197,3 +255,12 @@ def test_eve_train_trains_a_pixel_policy_on_rgb_demos_and_writes_a_pixel_card(tm
     start = _build(cfg, facts, data, layout)
     assert any(not torch.equal(a, b) for a, b in zip(policy.image_encoder.state_dict().values(),
                                                       start.image_encoder.state_dict().values()))
+    # a diffusion run whose encoder starts from this checkpoint's and stays fixed: the denoiser alone is trained
+    import dataclasses
+
+    frozen = train(dataclasses.replace(cfg, iterations=2, eval_every=2, init_encoder=str(best), freeze_encoder=True,
+                                       out=str(tmp_path / "frozen")))
+    second = load_policy(str(frozen))
+    for a, b in zip(second.image_encoder.state_dict().values(), policy.image_encoder.state_dict().values()):
+        assert torch.equal(a, b)
+    assert "kept fixed (only the denoiser trained)" in (frozen / "README.md").read_text()
