@@ -90,6 +90,11 @@ for _name in ("resample", "pivot", "primitive", "average", "override", "select",
               "paths3", "paths7", "pivot0.1", "pivot0.5", "pivot0.7", "err0.25", "w1", "w10"):
     ARMS[f"always_{_name}"] = dataclasses.replace(ARMS[_name], name=f"always_{_name}", triggers=("always",))
 
+# Pivot at every replan with its chosen candidate executed as sampled (no re-denoising): against `always_pivot`
+# (guided toward the same choice) it says how much of the choice guided incorporation keeps
+ARMS["always_pivot_select"] = dataclasses.replace(ARMS["always_pivot"], name="always_pivot_select",
+                                                  incorporation="select")
+
 # The oracle Pivot gated on the nominal chunk: it answers "none" (the policy's own chunk runs) unless a drawn
 # path beats the nominal by 5 mm, the primitive oracle's own min_improvement_m (issue 12: guidance that
 # disturbs a phase going well).

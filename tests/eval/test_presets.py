@@ -138,3 +138,10 @@ def test_preflight_refuses_a_dispersion_arm_without_a_calibrated_threshold(tmp_p
     cal["thresholds"]["dispersion"] = 0.2
     (ckpt / "calibration.json").write_text(json.dumps(cal))
     check_policies(dataclasses.replace(cfg, arms=(ARMS["base"], ARMS["dispersion0.5"])))
+
+
+def test_always_pivot_select_is_always_pivot_with_the_choice_executed_as_sampled():
+    a, b = ARMS["always_pivot_select"], ARMS["always_pivot"]
+    assert a.incorporation == "select" and b.incorporation == "guided"
+    assert {k: v for k, v in vars(a).items() if k not in ("name", "incorporation")} == {
+        k: v for k, v in vars(b).items() if k not in ("name", "incorporation")}

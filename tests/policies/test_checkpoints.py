@@ -173,7 +173,8 @@ def test_load_policy_unknown_name():
 # The checkpoints the README's table and the task defaults name; `make test` (and CI) fails when one
 # does not ship (no silent pass on an empty folder).
 EXPECTED = ["FetchOpen-v1-flow", "FetchPick-v1-flow", "PickCube-v1-diffusion", "PickCube-v1-flow",
-            "PushCube-v1-diffusion", "PushCube-v1-flow", "PutCubeOnPlate-v1-pixel-flow", "StackCube-v1-diffusion"]
+            "PushCube-v1-diffusion", "PushCube-v1-flow", "PutCubeOnPlate-v1-pixel-diffusion",
+            "PutCubeOnPlate-v1-pixel-flow", "StackCube-v1-diffusion"]
 
 
 def test_shipped_checkpoints_are_the_documented_ones():
@@ -294,19 +295,24 @@ def test_fetch_joint_space_card_holds_on_its_first_evaluation_seeds(env_id, succ
 
 
 @pytest.mark.sim
-def test_pixel_policy_card_holds_on_its_first_evaluation_seeds():
-    """PutCubeOnPlate-v1-pixel-flow (86/100 on seeds 1000..1099, the default of PutCubeOnPlatePixels-v1): a policy
-    that sees only the 64 x 64 policy camera and proprioception, whose first two card seeds succeed, with the
-    card's training cost and per-replan sampling time."""
+@pytest.mark.parametrize(("name", "successes"), [("PutCubeOnPlate-v1-pixel-flow", 86),
+                                                 ("PutCubeOnPlate-v1-pixel-diffusion", 94)])
+def test_pixel_policy_card_holds_on_its_first_evaluation_seeds(name, successes):
+    """The pixel policies (flow: 86/100 on seeds 1000..1099, the default of PutCubeOnPlatePixels-v1; diffusion: 94/100,
+    its image encoder started from the flow policy's): policies that see only the 64 x 64 policy camera and
+    proprioception, whose first two card seeds succeed, with the card's training cost and per-replan sampling time."""
     from eve_gym.policies.rollout import evaluate_policy
 
-    name = factory.default_checkpoint("PutCubeOnPlatePixels-v1")
+    if name.endswith("flow"):
+        assert factory.default_checkpoint("PutCubeOnPlatePixels-v1") == name
     folder = factory.CHECKPOINT_DIR / name
     card = json.loads((folder / "card.json").read_text())
-    assert (card["eval"]["successes"], card["eval"]["episodes"], card["eval"]["seed"]) == (86, 100, 1000)
+    assert (card["eval"]["successes"], card["eval"]["episodes"], card["eval"]["seed"]) == (successes, 100, 1000)
     assert card["replan_s_k40"] > 0 and card["wall_time_s"] > 0 and card["train_config"]["obs_mode"] == "rgb"
     assert (folder / "vision.json").is_file()
     policy = factory.load_policy(name)
+    assert policy.config.policy_type == card["policy_type"] and name.endswith(
+        {"flow_matching": "flow", "diffusion": "diffusion"}[card["policy_type"]])
     assert hasattr(policy, "image_encoder") and policy.layout.image_shape == (64, 64, 3)
     res = evaluate_policy(policy, "PutCubeOnPlatePixels-v1", num_episodes=2, seed=card["eval"]["seed"],
                           max_episode_steps=card["eval"]["max_episode_steps"])
