@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 
-from eve_gym.policies.train import TrainConfig, train
+from eve_gym.policies.train import TrainConfig, check_config, train
 
 __all__ = ["main"]
 
@@ -18,6 +18,10 @@ def main(argv: list[str] | None = None) -> None:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     cfg = tyro.cli(TrainConfig, args=argv)
+    try:
+        check_config(cfg)  # settings that cannot train: one line, before any demo is read or file written
+    except ValueError as e:
+        raise SystemExit(f"eve-train: error: {e}") from None
     print(train(cfg))
 
 

@@ -269,6 +269,12 @@ def check_encoder_options(cfg: TrainConfig) -> None:
         raise ValueError(f"`init_encoder` {cfg.init_encoder} is not a pixel checkpoint (no vision.json)")
 
 
+def check_config(cfg: TrainConfig) -> None:
+    """Raises ValueError on settings that cannot train, before anything is read or written (eve-train prints it)."""
+    check_encoder_options(cfg)
+    eval_env_id(cfg)
+
+
 def init_image_encoder(model, folder: str | os.PathLike[str]) -> None:
     """Copies the image encoder of the pixel checkpoint ``folder`` into ``model`` (a pixel policy).
 
@@ -343,7 +349,7 @@ def train(cfg: TrainConfig) -> Path:
     from eve_gym.policies.demos import demo_files
     from eve_gym.policies.rollout import evaluate_policy
 
-    check_encoder_options(cfg)
+    check_config(cfg)
     torch.set_num_threads(cfg.num_threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)

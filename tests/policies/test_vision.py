@@ -132,6 +132,17 @@ def test_init_image_encoder_copies_a_checkpoints_encoder_and_refuses_another_lay
     check_encoder_options(TrainConfig(obs_mode="rgb", init_encoder=str(tmp_path / "flow"), freeze_encoder=True))
 
 
+def test_eve_train_refuses_settings_that_cannot_train_in_one_line_before_writing_anything(tmp_path):
+    from eve_gym.cli.train import main
+
+    frozen_random = ["--env-id", "PutCubeOnPlate-v1", "--obs-mode", "rgb", "--freeze-encoder"]
+    for argv, match in ((frozen_random, "needs `init_encoder`"),
+                        (["--env-id", "PickCube-v1", "--obs-mode", "rgb"], "SimplerEnv-style tasks")):
+        with pytest.raises(SystemExit, match=f"^eve-train: error: .*{match}"):
+            main([*argv, "--out", str(tmp_path / "run")])
+    assert not (tmp_path / "run").exists()
+
+
 def test_card_readme_writes_the_inference_and_encoder_lines_only_when_the_card_has_them():
     """One README format for eve-train's card and scripts/recard.py's re-evaluated one."""
     from eve_gym.policies.train import card_readme
