@@ -45,7 +45,7 @@ def _card_from_training(best: Path) -> dict:
     from eve_gym.policies.dataset import successful_episodes
     from eve_gym.policies.demos import demo_files
     from eve_gym.policies.factory import load_policy
-    from eve_gym.policies.train import TrainConfig, _trainable, load_resume
+    from eve_gym.policies.train import TrainConfig, card_training_facts, load_resume
 
     run = best.parent
     if not (run / "train_config.json").is_file():
@@ -57,7 +57,6 @@ def _card_from_training(best: Path) -> dict:
     state = resumed[1]["state"]
     files = demo_files(cfg.demos_dir, cfg.env_id, cfg.control_mode, obs_mode=cfg.obs_mode)
     num_demos = sum(1 for _ in successful_episodes(files, cfg.num_demos))
-    policy = load_policy(str(best))
     argv = []
     for k, v in dataclasses.asdict(cfg).items():
         flag = "--" + k.replace("_", "-")
@@ -65,28 +64,15 @@ def _card_from_training(best: Path) -> dict:
             argv.append(flag if v else "--no-" + k.replace("_", "-"))
         else:
             argv.append(f"{flag} " + (" ".join(map(str, v)) if isinstance(v, list) else str(v)))
-    return {
-        "env_id": cfg.env_id,
-        "control_mode": cfg.control_mode,
-        "policy_type": cfg.policy_type,
-        "command": "eve-train " + " ".join(argv),
-        "train_config": dataclasses.asdict(cfg),
-        "seed": cfg.seed,
-        "num_demos": num_demos,
-        "iterations": cfg.iterations,
-        "best_iteration": state.get("best_iteration"),
-        "wall_time_s": round(state["wall_s"], 1),
-        "history": state["history"],
-        "num_params": sum(p.numel() for p in _trainable(policy)),
-        "torch_threads": cfg.num_threads,
-        "eval": {
-            "episodes": cfg.final_eval_episodes,
-            "seed": cfg.final_eval_seed,
-            "max_episode_steps": cfg.max_episode_steps,
-            "successes": None,
-            "note": "eve-train stopped before its final evaluation",
-        },
+    card = card_training_facts(cfg, num_demos, state, load_policy(str(best)), "eve-train " + " ".join(argv))
+    card["eval"] = {
+        "episodes": cfg.final_eval_episodes,
+        "seed": cfg.final_eval_seed,
+        "max_episode_steps": cfg.max_episode_steps,
+        "successes": None,
+        "note": "eve-train stopped before its final evaluation",
     }
+    return card
 
 
 def _evaluate_blocks(folder: str, env_id: str, seed0: int, n: int, horizon: int, workers: int) -> tuple[list, list]:
@@ -150,9 +136,8 @@ def main(argv: list[str] | None = None) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from eve_gym.eval.metrics import wilson_interval
     from eve_gym.policies.factory import load_policy
-    from eve_gym.policies.train import TrainConfig, card_readme, eval_env_id, replan_seconds
+    from eve_gym.policies.train import TrainConfig, card_eval, card_readme, eval_env_id, replan_seconds
 
     folder = Path(a.checkpoint)
     card_path, config_path = folder / "card.json", folder / "config.json"
@@ -176,8 +161,6 @@ def main(argv: list[str] | None = None) -> dict:
     n, seed0, horizon = old["episodes"], old["seed"], old["max_episode_steps"]
     env_id = eval_env_id(TrainConfig(**card["train_config"]))
     success, lengths = _evaluate_blocks(str(folder), env_id, seed0, n, horizon, a.workers)
-    k = sum(success)
-    lo, hi = wilson_interval(k, n)
     args = argv if argv is not None else sys.argv[1:]
     command = "python scripts/recard.py " + " ".join(shlex.quote(x) for x in args)
     card["inference"] = {
@@ -188,15 +171,7 @@ def main(argv: list[str] | None = None) -> dict:
         "command": command,
         "threads": 1,
     }
-    card["eval"] = {
-        "episodes": n,
-        "seed": seed0,
-        "max_episode_steps": horizon,
-        "successes": k,
-        "success_rate": k / n,
-        "wilson95": [lo, hi],
-        "mean_length": sum(lengths) / n,
-    }
+    card["eval"] = card_eval(success, lengths, seed0, horizon)
     card["replan_s_k40"] = round(replan_seconds(load_policy(str(folder))), 4)
     card_path.write_text(json.dumps(card, indent=2))
     (folder / "README.md").write_text(card_readme(card))

@@ -493,8 +493,27 @@ def card_readme(card: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Path:
+def card_training_facts(cfg: TrainConfig, num_demos: int, state: dict, policy, command: str) -> dict:
+    """The training part of a checkpoint's ``card.json`` (eve-train's final card, and scripts/recard.py's for a run
+    that stopped before it): the settings, the command, the demos, the history and wall time, the size."""
+    return {"env_id": cfg.env_id, "control_mode": cfg.control_mode, "policy_type": cfg.policy_type,
+            "command": command, "train_config": dataclasses.asdict(cfg), "seed": cfg.seed, "num_demos": num_demos,
+            "iterations": cfg.iterations, "best_iteration": state.get("best_iteration"),
+            "wall_time_s": round(state["wall_s"], 1), "history": state["history"],
+            "num_params": sum(p.numel() for p in _trainable(policy)), "torch_threads": cfg.num_threads}
+
+
+def card_eval(success_once: list[bool], lengths: list[int], seed: int, max_episode_steps: int) -> dict:
+    """A card's ``eval`` block from an unsteered evaluation's per-episode outcomes (seeds ``seed``, ``seed + 1``...)."""
     from eve_gym.eval.metrics import wilson_interval
+
+    k, n = sum(success_once), len(success_once)
+    lo, hi = wilson_interval(k, n)
+    return {"episodes": n, "seed": seed, "max_episode_steps": max_episode_steps, "successes": k,
+            "success_rate": k / n, "wilson95": [lo, hi], "mean_length": sum(lengths) / n}
+
+
+def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Path:
     from eve_gym.policies.factory import load_policy
     from eve_gym.policies.rollout import evaluate_policy
 
@@ -502,18 +521,11 @@ def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Pat
     policy = load_policy(str(best))
     res = evaluate_policy(policy, eval_env_id(cfg), num_episodes=cfg.final_eval_episodes, seed=cfg.final_eval_seed,
                           max_episode_steps=cfg.max_episode_steps, progress=True)
-    k, n = sum(res["success_once"]), cfg.final_eval_episodes
-    lo, hi = wilson_interval(k, n)
-    card = {"env_id": cfg.env_id, "control_mode": cfg.control_mode, "policy_type": cfg.policy_type,
-            "command": "eve-train " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
-            "train_config": dataclasses.asdict(cfg), "seed": cfg.seed, "num_demos": num_demos,
-            "iterations": cfg.iterations, "best_iteration": state.get("best_iteration"),
-            "wall_time_s": round(state["wall_s"], 1), "history": state["history"],
-            "num_params": sum(p.numel() for p in _trainable(policy)),
-            "replan_s_k40": round(replan_seconds(policy), 4), "torch_threads": cfg.num_threads,
-            "eval": {"episodes": n, "seed": cfg.final_eval_seed, "max_episode_steps": cfg.max_episode_steps,
-                     "successes": k, "success_rate": k / n, "wilson95": [lo, hi],
-                     "mean_length": sum(res["lengths"]) / n}}
+    command = "eve-train " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    card = {**card_training_facts(cfg, num_demos, state, policy, command),
+            "replan_s_k40": round(replan_seconds(policy), 4),
+            "eval": card_eval(res["success_once"], res["lengths"], cfg.final_eval_seed, cfg.max_episode_steps)}
+    k, n = card["eval"]["successes"], card["eval"]["episodes"]
     (best / "card.json").write_text(json.dumps(card, indent=2))
     (best / "README.md").write_text(card_readme(card))
     logger.info("final: %d/%d success", k, n)
