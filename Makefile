@@ -2,6 +2,8 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
+## pytest-xdist processes for `make test` (auto: one per core); TEST_WORKERS=0 runs in this process.
+TEST_WORKERS ?= auto
 
 .PHONY: setup demo test test-fast lint format-check bench
 setup:
@@ -11,9 +13,9 @@ setup:
 demo: setup
 	$(PY) -m eve_gym.cli.eval --preset demo
 
-## The whole test suite (sim, vlm and slow markers included).
+## The whole test suite (sim, vlm and slow markers included), on every core (pytest-xdist).
 test: setup
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest -n $(TEST_WORKERS) $(PYTEST_ARGS)
 
 ## The fast subset: no simulator, no slow tests (seconds, for the edit-test loop).
 test-fast: setup

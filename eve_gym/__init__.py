@@ -4,6 +4,11 @@ Public names are imported lazily so that ``import eve_gym`` stays cheap.
 """
 from __future__ import annotations
 
+# NOTE: before anything imports torch: the same CPU kernels on every x86 machine (eve_gym/numerics.py)
+from eve_gym.numerics import pin_cpu_numerics as _pin_cpu_numerics
+
+_pin_cpu_numerics()
+
 __version__ = "0.1.0"
 
 __all__ = ["__version__", "make_steered", "nominal_chunk", "make_env", "load_policy"]

@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from eve_gym.eval.worker import _init_worker, _job, close_runtimes
+from eve_gym.numerics import numerics_report
 
 __all__ = ["RunAborted", "run_eval"]
 
@@ -55,7 +56,7 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, execu
         manifest.setdefault("resumed", []).append(
             {"argv": list(argv or sys.argv), "time": dt.datetime.now(dt.timezone.utc).isoformat(),
              "arms": [a.name for a in cfg.arms], "episodes": cfg.episodes, "tasks": list(cfg.tasks),
-             "config": dataclasses.asdict(cfg)})
+             "config": dataclasses.asdict(cfg), "numerics": numerics_report()})
         run.write_manifest(manifest)
     done = run.done_keys() if cfg.resume else set()
     jobs = []

@@ -83,6 +83,7 @@ from typing import Any, TypedDict
 import numpy as np
 
 import eve_gym
+from eve_gym.numerics import numerics_report
 
 __all__ = [
     "COST_FIELDS",
@@ -556,6 +557,8 @@ def build_manifest(
     * ``libraries`` (dict[str, str | null]): versions of torch, numpy, gymnasium, mani_skill,
       sapien and diffusers; null when not installed.
     * ``python`` (str), ``hostname`` (str), ``start_time`` (str, UTC ISO 8601).
+    * ``numerics`` (dict): what chose the float results (``eve_gym.numerics.numerics_report``: whether the CPU
+      kernels are pinned, the variables that pin them, torch's CPU capability, the CPU model).
     * ``extra`` (dict): ``extra`` as given, ``{}`` by default.
 
     Example:
@@ -585,6 +588,7 @@ def build_manifest(
                 "python": platform.python_version(),
                 "hostname": socket.gethostname(),
                 "start_time": datetime.now(timezone.utc).isoformat(),
+                "numerics": numerics_report(),
                 "extra": dict(extra or {}),
             }
         )

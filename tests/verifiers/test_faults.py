@@ -60,6 +60,36 @@ class _JunkServer:
         self.httpd.server_close()
 
 
+class _SilentServer:
+    """A loopback server that accepts connections and never answers: every call to it is a timeout by construction."""
+
+    def __enter__(self):
+        self.sock = socket.create_server(("127.0.0.1", 0), backlog=256)
+        self.held: list[socket.socket] = []
+        self.stop = threading.Event()
+
+        def hold():
+            self.sock.settimeout(0.1)
+            while not self.stop.is_set():
+                try:
+                    conn, _ = self.sock.accept()
+                except (TimeoutError, OSError):
+                    continue
+                self.held.append(conn)  # never read, never answered, closed at exit
+
+        self.thread = threading.Thread(target=hold, daemon=True)
+        self.thread.start()
+        self.base_url = f"http://127.0.0.1:{self.sock.getsockname()[1]}/v1"
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join()
+        for conn in self.held:
+            conn.close()
+        self.sock.close()
+
+
 def _dead_url() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -89,25 +119,29 @@ def test_every_fault_kind_becomes_a_counted_logged_abstention(make_input, caplog
             return text
         return reply
 
-    script = [b for b in EXPECTED if b not in ("empty", "oversized", "not_a_completion")]
+    # NOTE: every fault is one by construction, whatever the machine's load: timeouts come from a server that
+    # never answers (a short client timeout), and the scripted server's client has a timeout no answer can miss
+    script = [b for b in EXPECTED if b not in ("empty", "oversized", "not_a_completion", "hang")]
     script += [scripted("empty", ""), scripted("oversized", "x" * (MAX_REPLY + 1))]
     inp = make_input()
 
-    def verifier(url):
-        client = VLMClient([url], "scripted-vlm", image_size=56, timeout_s=2.0, max_retries=0,
+    def verifier(url, timeout_s):
+        client = VLMClient([url], "scripted-vlm", image_size=56, timeout_s=timeout_s, max_retries=0,
                            max_concurrency=16, max_reply_chars=MAX_REPLY)
         return PivotVerifier(client, num_paths=3)
 
-    with ScriptedVLMServer(replies=script, cycle=True, hang_s=30.0) as server, _JunkServer() as junk:
-        main, dead, bad = verifier(server.base_url), verifier(_dead_url()), verifier(junk.base_url)
+    with ScriptedVLMServer(replies=script, cycle=True) as server, _JunkServer() as junk, _SilentServer() as silent:
+        main, dead, bad = verifier(server.base_url, 300.0), verifier(_dead_url(), 300.0), verifier(junk.base_url, 300.0)
+        hung = verifier(silent.base_url, 0.5)
 
         async def run():
             calls = [main.averify(inp) for _ in range(ROUNDS * len(script))]
             calls += [dead.averify(inp) for _ in range(ROUNDS)] + [bad.averify(inp) for _ in range(ROUNDS)]
+            calls += [hung.averify(inp) for _ in range(ROUNDS)]
             try:
                 return await asyncio.gather(*calls)
             finally:
-                for v in (main, dead, bad):
+                for v in (main, dead, bad, hung):
                     await v.client.aclose()
 
         with caplog.at_level(logging.WARNING, logger="eve_gym.verifiers"):
@@ -115,17 +149,13 @@ def test_every_fault_kind_becomes_a_counted_logged_abstention(make_input, caplog
 
     assert len(outputs) >= 1000 and all(isinstance(o, VerifierOutput) for o in outputs)
     # request i got script[i % len(script)] (cycle=True); the behaviour is known from the arrival index
-    # (a hanging request records its behaviour only once it returns)
     names = [b if isinstance(b, str) else ("empty", "oversized")[j - len(script) + 2] for j, b in enumerate(script)]
     n_posts = sum(1 for r in server.requests if r["method"] == "POST")
+    assert n_posts == ROUNDS * len(script)  # every request reached the scripted server and was answered
     by_behaviour = collections.Counter(names[i % len(names)] for i in range(n_posts))
     assert by_behaviour["empty"] == served["empty"] and by_behaviour["oversized"] == served["oversized"]
     expected = collections.Counter({EXPECTED[b]: n for b, n in by_behaviour.items() if EXPECTED[b] is not None})
-    # NOTE: on a loaded machine a few requests may not reach the server within the client's timeout:
-    # the client rightly counts those as timeouts too
-    unsent = ROUNDS * len(script) - n_posts
-    assert 0 <= unsent <= ROUNDS * len(script) // 5, unsent
-    expected["timeout"] += unsent
+    expected["timeout"] = ROUNDS
     expected["connection"] = ROUNDS
     expected["bad_response"] = ROUNDS
     counted = collections.Counter(k for k in map(fault_kind, outputs) if k is not None)
