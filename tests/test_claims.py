@@ -111,11 +111,15 @@ def test_guided_steering_differs_from_resampling_at_scale_zero_on_the_real_stack
 # ------------------------------------------------------------------ MS-HAB labels on a real env
 @pytest.mark.slow
 def test_episode_outcome_labels_on_a_real_env_reproduce_the_committed_records(tmp_path):
-    """Seeds 1000 and 1001 of the committed nominal PickCube sweep (base arm, K = 8): a
-    straightforward success at step 60 and a cant-grasp failure, labelled by EpisodeOutcome."""
-    committed = [json.loads(line) for line in (ROOT / "docs/results/shifts_PickCube-v1/episodes.jsonl").open()]
+    """Seeds 1000 and 1001 of nominal PickCube (base arm, K = 8): a straightforward success at step 60 and a
+    too-slow failure (grasped, never placed), labelled by EpisodeOutcome. The committed records are the pinned
+    replay folder's (docs/results/replay, made under eve_gym/numerics.py's pin): the nominal sweep in
+    docs/results/shifts_PickCube-v1 predates the pin, and its seed 1001 (cant_grasp there) is one of the episodes
+    whose outcome depends on the CPU's kernels (docs/claims.md)."""
+    replay = ROOT / "docs/results/replay/PickCube-v1_diffusion/episodes.jsonl"
+    committed = [json.loads(line) for line in replay.open()]
     want = {r["episode_id"]: r for r in committed if r["task"] == "PickCube-v1" and r["arm"] == "base"}
-    assert [want[i]["failure_label"] for i in (0, 1)] == ["straightforward_success", "cant_grasp_failure"]
+    assert [want[i]["failure_label"] for i in (0, 1)] == ["straightforward_success", "too_slow_failure"]
     cfg = EvalConfig(tasks=("PickCube-v1",), arms=(ARMS["base"],), episodes=2, num_candidates=8, workers=1,
                      audit=False, out=str(tmp_path / "run"))
     got = _run(cfg)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 
 import pytest
 
@@ -10,7 +11,10 @@ from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.presets import ARMS
 from eve_gym.eval.records import RunDirectory, record_key
 
-ray = pytest.importorskip("ray")
+if os.environ.get("CI") == "true":  # NOTE: CI installs the ray extra: a missing ray fails there, never skips
+    import ray
+else:
+    ray = pytest.importorskip("ray", reason="LOUD SKIP: the ray extra is not installed (pip install -e .[ray])")
 
 # ~1 min on a quiet 2-core machine; the timeout leaves room for a loaded one (each actor builds its envs)
 pytestmark = [pytest.mark.sim, pytest.mark.slow, pytest.mark.timeout(1800)]

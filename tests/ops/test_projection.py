@@ -212,8 +212,8 @@ def test_path_decoder_matches_the_underlying_model(kin, mode):
 # Real ManiSkill3 envs
 # --------------------------------------------------------------------------------------------- #
 def _make(control_mode: str, obs_mode: str = "state"):
-    gym = pytest.importorskip("gymnasium")
-    pytest.importorskip("mani_skill.envs")
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers the envs; a core dependency: never skipped)
     return gym.make(
         "PickCube-v1", obs_mode=obs_mode, control_mode=control_mode, sim_backend="cpu", render_backend="cpu"
     )

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
 from eve_gym.ops.failure_modes import label_episode
+from eve_gym.tasks import drawer
 from eve_gym.tasks.signals import ARTICULATION_KEYS, EventSignals
-
-gym = pytest.importorskip("gymnasium")
-drawer = pytest.importorskip("eve_gym.tasks.drawer")
 
 IDS = ("OpenDrawer-v1", "CloseDrawer-v1")
 HORIZON = 200

@@ -165,8 +165,8 @@ def test_bad_arguments_are_rejected(kwargs, error):
 # --------------------------------------------------------------------------------------------- #
 @pytest.fixture(scope="module")
 def pick_env():
-    gym = pytest.importorskip("gymnasium")
-    pytest.importorskip("mani_skill.envs")
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers the envs; a core dependency: never skipped)
     env = gym.make(
         "PickCube-v1",
         obs_mode="state",
@@ -252,8 +252,9 @@ def test_driving_into_the_table_presses_only_fingers_which_are_not_robot_force(p
 
 @pytest.mark.sim
 def test_palm_pressed_onto_the_drawer_handle_is_robot_force_and_exceeds_the_open_limit():
-    gym = pytest.importorskip("gymnasium")
-    drawer = pytest.importorskip("eve_gym.tasks.drawer")
+    import gymnasium as gym
+
+    from eve_gym.tasks import drawer
     env = gym.make("OpenDrawer-v1", obs_mode="state", control_mode="pd_ee_delta_pos", sim_backend="cpu")
     env.reset(seed=0)
     base = env.unwrapped
