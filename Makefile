@@ -17,7 +17,7 @@ demo: setup
 test: setup
 	$(PY) -m pytest -n $(TEST_WORKERS) $(PYTEST_ARGS)
 
-## The fast subset: no simulator, no slow tests (seconds, for the edit-test loop).
+## The fast subset: no simulator (doctests that build envs are marked sim in conftest.py), no slow tests.
 test-fast: setup
 	$(PY) -m pytest -m "not sim and not slow" $(PYTEST_ARGS)
 

@@ -6,8 +6,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
-tmp=$(mktemp -d)
-trap 'rm -rf "$tmp"' EXIT
+# NOTE: a relative --out: a manifest records its command, and shipped JSON holds no absolute paths
+tmp=outputs/replay
+rm -rf "$tmp"
 want=("$@")
 run() {
   local name=$1; shift
