@@ -78,6 +78,9 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
         task = TASKS.get(env.unwrapped.spec.id if env.unwrapped.spec else "")
     if task is None and (verifiers or track_events):
         raise ValueError("no task adapter for this env: pass `task=` (see eve_gym.tasks.adapters)")
+    bind = getattr(policy, "bind_env", None)
+    if callable(bind):  # a remote policy builds its requests' named fields (images, prompt) from this env
+        bind(env, instruction=task.instruction if task is not None else None)
     signals = task.signals() if (track_events and task is not None) else None
     env = EpisodeOutcome(env, subtask=task.subtask if task else None, signals=signals)
     env = ChunkExecution(env, chunk_size=meta.chunk_size, n_action_steps=meta.n_action_steps,

@@ -9,6 +9,7 @@ the command exits with status 2 before an env, a worker or a file exists. Checke
    ``--resume`` or ``--overwrite`` (which removes those results, once every check has passed);
 3. the policy (``--policy``, or each task's shipped default) loads, and its calibration file
    (when an arm uses the calibrated STAC threshold) was made for this policy, its task and this K;
+   a policy server's declared inputs (``eve/inputs``: cameras, sizes, state, prompt) are ones the task gives;
 4. a VLM arm's endpoints (``--vlm-base-url``) answer ``GET /v1/models`` and serve ``--vlm-model``.
 
 Counts, weights and sizes are checked by the config dataclasses themselves (``__post_init__``).
@@ -29,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["ConfigError", "RESULT_FILES", "check_output", "clear_results", "check_policies", "check_tasks", "check_vlm",
-           "preflight", "summary_errors", "uses_calibrated_threshold"]
+           "preflight", "summary_errors", "uses_calibrated_threshold", "check_policy_inputs"]
 
 logger = logging.getLogger(__name__)
 
@@ -190,6 +191,21 @@ def _check_dims(policy, name: str, tasks: list[str]) -> None:
                               f"{', '.join(bad)} for task {t!r}")
 
 
+def check_policy_inputs(policy, name: str, tasks: list[str]) -> None:
+    """A policy whose server declares observation fields (``eve/inputs``: images, state, prompt) gets
+    them from every task: a key the task's env cannot give is refused in one line naming it."""
+    inputs = getattr(policy, "inputs", None)
+    if not isinstance(inputs, dict) or not inputs:
+        return
+    from eve_gym.policies.fields import check_inputs, task_fields
+
+    for t in tasks:
+        try:
+            check_inputs(inputs, task_fields(t), policy.metadata.n_obs_steps)
+        except ValueError as e:
+            raise ConfigError(f"--policy {name!r} cannot be given its inputs on {t!r}: {e}") from None
+
+
 def check_policies(cfg) -> None:
     """Each policy the run needs loads, fits its tasks' sizes, and its calibration matches when used."""
     from eve_gym.policies.factory import load_policy
@@ -202,6 +218,7 @@ def check_policies(cfg) -> None:
             raise ConfigError(f"--policy {name!r} cannot be loaded (for {', '.join(tasks)}): {msg}") from None
         try:
             _check_dims(policy, name, tasks)
+            check_policy_inputs(policy, name, tasks)
             if uses_calibrated_threshold(cfg):
                 _check_calibration(policy, name, cfg)
             _check_trigger_options(policy, name, cfg)

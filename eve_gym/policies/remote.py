@@ -10,7 +10,7 @@ from urllib.parse import parse_qsl, urlsplit, urlunsplit
 import numpy as np
 import torch
 
-from eve_gym.policies import wire
+from eve_gym.policies import fields, wire
 from eve_gym.policies.base import GuidedSampleOutput, PolicyMetadata
 
 __all__ = ["RemoteChunkPolicy", "RemotePolicyError"]
@@ -40,6 +40,11 @@ class RemoteChunkPolicy:
     (candidates differ by the server's noise); it has no ``guided_sample`` (the attribute is absent, so
     GuidedIncorporation asks for a denoiser-free incorporator: select / override / average).
 
+    Named observation fields: a server that declares ``eve/inputs`` (camera images, state, prompt:
+    :mod:`eve_gym.policies.fields`) gets each request built from those keys out of the flat history
+    and the env bound by :meth:`bind_env` (``make_steered`` binds it; a field the env cannot give is
+    refused there, in one line naming the key). A server that declares none gets ``observation/state``.
+
     Failures are counted in :attr:`stats` and logged: a request that times out or whose connection
     drops is retried on a new connection up to ``max_retries`` times (exponential backoff from
     ``backoff_s``); a server that comes back with a new ``"eve/server_id"`` counts as a restart (it must
@@ -57,7 +62,10 @@ class RemoteChunkPolicy:
         calibration: the checkpoint's calibration.json as sent by the server (STAC thresholds), or None.
         checkpoint_dir: None (the checkpoint is on the server); ``card``: the server's card or {}.
         stats: counters ``requests``, ``retries``, ``timeouts``, ``disconnects``, ``connect_failures``,
-            ``reconnects``, ``server_restarts``, ``server_errors``.
+            ``reconnects``, ``server_restarts``, ``server_errors``, ``bad_replies`` (a reply of the
+            wrong shape or dtype, or with non-finite values: the stack's fallback acted).
+        inputs: the observation fields the server declares (``eve/inputs``), or None (flattened state).
+        env_fields: what the bound env gives (:meth:`bind_env`), or None.
         last_server_timing: the ``"server_timing"`` map of the last reply (``infer_ms``), if the server sent one.
 
     Example:
@@ -102,7 +110,7 @@ class RemoteChunkPolicy:
         self.timeout_s, self.connect_timeout_s = float(opts["timeout_s"]), float(opts["connect_timeout_s"])
         self.max_retries, self.backoff_s = int(opts["max_retries"]), float(opts["backoff_s"])
         self.stats = {k: 0 for k in ("requests", "retries", "timeouts", "disconnects", "connect_failures",
-                                     "reconnects", "server_restarts", "server_errors")}
+                                     "reconnects", "server_restarts", "server_errors", "bad_replies")}
         self._ws = None
         self._lock = threading.RLock()
         self._server_id: str | None = None
@@ -123,6 +131,39 @@ class RemoteChunkPolicy:
         self.calibration = self.server_metadata.get(wire.META_CALIBRATION)
         self.card = self.server_metadata.get(wire.META_CARD) or {}
         self.checkpoint_dir = None
+        self.inputs: dict[str, fields.InputSpec] | None = None
+        if wire.META_INPUTS in self.server_metadata:
+            try:
+                self.inputs = fields.parse_inputs(self.server_metadata[wire.META_INPUTS])
+            except ValueError as e:
+                raise RemotePolicyError(f"{self.url}: bad {wire.META_INPUTS!r}: {e}") from None
+        self.env_fields: fields.EnvFields | None = None
+
+    # ------------------------------------------------------------------ named observation fields
+    def bind_env(self, env, *, instruction: str | None = None) -> None:
+        """Tells the policy what ``env`` observes (its flat layout, cameras, instruction), so that
+        requests carry the fields the server declares; ``make_steered`` calls it. Raises ValueError,
+        one line naming the key, when the env cannot give a declared field."""
+        self.bind_fields(fields.env_fields(env, instruction))
+
+    def bind_fields(self, env_fields: fields.EnvFields) -> None:
+        """As :meth:`bind_env`, from an :class:`~eve_gym.policies.fields.EnvFields`."""
+        if self.inputs is not None:
+            fields.check_inputs(self.inputs, env_fields, self.metadata.n_obs_steps)
+        self.env_fields = env_fields
+
+    def _obs(self, hist: np.ndarray, batched: bool = True) -> dict:
+        """The observation fields of a request from the flat history (B, O, D)."""
+        if self.inputs is None:  # the flattened-state protocol (servers that declare no inputs)
+            return {wire.OBS_STATE: hist if batched else hist[0]}
+        env = self.env_fields
+        if env is None:
+            needs = [k for k, s in self.inputs.items() if s.type != fields.STATE]
+            if needs:
+                raise RemotePolicyError(f"{self.url} declares the inputs {needs}: call bind_env(env) first "
+                                        "(make_steered does) so the request can be built from the env")
+            env = fields.EnvFields(hist.shape[-1])
+        return fields.build_fields(self.inputs, hist, env, batched=batched)
 
     # ------------------------------------------------------------------ ChunkPolicy
     def sample(self, obs_history: torch.Tensor, num_samples: int, *,
@@ -137,7 +178,7 @@ class RemoteChunkPolicy:
             if noise is not None:
                 raise ValueError(f"`noise` needs a server with 'sample'; {self.url} offers {list(self.methods)}")
             return self._sample_by_infer(hist, num_samples, generator).to(obs_history.device)
-        req = {wire.OBS_STATE: hist, wire.METHOD: "sample", wire.NUM_SAMPLES: int(num_samples)}
+        req = {**self._obs(hist), wire.METHOD: "sample", wire.NUM_SAMPLES: int(num_samples)}
         if noise is not None:
             req[wire.NOISE] = _np(noise)
         reply = self._call(req, generator)
@@ -165,7 +206,7 @@ class RemoteChunkPolicy:
             raise ValueError(f"`reference` must be ({b}, {h}, {a}), got {tuple(ref.shape)}")
         if guidance_scale < 0:
             raise ValueError(f"`guidance_scale` must be >= 0, got {guidance_scale}")
-        req = {wire.OBS_STATE: hist, wire.METHOD: "guided_sample", wire.REFERENCE: ref,
+        req = {**self._obs(hist), wire.METHOD: "guided_sample", wire.REFERENCE: ref,
                wire.GUIDANCE_SCALE: float(guidance_scale),
                wire.GUIDANCE_STEPS: None if guidance_steps is None else int(guidance_steps)}
         if mask is not None:
@@ -174,15 +215,16 @@ class RemoteChunkPolicy:
             req[wire.NOISE] = _np(noise)
         reply = self._call(req, generator)
         dev = obs_history.device
-        return GuidedSampleOutput(actions=self._actions(reply, (b, h, a)).to(dev),
-                                  max_abs=self._actions(reply, (b,), wire.MAX_ABS).to(dev))
+        actions, max_abs = self._actions(reply, (b, h, a)), self._actions(reply, (b,), wire.MAX_ABS)
+        actions[~torch.isfinite(max_abs)] = float("nan")  # no trustworthy magnitude: the nominal chunk runs
+        return GuidedSampleOutput(actions=actions.to(dev), max_abs=max_abs.to(dev))
 
     def _sample_by_infer(self, hist: np.ndarray, k: int, generator: torch.Generator | None) -> torch.Tensor:
         shape = (self.metadata.chunk_size, self.metadata.action_dim)
         rows = []
         for b in range(hist.shape[0]):
             for _ in range(k):
-                req = {wire.OBS_STATE: hist[b]}
+                req = self._obs(hist[b:b + 1], batched=False)
                 if generator is not None:
                     req[wire.SEED] = _draw_seed(generator)
                 rows.append(self._actions(self._request(req), shape))
@@ -205,11 +247,28 @@ class RemoteChunkPolicy:
         return self._request(req)
 
     def _actions(self, reply: dict, shape: tuple[int, ...], key: str = wire.ACTIONS) -> torch.Tensor:
+        """The reply's ``key`` as a float32 tensor of ``shape``. A wrong shape or dtype is a counted
+        fault (``stats["bad_replies"]``, one warning line) answered with NaN of that shape, so the
+        stack's fallback rule acts (CandidateSampling: a finite candidate or the safe action;
+        GuidedIncorporation: the nominal chunk), never a crash. Non-finite values are counted and passed on."""
         x = reply.get(key)
-        if not isinstance(x, np.ndarray) or tuple(x.shape) != tuple(shape):
-            got = tuple(x.shape) if isinstance(x, np.ndarray) else type(x).__name__
-            raise RemotePolicyError(f"{self.url} replied {key!r} {got}, expected an array of shape {shape}")
-        return torch.from_numpy(np.array(x, dtype=np.float32))
+        problem = None
+        if not isinstance(x, np.ndarray):
+            problem = f"a {type(x).__name__}, not an array"
+        elif tuple(x.shape) != tuple(shape):
+            problem = f"shape {tuple(x.shape)}, expected {tuple(shape)}"
+        elif x.dtype != np.float32:
+            problem = f"dtype {x.dtype}, expected float32"
+        elif not np.isfinite(x).all():
+            self.stats["bad_replies"] += 1
+            logger.warning("policy fault: %s replied %r with %d non-finite values; the stack's fallback acts",
+                           self.url, key, int((~np.isfinite(x)).sum()))
+            return torch.from_numpy(np.array(x))
+        if problem is None:
+            return torch.from_numpy(np.array(x))
+        self.stats["bad_replies"] += 1
+        logger.warning("policy fault: %s replied %r %s; the stack's fallback acts", self.url, key, problem)
+        return torch.full(tuple(shape), float("nan"))
 
     def _request(self, req: dict) -> dict:
         data = wire.packb(req)

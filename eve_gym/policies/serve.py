@@ -29,9 +29,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from eve_gym.policies import wire
+from eve_gym.policies import fields, wire
 
-__all__ = ["PolicyServer"]
+__all__ = ["PolicyServer", "declared_inputs"]
 
 logger = logging.getLogger(__name__)
 
@@ -83,10 +83,13 @@ class PolicyServer:
     """
 
     def __init__(self, policy, *, name: str = "", host: str = "127.0.0.1", port: int = 0, seed: int = 0,
-                 calibration: dict | None = None) -> None:
+                 calibration: dict | None = None, image_size: int | None = None) -> None:
         if not callable(getattr(policy, "sample", None)):
             raise TypeError(f"`policy` must implement ChunkPolicy.sample, got {type(policy).__name__}")
         self.policy, self.host, self.port = policy, host, int(port)
+        self.inputs = declared_inputs(policy, image_size=image_size)
+        #: the policy reads the named fields itself (an adapter), rather than a flat history
+        self.takes_fields = isinstance(getattr(policy, "inputs", None), dict)
         self.generator = torch.Generator().manual_seed(int(seed))
         self.num_requests = 0
         self.num_errors = 0
@@ -102,6 +105,8 @@ class PolicyServer:
             wire.META_METHODS: methods,
             wire.META_RNG: [wire.RNG_GENERATOR_STATE, wire.RNG_SEED],
         }
+        if self.inputs is not None:
+            self.metadata[wire.META_INPUTS] = {k: v.to_dict() for k, v in self.inputs.items()}
         if calibration is not None:
             self.metadata[wire.META_CALIBRATION] = calibration
         if getattr(policy, "card", None):
@@ -123,11 +128,7 @@ class PolicyServer:
             raise RequestError(f"{wire.METHOD!r} must be absent, 'sample' or 'guided_sample', got {method!r}")
         if method == "guided_sample" and "guided_sample" not in self.metadata[wire.META_METHODS]:
             raise RequestError(f"{wire.METHOD!r}='guided_sample': this policy has no denoiser to guide")
-        state = _array(req, wire.OBS_STATE, (2, 3) if method is None else (3,))
-        hist = torch.from_numpy(np.array(state, dtype=np.float32))
-        unbatched = hist.ndim == 2
-        if unbatched:
-            hist = hist[None]
+        hist, unbatched = self._observation(req, method)
         generator = self._generator(req)
         noise = None
         if wire.NOISE in req:
@@ -155,6 +156,27 @@ class PolicyServer:
         if wire.GENERATOR_STATE in req:
             reply[wire.GENERATOR_STATE] = generator.get_state().numpy()
         return reply
+
+    def _observation(self, req: dict, method: str | None):
+        """The policy's observation (a (B, O, D) tensor, or an adapter's batched fields) and whether the
+        request was unbatched. Named fields are read when the request carries a declared image (or the
+        policy reads fields); otherwise ``observation/state`` is the flat history (old clients)."""
+        named = self.inputs is not None and (self.takes_fields or any(
+            s.type == fields.IMAGE and s.key in req for s in self.inputs.values()))
+        if not named:
+            state = _array(req, wire.OBS_STATE, (2, 3) if method is None else (3,))
+            hist = torch.from_numpy(np.array(state, dtype=np.float32))
+            return (hist[None], True) if hist.ndim == 2 else (hist, False)
+        try:
+            batch = fields.validate_fields(req, self.inputs, batched=True if method else None)
+        except ValueError as e:
+            raise RequestError(str(e)) from None
+        obs = {k: (req[k] if batch is not None or s.type == fields.PROMPT else req[k][None])
+               for k, s in self.inputs.items()}
+        if self.takes_fields:
+            return obs, batch is None
+        flat = fields.flat_from_fields(obs, self.inputs, self.policy.layout)
+        return torch.from_numpy(flat), batch is None
 
     def _generator(self, req: dict) -> torch.Generator:
         if wire.GENERATOR_STATE in req:
@@ -251,6 +273,21 @@ class PolicyServer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def declared_inputs(policy, *, image_size: int | None = None) -> dict[str, fields.InputSpec] | None:
+    """The observation fields a served policy reads (``eve/inputs``): an adapter's own ``inputs``; a
+    pixel policy's camera image, proprioception and prompt; a state policy's flat state; else None."""
+    own = getattr(policy, "inputs", None)
+    if isinstance(own, dict):
+        return own
+    layout, meta = getattr(policy, "layout", None), getattr(policy, "metadata", None)
+    if layout is not None and hasattr(layout, "proprio_dim") and meta is not None:
+        return fields.pixel_inputs(layout, meta.n_obs_steps, image_size=image_size)
+    if image_size is not None:
+        raise ValueError(f"`image_size` needs a pixel policy; {type(policy).__name__} reads no image")
+    dim = getattr(getattr(policy, "config", None), "obs_dim_raw", None)
+    return fields.state_inputs(dim, meta.n_obs_steps) if dim and meta is not None else None
 
 
 def _np(x: torch.Tensor) -> np.ndarray:

@@ -19,8 +19,9 @@ import numpy as np
 __all__ = [
     "PROTOCOL_VERSION", "packb", "unpackb",
     "META_PROTOCOL", "META_SERVER_ID", "META_POLICY", "META_METADATA", "META_METHODS", "META_RNG",
-    "META_CALIBRATION", "META_CARD",
-    "OBS_STATE", "METHOD", "NUM_SAMPLES", "REFERENCE", "MASK", "GUIDANCE_SCALE", "GUIDANCE_STEPS",
+    "META_CALIBRATION", "META_CARD", "META_INPUTS",
+    "OBS_STATE", "OBS_IMAGE", "OBS_WRIST_IMAGE", "PROMPT",
+    "METHOD", "NUM_SAMPLES", "REFERENCE", "MASK", "GUIDANCE_SCALE", "GUIDANCE_STEPS",
     "GENERATOR_STATE", "SEED", "NOISE", "ACTIONS", "MAX_ABS", "SERVER_TIMING",
     "RNG_GENERATOR_STATE", "RNG_SEED",
 ]
@@ -37,9 +38,15 @@ META_METHODS = "eve/methods"            # list of str: "infer" always; "sample",
 META_RNG = "eve/rng"                    # list of str: RNG_GENERATOR_STATE, RNG_SEED that requests may carry
 META_CALIBRATION = "eve/calibration"    # map or absent: the checkpoint's calibration.json (STAC thresholds)
 META_CARD = "eve/card"                  # map or absent: the checkpoint's card.json
+META_INPUTS = "eve/inputs"              # map or absent: the observation fields the server reads (fields.py);
+#                                         absent = the flattened-state protocol (observation/state only)
 
 # -- request map (an openpi observation: strings to arrays and scalars)
 OBS_STATE = "observation/state"         # float32 (O, D) for plain infer, (B, O, D) batched / EVE methods
+#                                         (named fields: the shape eve/inputs declares, e.g. (B, O, P))
+OBS_IMAGE = "observation/image"         # uint8 ([B,] [O,] H, W, 3), openpi's agent-view key (named fields)
+OBS_WRIST_IMAGE = "observation/wrist_image"  # uint8, openpi's wrist-camera key (named fields)
+PROMPT = "prompt"                       # str, the task's language instruction (named fields)
 METHOD = "eve/method"                   # absent: plain infer; "sample" or "guided_sample"
 NUM_SAMPLES = "eve/num_samples"         # int K ("sample")
 REFERENCE = "eve/reference"             # float32 (B, H, A) in env action units ("guided_sample")
