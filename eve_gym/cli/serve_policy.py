@@ -27,6 +27,12 @@ class ServeArgs:
     """Seed of the server's generator, used by requests that carry no random state."""
     torch_threads: int = 1
     """torch.set_num_threads: bitwise equality with an in-process run needs the same thread count."""
+    methods: tuple[str, ...] = ()
+    """Offer only these methods (``infer`` always; ``sample``, ``guided_sample``); empty: all the policy has.
+    ``--methods infer`` serves as a plain openpi server would (the client samples K candidates by K calls)."""
+    image_size: int | None = None
+    """A pixel policy: ask clients for square images of this side (e.g. 224, openpi's size); the server
+    resizes them back to the policy's own. Default: the policy's own size (records equal to in-process)."""
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -41,10 +47,14 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"eve-serve-policy: --torch-threads must be >= 1, got {args.torch_threads}")
     if args.policy.startswith(("ws://", "wss://")):
         raise SystemExit(f"eve-serve-policy: --policy must be a checkpoint, not a server url: {args.policy!r}")
+    if args.image_size is not None and not 8 <= args.image_size <= 1024:
+        raise SystemExit(f"eve-serve-policy: --image-size must be 8 to 1024, got {args.image_size}")
     torch.set_num_threads(args.torch_threads)
-    server = serve.PolicyServer(
-        load_policy(args.policy), name=args.policy, host=args.host, port=args.port, seed=args.seed
-    )
+    try:
+        server = serve.PolicyServer(load_policy(args.policy), name=args.policy, host=args.host, port=args.port,
+                                    seed=args.seed, methods=args.methods or None, image_size=args.image_size)
+    except ValueError as e:
+        raise SystemExit(f"eve-serve-policy: {e}") from None
 
     async def run() -> None:
         task = asyncio.create_task(server.serve())
@@ -52,7 +62,9 @@ def main(argv: list[str] | None = None) -> None:
             await asyncio.sleep(0.01)
         if not task.done():
             cal = "with" if wire.META_CALIBRATION in server.metadata else "without"
-            print(f"eve-serve-policy: serving {args.policy} on {server.url} ({cal} calibration.json)", flush=True)
+            inputs = ", ".join(server.metadata.get(wire.META_INPUTS, {})) or "undeclared"
+            print(f"eve-serve-policy: serving {args.policy} on {server.url} ({cal} calibration.json; inputs "
+                  f"{inputs}; methods {', '.join(server.metadata[wire.META_METHODS])})", flush=True)
         await task
 
     try:

@@ -37,7 +37,9 @@ class RemoteChunkPolicy:
     returns the same chunks. A server that offers only ``"eve/seed"`` gets a seed drawn from the
     generator (reproducible between remote runs, not against in-process). A server that implements only
     openpi's plain ``infer`` gets B x K calls of ``{"observation/state": (O, D), "eve/seed": s}``
-    (candidates differ by the server's noise); it has no ``guided_sample`` (the attribute is absent, so
+    (candidates differ by the server's noise), or, when it lists ``"noise"`` in ``eve/rng`` (openpi's
+    ``infer(obs, noise=...)``), ``"eve/noise": (H, A)`` slices of the in-process initial noise, so a
+    deterministic sampler gives the in-process candidates; it has no ``guided_sample`` (the attribute is absent, so
     GuidedIncorporation asks for a denoiser-free incorporator: select / override / average).
 
     Named observation fields: a server that declares ``eve/inputs`` (camera images, state, prompt:
@@ -175,9 +177,10 @@ class RemoteChunkPolicy:
         if hist.ndim != 3:
             raise ValueError(f"`obs_history` must be (B, O, D), got {tuple(hist.shape)}")
         if "sample" not in self.methods:
-            if noise is not None:
-                raise ValueError(f"`noise` needs a server with 'sample'; {self.url} offers {list(self.methods)}")
-            return self._sample_by_infer(hist, num_samples, generator).to(obs_history.device)
+            if noise is not None and wire.RNG_NOISE not in self.rng:
+                raise ValueError(f"`noise` needs a server with 'sample' or that takes {wire.NOISE!r}; {self.url} "
+                                 f"offers {list(self.methods)}, rng {list(self.rng)}")
+            return self._sample_by_infer(hist, num_samples, generator, noise).to(obs_history.device)
         req = {**self._obs(hist), wire.METHOD: "sample", wire.NUM_SAMPLES: int(num_samples)}
         if noise is not None:
             req[wire.NOISE] = _np(noise)
@@ -219,13 +222,23 @@ class RemoteChunkPolicy:
         actions[~torch.isfinite(max_abs)] = float("nan")  # no trustworthy magnitude: the nominal chunk runs
         return GuidedSampleOutput(actions=actions.to(dev), max_abs=max_abs.to(dev))
 
-    def _sample_by_infer(self, hist: np.ndarray, k: int, generator: torch.Generator | None) -> torch.Tensor:
+    def _sample_by_infer(self, hist: np.ndarray, k: int, generator: torch.Generator | None,
+                         noise: torch.Tensor | None = None) -> torch.Tensor:
+        """B x K plain infers. A server that takes ``eve/noise`` gets the initial noise drawn from the
+        caller's generator as the in-process ``sample`` draws it (one (B, K, H, A) draw), so a
+        deterministic sampler (flow Euler, DDIM) gives the in-process candidates; others get a seed each."""
         shape = (self.metadata.chunk_size, self.metadata.action_dim)
+        if noise is None and generator is not None and wire.RNG_NOISE in self.rng:
+            noise = torch.randn((hist.shape[0], k, *shape), generator=generator)
+        if noise is not None and tuple(noise.shape) != (hist.shape[0], k, *shape):
+            raise ValueError(f"`noise` must have shape {(hist.shape[0], k, *shape)}, got {tuple(noise.shape)}")
         rows = []
         for b in range(hist.shape[0]):
-            for _ in range(k):
+            for i in range(k):
                 req = self._obs(hist[b:b + 1], batched=False)
-                if generator is not None:
+                if noise is not None:
+                    req[wire.NOISE] = _np(noise[b, i])
+                elif generator is not None:
                     req[wire.SEED] = _draw_seed(generator)
                 rows.append(self._actions(self._request(req), shape))
         return torch.stack(rows).reshape(hist.shape[0], k, *shape)

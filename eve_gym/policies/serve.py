@@ -23,6 +23,7 @@ import logging
 import threading
 import time
 import uuid
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -83,7 +84,8 @@ class PolicyServer:
     """
 
     def __init__(self, policy, *, name: str = "", host: str = "127.0.0.1", port: int = 0, seed: int = 0,
-                 calibration: dict | None = None, image_size: int | None = None) -> None:
+                 calibration: dict | None = None, image_size: int | None = None,
+                 methods: Sequence[str] | None = None) -> None:
         if not callable(getattr(policy, "sample", None)):
             raise TypeError(f"`policy` must implement ChunkPolicy.sample, got {type(policy).__name__}")
         self.policy, self.host, self.port = policy, host, int(port)
@@ -96,14 +98,17 @@ class PolicyServer:
         folder = getattr(policy, "checkpoint_dir", None)
         if calibration is None and folder and (Path(folder) / "calibration.json").is_file():
             calibration = json.loads((Path(folder) / "calibration.json").read_text())
-        methods = ["infer", "sample"] + (["guided_sample"] if callable(getattr(policy, "guided_sample", None)) else [])
+        offered = ["infer", "sample"] + (["guided_sample"] if callable(getattr(policy, "guided_sample", None)) else [])
+        if methods is not None and ("infer" not in methods or set(methods) - set(offered)):
+            raise ValueError(f"`methods` must include 'infer' and be among {offered}, got {list(methods)}")
+        methods = [m for m in offered if methods is None or m in methods]
         self.metadata: dict[str, Any] = {
             wire.META_PROTOCOL: wire.PROTOCOL_VERSION,
             wire.META_SERVER_ID: uuid.uuid4().hex,
             wire.META_POLICY: name or str(folder or type(policy).__name__),
             wire.META_METADATA: dataclasses.asdict(policy.metadata),
             wire.META_METHODS: methods,
-            wire.META_RNG: [wire.RNG_GENERATOR_STATE, wire.RNG_SEED],
+            wire.META_RNG: [wire.RNG_GENERATOR_STATE, wire.RNG_SEED, wire.RNG_NOISE],
         }
         if self.inputs is not None:
             self.metadata[wire.META_INPUTS] = {k: v.to_dict() for k, v in self.inputs.items()}
@@ -126,16 +131,21 @@ class PolicyServer:
         method = req.get(wire.METHOD)
         if method not in (None, "sample", "guided_sample"):
             raise RequestError(f"{wire.METHOD!r} must be absent, 'sample' or 'guided_sample', got {method!r}")
-        if method == "guided_sample" and "guided_sample" not in self.metadata[wire.META_METHODS]:
+        if method == "guided_sample" and not callable(getattr(self.policy, "guided_sample", None)):
             raise RequestError(f"{wire.METHOD!r}='guided_sample': this policy has no denoiser to guide")
+        if method is not None and method not in self.metadata[wire.META_METHODS]:
+            raise RequestError(f"{wire.METHOD!r}={method!r}: this server offers {self.metadata[wire.META_METHODS]}")
         hist, unbatched = self._observation(req, method)
         generator = self._generator(req)
         noise = None
         if wire.NOISE in req:
-            noise = torch.from_numpy(np.array(_array(req, wire.NOISE, (3, 4)), dtype=np.float32))
+            noise = torch.from_numpy(np.array(_array(req, wire.NOISE, (2, 3) if method is None else (3, 4)),
+                                              dtype=np.float32))
+            if method is None:  # openpi's infer(obs, noise=...): ([B,] H, A) -> (B, 1, H, A)
+                noise = noise.reshape(hist.shape[0], 1, *noise.shape[-2:])
         reply: dict[str, Any] = {}
         if method is None:
-            actions = self.policy.sample(hist, 1, generator=generator)[:, 0]
+            actions = self.policy.sample(hist, 1, generator=generator, noise=noise)[:, 0]
             reply[wire.ACTIONS] = _np(actions[0] if unbatched else actions)
         elif method == "sample":
             k = _int(req, wire.NUM_SAMPLES, 1)

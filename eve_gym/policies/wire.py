@@ -23,7 +23,7 @@ __all__ = [
     "OBS_STATE", "OBS_IMAGE", "OBS_WRIST_IMAGE", "PROMPT",
     "METHOD", "NUM_SAMPLES", "REFERENCE", "MASK", "GUIDANCE_SCALE", "GUIDANCE_STEPS",
     "GENERATOR_STATE", "SEED", "NOISE", "ACTIONS", "MAX_ABS", "SERVER_TIMING",
-    "RNG_GENERATOR_STATE", "RNG_SEED",
+    "RNG_GENERATOR_STATE", "RNG_SEED", "RNG_NOISE",
 ]
 
 #: bumped on an incompatible change of the fields below.
@@ -55,7 +55,8 @@ GUIDANCE_SCALE = "eve/guidance_scale"   # float >= 0
 GUIDANCE_STEPS = "eve/guidance_steps"   # int, guide only the last n denoising steps; nil/absent = all
 GENERATOR_STATE = "eve/generator_state"  # uint8 (N,), torch.Generator.get_state() of the caller (CPU)
 SEED = "eve/seed"                       # int, seeds a fresh generator for this request
-NOISE = "eve/noise"                     # float32 initial noise: (B, K, H, A) "sample", (B, H, A) guided
+NOISE = "eve/noise"                     # float32 initial noise: (B, K, H, A) "sample", (B, H, A) guided,
+#                                         ([B,] H, A) plain infer (openpi's Policy.infer(obs, noise=...))
 
 # -- reply map
 ACTIONS = "actions"                     # float32: (H, A) plain infer, (B, K, H, A) sample, (B, H, A) guided
@@ -65,6 +66,7 @@ SERVER_TIMING = "server_timing"         # map {"infer_ms": float}, as openpi's s
 
 RNG_GENERATOR_STATE = "generator_state"
 RNG_SEED = "seed"
+RNG_NOISE = "noise"                     # plain infer takes eve/noise: K infers reproduce one batched sample
 
 
 def _encode(obj: Any) -> Any:

@@ -2,10 +2,8 @@
 a minimal plain-infer server, misbehaving servers, and evaluations whose policy server dies or restarts."""
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -19,6 +17,8 @@ import torch
 from eve_gym.policies import wire
 from eve_gym.policies.remote import RemoteChunkPolicy, RemotePolicyError
 from eve_gym.testing import ScriptedPolicy
+from eve_gym.testing.policy_servers import ScriptedServer, free_port, stop
+from eve_gym.testing.policy_servers import start_server as _start_server
 
 CHECKPOINT = "PickCube-v1-diffusion"
 REPO = Path(__file__).resolve().parents[2]
@@ -49,41 +49,13 @@ threading.Event().wait()
 """
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def start_server(cmd: list[str]) -> tuple[subprocess.Popen, str]:
-    """Starts a server process; returns it and its url once it prints that it serves."""
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            text=True, cwd=REPO)
-    lines = []
-    for line in proc.stdout:
-        lines.append(line)
-        if "eve-serve-policy: serving" in line:
-            url = line.split(" on ")[1].split()[0]
-            # keep draining the pipe so the server never blocks on a full stdout
-            threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
-            return proc, url
-    proc.wait(timeout=10)
-    raise RuntimeError(f"server exited with {proc.returncode}: {''.join(lines)[-3000:]}")
+    return _start_server(cmd, cwd=REPO)
 
 
 def serve_cli(port: int = 0) -> tuple[subprocess.Popen, str]:
     return start_server([sys.executable, "-m", "eve_gym.cli.serve_policy", "--policy", CHECKPOINT,
                          "--port", str(port), "--torch-threads", "1"])
-
-
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 @pytest.fixture(scope="module")
@@ -99,37 +71,6 @@ def local():
     from eve_gym.policies.factory import load_policy
 
     return load_policy(CHECKPOINT)
-
-
-class ScriptedServer:
-    """A websocket server on loopback whose handler the test writes (misbehaving or minimal servers)."""
-
-    def __init__(self, handler) -> None:
-        self.handler, self.port = handler, None
-        self._ready, self._loop, self._stop = threading.Event(), None, None
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
-
-    async def _main(self) -> None:
-        from websockets.asyncio.server import serve
-
-        self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
-        async with serve(self.handler, "127.0.0.1", 0, compression=None, max_size=None) as server:
-            self.port = server.sockets[0].getsockname()[1]
-            self._ready.set()
-            await self._stop.wait()
-
-    @property
-    def url(self) -> str:
-        return f"ws://127.0.0.1:{self.port}"
-
-    def __enter__(self) -> ScriptedServer:
-        self._thread.start()
-        assert self._ready.wait(30), "scripted server did not start"
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._loop.call_soon_threadsafe(self._stop.set)
-        self._thread.join(10)
 
 
 SCRIPTED = ScriptedPolicy(chunk_size=4, n_action_steps=2)
