@@ -30,6 +30,10 @@ class ServeArgs:
     methods: tuple[str, ...] = ()
     """Offer only these methods (``infer`` always; ``sample``, ``guided_sample``); empty: all the policy has.
     ``--methods infer`` serves as a plain openpi server would (the client samples K candidates by K calls)."""
+    openpi_stand_in: bool = False
+    """Serve a pixel flow policy as a stand-in for pi0: wrapped in openpi's ``infer(obs, noise=...)``
+    interface and served through :class:`~eve_gym.policies.openpi_adapter.OpenPIAdapter` (batched K,
+    guided sampling through its flow velocity), the path a real pi0 takes."""
     image_size: int | None = None
     """A pixel policy: ask clients for square images of this side (e.g. 224, openpi's size); the server
     resizes them back to the policy's own. Default: the policy's own size (records equal to in-process)."""
@@ -51,9 +55,17 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"eve-serve-policy: --image-size must be 8 to 1024, got {args.image_size}")
     torch.set_num_threads(args.torch_threads)
     try:
-        server = serve.PolicyServer(load_policy(args.policy), name=args.policy, host=args.host, port=args.port,
-                                    seed=args.seed, methods=args.methods or None, image_size=args.image_size)
-    except ValueError as e:
+        if args.openpi_stand_in:
+            from eve_gym.policies.openpi_adapter import openpi_stand_in
+
+            if args.image_size is not None:
+                raise ValueError("--image-size is not available with --openpi-stand-in")
+            policy = openpi_stand_in(args.policy)
+        else:
+            policy = load_policy(args.policy)
+        server = serve.PolicyServer(policy, name=args.policy, host=args.host, port=args.port, seed=args.seed,
+                                    methods=args.methods or None, image_size=args.image_size)
+    except (ValueError, TypeError) as e:
         raise SystemExit(f"eve-serve-policy: {e}") from None
 
     async def run() -> None:

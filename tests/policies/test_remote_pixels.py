@@ -63,6 +63,10 @@ def run(out: Path, arms: tuple[str, ...], policy: str | None = None) -> list[dic
     return sorted(recs, key=lambda r: (r["arm"], r["episode_id"]))
 
 
+#: what an episode's outcome is: success, length, label, verifier calls, interventions
+OUTCOME = ("success_once", "success_at_end", "length", "failure_label", "verifier_calls", "interventions")
+
+
 def comparable(rec: dict) -> dict:
     return {k: v for k, v in rec.items() if k not in ("latency", "wall_s")}
 
@@ -142,5 +146,22 @@ def test_plain_infer_only_steers_by_selection_with_the_in_process_outcomes(in_pr
         stop(proc)
     (local,) = [r for r in in_process if r["arm"] == "always_pivot_select"]
     assert remote["error"] is None and remote["interventions"] > 0
-    keys = ("success_once", "success_at_end", "length", "failure_label", "verifier_calls", "interventions")
-    assert {k: remote[k] for k in keys} == {k: local[k] for k in keys}
+    assert {k: remote[k] for k in OUTCOME} == {k: local[k] for k in OUTCOME}
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_the_pi0_stand_in_behind_openpis_interface_is_steered_end_to_end(in_process, tmp_path):
+    """eve-serve-policy --openpi-stand-in: the pixel flow policy as an openpi ``infer(obs, noise=)`` object,
+    served by OpenPIAdapter (batched K, guided through its flow velocity), steered by Pivot at every replan."""
+    proc, url = serve_cli("--openpi-stand-in")
+    try:
+        (remote,) = run(tmp_path / "pi0", ("always_pivot_hold",), url)
+    finally:
+        stop(proc)
+    (local,) = [r for r in in_process if r["arm"] == "always_pivot_hold"]
+    assert remote["error"] is None and remote["interventions"] > 0 and remote["verifier_calls"] > 0
+    # the K copies of the observation are encoded in one batch of K (in-process: once, then repeated), so
+    # scores agree to float rounding (~1e-6) and the outcomes exactly
+    assert {k: remote[k] for k in OUTCOME} == {k: local[k] for k in OUTCOME}
+    assert remote["stac_max"] == pytest.approx(local["stac_max"], abs=1e-4)
