@@ -61,6 +61,10 @@ class OpenPIAdapter:
         inputs: the fields ``model`` reads (:class:`~eve_gym.policies.fields.InputSpec` by key), declared
             to clients in ``eve/inputs``.
         batched: ``model.infer`` takes a leading batch axis (one call for B x K candidates).
+        noise_shape: (H, A_model) of the model's noise when it differs from the chunk's (H, A): pi0 pads
+            actions to 32 dims and its output transforms cut them to the robot's (e.g. (50, 32) for a
+            7-dim arm). ``to_model_actions`` then pads a reference to A_model; the guidance mask gives
+            the padded dims no weight.
 
     Example:
         >>> from eve_gym.policies.fields import InputSpec
@@ -80,7 +84,8 @@ class OpenPIAdapter:
     checkpoint_dir = None
 
     def __init__(self, model, *, metadata: PolicyMetadata, inputs: dict[str, fields.InputSpec],
-                 batched: bool = False, card: dict | None = None) -> None:
+                 batched: bool = False, card: dict | None = None,
+                 noise_shape: tuple[int, int] | None = None) -> None:
         if not callable(getattr(model, "infer", None)):
             raise TypeError(f"`model` must have openpi's infer(obs, *, noise=None), got {type(model).__name__}")
         if not isinstance(metadata, PolicyMetadata):
@@ -89,6 +94,10 @@ class OpenPIAdapter:
             raise TypeError("`inputs` must map keys to eve_gym.policies.fields.InputSpec")
         self.model, self.metadata, self.inputs, self.batched = model, metadata, dict(inputs), bool(batched)
         self.card = dict(card or {})
+        self.noise_shape = tuple(int(n) for n in noise_shape) if noise_shape else self._shape()
+        if len(self.noise_shape) != 2 or self.noise_shape[1] < metadata.action_dim:
+            raise ValueError(f"`noise_shape` must be (H, A_model) with A_model >= {metadata.action_dim}, "
+                             f"got {noise_shape}")
         self.guidable = all(callable(getattr(model, n, None)) for n in
                             ("flow_velocity", "to_model_actions", "from_model_actions")) and \
             isinstance(getattr(model, "num_steps", None), int)
@@ -108,13 +117,14 @@ class OpenPIAdapter:
                noise: torch.Tensor | None = None) -> torch.Tensor:
         """(B, K, H, A) chunks: K noises per env (drawn from ``generator`` as the in-process policies do)."""
         b, k, (h, a) = self._batch(obs), int(num_samples), self._shape()
+        shape = (b, k, *self.noise_shape)
         if noise is None:
-            noise = torch.randn((b, k, h, a), generator=generator)
-        if tuple(noise.shape) != (b, k, h, a):
-            raise ValueError(f"`noise` must have shape {(b, k, h, a)}, got {tuple(noise.shape)}")
+            noise = torch.randn(shape, generator=generator)
+        if tuple(noise.shape) != shape:
+            raise ValueError(f"`noise` must have shape {shape}, got {tuple(noise.shape)}")
         z = noise.float().numpy()
         if self.batched:
-            out = self._infer(_repeat(obs, k), z.reshape(b * k, h, a), True).reshape(b, k, h, a)
+            out = self._infer(_repeat(obs, k), z.reshape(b * k, *self.noise_shape), True).reshape(b, k, h, a)
         else:
             out = np.stack([np.stack([self._infer(_one(obs, i), z[i, j], False) for j in range(k)])
                             for i in range(b)])
@@ -136,9 +146,15 @@ class OpenPIAdapter:
         b, (h, a) = self._batch(obs), self._shape()
         if tuple(reference.shape) != (b, h, a):
             raise ValueError(f"`reference` must be ({b}, {h}, {a}), got {tuple(reference.shape)}")
-        x = (torch.randn((b, h, a), generator=generator) if noise is None else noise.reshape(b, h, a)).float()
+        shape = (b, *self.noise_shape)
+        x = (torch.randn(shape, generator=generator) if noise is None else noise.reshape(shape)).float()
         z = torch.as_tensor(self.model.to_model_actions(reference.float()), dtype=torch.float32)
+        if tuple(z.shape) != shape:
+            raise ValueError(f"the model's to_model_actions gave {tuple(z.shape)}, expected {shape}")
         m = None if mask is None else mask.float()
+        if self.noise_shape[1] != a:  # padded model dims: no guidance there
+            m = torch.ones(b, h, a) if m is None else m
+            m = torch.nn.functional.pad(m, (0, self.noise_shape[1] - a))
         n = self.model.num_steps
         guided, dt = guided_step_mask(n, guidance_steps), 1.0 / n
         for i in range(n):

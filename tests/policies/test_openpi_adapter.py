@@ -106,3 +106,33 @@ def test_a_model_that_returns_the_wrong_chunk_is_an_error_frame_not_a_crash(case
     assert isinstance(reply, str) and "expected (16, 4)" in reply and server.num_errors == 1
     with pytest.raises(TypeError, match="openpi's infer"):
         OpenPIAdapter(object(), metadata=meta, inputs=adapter.inputs)
+
+
+def test_a_model_whose_noise_is_wider_than_its_actions_gets_noises_of_its_own_shape():
+    """pi0 pads actions to 32 dims: its noise is (H, 32) and its output transforms cut the robot's A."""
+
+    class Padded:
+        num_steps = 4
+
+        def infer(self, obs, *, noise=None):
+            return {"actions": np.asarray(noise)[..., :2] * 0.5}
+
+        def flow_velocity(self, obs, x_t, t):
+            return x_t  # openpi's time: x <- x - v / n shrinks the noise toward 0
+
+        def to_model_actions(self, a):
+            return torch.nn.functional.pad(a * 2.0, (0, 4))
+
+        def from_model_actions(self, x):
+            return x[..., :2] * 0.5
+
+    meta = PolicyMetadata(4, 2, 1, 0, 2, 3, "pd_ee_delta_pos", "X-v1", (-1.0, -1.0), (1.0, 1.0))
+    inputs = {"observation/state": fields.InputSpec("observation/state", "state", (3,))}
+    adapter = OpenPIAdapter(Padded(), metadata=meta, inputs=inputs, batched=True, noise_shape=(4, 6))
+    obs = {"observation/state": np.zeros((2, 3), np.float32)}
+    noise = torch.randn(2, 3, 4, 6, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(adapter.sample(obs, 3, noise=noise), noise[..., :2] * 0.5)
+    out = adapter.guided_sample(obs, torch.ones(2, 4, 2), guidance_scale=1.0, generator=torch.Generator())
+    assert out.actions.shape == (2, 4, 2) and torch.isfinite(out.actions).all()
+    with pytest.raises(ValueError, match="noise_shape"):
+        OpenPIAdapter(Padded(), metadata=meta, inputs=inputs, noise_shape=(4, 1))
