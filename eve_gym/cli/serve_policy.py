@@ -63,8 +63,15 @@ def main(argv: list[str] | None = None) -> None:
             policy = openpi_stand_in(args.policy)
         else:
             policy = load_policy(args.policy)
-        server = serve.PolicyServer(policy, name=args.policy, host=args.host, port=args.port, seed=args.seed,
-                                    methods=args.methods or None, image_size=args.image_size)
+        server = serve.PolicyServer(
+            policy,
+            name=args.policy,
+            host=args.host,
+            port=args.port,
+            seed=args.seed,
+            methods=args.methods or None,
+            image_size=args.image_size,
+        )
     except (ValueError, TypeError) as e:
         raise SystemExit(f"eve-serve-policy: {e}") from None
 
@@ -75,8 +82,11 @@ def main(argv: list[str] | None = None) -> None:
         if not task.done():
             cal = "with" if wire.META_CALIBRATION in server.metadata else "without"
             inputs = ", ".join(server.metadata.get(wire.META_INPUTS, {})) or "undeclared"
-            print(f"eve-serve-policy: serving {args.policy} on {server.url} ({cal} calibration.json; inputs "
-                  f"{inputs}; methods {', '.join(server.metadata[wire.META_METHODS])})", flush=True)
+            print(
+                f"eve-serve-policy: serving {args.policy} on {server.url} ({cal} calibration.json; inputs "
+                f"{inputs}; methods {', '.join(server.metadata[wire.META_METHODS])})",
+                flush=True,
+            )
         await task
 
     try:

@@ -22,6 +22,7 @@ as openpi's ``image_tools.resize_with_pad`` does; the state is the non-image par
 the task's instruction. :func:`check_inputs` refuses, in one line naming the key, a declaration the env
 cannot give; ``eve-eval`` runs it before the first episode (``eve_gym.eval.preflight``).
 """
+
 from __future__ import annotations
 
 import re
@@ -29,8 +30,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EnvFields", "InputSpec", "MAX_IMAGE_SIDE", "build_fields", "check_inputs", "env_fields", "flat_from_fields",
-           "parse_inputs", "pixel_inputs", "resize_with_pad", "state_inputs", "task_fields", "validate_fields"]
+__all__ = [
+    "EnvFields",
+    "InputSpec",
+    "MAX_IMAGE_SIDE",
+    "build_fields",
+    "check_inputs",
+    "env_fields",
+    "flat_from_fields",
+    "parse_inputs",
+    "pixel_inputs",
+    "resize_with_pad",
+    "state_inputs",
+    "task_fields",
+    "validate_fields",
+]
 
 IMAGE, STATE, PROMPT = "image", "state", "prompt"
 #: the largest image side a server may ask for (a bigger one is refused, not rendered).
@@ -122,8 +136,9 @@ def parse_inputs(declared) -> dict[str, InputSpec]:
         if frames is not None and (isinstance(frames, bool) or not isinstance(frames, int) or frames < 1):
             raise _bad(key, f"'frames' must be an int >= 1 or nil, got {frames!r}")
         shape = d.get("shape", [])
-        if not isinstance(shape, (list, tuple)) or not all(isinstance(s, int) and not isinstance(s, bool)
-                                                           for s in shape):
+        if not isinstance(shape, (list, tuple)) or not all(
+            isinstance(s, int) and not isinstance(s, bool) for s in shape
+        ):
             raise _bad(key, f"'shape' must be a list of ints, got {shape!r}")
         shape = tuple(int(s) for s in shape)
         if kind == IMAGE and (len(shape) != 3 or shape[2] != 3):
@@ -197,13 +212,13 @@ def resize_with_pad(images: np.ndarray, height: int, width: int) -> np.ndarray:
     top, left = max(0, int((height - rh) / 2)), max(0, int((width - rw) / 2))
     for i, im in enumerate(flat):
         small = np.asarray(Image.fromarray(im).resize((rw, rh), resample=Image.BILINEAR))
-        out[i, top:top + rh, left:left + rw] = small
+        out[i, top : top + rh, left : left + rw] = small
     return out.reshape(*images.shape[:-3], height, width, images.shape[-1])
 
 
 def _frames(x: np.ndarray, frames: int | None) -> np.ndarray:
     """(B, O, ...) -> the last ``frames`` frames (B, n, ...), or the latest frame without the axis."""
-    return x[:, -1] if frames is None else x[:, x.shape[1] - frames:]
+    return x[:, -1] if frames is None else x[:, x.shape[1] - frames :]
 
 
 def build_fields(inputs: dict[str, InputSpec], hist: np.ndarray, env: EnvFields, *, batched: bool = True) -> dict:
@@ -220,7 +235,7 @@ def build_fields(inputs: dict[str, InputSpec], hist: np.ndarray, env: EnvFields,
     for key, spec in inputs.items():
         if spec.type == IMAGE:
             h, w, c = env.layout.image_shape
-            img = hist[..., env.layout.proprio_dim:].reshape(*hist.shape[:2], h, w, c)
+            img = hist[..., env.layout.proprio_dim :].reshape(*hist.shape[:2], h, w, c)
             img = np.clip(np.rint(_frames(img, spec.frames)), 0, 255).astype(np.uint8)
             val = resize_with_pad(img, spec.shape[0], spec.shape[1])
         elif spec.type == STATE:
@@ -280,16 +295,19 @@ def flat_from_fields(req: dict, inputs: dict[str, InputSpec], layout) -> np.ndar
     return np.concatenate([prop, img.reshape(b, o, -1).astype(np.float32)], axis=-1)
 
 
-def pixel_inputs(layout, n_obs_steps: int, *, image_size: int | None = None,
-                 prompt: bool = True) -> dict[str, InputSpec]:
+def pixel_inputs(
+    layout, n_obs_steps: int, *, image_size: int | None = None, prompt: bool = True
+) -> dict[str, InputSpec]:
     """What a shipped pixel policy declares: its camera image and proprioception, every frame, and the prompt.
 
     ``image_size``: ask for square images of this side instead of the policy's own (the server resizes
     them back, so the records are no longer bitwise those of the in-process policy).
     """
     shape = tuple(layout.image_shape) if image_size is None else (int(image_size), int(image_size), 3)
-    out = {"observation/image": InputSpec("observation/image", IMAGE, shape, n_obs_steps, layout.camera),
-           "observation/state": InputSpec("observation/state", STATE, (layout.proprio_dim,), n_obs_steps)}
+    out = {
+        "observation/image": InputSpec("observation/image", IMAGE, shape, n_obs_steps, layout.camera),
+        "observation/state": InputSpec("observation/state", STATE, (layout.proprio_dim,), n_obs_steps),
+    }
     if prompt:
         out["prompt"] = InputSpec("prompt", PROMPT)
     return out

@@ -17,6 +17,7 @@ A LeRobot server may also declare the LeRobot keys themselves in ``eve/inputs`` 
 :func:`lerobot_inputs` writes such a declaration and :func:`to_lerobot` turns a request's validated
 fields into the batch (torch tensors) that ``policy.select_action`` / ``predict_action_chunk`` read.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -53,12 +54,16 @@ def lerobot_key(key: str, spec: fields.InputSpec | None = None, camera: str | No
     raise ValueError(f"{key!r} has no LeRobot name (known: {sorted(LEROBOT_NAMES)}, observation/images/<camera>)")
 
 
-def lerobot_inputs(cameras: dict[str, tuple[int, int]], state_dim: int, *, frames: int | None = None,
-                   task: bool = True) -> dict[str, fields.InputSpec]:
+def lerobot_inputs(
+    cameras: dict[str, tuple[int, int]], state_dim: int, *, frames: int | None = None, task: bool = True
+) -> dict[str, fields.InputSpec]:
     """An ``eve/inputs`` declaration in LeRobot's names: one image per camera (H, W), the state, the task."""
-    out = {f"observation.images.{cam}": fields.InputSpec(f"observation.images.{cam}", fields.IMAGE,
-                                                          (int(h), int(w), 3), frames, cam)
-           for cam, (h, w) in cameras.items()}
+    out = {
+        f"observation.images.{cam}": fields.InputSpec(
+            f"observation.images.{cam}", fields.IMAGE, (int(h), int(w), 3), frames, cam
+        )
+        for cam, (h, w) in cameras.items()
+    }
     out["observation.state"] = fields.InputSpec("observation.state", fields.STATE, (int(state_dim),), frames)
     if task:
         out["task"] = fields.InputSpec("task", fields.PROMPT)

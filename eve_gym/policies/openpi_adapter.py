@@ -26,6 +26,7 @@ is accepted and unused: the policy is single-task), so that the whole path, open
 adapter -> ``eve-serve-policy`` -> ``RemoteChunkPolicy`` -> the steered stack, runs and is tested here
 (``eve-serve-policy --policy PutCubeOnPlate-v1-pixel-flow --openpi-stand-in``).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -83,9 +84,16 @@ class OpenPIAdapter:
 
     checkpoint_dir = None
 
-    def __init__(self, model, *, metadata: PolicyMetadata, inputs: dict[str, fields.InputSpec],
-                 batched: bool = False, card: dict | None = None,
-                 noise_shape: tuple[int, int] | None = None) -> None:
+    def __init__(
+        self,
+        model,
+        *,
+        metadata: PolicyMetadata,
+        inputs: dict[str, fields.InputSpec],
+        batched: bool = False,
+        card: dict | None = None,
+        noise_shape: tuple[int, int] | None = None,
+    ) -> None:
         if not callable(getattr(model, "infer", None)):
             raise TypeError(f"`model` must have openpi's infer(obs, *, noise=None), got {type(model).__name__}")
         if not isinstance(metadata, PolicyMetadata):
@@ -96,11 +104,12 @@ class OpenPIAdapter:
         self.card = dict(card or {})
         self.noise_shape = tuple(int(n) for n in noise_shape) if noise_shape else self._shape()
         if len(self.noise_shape) != 2 or self.noise_shape[1] < metadata.action_dim:
-            raise ValueError(f"`noise_shape` must be (H, A_model) with A_model >= {metadata.action_dim}, "
-                             f"got {noise_shape}")
-        self.guidable = all(callable(getattr(model, n, None)) for n in
-                            ("flow_velocity", "to_model_actions", "from_model_actions")) and \
-            isinstance(getattr(model, "num_steps", None), int)
+            raise ValueError(
+                f"`noise_shape` must be (H, A_model) with A_model >= {metadata.action_dim}, got {noise_shape}"
+            )
+        self.guidable = all(
+            callable(getattr(model, n, None)) for n in ("flow_velocity", "to_model_actions", "from_model_actions")
+        ) and isinstance(getattr(model, "num_steps", None), int)
 
     def _shape(self) -> tuple[int, int]:
         return self.metadata.chunk_size, self.metadata.action_dim
@@ -113,8 +122,14 @@ class OpenPIAdapter:
             raise ValueError(f"the model's infer returned actions {actions.shape}, expected {want}")
         return actions
 
-    def sample(self, obs: dict, num_samples: int, *, generator: torch.Generator | None = None,
-               noise: torch.Tensor | None = None) -> torch.Tensor:
+    def sample(
+        self,
+        obs: dict,
+        num_samples: int,
+        *,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """(B, K, H, A) chunks: K noises per env (drawn from ``generator`` as the in-process policies do)."""
         b, k, (h, a) = self._batch(obs), int(num_samples), self._shape()
         shape = (b, k, *self.noise_shape)
@@ -126,23 +141,31 @@ class OpenPIAdapter:
         if self.batched:
             out = self._infer(_repeat(obs, k), z.reshape(b * k, *self.noise_shape), True).reshape(b, k, h, a)
         else:
-            out = np.stack([np.stack([self._infer(_one(obs, i), z[i, j], False) for j in range(k)])
-                            for i in range(b)])
+            out = np.stack([np.stack([self._infer(_one(obs, i), z[i, j], False) for j in range(k)]) for i in range(b)])
         return torch.from_numpy(out)
 
     @property
     def guided_sample(self):
         """Guided sampling; absent (AttributeError) when the model exposes no flow velocity."""
         if not self.guidable:
-            raise AttributeError("the model exposes no flow_velocity / num_steps / to_model_actions / "
-                                 "from_model_actions: serve infer and sample only")
+            raise AttributeError(
+                "the model exposes no flow_velocity / num_steps / to_model_actions / "
+                "from_model_actions: serve infer and sample only"
+            )
         return self._guided_sample
 
     @torch.no_grad()
-    def _guided_sample(self, obs: dict, reference: torch.Tensor, *, guidance_scale: float,
-                       guidance_steps: int | None = None, mask: torch.Tensor | None = None,
-                       generator: torch.Generator | None = None,
-                       noise: torch.Tensor | None = None) -> GuidedSampleOutput:
+    def _guided_sample(
+        self,
+        obs: dict,
+        reference: torch.Tensor,
+        *,
+        guidance_scale: float,
+        guidance_steps: int | None = None,
+        mask: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
+    ) -> GuidedSampleOutput:
         b, (h, a) = self._batch(obs), self._shape()
         if tuple(reference.shape) != (b, h, a):
             raise ValueError(f"`reference` must be ({b}, {h}, {a}), got {tuple(reference.shape)}")
@@ -223,8 +246,9 @@ class Pi0StandIn:
         return self.policy.action_normalizer.unnormalize(x)
 
 
-def openpi_stand_in(name: str = "PutCubeOnPlate-v1-pixel-flow", *, batched: bool = True,
-                    guided: bool = True) -> OpenPIAdapter:
+def openpi_stand_in(
+    name: str = "PutCubeOnPlate-v1-pixel-flow", *, batched: bool = True, guided: bool = True
+) -> OpenPIAdapter:
     """The shipped pixel flow policy as a pi0 stand-in (:class:`Pi0StandIn`) behind :class:`OpenPIAdapter`.
 
     ``batched=False`` serves K candidates by K ``infer`` calls; ``guided=False`` hides the velocity (no
@@ -237,8 +261,13 @@ def openpi_stand_in(name: str = "PutCubeOnPlate-v1-pixel-flow", *, batched: bool
     if not guided:
         model = _InferOnly(model)
     inputs = fields.pixel_inputs(policy.layout, policy.metadata.n_obs_steps)
-    return OpenPIAdapter(model, metadata=policy.metadata, inputs=inputs, batched=batched,
-                         card={"stand_in_for": "pi0", **(policy.card or {})})
+    return OpenPIAdapter(
+        model,
+        metadata=policy.metadata,
+        inputs=inputs,
+        batched=batched,
+        card={"stand_in_for": "pi0", **(policy.card or {})},
+    )
 
 
 class _InferOnly:

@@ -20,8 +20,9 @@ def free_port() -> int:
 
 def start_server(cmd: list[str], cwd=None) -> tuple[subprocess.Popen, str]:
     """Starts a server process; returns it and its url once it prints ``eve-serve-policy: serving ... on URL``."""
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            text=True, cwd=cwd)
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, cwd=cwd
+    )
     lines = []
     for line in proc.stdout:
         lines.append(line)

@@ -1,5 +1,6 @@
 """LeRobot's naming (observation.images.<camera>, observation.state, task) on the wire: a LeRobot-named
 declaration is built from the env, refused where the env lacks a camera, and maps to LeRobot's batch."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,8 +17,9 @@ ENV = fields.EnvFields(LAYOUT.dim, LAYOUT, "put the red cube on the plate")
 
 def hist(b: int = 2, o: int = 2) -> np.ndarray:
     rng = np.random.default_rng(0)
-    return np.concatenate([rng.normal(size=(b, o, 25)), rng.integers(0, 256, (b, o, LAYOUT.image_dim))],
-                          -1).astype(np.float32)
+    return np.concatenate([rng.normal(size=(b, o, 25)), rng.integers(0, 256, (b, o, LAYOUT.image_dim))], -1).astype(
+        np.float32
+    )
 
 
 def test_a_lerobot_named_declaration_is_built_from_the_env_and_read_as_lerobots_batch():

@@ -1,6 +1,7 @@
 """OpenPIAdapter: an object with openpi's infer(obs, *, noise=None) served to EVE (K candidates from K
 noises, batched or by K calls; guided sampling through the exposed flow velocity), with the shipped pixel
 flow policy as the pi0 stand-in; equal to the in-process policy, also over the wire."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -24,8 +25,10 @@ def case(stand_in):
     """A flat pixel history (B = 2, O = 2) of the shipped layout, its named fields, and a reference."""
     pol = stand_in.model.policy
     g = torch.Generator().manual_seed(0)
-    hist = torch.cat([torch.randn(2, 2, 25, generator=g),
-                      torch.randint(0, 256, (2, 2, pol.layout.image_dim), generator=g).float()], -1)
+    hist = torch.cat(
+        [torch.randn(2, 2, 25, generator=g), torch.randint(0, 256, (2, 2, pol.layout.image_dim), generator=g).float()],
+        -1,
+    )
     env = fields.EnvFields(pol.layout.dim, pol.layout, "put the red cube on the plate")
     ref = pol.sample(hist, 1, generator=torch.Generator().manual_seed(9))[:, 0] * 0.5
     return hist, env, fields.build_fields(stand_in.inputs, hist.numpy(), env), ref
@@ -78,14 +81,21 @@ def test_served_by_eve_serve_policy_the_stand_in_equals_in_process_over_the_wire
         try:
             remote.bind_fields(env)
             g_remote, g_local = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
-            torch.testing.assert_close(remote.sample(hist, 40, generator=g_remote),
-                                       pol.sample(hist, 40, generator=g_local), rtol=0, atol=0)
+            torch.testing.assert_close(
+                remote.sample(hist, 40, generator=g_remote), pol.sample(hist, 40, generator=g_local), rtol=0, atol=0
+            )
             got = remote.guided_sample(hist, ref, guidance_scale=1.0, generator=g_remote)
             want = pol.guided_sample(hist, ref, guidance_scale=1.0, generator=g_local)
             torch.testing.assert_close(got.actions, want.actions, rtol=0, atol=0)
             with pytest.raises(RemotePolicyError, match="'observation/image' must have shape"):
-                remote._request({**remote._obs(hist.numpy()), "observation/image": np.zeros((2, 2, 8, 8, 3), np.uint8),
-                                 wire.METHOD: "sample", wire.NUM_SAMPLES: 1})
+                remote._request(
+                    {
+                        **remote._obs(hist.numpy()),
+                        "observation/image": np.zeros((2, 2, 8, 8, 3), np.uint8),
+                        wire.METHOD: "sample",
+                        wire.NUM_SAMPLES: 1,
+                    }
+                )
         finally:
             remote.close()
 

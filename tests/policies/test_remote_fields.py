@@ -1,6 +1,7 @@
 """Named observation fields on the wire (eve_gym.policies.fields): declarations, refusals, the client's
 request building, a pixel policy served on named uint8 images + state + prompt (batched, plain infer
 only, another image size), bad replies as counted faults, and eve-eval refusing before the first episode."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -26,9 +27,16 @@ SCRIPTED = ScriptedPolicy(chunk_size=4, n_action_steps=2)
 
 
 def meta(methods=("infer", "sample", "guided_sample")) -> bytes:
-    return wire.packb({wire.META_PROTOCOL: 1, wire.META_SERVER_ID: uuid.uuid4().hex,
-                       wire.META_METADATA: dataclasses.asdict(SCRIPTED.metadata), wire.META_METHODS: list(methods),
-                       wire.META_RNG: ["seed"]})
+    return wire.packb(
+        {
+            wire.META_PROTOCOL: 1,
+            wire.META_SERVER_ID: uuid.uuid4().hex,
+            wire.META_METADATA: dataclasses.asdict(SCRIPTED.metadata),
+            wire.META_METHODS: list(methods),
+            wire.META_RNG: ["seed"],
+        }
+    )
+
 
 LAYOUT = PixelLayout(5, (16, 16, 3))
 PIXEL_ENV = EnvFields(LAYOUT.dim, LAYOUT, "put the red cube on the plate")
@@ -39,8 +47,16 @@ ENC = {"feature_dim": 8, "channels": 4, "num_keypoints": 2}
 def pixel_policy():
     """A small random pixel flow policy (O = 2, H = 16, A = 2): the shipped pixel policies' class."""
     torch.manual_seed(0)
-    return make_pixel_policy(LAYOUT, policy_type="flow_matching", action_dim=2, action_low=[-1, -1],
-                             action_high=[1, 1], down_dims=[8, 16], num_inference_steps=3, encoder=ENC).eval()
+    return make_pixel_policy(
+        LAYOUT,
+        policy_type="flow_matching",
+        action_dim=2,
+        action_low=[-1, -1],
+        action_high=[1, 1],
+        down_dims=[8, 16],
+        num_inference_steps=3,
+        encoder=ENC,
+    ).eval()
 
 
 def pixel_hist(b: int = 2, o: int = 2, seed: int = 0) -> torch.Tensor:
@@ -65,26 +81,37 @@ def test_resize_with_pad_gives_openpis_pixels():
     assert fields.resize_with_pad(img, 64, 64) is img
 
 
-@pytest.mark.parametrize("declared, match", [
-    ({}, "non-empty map"),
-    ({"observation/image": {"type": "video"}}, "'type' must be"),
-    ({"observation/image": {"type": "image", "shape": [64, 64]}}, "H x W x 3"),
-    ({"observation/state": {"type": "state", "shape": [25], "frames": 0}}, "'frames' must be"),
-    ({"observation/state": {"type": "state", "shape": [2, 3]}}, r"shape \[P\]"),
-])
+@pytest.mark.parametrize(
+    "declared, match",
+    [
+        ({}, "non-empty map"),
+        ({"observation/image": {"type": "video"}}, "'type' must be"),
+        ({"observation/image": {"type": "image", "shape": [64, 64]}}, "H x W x 3"),
+        ({"observation/state": {"type": "state", "shape": [25], "frames": 0}}, "'frames' must be"),
+        ({"observation/state": {"type": "state", "shape": [2, 3]}}, r"shape \[P\]"),
+    ],
+)
 def test_a_bad_declaration_is_refused_naming_the_key(declared, match):
     with pytest.raises(ValueError, match=match):
         parse_inputs(declared)
 
 
-@pytest.mark.parametrize("declared, match", [
-    ({"observation/wrist_image": {"type": "image", "shape": [224, 224, 3]}},
-     r"'observation/wrist_image': the env has no such camera \(it renders policy_camera\)"),
-    ({"observation/images/base_camera": {"type": "image", "shape": [64, 64, 3]}}, "'observation/images/base_camera'"),
-    ({"observation/image": {"type": "image", "shape": [2048, 2048, 3]}}, "image size 2048 x 2048 cannot be given"),
-    ({"observation/state": {"type": "state", "shape": [42]}}, "42 state entries; the env's proprioception has 5"),
-    ({"observation/state": {"type": "state", "shape": [5], "frames": 3}}, "3 frames; .* n_obs_steps = 2"),
-])
+@pytest.mark.parametrize(
+    "declared, match",
+    [
+        (
+            {"observation/wrist_image": {"type": "image", "shape": [224, 224, 3]}},
+            r"'observation/wrist_image': the env has no such camera \(it renders policy_camera\)",
+        ),
+        (
+            {"observation/images/base_camera": {"type": "image", "shape": [64, 64, 3]}},
+            "'observation/images/base_camera'",
+        ),
+        ({"observation/image": {"type": "image", "shape": [2048, 2048, 3]}}, "image size 2048 x 2048 cannot be given"),
+        ({"observation/state": {"type": "state", "shape": [42]}}, "42 state entries; the env's proprioception has 5"),
+        ({"observation/state": {"type": "state", "shape": [5], "frames": 3}}, "3 frames; .* n_obs_steps = 2"),
+    ],
+)
 def test_a_key_the_env_cannot_give_is_refused_in_one_line(declared, match):
     with pytest.raises(ValueError, match=match) as e:
         check_inputs(parse_inputs(declared), PIXEL_ENV, 2)
@@ -92,9 +119,12 @@ def test_a_key_the_env_cannot_give_is_refused_in_one_line(declared, match):
 
 
 def test_what_the_env_gives_passes_and_state_tasks_have_no_camera():
-    ok = {"observation/image": {"type": "image", "shape": [224, 224, 3]},  # resized, any size up to the bound
-          "observation.images.policy_camera": {"type": "image", "shape": [16, 16, 3], "frames": 2},  # LeRobot's
-          "observation/state": {"type": "state", "shape": [5], "frames": 2}, "prompt": {"type": "prompt"}}
+    ok = {
+        "observation/image": {"type": "image", "shape": [224, 224, 3]},  # resized, any size up to the bound
+        "observation.images.policy_camera": {"type": "image", "shape": [16, 16, 3], "frames": 2},  # LeRobot's
+        "observation/state": {"type": "state", "shape": [5], "frames": 2},
+        "prompt": {"type": "prompt"},
+    }
     check_inputs(parse_inputs(ok), PIXEL_ENV, 2)
     with pytest.raises(ValueError, match="no camera: a state task"):
         check_inputs(parse_inputs({"observation/image": ok["observation/image"]}), EnvFields(42), 2)
@@ -111,8 +141,13 @@ def test_the_request_is_built_from_the_declared_keys_and_the_pixel_server_invert
     assert fields.validate_fields(req, inputs, batched=True) == 2
     np.testing.assert_array_equal(fields.flat_from_fields(req, inputs, LAYOUT), hist)
     # openpi's LIBERO shape: the latest frame, no frame axis, unbatched, at 224 x 224
-    libero = parse_inputs({"observation/image": {"type": "image", "shape": [224, 224, 3]},
-                           "observation/state": {"type": "state", "shape": [5]}, "prompt": {"type": "prompt"}})
+    libero = parse_inputs(
+        {
+            "observation/image": {"type": "image", "shape": [224, 224, 3]},
+            "observation/state": {"type": "state", "shape": [5]},
+            "prompt": {"type": "prompt"},
+        }
+    )
     one = fields.build_fields(libero, hist[:1], PIXEL_ENV, batched=False)
     assert one["observation/image"].shape == (224, 224, 3) and one["observation/state"].shape == (5,)
     np.testing.assert_array_equal(one["observation/state"], hist[0, -1, :5])
@@ -131,7 +166,12 @@ def test_a_pixel_policy_on_named_uint8_fields_equals_in_process(pixel_policy):
     m = pixel_policy.metadata
     with PolicyServer(pixel_policy, name="pixel") as server:
         assert server.metadata[wire.META_INPUTS]["observation/image"] == {
-            "type": "image", "shape": [16, 16, 3], "frames": 2, "dtype": "uint8", "camera": "policy_camera"}
+            "type": "image",
+            "shape": [16, 16, 3],
+            "frames": 2,
+            "dtype": "uint8",
+            "camera": "policy_camera",
+        }
         assert set(server.metadata[wire.META_INPUTS]) == {"observation/image", "observation/state", "prompt"}
         remote = RemoteChunkPolicy(server.url)
         try:
@@ -139,8 +179,12 @@ def test_a_pixel_policy_on_named_uint8_fields_equals_in_process(pixel_policy):
                 remote.sample(hist, 2)
             remote.bind_fields(PIXEL_ENV)
             g_remote, g_local = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
-            torch.testing.assert_close(remote.sample(hist, 5, generator=g_remote),
-                                       pixel_policy.sample(hist, 5, generator=g_local), rtol=0, atol=0)
+            torch.testing.assert_close(
+                remote.sample(hist, 5, generator=g_remote),
+                pixel_policy.sample(hist, 5, generator=g_local),
+                rtol=0,
+                atol=0,
+            )
             ref = torch.rand(2, m.chunk_size, m.action_dim, generator=torch.Generator().manual_seed(1)) - 0.5
             got = remote.guided_sample(hist, ref, guidance_scale=2.0, generator=g_remote)
             want = pixel_policy.guided_sample(hist, ref, guidance_scale=2.0, generator=g_local)
@@ -148,9 +192,12 @@ def test_a_pixel_policy_on_named_uint8_fields_equals_in_process(pixel_policy):
             assert torch.equal(g_remote.get_state(), g_local.get_state())
             # an old client's flattened request is still served, with the same chunks
             remote.inputs = None
-            torch.testing.assert_close(remote.sample(hist, 3, generator=torch.Generator().manual_seed(4)),
-                                       pixel_policy.sample(hist, 3, generator=torch.Generator().manual_seed(4)),
-                                       rtol=0, atol=0)
+            torch.testing.assert_close(
+                remote.sample(hist, 3, generator=torch.Generator().manual_seed(4)),
+                pixel_policy.sample(hist, 3, generator=torch.Generator().manual_seed(4)),
+                rtol=0,
+                atol=0,
+            )
             assert remote.stats["server_errors"] == 0 and remote.stats["bad_replies"] == 0
         finally:
             remote.close()
@@ -188,12 +235,15 @@ def test_a_server_asking_for_224_images_gets_them_resized(pixel_policy):
 
 
 # ---------------------------------------------------------------------- bad replies: counted faults
-@pytest.mark.parametrize("bad, what", [
-    (lambda a: a[..., :-1, :], "shape"),                   # wrong horizon
-    (lambda a: a[..., :1], "shape"),                       # wrong action size
-    (lambda a: a.astype(np.float64), "dtype float64"),     # wrong dtype
-    (lambda a: np.full_like(a, np.nan), "non-finite"),     # NaN
-])
+@pytest.mark.parametrize(
+    "bad, what",
+    [
+        (lambda a: a[..., :-1, :], "shape"),  # wrong horizon
+        (lambda a: a[..., :1], "shape"),  # wrong action size
+        (lambda a: a.astype(np.float64), "dtype float64"),  # wrong dtype
+        (lambda a: np.full_like(a, np.nan), "non-finite"),  # NaN
+    ],
+)
 def test_a_bad_reply_is_a_counted_fault_and_the_stack_falls_back(bad, what, caplog):
     from eve_gym.testing import FakeChunkEnv
     from eve_gym.wrappers import CandidateSampling, ChunkExecution
@@ -210,8 +260,9 @@ def test_a_bad_reply_is_a_counted_fault_and_the_stack_falls_back(bad, what, capl
         policy = RemoteChunkPolicy(server.url)
         out = policy.sample(torch.zeros(1, 1, 2), 3, generator=torch.Generator().manual_seed(0))
         assert out.shape == (1, 3, 4, 2) and torch.isnan(out).all()
-        env = CandidateSampling(ChunkExecution(FakeChunkEnv(), chunk_size=4, n_action_steps=2), policy,
-                                num_candidates=3)
+        env = CandidateSampling(
+            ChunkExecution(FakeChunkEnv(), chunk_size=4, n_action_steps=2), policy, num_candidates=3
+        )
         _, info = env.reset(seed=0)
         policy.close()
     cand = info["eve"]["candidates"]
@@ -238,24 +289,63 @@ def test_a_guided_reply_without_a_finite_max_abs_runs_the_nominal_chunk():
 
 # ---------------------------------------------------------------------- eve-eval: refused before any episode
 def _eve_eval(url: str, out) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "eve_gym.cli.eval", "--tasks", "PutCubeOnPlatePixels-v1", "--arms",
-                           "base", "--episodes", "1", "--policy", url, "--out", str(out)], capture_output=True,
-                          text=True, timeout=300, stdin=subprocess.DEVNULL, cwd=REPO)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "eve_gym.cli.eval",
+            "--tasks",
+            "PutCubeOnPlatePixels-v1",
+            "--arms",
+            "base",
+            "--episodes",
+            "1",
+            "--policy",
+            url,
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        stdin=subprocess.DEVNULL,
+        cwd=REPO,
+    )
 
 
 def _pixel_meta(inputs: dict) -> bytes:
-    m = dataclasses.replace(SCRIPTED.metadata, n_obs_steps=2, chunk_size=16, n_action_steps=8, action_dim=4,
-                            action_low=(-1.0,) * 4, action_high=(1.0,) * 4, env_id="PutCubeOnPlatePixels-v1")
-    return wire.packb({wire.META_PROTOCOL: 1, wire.META_SERVER_ID: uuid.uuid4().hex,
-                       wire.META_METADATA: dataclasses.asdict(m), wire.META_METHODS: ["infer"],
-                       wire.META_INPUTS: inputs})
+    m = dataclasses.replace(
+        SCRIPTED.metadata,
+        n_obs_steps=2,
+        chunk_size=16,
+        n_action_steps=8,
+        action_dim=4,
+        action_low=(-1.0,) * 4,
+        action_high=(1.0,) * 4,
+        env_id="PutCubeOnPlatePixels-v1",
+    )
+    return wire.packb(
+        {
+            wire.META_PROTOCOL: 1,
+            wire.META_SERVER_ID: uuid.uuid4().hex,
+            wire.META_METADATA: dataclasses.asdict(m),
+            wire.META_METHODS: ["infer"],
+            wire.META_INPUTS: inputs,
+        }
+    )
 
 
 @pytest.mark.slow
 def test_eve_eval_refuses_a_declared_key_the_env_cannot_give_and_a_server_without_metadata(tmp_path):
     async def wrist(ws):
-        await ws.send(_pixel_meta({"observation/wrist_image": {"type": "image", "shape": [224, 224, 3]},
-                                   "observation/state": {"type": "state", "shape": [25]}}))
+        await ws.send(
+            _pixel_meta(
+                {
+                    "observation/wrist_image": {"type": "image", "shape": [224, 224, 3]},
+                    "observation/state": {"type": "state", "shape": [25]},
+                }
+            )
+        )
         async for _ in ws:
             pass
 

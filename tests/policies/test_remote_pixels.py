@@ -1,6 +1,7 @@
 """The shipped pixel policy steered over the wire on named fields (camera image uint8, proprioception,
 prompt): eve-serve-policy and eve-eval on loopback give the in-process records, also through a server
 killed and restarted mid-run, and with plain ``infer`` only; openpi's own client sends it images."""
+
 from __future__ import annotations
 
 import json
@@ -47,8 +48,9 @@ threading.Event().wait()
 
 
 def serve_cli(*extra: str, port: int = 0):
-    return start_server([sys.executable, "-m", "eve_gym.cli.serve_policy", "--policy", PIXEL, "--port", str(port),
-                         *extra], cwd=REPO)
+    return start_server(
+        [sys.executable, "-m", "eve_gym.cli.serve_policy", "--policy", PIXEL, "--port", str(port), *extra], cwd=REPO
+    )
 
 
 def run(out: Path, arms: tuple[str, ...], policy: str | None = None) -> list[dict]:
@@ -56,8 +58,14 @@ def run(out: Path, arms: tuple[str, ...], policy: str | None = None) -> list[dic
     from eve_gym.eval.evaluate import run_eval
     from eve_gym.eval.presets import ARMS
 
-    cfg = EvalConfig(tasks=(TASK,), arms=tuple(ARMS[a] for a in arms), episodes=1, policy=policy, out=str(out),
-                     max_episode_steps=STEPS)
+    cfg = EvalConfig(
+        tasks=(TASK,),
+        arms=tuple(ARMS[a] for a in arms),
+        episodes=1,
+        policy=policy,
+        out=str(out),
+        max_episode_steps=STEPS,
+    )
     run_eval(cfg, argv=["test"], progress=False)
     recs = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     return sorted(recs, key=lambda r: (r["arm"], r["episode_id"]))
@@ -89,14 +97,18 @@ def test_openpi_client_sends_named_images_to_eve_serve_policy():
         inputs = client.get_server_metadata()[wire.META_INPUTS]
         assert inputs["observation/image"]["shape"] == [64, 64, 3] and inputs["observation/image"]["frames"] == 2
         rng = np.random.default_rng(0)
-        obs = {"observation/image": rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8),
-               "observation/state": rng.normal(size=(2, 25)).astype(np.float32),
-               "prompt": "put the red cube on the plate", "eve/seed": 7}
+        obs = {
+            "observation/image": rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8),
+            "observation/state": rng.normal(size=(2, 25)).astype(np.float32),
+            "prompt": "put the red cube on the plate",
+            "eve/seed": 7,
+        }
         out = client.infer(obs)
         local = load_policy(PIXEL)
         flat = np.concatenate([obs["observation/state"], obs["observation/image"].reshape(2, -1)], -1)
-        want = local.sample(torch.from_numpy(flat[None].astype(np.float32)), 1,
-                            generator=torch.Generator().manual_seed(7))[0, 0]
+        want = local.sample(
+            torch.from_numpy(flat[None].astype(np.float32)), 1, generator=torch.Generator().manual_seed(7)
+        )[0, 0]
         assert out["actions"].shape == (16, 4) and out["actions"].dtype == np.float32
         torch.testing.assert_close(torch.from_numpy(np.array(out["actions"])), want, rtol=0, atol=0)
         with pytest.raises(RuntimeError, match=r"'observation/image' must be uint8, got dtype float32"):
@@ -122,8 +134,9 @@ def test_steered_over_named_fields_through_a_restart_equals_in_process(in_proces
     watcher = threading.Thread(target=restart, daemon=True)
     watcher.start()
     try:
-        remote = run(tmp_path / "remote", ("base", "always_pivot_hold"),
-                     f"ws://127.0.0.1:{port}?max_retries=9&backoff_s=0.25")
+        remote = run(
+            tmp_path / "remote", ("base", "always_pivot_hold"), f"ws://127.0.0.1:{port}?max_retries=9&backoff_s=0.25"
+        )
         assert dying.returncode == 3, "the first server did not die mid-run"
     finally:
         stop(dying)
