@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 from dataclasses import dataclass
 
 import torch
@@ -22,7 +23,14 @@ class ServeArgs:
     port: int = 8765
     """TCP port; 0 picks a free one (printed on start)."""
     host: str = "127.0.0.1"
-    """Interface to bind; 127.0.0.1 serves this machine only (the protocol has no authentication)."""
+    """Interface to bind; 127.0.0.1 serves this machine only. Any other needs a token (``--token``)."""
+    token: str | None = None
+    """Clients must send it as openpi's ``Authorization: Api-Key <token>`` header (RemoteChunkPolicy reads
+    EVE_POLICY_TOKEN); default: the EVE_POLICY_TOKEN environment variable. Required off loopback."""
+    max_frame_mb: float = 64.0
+    """The largest request frame, MiB: a bigger one closes that client's connection (close code 1009)."""
+    max_connections: int = 64
+    """Clients served at once; more are answered HTTP 503."""
     seed: int = 0
     """Seed of the server's generator, used by requests that carry no random state."""
     torch_threads: int = 1
@@ -53,6 +61,12 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"eve-serve-policy: --policy must be a checkpoint, not a server url: {args.policy!r}")
     if args.image_size is not None and not 8 <= args.image_size <= 1024:
         raise SystemExit(f"eve-serve-policy: --image-size must be 8 to 1024, got {args.image_size}")
+    token = args.token or os.environ.get(serve.TOKEN_ENV) or None
+    if not serve.is_loopback(args.host) and not token:
+        raise SystemExit(
+            f"eve-serve-policy: --host {args.host} is not loopback: pass --token (or set "
+            f"{serve.TOKEN_ENV}); clients send it as 'Authorization: Api-Key <token>'"
+        )
     torch.set_num_threads(args.torch_threads)
     try:
         if args.openpi_stand_in:
@@ -71,6 +85,9 @@ def main(argv: list[str] | None = None) -> None:
             seed=args.seed,
             methods=args.methods or None,
             image_size=args.image_size,
+            token=token,
+            max_frame_bytes=int(args.max_frame_mb * 2**20),
+            max_connections=args.max_connections,
         )
     except (ValueError, TypeError) as e:
         raise SystemExit(f"eve-serve-policy: {e}") from None

@@ -3,6 +3,7 @@ server speaking the protocol of ``docs/remote_policy.md``)."""
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from urllib.parse import parse_qsl, urlsplit, urlunsplit
@@ -12,6 +13,9 @@ import torch
 
 from eve_gym.policies import fields, wire
 from eve_gym.policies.base import GuidedSampleOutput, PolicyMetadata
+
+#: the environment variable the token is read from when none is passed (eve_gym.policies.serve.TOKEN_ENV).
+TOKEN_ENV = "EVE_POLICY_TOKEN"
 
 __all__ = ["RemoteChunkPolicy", "RemotePolicyError"]
 
@@ -85,7 +89,8 @@ class RemoteChunkPolicy:
     """
 
     def __init__(self, url: str, *, timeout_s: float = 60.0, connect_timeout_s: float = 10.0,
-                 max_retries: int = 3, backoff_s: float = 0.5, metadata: PolicyMetadata | None = None) -> None:
+                 max_retries: int = 3, backoff_s: float = 0.5, metadata: PolicyMetadata | None = None,
+                 token: str | None = None) -> None:
         parts = urlsplit(url)
         try:
             port = parts.port
@@ -109,6 +114,8 @@ class RemoteChunkPolicy:
             raise ValueError(f"`max_retries` and `backoff_s` must be >= 0, got {opts['max_retries']}, "
                              f"{opts['backoff_s']}")
         self.url = urlunsplit((parts.scheme, parts.netloc, parts.path, "", ""))
+        # openpi's header; the token is never put in the url (it would land in logs and records)
+        self._token = token if token is not None else os.environ.get(TOKEN_ENV) or None
         self.timeout_s, self.connect_timeout_s = float(opts["timeout_s"]), float(opts["connect_timeout_s"])
         self.max_retries, self.backoff_s = int(opts["max_retries"]), float(opts["backoff_s"])
         self.stats = {k: 0 for k in ("requests", "retries", "timeouts", "disconnects", "connect_failures",
@@ -341,12 +348,21 @@ class RemoteChunkPolicy:
                 time.sleep(self.backoff_s * 2 ** (attempt - 1))
 
     def _connect(self) -> None:
+        from websockets.exceptions import InvalidStatus
         from websockets.sync.client import connect
 
         # no keepalive pings: every request has its own timeout, and a client or server busy in C code
         # for 20 s under load would otherwise drop a healthy connection ("keepalive ping timeout")
-        ws = connect(self.url, compression=None, max_size=None, open_timeout=self.connect_timeout_s,
-                     close_timeout=1.0, ping_interval=None)
+        headers = {"Authorization": f"Api-Key {self._token}"} if self._token else None
+        try:
+            ws = connect(self.url, compression=None, max_size=None, open_timeout=self.connect_timeout_s,
+                         close_timeout=1.0, ping_interval=None, additional_headers=headers)
+        except InvalidStatus as e:
+            code = e.response.status_code
+            if code == 401:
+                raise RemotePolicyError(f"{self.url} refused the connection (HTTP 401): send its token "
+                                        f"(RemoteChunkPolicy(token=...) or {TOKEN_ENV})") from None
+            raise
         try:
             first = ws.recv(timeout=self.connect_timeout_s)
         except BaseException:

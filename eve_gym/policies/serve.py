@@ -11,13 +11,22 @@ reply. A request without ``"eve/method"`` is openpi's plain ``infer``: ``{"obser
 -> ``{"actions": (H, A)}``, so openpi's ``WebsocketClientPolicy`` gets a chunk unchanged. EVE's
 extension adds ``"eve/method": "sample"`` (K candidates in one call) and ``"guided_sample"`` (guidance
 toward a reference), with the caller's random state in the request. A bad request is answered with a
-text frame (openpi's error convention) and the connection stays open.
+text frame (openpi's error convention, one line naming the problem, never a traceback) and the
+connection stays open.
+
+Hostile clients are bounded: a frame above ``max_frame_bytes`` closes that connection (close code 1009,
+"frame ... exceeds limit"), a request may ask for at most :data:`MAX_NUM_SAMPLES` candidates, at most
+``max_connections`` clients are served at once (more get HTTP 503), and a server bound to anything
+but loopback needs a ``token`` that every client sends as openpi's ``Authorization: Api-Key <token>``
+header (else HTTP 401).
 """
 from __future__ import annotations
 
 import asyncio
 import dataclasses
+import hmac
 import http
+import ipaddress
 import json
 import logging
 import threading
@@ -32,9 +41,24 @@ import torch
 
 from eve_gym.policies import fields, wire
 
-__all__ = ["PolicyServer", "declared_inputs"]
+__all__ = ["MAX_NUM_SAMPLES", "PolicyServer", "TOKEN_ENV", "declared_inputs", "is_loopback"]
 
 logger = logging.getLogger(__name__)
+
+#: the most candidates one request may ask for (bounds the memory a request can make the server take).
+MAX_NUM_SAMPLES = 1024
+#: the environment variable eve-serve-policy and RemoteChunkPolicy read the token from.
+TOKEN_ENV = "EVE_POLICY_TOKEN"
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` binds this machine only (127.0.0.0/8, ::1, localhost)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 class RequestError(ValueError):
@@ -85,9 +109,19 @@ class PolicyServer:
 
     def __init__(self, policy, *, name: str = "", host: str = "127.0.0.1", port: int = 0, seed: int = 0,
                  calibration: dict | None = None, image_size: int | None = None,
-                 methods: Sequence[str] | None = None) -> None:
+                 methods: Sequence[str] | None = None, token: str | None = None,
+                 max_frame_bytes: int = 64 * 2**20, max_connections: int = 64) -> None:
         if not callable(getattr(policy, "sample", None)):
             raise TypeError(f"`policy` must implement ChunkPolicy.sample, got {type(policy).__name__}")
+        if not is_loopback(host) and not token:
+            raise ValueError(f"binding {host!r} (not loopback) needs a token that clients send as "
+                             f"'Authorization: Api-Key <token>': pass --token or set {TOKEN_ENV}")
+        if max_frame_bytes < 1024 or max_connections < 1:
+            raise ValueError(f"`max_frame_bytes` must be >= 1024 and `max_connections` >= 1, got "
+                             f"{max_frame_bytes}, {max_connections}")
+        self.token = token or None
+        self.max_frame_bytes, self.max_connections = int(max_frame_bytes), int(max_connections)
+        self.num_connections = 0
         self.policy, self.host, self.port = policy, host, int(port)
         self.inputs = declared_inputs(policy, image_size=image_size)
         #: the policy reads the named fields itself (an adapter), rather than a flat history
@@ -151,6 +185,8 @@ class PolicyServer:
             k = _int(req, wire.NUM_SAMPLES, 1)
             if k is None:
                 raise RequestError(f"{wire.METHOD!r}='sample' needs {wire.NUM_SAMPLES!r}")
+            if k > MAX_NUM_SAMPLES:
+                raise RequestError(f"{wire.NUM_SAMPLES!r} must be <= {MAX_NUM_SAMPLES}, got {k}")
             reply[wire.ACTIONS] = _np(self.policy.sample(hist, k, generator=generator, noise=noise))
         else:
             ref = torch.from_numpy(np.array(_array(req, wire.REFERENCE, (3,)), dtype=np.float32))
@@ -221,21 +257,39 @@ class PolicyServer:
         except Exception as e:  # noqa: BLE001 - an error is a text frame; the server keeps serving
             self.num_errors += 1
             if not isinstance(e, (RequestError, ValueError, TypeError)):
-                logger.exception("request failed")
-            return f"eve-serve-policy: {type(e).__name__}: {e}"
+                logger.exception("request failed")  # the traceback stays in the server's log
+            first = (str(e).strip().splitlines() or [""])[0][:500]
+            return f"eve-serve-policy: {type(e).__name__}: {first}"
 
     # ------------------------------------------------------------------ serving
     async def _handler(self, ws) -> None:
         import websockets
 
         logger.info("connection from %s", ws.remote_address)
+        self.num_connections += 1
         try:
             await ws.send(wire.packb(self.metadata))
             async for message in ws:
                 await ws.send(await asyncio.to_thread(self._answer, message))
         except websockets.ConnectionClosed:
             pass
+        finally:
+            self.num_connections -= 1
         logger.info("connection from %s closed", ws.remote_address)
+
+    def _process_request(self, connection, request):
+        """Before the handshake: ``/healthz``; the connection limit; the token."""
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self.num_connections >= self.max_connections:
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE,
+                                      f"eve-serve-policy: {self.max_connections} clients already connected\n")
+        if self.token is not None:
+            got = request.headers.get("Authorization", "")
+            if not hmac.compare_digest(got.encode(), f"Api-Key {self.token}".encode()):
+                return connection.respond(http.HTTPStatus.UNAUTHORIZED,
+                                          "eve-serve-policy: missing or wrong 'Authorization: Api-Key' header\n")
+        return None
 
     async def serve(self) -> None:
         """Serves until :meth:`close` (or the task is cancelled)."""
@@ -243,8 +297,8 @@ class PolicyServer:
 
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         # no keepalive pings (as RemoteChunkPolicy): requests carry their own timeouts on the client
-        async with serve(self._handler, self.host, self.port, compression=None, max_size=None,
-                         ping_interval=None, process_request=_health_check) as server:
+        async with serve(self._handler, self.host, self.port, compression=None, max_size=self.max_frame_bytes,
+                         ping_interval=None, process_request=self._process_request) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
             await self._stop.wait()
@@ -304,9 +358,3 @@ def _np(x: torch.Tensor) -> np.ndarray:
     """float32 (or the tensor's own non-float dtype) numpy copy of ``x`` on the CPU."""
     a = x.detach().cpu().numpy()
     return a.astype(np.float32, copy=False) if a.dtype.kind == "f" else a
-
-
-def _health_check(connection, request):
-    if request.path == "/healthz":
-        return connection.respond(http.HTTPStatus.OK, "OK\n")
-    return None

@@ -3,7 +3,8 @@
 openpi's policy server (``packages/openpi-client``) sends msgpack maps in which a numpy array is the
 map ``{b"__ndarray__": True, b"data": raw bytes, b"dtype": dtype.str, b"shape": shape}`` and a numpy
 scalar ``{b"__npgeneric__": True, b"data": value, b"dtype": dtype.str}``; object, void and complex
-arrays are refused (no pickle). This module implements the same encoding, so that openpi's own client
+arrays are refused (no pickle; this module refuses them when decoding too, where openpi's decoder
+would build an object array from raw bytes). This module implements the same encoding, so that openpi's own client
 (``openpi_client.websocket_client_policy.WebsocketClientPolicy``) and eve_gym's
 :class:`~eve_gym.policies.remote.RemoteChunkPolicy` can both talk to ``eve-serve-policy``, and lists
 every field of EVE's extension (documented in ``docs/remote_policy.md``). Both the server and the client
@@ -80,11 +81,18 @@ def _encode(obj: Any) -> Any:
     raise TypeError(f"cannot encode {type(obj).__name__} (send numpy arrays, numbers, strings, lists, maps)")
 
 
+def _dtype(obj: dict) -> np.dtype:
+    dtype = np.dtype(obj[b"dtype"])
+    if dtype.kind in ("V", "O", "c"):  # an object array read from raw bytes would be raw pointers
+        raise ValueError(f"arrays of dtype {dtype} are refused (no pickle, no objects)")
+    return dtype
+
+
 def _decode(obj: dict) -> Any:
     if b"__ndarray__" in obj:
-        return np.ndarray(buffer=obj[b"data"], dtype=np.dtype(obj[b"dtype"]), shape=tuple(obj[b"shape"]))
+        return np.ndarray(buffer=obj[b"data"], dtype=_dtype(obj), shape=tuple(obj[b"shape"]))
     if b"__npgeneric__" in obj:
-        return np.dtype(obj[b"dtype"]).type(obj[b"data"])
+        return _dtype(obj).type(obj[b"data"])
     return obj
 
 
