@@ -58,6 +58,10 @@ class RemoteChunkPolicy:
     is raised, so the worst case of one call is bounded by
     ``(max_retries + 1) * (connect_timeout_s + timeout_s) + backoff``.
 
+    ``token`` (default: the ``EVE_POLICY_TOKEN`` environment variable) is sent as openpi's
+    ``Authorization: Api-Key <token>`` header, which a server bound off loopback requires; a refused
+    token is a :class:`RemotePolicyError` at once (not retried).
+
     ``url`` may carry these options as a query string, e.g.
     ``ws://127.0.0.1:8765?timeout_s=5&max_retries=1`` (what ``load_policy`` / ``eve-eval --policy``
     pass on).
