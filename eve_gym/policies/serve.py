@@ -176,7 +176,11 @@ class PolicyServer:
             noise = torch.from_numpy(np.array(_array(req, wire.NOISE, (2, 3) if method is None else (3, 4)),
                                               dtype=np.float32))
             if method is None:  # openpi's infer(obs, noise=...): ([B,] H, A) -> (B, 1, H, A)
-                noise = noise.reshape(hist.shape[0], 1, *noise.shape[-2:])
+                b = len(next(v for v in hist.values() if isinstance(v, np.ndarray))) if isinstance(hist, dict) \
+                    else hist.shape[0]
+                if noise.numel() != b * noise.shape[-2] * noise.shape[-1]:
+                    raise RequestError(f"{wire.NOISE!r} of shape {tuple(noise.shape)} does not fit {b} env(s)")
+                noise = noise.reshape(b, 1, *noise.shape[-2:])
         reply: dict[str, Any] = {}
         if method is None:
             actions = self.policy.sample(hist, 1, generator=generator, noise=noise)[:, 0]

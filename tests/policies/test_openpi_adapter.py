@@ -146,3 +146,16 @@ def test_a_model_whose_noise_is_wider_than_its_actions_gets_noises_of_its_own_sh
     assert out.actions.shape == (2, 4, 2) and torch.isfinite(out.actions).all()
     with pytest.raises(ValueError, match="noise_shape"):
         OpenPIAdapter(Padded(), metadata=meta, inputs=inputs, noise_shape=(4, 1))
+
+
+def test_openpis_plain_infer_with_a_noise_reaches_the_model(stand_in, case):
+    """A plain infer request of one env with ``eve/noise`` (H, A): the model's infer gets that noise."""
+    hist, env, _, _ = case
+    server = PolicyServer(stand_in)
+    req = fields.build_fields(stand_in.inputs, hist.numpy()[:1], env, batched=False)
+    noise = np.random.default_rng(0).normal(size=(16, 4)).astype(np.float32)
+    reply = wire.unpackb(server._answer(wire.packb({**req, wire.NOISE: noise})))
+    want = stand_in.model.policy.sample(hist[:1], 1, noise=torch.from_numpy(noise)[None, None])[0, 0]
+    torch.testing.assert_close(torch.from_numpy(np.array(reply[wire.ACTIONS])), want, rtol=0, atol=0)
+    bad = server._answer(wire.packb({**req, wire.NOISE: np.zeros((3, 16, 4), np.float32)}))
+    assert isinstance(bad, str) and "does not fit 1 env" in bad
