@@ -363,3 +363,34 @@ def test_eve_eval_refuses_a_declared_key_the_env_cannot_give_and_a_server_withou
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "timed out connecting" in proc.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "wrist" / "episodes.jsonl").exists() and not (tmp_path / "mute" / "episodes.jsonl").exists()
+
+
+@pytest.mark.parametrize("name", ["PutCubeOnPlate-v1-pixel-flow", "PutCubeOnPlate-v1-pixel-diffusion"])
+def test_the_shipped_pixel_policies_declare_camera_state_and_prompt_and_equal_in_process(name):
+    from eve_gym.policies.factory import load_policy
+
+    policy = load_policy(name)
+    lay = policy.layout
+    env = EnvFields(lay.dim, lay, "put the red cube on the plate")
+    g = torch.Generator().manual_seed(0)
+    hist = torch.cat(
+        [torch.randn(1, 2, 25, generator=g), torch.randint(0, 256, (1, 2, lay.image_dim), generator=g)], -1
+    )
+    with PolicyServer(policy, name=name) as server:
+        declared = server.metadata[wire.META_INPUTS]
+        remote = RemoteChunkPolicy(server.url)
+        remote.bind_fields(env)
+        got = remote.sample(hist, 4, generator=torch.Generator().manual_seed(1))
+        remote.close()
+    assert declared == {
+        "observation/image": {
+            "type": "image",
+            "shape": [64, 64, 3],
+            "frames": 2,
+            "dtype": "uint8",
+            "camera": "policy_camera",
+        },
+        "observation/state": {"type": "state", "shape": [25], "frames": 2, "dtype": "float32"},
+        "prompt": {"type": "prompt"},
+    }
+    torch.testing.assert_close(got, policy.sample(hist, 4, generator=torch.Generator().manual_seed(1)), rtol=0, atol=0)
