@@ -3,6 +3,7 @@ server speaking the protocol of ``docs/remote_policy.md``)."""
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from urllib.parse import parse_qsl, urlsplit, urlunsplit
@@ -10,8 +11,11 @@ from urllib.parse import parse_qsl, urlsplit, urlunsplit
 import numpy as np
 import torch
 
-from eve_gym.policies import wire
+from eve_gym.policies import fields, wire
 from eve_gym.policies.base import GuidedSampleOutput, PolicyMetadata
+
+#: the environment variable the token is read from when none is passed (eve_gym.policies.serve.TOKEN_ENV).
+TOKEN_ENV = "EVE_POLICY_TOKEN"
 
 __all__ = ["RemoteChunkPolicy", "RemotePolicyError"]
 
@@ -37,8 +41,15 @@ class RemoteChunkPolicy:
     returns the same chunks. A server that offers only ``"eve/seed"`` gets a seed drawn from the
     generator (reproducible between remote runs, not against in-process). A server that implements only
     openpi's plain ``infer`` gets B x K calls of ``{"observation/state": (O, D), "eve/seed": s}``
-    (candidates differ by the server's noise); it has no ``guided_sample`` (the attribute is absent, so
+    (candidates differ by the server's noise), or, when it lists ``"noise"`` in ``eve/rng`` (openpi's
+    ``infer(obs, noise=...)``), ``"eve/noise": (H, A)`` slices of the in-process initial noise, so a
+    deterministic sampler gives the in-process candidates; it has no ``guided_sample`` (the attribute is absent, so
     GuidedIncorporation asks for a denoiser-free incorporator: select / override / average).
+
+    Named observation fields: a server that declares ``eve/inputs`` (camera images, state, prompt:
+    :mod:`eve_gym.policies.fields`) gets each request built from those keys out of the flat history
+    and the env bound by :meth:`bind_env` (``make_steered`` binds it; a field the env cannot give is
+    refused there, in one line naming the key). A server that declares none gets ``observation/state``.
 
     Failures are counted in :attr:`stats` and logged: a request that times out or whose connection
     drops is retried on a new connection up to ``max_retries`` times (exponential backoff from
@@ -46,6 +57,10 @@ class RemoteChunkPolicy:
     serve the same policy metadata). Past the retries, or on an error reply, :class:`RemotePolicyError`
     is raised, so the worst case of one call is bounded by
     ``(max_retries + 1) * (connect_timeout_s + timeout_s) + backoff``.
+
+    ``token`` (default: the ``EVE_POLICY_TOKEN`` environment variable) is sent as openpi's
+    ``Authorization: Api-Key <token>`` header, which a server bound off loopback requires; a refused
+    token is a :class:`RemotePolicyError` at once (not retried).
 
     ``url`` may carry these options as a query string, e.g.
     ``ws://127.0.0.1:8765?timeout_s=5&max_retries=1`` (what ``load_policy`` / ``eve-eval --policy``
@@ -57,7 +72,10 @@ class RemoteChunkPolicy:
         calibration: the checkpoint's calibration.json as sent by the server (STAC thresholds), or None.
         checkpoint_dir: None (the checkpoint is on the server); ``card``: the server's card or {}.
         stats: counters ``requests``, ``retries``, ``timeouts``, ``disconnects``, ``connect_failures``,
-            ``reconnects``, ``server_restarts``, ``server_errors``.
+            ``reconnects``, ``server_restarts``, ``server_errors``, ``bad_replies`` (a reply of the
+            wrong shape or dtype, or with non-finite values: the stack's fallback acted).
+        inputs: the observation fields the server declares (``eve/inputs``), or None (flattened state).
+        env_fields: what the bound env gives (:meth:`bind_env`), or None.
         last_server_timing: the ``"server_timing"`` map of the last reply (``infer_ms``), if the server sent one.
 
     Example:
@@ -75,7 +93,8 @@ class RemoteChunkPolicy:
     """
 
     def __init__(self, url: str, *, timeout_s: float = 60.0, connect_timeout_s: float = 10.0,
-                 max_retries: int = 3, backoff_s: float = 0.5, metadata: PolicyMetadata | None = None) -> None:
+                 max_retries: int = 3, backoff_s: float = 0.5, metadata: PolicyMetadata | None = None,
+                 token: str | None = None) -> None:
         parts = urlsplit(url)
         try:
             port = parts.port
@@ -99,10 +118,12 @@ class RemoteChunkPolicy:
             raise ValueError(f"`max_retries` and `backoff_s` must be >= 0, got {opts['max_retries']}, "
                              f"{opts['backoff_s']}")
         self.url = urlunsplit((parts.scheme, parts.netloc, parts.path, "", ""))
+        # openpi's header; the token is never put in the url (it would land in logs and records)
+        self._token = token if token is not None else os.environ.get(TOKEN_ENV) or None
         self.timeout_s, self.connect_timeout_s = float(opts["timeout_s"]), float(opts["connect_timeout_s"])
         self.max_retries, self.backoff_s = int(opts["max_retries"]), float(opts["backoff_s"])
         self.stats = {k: 0 for k in ("requests", "retries", "timeouts", "disconnects", "connect_failures",
-                                     "reconnects", "server_restarts", "server_errors")}
+                                     "reconnects", "server_restarts", "server_errors", "bad_replies")}
         self._ws = None
         self._lock = threading.RLock()
         self._server_id: str | None = None
@@ -123,6 +144,39 @@ class RemoteChunkPolicy:
         self.calibration = self.server_metadata.get(wire.META_CALIBRATION)
         self.card = self.server_metadata.get(wire.META_CARD) or {}
         self.checkpoint_dir = None
+        self.inputs: dict[str, fields.InputSpec] | None = None
+        if wire.META_INPUTS in self.server_metadata:
+            try:
+                self.inputs = fields.parse_inputs(self.server_metadata[wire.META_INPUTS])
+            except ValueError as e:
+                raise RemotePolicyError(f"{self.url}: bad {wire.META_INPUTS!r}: {e}") from None
+        self.env_fields: fields.EnvFields | None = None
+
+    # ------------------------------------------------------------------ named observation fields
+    def bind_env(self, env, *, instruction: str | None = None) -> None:
+        """Tells the policy what ``env`` observes (its flat layout, cameras, instruction), so that
+        requests carry the fields the server declares; ``make_steered`` calls it. Raises ValueError,
+        one line naming the key, when the env cannot give a declared field."""
+        self.bind_fields(fields.env_fields(env, instruction))
+
+    def bind_fields(self, env_fields: fields.EnvFields) -> None:
+        """As :meth:`bind_env`, from an :class:`~eve_gym.policies.fields.EnvFields`."""
+        if self.inputs is not None:
+            fields.check_inputs(self.inputs, env_fields, self.metadata.n_obs_steps)
+        self.env_fields = env_fields
+
+    def _obs(self, hist: np.ndarray, batched: bool = True) -> dict:
+        """The observation fields of a request from the flat history (B, O, D)."""
+        if self.inputs is None:  # the flattened-state protocol (servers that declare no inputs)
+            return {wire.OBS_STATE: hist if batched else hist[0]}
+        env = self.env_fields
+        if env is None:
+            needs = [k for k, s in self.inputs.items() if s.type != fields.STATE]
+            if needs:
+                raise RemotePolicyError(f"{self.url} declares the inputs {needs}: call bind_env(env) first "
+                                        "(make_steered does) so the request can be built from the env")
+            env = fields.EnvFields(hist.shape[-1])
+        return fields.build_fields(self.inputs, hist, env, batched=batched)
 
     # ------------------------------------------------------------------ ChunkPolicy
     def sample(self, obs_history: torch.Tensor, num_samples: int, *,
@@ -134,10 +188,11 @@ class RemoteChunkPolicy:
         if hist.ndim != 3:
             raise ValueError(f"`obs_history` must be (B, O, D), got {tuple(hist.shape)}")
         if "sample" not in self.methods:
-            if noise is not None:
-                raise ValueError(f"`noise` needs a server with 'sample'; {self.url} offers {list(self.methods)}")
-            return self._sample_by_infer(hist, num_samples, generator).to(obs_history.device)
-        req = {wire.OBS_STATE: hist, wire.METHOD: "sample", wire.NUM_SAMPLES: int(num_samples)}
+            if noise is not None and wire.RNG_NOISE not in self.rng:
+                raise ValueError(f"`noise` needs a server with 'sample' or that takes {wire.NOISE!r}; {self.url} "
+                                 f"offers {list(self.methods)}, rng {list(self.rng)}")
+            return self._sample_by_infer(hist, num_samples, generator, noise).to(obs_history.device)
+        req = {**self._obs(hist), wire.METHOD: "sample", wire.NUM_SAMPLES: int(num_samples)}
         if noise is not None:
             req[wire.NOISE] = _np(noise)
         reply = self._call(req, generator)
@@ -165,7 +220,7 @@ class RemoteChunkPolicy:
             raise ValueError(f"`reference` must be ({b}, {h}, {a}), got {tuple(ref.shape)}")
         if guidance_scale < 0:
             raise ValueError(f"`guidance_scale` must be >= 0, got {guidance_scale}")
-        req = {wire.OBS_STATE: hist, wire.METHOD: "guided_sample", wire.REFERENCE: ref,
+        req = {**self._obs(hist), wire.METHOD: "guided_sample", wire.REFERENCE: ref,
                wire.GUIDANCE_SCALE: float(guidance_scale),
                wire.GUIDANCE_STEPS: None if guidance_steps is None else int(guidance_steps)}
         if mask is not None:
@@ -174,16 +229,27 @@ class RemoteChunkPolicy:
             req[wire.NOISE] = _np(noise)
         reply = self._call(req, generator)
         dev = obs_history.device
-        return GuidedSampleOutput(actions=self._actions(reply, (b, h, a)).to(dev),
-                                  max_abs=self._actions(reply, (b,), wire.MAX_ABS).to(dev))
+        actions, max_abs = self._actions(reply, (b, h, a)), self._actions(reply, (b,), wire.MAX_ABS)
+        actions[~torch.isfinite(max_abs)] = float("nan")  # no trustworthy magnitude: the nominal chunk runs
+        return GuidedSampleOutput(actions=actions.to(dev), max_abs=max_abs.to(dev))
 
-    def _sample_by_infer(self, hist: np.ndarray, k: int, generator: torch.Generator | None) -> torch.Tensor:
+    def _sample_by_infer(self, hist: np.ndarray, k: int, generator: torch.Generator | None,
+                         noise: torch.Tensor | None = None) -> torch.Tensor:
+        """B x K plain infers. A server that takes ``eve/noise`` gets the initial noise drawn from the
+        caller's generator as the in-process ``sample`` draws it (one (B, K, H, A) draw), so a
+        deterministic sampler (flow Euler, DDIM) gives the in-process candidates; others get a seed each."""
         shape = (self.metadata.chunk_size, self.metadata.action_dim)
+        if noise is None and generator is not None and wire.RNG_NOISE in self.rng:
+            noise = torch.randn((hist.shape[0], k, *shape), generator=generator)
+        if noise is not None and tuple(noise.shape) != (hist.shape[0], k, *shape):
+            raise ValueError(f"`noise` must have shape {(hist.shape[0], k, *shape)}, got {tuple(noise.shape)}")
         rows = []
         for b in range(hist.shape[0]):
-            for _ in range(k):
-                req = {wire.OBS_STATE: hist[b]}
-                if generator is not None:
+            for i in range(k):
+                req = self._obs(hist[b:b + 1], batched=False)
+                if noise is not None:
+                    req[wire.NOISE] = _np(noise[b, i])
+                elif generator is not None:
                     req[wire.SEED] = _draw_seed(generator)
                 rows.append(self._actions(self._request(req), shape))
         return torch.stack(rows).reshape(hist.shape[0], k, *shape)
@@ -205,11 +271,28 @@ class RemoteChunkPolicy:
         return self._request(req)
 
     def _actions(self, reply: dict, shape: tuple[int, ...], key: str = wire.ACTIONS) -> torch.Tensor:
+        """The reply's ``key`` as a float32 tensor of ``shape``. A wrong shape or dtype is a counted
+        fault (``stats["bad_replies"]``, one warning line) answered with NaN of that shape, so the
+        stack's fallback rule acts (CandidateSampling: a finite candidate or the safe action;
+        GuidedIncorporation: the nominal chunk), never a crash. Non-finite values are counted and passed on."""
         x = reply.get(key)
-        if not isinstance(x, np.ndarray) or tuple(x.shape) != tuple(shape):
-            got = tuple(x.shape) if isinstance(x, np.ndarray) else type(x).__name__
-            raise RemotePolicyError(f"{self.url} replied {key!r} {got}, expected an array of shape {shape}")
-        return torch.from_numpy(np.array(x, dtype=np.float32))
+        problem = None
+        if not isinstance(x, np.ndarray):
+            problem = f"a {type(x).__name__}, not an array"
+        elif tuple(x.shape) != tuple(shape):
+            problem = f"shape {tuple(x.shape)}, expected {tuple(shape)}"
+        elif x.dtype != np.float32:
+            problem = f"dtype {x.dtype}, expected float32"
+        elif not np.isfinite(x).all():
+            self.stats["bad_replies"] += 1
+            logger.warning("policy fault: %s replied %r with %d non-finite values; the stack's fallback acts",
+                           self.url, key, int((~np.isfinite(x)).sum()))
+            return torch.from_numpy(np.array(x))
+        if problem is None:
+            return torch.from_numpy(np.array(x))
+        self.stats["bad_replies"] += 1
+        logger.warning("policy fault: %s replied %r %s; the stack's fallback acts", self.url, key, problem)
+        return torch.full(tuple(shape), float("nan"))
 
     def _request(self, req: dict) -> dict:
         data = wire.packb(req)
@@ -269,12 +352,21 @@ class RemoteChunkPolicy:
                 time.sleep(self.backoff_s * 2 ** (attempt - 1))
 
     def _connect(self) -> None:
+        from websockets.exceptions import InvalidStatus
         from websockets.sync.client import connect
 
         # no keepalive pings: every request has its own timeout, and a client or server busy in C code
         # for 20 s under load would otherwise drop a healthy connection ("keepalive ping timeout")
-        ws = connect(self.url, compression=None, max_size=None, open_timeout=self.connect_timeout_s,
-                     close_timeout=1.0, ping_interval=None)
+        headers = {"Authorization": f"Api-Key {self._token}"} if self._token else None
+        try:
+            ws = connect(self.url, compression=None, max_size=None, open_timeout=self.connect_timeout_s,
+                         close_timeout=1.0, ping_interval=None, additional_headers=headers)
+        except InvalidStatus as e:
+            code = e.response.status_code
+            if code == 401:
+                raise RemotePolicyError(f"{self.url} refused the connection (HTTP 401): send its token "
+                                        f"(RemoteChunkPolicy(token=...) or {TOKEN_ENV})") from None
+            raise
         try:
             first = ws.recv(timeout=self.connect_timeout_s)
         except BaseException:

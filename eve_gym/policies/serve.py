@@ -11,29 +11,54 @@ reply. A request without ``"eve/method"`` is openpi's plain ``infer``: ``{"obser
 -> ``{"actions": (H, A)}``, so openpi's ``WebsocketClientPolicy`` gets a chunk unchanged. EVE's
 extension adds ``"eve/method": "sample"`` (K candidates in one call) and ``"guided_sample"`` (guidance
 toward a reference), with the caller's random state in the request. A bad request is answered with a
-text frame (openpi's error convention) and the connection stays open.
+text frame (openpi's error convention, one line naming the problem, never a traceback) and the
+connection stays open.
+
+Hostile clients are bounded: a frame above ``max_frame_bytes`` closes that connection (close code 1009,
+"frame ... exceeds limit"), a request may ask for at most :data:`MAX_NUM_SAMPLES` candidates, at most
+``max_connections`` clients are served at once (more get HTTP 503), and a server bound to anything
+but loopback needs a ``token`` that every client sends as openpi's ``Authorization: Api-Key <token>``
+header (else HTTP 401).
 """
 from __future__ import annotations
 
 import asyncio
 import dataclasses
+import hmac
 import http
+import ipaddress
 import json
 import logging
 import threading
 import time
 import uuid
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from eve_gym.policies import wire
+from eve_gym.policies import fields, wire
 
-__all__ = ["PolicyServer"]
+__all__ = ["MAX_NUM_SAMPLES", "PolicyServer", "TOKEN_ENV", "declared_inputs", "is_loopback"]
 
 logger = logging.getLogger(__name__)
+
+#: the most candidates one request may ask for (bounds the memory a request can make the server take).
+MAX_NUM_SAMPLES = 1024
+#: the environment variable eve-serve-policy and RemoteChunkPolicy read the token from.
+TOKEN_ENV = "EVE_POLICY_TOKEN"
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` binds this machine only (127.0.0.0/8, ::1, localhost)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 class RequestError(ValueError):
@@ -83,25 +108,44 @@ class PolicyServer:
     """
 
     def __init__(self, policy, *, name: str = "", host: str = "127.0.0.1", port: int = 0, seed: int = 0,
-                 calibration: dict | None = None) -> None:
+                 calibration: dict | None = None, image_size: int | None = None,
+                 methods: Sequence[str] | None = None, token: str | None = None,
+                 max_frame_bytes: int = 64 * 2**20, max_connections: int = 64) -> None:
         if not callable(getattr(policy, "sample", None)):
             raise TypeError(f"`policy` must implement ChunkPolicy.sample, got {type(policy).__name__}")
+        if not is_loopback(host) and not token:
+            raise ValueError(f"binding {host!r} (not loopback) needs a token that clients send as "
+                             f"'Authorization: Api-Key <token>': pass --token or set {TOKEN_ENV}")
+        if max_frame_bytes < 1024 or max_connections < 1:
+            raise ValueError(f"`max_frame_bytes` must be >= 1024 and `max_connections` >= 1, got "
+                             f"{max_frame_bytes}, {max_connections}")
+        self.token = token or None
+        self.max_frame_bytes, self.max_connections = int(max_frame_bytes), int(max_connections)
+        self.num_connections = 0
         self.policy, self.host, self.port = policy, host, int(port)
+        self.inputs = declared_inputs(policy, image_size=image_size)
+        #: the policy reads the named fields itself (an adapter), rather than a flat history
+        self.takes_fields = isinstance(getattr(policy, "inputs", None), dict)
         self.generator = torch.Generator().manual_seed(int(seed))
         self.num_requests = 0
         self.num_errors = 0
         folder = getattr(policy, "checkpoint_dir", None)
         if calibration is None and folder and (Path(folder) / "calibration.json").is_file():
             calibration = json.loads((Path(folder) / "calibration.json").read_text())
-        methods = ["infer", "sample"] + (["guided_sample"] if callable(getattr(policy, "guided_sample", None)) else [])
+        offered = ["infer", "sample"] + (["guided_sample"] if callable(getattr(policy, "guided_sample", None)) else [])
+        if methods is not None and ("infer" not in methods or set(methods) - set(offered)):
+            raise ValueError(f"`methods` must include 'infer' and be among {offered}, got {list(methods)}")
+        methods = [m for m in offered if methods is None or m in methods]
         self.metadata: dict[str, Any] = {
             wire.META_PROTOCOL: wire.PROTOCOL_VERSION,
             wire.META_SERVER_ID: uuid.uuid4().hex,
             wire.META_POLICY: name or str(folder or type(policy).__name__),
             wire.META_METADATA: dataclasses.asdict(policy.metadata),
             wire.META_METHODS: methods,
-            wire.META_RNG: [wire.RNG_GENERATOR_STATE, wire.RNG_SEED],
+            wire.META_RNG: [wire.RNG_GENERATOR_STATE, wire.RNG_SEED, wire.RNG_NOISE],
         }
+        if self.inputs is not None:
+            self.metadata[wire.META_INPUTS] = {k: v.to_dict() for k, v in self.inputs.items()}
         if calibration is not None:
             self.metadata[wire.META_CALIBRATION] = calibration
         if getattr(policy, "card", None):
@@ -121,25 +165,32 @@ class PolicyServer:
         method = req.get(wire.METHOD)
         if method not in (None, "sample", "guided_sample"):
             raise RequestError(f"{wire.METHOD!r} must be absent, 'sample' or 'guided_sample', got {method!r}")
-        if method == "guided_sample" and "guided_sample" not in self.metadata[wire.META_METHODS]:
+        if method == "guided_sample" and not callable(getattr(self.policy, "guided_sample", None)):
             raise RequestError(f"{wire.METHOD!r}='guided_sample': this policy has no denoiser to guide")
-        state = _array(req, wire.OBS_STATE, (2, 3) if method is None else (3,))
-        hist = torch.from_numpy(np.array(state, dtype=np.float32))
-        unbatched = hist.ndim == 2
-        if unbatched:
-            hist = hist[None]
+        if method is not None and method not in self.metadata[wire.META_METHODS]:
+            raise RequestError(f"{wire.METHOD!r}={method!r}: this server offers {self.metadata[wire.META_METHODS]}")
+        hist, unbatched = self._observation(req, method)
         generator = self._generator(req)
         noise = None
         if wire.NOISE in req:
-            noise = torch.from_numpy(np.array(_array(req, wire.NOISE, (3, 4)), dtype=np.float32))
+            noise = torch.from_numpy(np.array(_array(req, wire.NOISE, (2, 3) if method is None else (3, 4)),
+                                              dtype=np.float32))
+            if method is None:  # openpi's infer(obs, noise=...): ([B,] H, A) -> (B, 1, H, A)
+                b = len(next(v for v in hist.values() if isinstance(v, np.ndarray))) if isinstance(hist, dict) \
+                    else hist.shape[0]
+                if noise.numel() != b * noise.shape[-2] * noise.shape[-1]:
+                    raise RequestError(f"{wire.NOISE!r} of shape {tuple(noise.shape)} does not fit {b} env(s)")
+                noise = noise.reshape(b, 1, *noise.shape[-2:])
         reply: dict[str, Any] = {}
         if method is None:
-            actions = self.policy.sample(hist, 1, generator=generator)[:, 0]
+            actions = self.policy.sample(hist, 1, generator=generator, noise=noise)[:, 0]
             reply[wire.ACTIONS] = _np(actions[0] if unbatched else actions)
         elif method == "sample":
             k = _int(req, wire.NUM_SAMPLES, 1)
             if k is None:
                 raise RequestError(f"{wire.METHOD!r}='sample' needs {wire.NUM_SAMPLES!r}")
+            if k > MAX_NUM_SAMPLES:
+                raise RequestError(f"{wire.NUM_SAMPLES!r} must be <= {MAX_NUM_SAMPLES}, got {k}")
             reply[wire.ACTIONS] = _np(self.policy.sample(hist, k, generator=generator, noise=noise))
         else:
             ref = torch.from_numpy(np.array(_array(req, wire.REFERENCE, (3,)), dtype=np.float32))
@@ -155,6 +206,27 @@ class PolicyServer:
         if wire.GENERATOR_STATE in req:
             reply[wire.GENERATOR_STATE] = generator.get_state().numpy()
         return reply
+
+    def _observation(self, req: dict, method: str | None):
+        """The policy's observation (a (B, O, D) tensor, or an adapter's batched fields) and whether the
+        request was unbatched. Named fields are read when the request carries a declared image (or the
+        policy reads fields); otherwise ``observation/state`` is the flat history (old clients)."""
+        named = self.inputs is not None and (self.takes_fields or any(
+            s.type == fields.IMAGE and s.key in req for s in self.inputs.values()))
+        if not named:
+            state = _array(req, wire.OBS_STATE, (2, 3) if method is None else (3,))
+            hist = torch.from_numpy(np.array(state, dtype=np.float32))
+            return (hist[None], True) if hist.ndim == 2 else (hist, False)
+        try:
+            batch = fields.validate_fields(req, self.inputs, batched=True if method else None)
+        except ValueError as e:
+            raise RequestError(str(e)) from None
+        obs = {k: (req[k] if batch is not None or s.type == fields.PROMPT else req[k][None])
+               for k, s in self.inputs.items()}
+        if self.takes_fields:
+            return obs, batch is None
+        flat = fields.flat_from_fields(obs, self.inputs, self.policy.layout)
+        return torch.from_numpy(flat), batch is None
 
     def _generator(self, req: dict) -> torch.Generator:
         if wire.GENERATOR_STATE in req:
@@ -189,21 +261,39 @@ class PolicyServer:
         except Exception as e:  # noqa: BLE001 - an error is a text frame; the server keeps serving
             self.num_errors += 1
             if not isinstance(e, (RequestError, ValueError, TypeError)):
-                logger.exception("request failed")
-            return f"eve-serve-policy: {type(e).__name__}: {e}"
+                logger.exception("request failed")  # the traceback stays in the server's log
+            first = (str(e).strip().splitlines() or [""])[0][:500]
+            return f"eve-serve-policy: {type(e).__name__}: {first}"
 
     # ------------------------------------------------------------------ serving
     async def _handler(self, ws) -> None:
         import websockets
 
         logger.info("connection from %s", ws.remote_address)
+        self.num_connections += 1
         try:
             await ws.send(wire.packb(self.metadata))
             async for message in ws:
                 await ws.send(await asyncio.to_thread(self._answer, message))
         except websockets.ConnectionClosed:
             pass
+        finally:
+            self.num_connections -= 1
         logger.info("connection from %s closed", ws.remote_address)
+
+    def _process_request(self, connection, request):
+        """Before the handshake: ``/healthz``; the connection limit; the token."""
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self.num_connections >= self.max_connections:
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE,
+                                      f"eve-serve-policy: {self.max_connections} clients already connected\n")
+        if self.token is not None:
+            got = request.headers.get("Authorization", "")
+            if not hmac.compare_digest(got.encode(), f"Api-Key {self.token}".encode()):
+                return connection.respond(http.HTTPStatus.UNAUTHORIZED,
+                                          "eve-serve-policy: missing or wrong 'Authorization: Api-Key' header\n")
+        return None
 
     async def serve(self) -> None:
         """Serves until :meth:`close` (or the task is cancelled)."""
@@ -211,8 +301,8 @@ class PolicyServer:
 
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         # no keepalive pings (as RemoteChunkPolicy): requests carry their own timeouts on the client
-        async with serve(self._handler, self.host, self.port, compression=None, max_size=None,
-                         ping_interval=None, process_request=_health_check) as server:
+        async with serve(self._handler, self.host, self.port, compression=None, max_size=self.max_frame_bytes,
+                         ping_interval=None, process_request=self._process_request) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
             await self._stop.wait()
@@ -253,13 +343,22 @@ class PolicyServer:
         self.close()
 
 
+def declared_inputs(policy, *, image_size: int | None = None) -> dict[str, fields.InputSpec] | None:
+    """The observation fields a served policy reads (``eve/inputs``): an adapter's own ``inputs``; a
+    pixel policy's camera image, proprioception and prompt; a state policy's flat state; else None."""
+    own = getattr(policy, "inputs", None)
+    if isinstance(own, dict):
+        return own
+    layout, meta = getattr(policy, "layout", None), getattr(policy, "metadata", None)
+    if layout is not None and hasattr(layout, "proprio_dim") and meta is not None:
+        return fields.pixel_inputs(layout, meta.n_obs_steps, image_size=image_size)
+    if image_size is not None:
+        raise ValueError(f"`image_size` needs a pixel policy; {type(policy).__name__} reads no image")
+    dim = getattr(getattr(policy, "config", None), "obs_dim_raw", None)
+    return fields.state_inputs(dim, meta.n_obs_steps) if dim and meta is not None else None
+
+
 def _np(x: torch.Tensor) -> np.ndarray:
     """float32 (or the tensor's own non-float dtype) numpy copy of ``x`` on the CPU."""
     a = x.detach().cpu().numpy()
     return a.astype(np.float32, copy=False) if a.dtype.kind == "f" else a
-
-
-def _health_check(connection, request):
-    if request.path == "/healthz":
-        return connection.respond(http.HTTPStatus.OK, "OK\n")
-    return None

@@ -3,7 +3,8 @@
 openpi's policy server (``packages/openpi-client``) sends msgpack maps in which a numpy array is the
 map ``{b"__ndarray__": True, b"data": raw bytes, b"dtype": dtype.str, b"shape": shape}`` and a numpy
 scalar ``{b"__npgeneric__": True, b"data": value, b"dtype": dtype.str}``; object, void and complex
-arrays are refused (no pickle). This module implements the same encoding, so that openpi's own client
+arrays are refused (no pickle; this module refuses them when decoding too, where openpi's decoder
+would build an object array from raw bytes). This module implements the same encoding, so that openpi's own client
 (``openpi_client.websocket_client_policy.WebsocketClientPolicy``) and eve_gym's
 :class:`~eve_gym.policies.remote.RemoteChunkPolicy` can both talk to ``eve-serve-policy``, and lists
 every field of EVE's extension (documented in ``docs/remote_policy.md``). Both the server and the client
@@ -19,10 +20,11 @@ import numpy as np
 __all__ = [
     "PROTOCOL_VERSION", "packb", "unpackb",
     "META_PROTOCOL", "META_SERVER_ID", "META_POLICY", "META_METADATA", "META_METHODS", "META_RNG",
-    "META_CALIBRATION", "META_CARD",
-    "OBS_STATE", "METHOD", "NUM_SAMPLES", "REFERENCE", "MASK", "GUIDANCE_SCALE", "GUIDANCE_STEPS",
+    "META_CALIBRATION", "META_CARD", "META_INPUTS",
+    "OBS_STATE", "OBS_IMAGE", "OBS_WRIST_IMAGE", "PROMPT",
+    "METHOD", "NUM_SAMPLES", "REFERENCE", "MASK", "GUIDANCE_SCALE", "GUIDANCE_STEPS",
     "GENERATOR_STATE", "SEED", "NOISE", "ACTIONS", "MAX_ABS", "SERVER_TIMING",
-    "RNG_GENERATOR_STATE", "RNG_SEED",
+    "RNG_GENERATOR_STATE", "RNG_SEED", "RNG_NOISE",
 ]
 
 #: bumped on an incompatible change of the fields below.
@@ -37,9 +39,15 @@ META_METHODS = "eve/methods"            # list of str: "infer" always; "sample",
 META_RNG = "eve/rng"                    # list of str: RNG_GENERATOR_STATE, RNG_SEED that requests may carry
 META_CALIBRATION = "eve/calibration"    # map or absent: the checkpoint's calibration.json (STAC thresholds)
 META_CARD = "eve/card"                  # map or absent: the checkpoint's card.json
+META_INPUTS = "eve/inputs"              # map or absent: the observation fields the server reads (fields.py);
+#                                         absent = the flattened-state protocol (observation/state only)
 
 # -- request map (an openpi observation: strings to arrays and scalars)
 OBS_STATE = "observation/state"         # float32 (O, D) for plain infer, (B, O, D) batched / EVE methods
+#                                         (named fields: the shape eve/inputs declares, e.g. (B, O, P))
+OBS_IMAGE = "observation/image"         # uint8 ([B,] [O,] H, W, 3), openpi's agent-view key (named fields)
+OBS_WRIST_IMAGE = "observation/wrist_image"  # uint8, openpi's wrist-camera key (named fields)
+PROMPT = "prompt"                       # str, the task's language instruction (named fields)
 METHOD = "eve/method"                   # absent: plain infer; "sample" or "guided_sample"
 NUM_SAMPLES = "eve/num_samples"         # int K ("sample")
 REFERENCE = "eve/reference"             # float32 (B, H, A) in env action units ("guided_sample")
@@ -48,7 +56,8 @@ GUIDANCE_SCALE = "eve/guidance_scale"   # float >= 0
 GUIDANCE_STEPS = "eve/guidance_steps"   # int, guide only the last n denoising steps; nil/absent = all
 GENERATOR_STATE = "eve/generator_state"  # uint8 (N,), torch.Generator.get_state() of the caller (CPU)
 SEED = "eve/seed"                       # int, seeds a fresh generator for this request
-NOISE = "eve/noise"                     # float32 initial noise: (B, K, H, A) "sample", (B, H, A) guided
+NOISE = "eve/noise"                     # float32 initial noise: (B, K, H, A) "sample", (B, H, A) guided,
+#                                         ([B,] H, A) plain infer (openpi's Policy.infer(obs, noise=...))
 
 # -- reply map
 ACTIONS = "actions"                     # float32: (H, A) plain infer, (B, K, H, A) sample, (B, H, A) guided
@@ -58,6 +67,7 @@ SERVER_TIMING = "server_timing"         # map {"infer_ms": float}, as openpi's s
 
 RNG_GENERATOR_STATE = "generator_state"
 RNG_SEED = "seed"
+RNG_NOISE = "noise"                     # plain infer takes eve/noise: K infers reproduce one batched sample
 
 
 def _encode(obj: Any) -> Any:
@@ -71,11 +81,18 @@ def _encode(obj: Any) -> Any:
     raise TypeError(f"cannot encode {type(obj).__name__} (send numpy arrays, numbers, strings, lists, maps)")
 
 
+def _dtype(obj: dict) -> np.dtype:
+    dtype = np.dtype(obj[b"dtype"])
+    if dtype.kind in ("V", "O", "c"):  # an object array read from raw bytes would be raw pointers
+        raise ValueError(f"arrays of dtype {dtype} are refused (no pickle, no objects)")
+    return dtype
+
+
 def _decode(obj: dict) -> Any:
     if b"__ndarray__" in obj:
-        return np.ndarray(buffer=obj[b"data"], dtype=np.dtype(obj[b"dtype"]), shape=tuple(obj[b"shape"]))
+        return np.ndarray(buffer=obj[b"data"], dtype=_dtype(obj), shape=tuple(obj[b"shape"]))
     if b"__npgeneric__" in obj:
-        return np.dtype(obj[b"dtype"]).type(obj[b"data"])
+        return _dtype(obj).type(obj[b"data"])
     return obj
 
 
