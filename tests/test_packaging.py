@@ -14,6 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.timeout(700)  # above its subprocesses' own timeouts (600 s)
 def test_every_folder_of_python_files_is_a_package():
     missing = sorted({str(p.parent.relative_to(ROOT)) for p in (ROOT / "eve_gym").rglob("*.py")
                       if "__pycache__" not in p.parts and not (p.parent / "__init__.py").is_file()})
@@ -57,6 +58,7 @@ def test_the_wheel_holds_every_subpackage_and_data_file(wheel):
     assert not any(n.startswith(("tests/", "scripts/", "benchmarks/")) for n in names)
 
 
+@pytest.mark.timeout(2500)  # above its subprocesses' own timeouts (300 + 600 + 300 + 1200 s)
 @pytest.mark.slow
 @pytest.mark.sim
 def test_eve_eval_smoke_runs_from_the_installed_wheel(wheel, tmp_path):

@@ -60,6 +60,7 @@ def test_a_server_that_echoes_the_key_in_an_error_does_not_leak_it(monkeypatch):
     assert KEY not in repr(client) and KEY not in json.dumps(vars(client), default=str)
 
 
+@pytest.mark.timeout(1900)  # above its subprocesses' own timeouts (1200 + 600 s)
 @pytest.mark.sim
 @pytest.mark.vlm
 @pytest.mark.slow

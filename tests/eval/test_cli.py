@@ -30,6 +30,7 @@ def _outcomes(out: Path) -> dict:
             for r in RunDirectory(out).read_records()}
 
 
+@pytest.mark.timeout(1000)  # above its subprocesses' own timeouts (900 s)
 def test_cli_smoke_subprocess_prints_table(tmp_path):
     out = tmp_path / "smoke"
     proc = subprocess.run([sys.executable, "-m", "eve_gym.cli.eval", "--preset", "smoke", "--episodes", "1",

@@ -35,6 +35,7 @@ def _measured(out: Path) -> dict:
             for t, arms in s["per_task"].items()}
 
 
+@pytest.mark.timeout(2500)  # above its subprocesses' own timeouts (900 + 600 + 900 s)
 def test_kill_9_then_resume_equals_an_uninterrupted_run(tmp_path):
     ref, run = tmp_path / "ref", tmp_path / "run"
     proc = _cli(ref)

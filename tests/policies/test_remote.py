@@ -265,6 +265,7 @@ def _comparable(rec: dict) -> dict:
     return {k: v for k, v in rec.items() if k not in ("latency", "wall_s")}
 
 
+@pytest.mark.timeout(1120)  # above its subprocesses' own timeouts (900 + 120 s)
 @pytest.mark.sim
 @pytest.mark.slow
 def test_eve_eval_against_a_server_that_restarts_mid_episode_equals_in_process(tmp_path):
