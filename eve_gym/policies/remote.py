@@ -359,8 +359,10 @@ class RemoteChunkPolicy:
         # for 20 s under load would otherwise drop a healthy connection ("keepalive ping timeout")
         headers = {"Authorization": f"Api-Key {self._token}"} if self._token else None
         try:
+            # NOTE: legacy=True: a connection that outlives this call (websockets 17.1 deprecates a bare
+            # connect() outside a with-block; closed by close())
             ws = connect(self.url, compression=None, max_size=None, open_timeout=self.connect_timeout_s,
-                         close_timeout=1.0, ping_interval=None, additional_headers=headers)
+                         close_timeout=1.0, ping_interval=None, additional_headers=headers, legacy=True)
         except InvalidStatus as e:
             code = e.response.status_code
             if code == 401:
