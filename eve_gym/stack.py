@@ -33,7 +33,7 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
                  threshold: float = 0.0, mode: str = "cumulative", triggers: Sequence[str] | None = None,
                  every: int = 4, gamma: float | str | None = None, action_dims: Sequence[int] | None = None,
                  weights: Mapping[str, float] | None = None, incorporation: str = "guided",
-                 guidance_scale: float = 1.0, guidance_steps: int | None = None, average_weight: float = 0.5,
+                 guidance_scale: float | None = None, guidance_steps: int | None = None, average_weight: float = 0.5,
                  track_events: bool = True, audit=None, seed: int = 0,
                  trigger_options: Mapping[str, object] | None = None, hold: int | None = None,
                  min_gap: int | None = None) -> gym.Env:
@@ -49,7 +49,8 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
     ``budget_score``, ``dispersion_threshold``, ``min_gap``); its random trigger is seeded from ``seed``;
     the "event" trigger asks before ``task.key_event`` holds. ``hold``: replans an answer keeps guiding,
     shifted (:class:`~eve_gym.wrappers.GuidedIncorporation`); ``min_gap``: replans the trigger stays
-    silent after it fired.
+    silent after it fired. ``guidance_scale`` None (the default): the policy's own, from its card or its family
+    (:func:`eve_gym.policies.cards.guidance_scale_of`: 2 for diffusion, 7.5 for flow matching).
 
     Defaults: with ``triggers=None`` the stack follows :data:`RECOMMENDED_SCHEDULE` (ask every other
     replan, hold each answer one replan; ``hold`` and ``min_gap`` default to 1). With ``triggers``
@@ -92,6 +93,10 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
                       event_fn=event_fn, action_offset=meta.action_offset, seed=seed, **options)
     if not verifiers:
         return env
+    if guidance_scale is None:
+        from eve_gym.policies.cards import guidance_scale_of
+
+        guidance_scale = guidance_scale_of(policy)[0]
     context_fn = make_context_fn(policy, task)
     env = VerifierEnsemble(env, verifiers, context_fn=context_fn, weights=weights, audit=audit)
     return GuidedIncorporation(env, policy, method=incorporation, guidance_scale=guidance_scale,

@@ -215,3 +215,16 @@ def test_make_steered_defaults_to_the_recommended_schedule(base_env, policy, ora
     with pytest.raises(ValueError, match="disagree"):
         make_steered(base_env, policy, verifiers=verifiers[:1], task=task, num_candidates=4, min_gap=1,
                      trigger_options={"min_gap": 2})
+
+
+def test_make_steered_steers_at_the_policys_own_scale_unless_given(base_env, policy, oracles):
+    """No `guidance_scale`: the policy's card's (2 for the diffusion checkpoint, 7.5 for the flow one, issue 37)."""
+    from eve_gym.policies.factory import load_policy
+
+    task, verifiers = oracles
+    flow = load_policy("PickCube-v1-flow").eval()
+    for p, want in ((policy, 2.0), (flow, 7.5)):
+        env = make_steered(base_env, p, verifiers=verifiers[:1], task=task, num_candidates=4)
+        assert env.get_wrapper_attr("guidance_scale") == want
+        env = make_steered(base_env, p, verifiers=verifiers[:1], task=task, num_candidates=4, guidance_scale=0.5)
+        assert env.get_wrapper_attr("guidance_scale") == 0.5

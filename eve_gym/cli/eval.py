@@ -72,6 +72,8 @@ class EvalArgs:
     num_candidates: int | None = None
     videos: int | None = None
     guidance_scale: float | None = None
+    """Guidance scale of every steered arm; default: each arm's own, else the policy's (its card's
+    ``guidance_scale``: 2 for the diffusion policies, 7.5 for the flow policies), recorded in manifest.json."""
     guidance_steps: int | None = None
     executor: Literal["local", "ray"] = "local"
     """Where episodes run: "local" (this process, or --workers processes) or "ray" (Ray actors)."""

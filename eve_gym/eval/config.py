@@ -41,7 +41,9 @@ class ArmConfig:
         weights: aggregation weight of each verifier kind, ``{"pivot": 0.3, "primitive": 0.7}``; a
             ``(pivot, primitive)`` pair is accepted and converted.
         incorporation: "guided", "average", "override" or "select".
-        guidance_scale, guidance_steps: guided incorporation (scale 0 = plain re-sampling control).
+        guidance_scale, guidance_steps: guided incorporation (scale 0 = plain re-sampling control); scale None
+            (the default) = the policy's own scale, its card's ``guidance_scale`` or its family's
+            (:func:`eve_gym.policies.cards.guidance_scale_of`: 2 for diffusion, 7.5 for flow matching).
         triggers: detectors composed with any-of: "stac", "progress", "fixed_rate", "always", "never",
             "random", "first_n", "budget", "dispersion", "event" (see eve_gym.wrappers.STACMonitor).
         mode: STAC threshold on the "cumulative" score or the "per_step" score.
@@ -55,7 +57,7 @@ class ArmConfig:
     verifiers: tuple[str, ...] = ()
     weights: Mapping[str, float] = field(default_factory=lambda: {"pivot": 0.3, "primitive": 0.7})
     incorporation: Literal["guided", "average", "override", "select"] = "guided"
-    guidance_scale: float = 2.0
+    guidance_scale: float | None = None
     guidance_steps: int | None = 6
     triggers: tuple[str, ...] = ("stac",)
     mode: Literal["cumulative", "per_step"] = "per_step"
@@ -103,7 +105,8 @@ class ArmConfig:
                              f"{self.verifiers}")
         if self.guidance_steps is not None and self.guidance_steps < 1:
             raise ValueError(f"arm {self.name!r}: `guidance_steps` must be >= 1 or None, got {self.guidance_steps}")
-        if not math.isfinite(self.guidance_scale) or self.guidance_scale < 0:
+        w = self.guidance_scale
+        if w is not None and (isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0):
             raise ValueError(f"arm {self.name!r}: `guidance_scale` must be finite and >= 0, got {self.guidance_scale}")
         if self.every < 1:
             raise ValueError(f"arm {self.name!r}: `every` must be >= 1, got {self.every}")

@@ -47,15 +47,18 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, execu
     if cfg.resume:
         run.repair()
     episodes = shard_episodes(cfg.episodes, cfg.shard_id, cfg.num_shards)
+    from eve_gym.eval.runner import resolve_guidance_scales
+
+    guidance = resolve_guidance_scales(cfg)  # the scale each steered arm runs at, per task (issue 37)
     if not (cfg.resume and Path(cfg.out, "manifest.json").is_file()):
         run.write_manifest(build_manifest(dataclasses.asdict(cfg), argv=argv or sys.argv,
-                                          seeds=[cfg.seed + i for i in episodes]))
+                                          seeds=[cfg.seed + i for i in episodes], extra={"guidance_scale": guidance}))
     else:  # a resumed (or extended) run: keep the original manifest and log this invocation beside it
         manifest = run.read_manifest()
         manifest.setdefault("resumed", []).append(
             {"argv": list(argv or sys.argv), "time": dt.datetime.now(dt.timezone.utc).isoformat(),
              "arms": [a.name for a in cfg.arms], "episodes": cfg.episodes, "tasks": list(cfg.tasks),
-             "config": dataclasses.asdict(cfg)})
+             "config": dataclasses.asdict(cfg), "guidance_scale": guidance})
         run.write_manifest(manifest)
     done = run.done_keys() if cfg.resume else set()
     jobs = []

@@ -190,6 +190,18 @@ def _check_dims(policy, name: str, tasks: list[str]) -> None:
                               f"{', '.join(bad)} for task {t!r}")
 
 
+def _check_guidance_scale(policy, name: str, cfg) -> None:
+    """An arm that takes the policy's guidance scale finds a valid one (a card's ``guidance_scale``)."""
+    if not any(a.verifiers and a.guidance_scale is None for a in cfg.arms):
+        return
+    from eve_gym.policies.cards import guidance_scale_of
+
+    try:
+        guidance_scale_of(policy)
+    except ValueError as e:
+        raise ConfigError(f"--policy {name!r}: {e}; fix the card or pass --guidance-scale") from None
+
+
 def check_policies(cfg) -> None:
     """Each policy the run needs loads, fits its tasks' sizes, and its calibration matches when used."""
     from eve_gym.policies.factory import load_policy
@@ -205,6 +217,7 @@ def check_policies(cfg) -> None:
             if uses_calibrated_threshold(cfg):
                 _check_calibration(policy, name, cfg)
             _check_trigger_options(policy, name, cfg)
+            _check_guidance_scale(policy, name, cfg)
         finally:
             close = getattr(policy, "close", None)
             if callable(close):

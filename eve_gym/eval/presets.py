@@ -18,11 +18,12 @@ PRIMITIVE = ArmConfig("primitive", verifiers=("primitive",), weights=(0.0, 1.0))
 ENSEMBLE = ArmConfig("ensemble", verifiers=("pivot", "primitive"), triggers=("always",), min_gap=1, hold=1)
 #: the EVE paper's Algorithm 1 as measured here, every field pinned so that it stays the same arm when
 #: the defaults (or the ``ensemble`` arm) change: the oracle ensemble (pivot 0.3, primitive 0.7), guided
-#: incorporation (scale 2, last 6 steps), asked when this replan's STAC score >= the calibrated per-step
-#: threshold (the 0.95 quantile of successful nominal episodes' maximum per-replan score). The template of
-#: the STAC-triggered and trigger ablations below (each replaces what it varies and its name).
+#: incorporation (the policy's own scale, from its card: 2 for the diffusion policies, as every diffusion result
+#: was measured, 7.5 for the flow policies, issue 37; last 6 steps), asked when this replan's STAC score >= the
+#: calibrated per-step threshold (the 0.95 quantile of successful nominal episodes' maximum per-replan score).
+#: The template of the STAC-triggered and trigger ablations below (each replaces what it varies and its name).
 ALG1 = ArmConfig("alg1", verifiers=("pivot", "primitive"), weights=(0.3, 0.7), incorporation="guided",
-                 guidance_scale=2.0, guidance_steps=6, triggers=("stac",), mode="per_step", every=2, num_paths=5,
+                 guidance_scale=None, guidance_steps=6, triggers=("stac",), mode="per_step", every=2, num_paths=5,
                  oracle_error_rate=0.0, threshold_scale=1.0)
 
 #: the when-to-ask frontier (issue 13): blind schedules at several budgets and the informed triggers
@@ -118,6 +119,23 @@ ARMS["event_pivot"] = dataclasses.replace(PIVOT, name="event_pivot", triggers=("
 for _p in RANDOM_P:
     ARMS[f"random{_p:g}_pivot_hold"] = dataclasses.replace(PIVOT, name=f"random{_p:g}_pivot_hold",
                                                            triggers=("random",), random_p=_p, hold=1)
+
+# The regular schedule at lower rates (issue 37): ask every k-th replan (min_gap k - 1), the answer held over the
+# k - 1 replans between (hold k - 1): `every{k}_hold` (both verifiers) and `every{k}_pivot_hold` (Pivot), each
+# beside its random-timing twin `random_every{k}_...`: Bernoulli(1/k) asks, the same hold, no gap (as many calls
+# on average). k = 2 are the arms already measured under their own names: `ensemble`, `always_pivot_hold`,
+# `random0.5_hold` and `random0.5_pivot_hold`.
+# NOTE: a held answer is shifted by the rows executed since (ops.incorporation.shift_reference); with the shipped
+# chunks (H = 16, 8 rows executed per replan) it has rows left for one replan only, so for k >= 3 the replans
+# after the first between run the policy's own chunk: the hold cannot cover more than H / n_action_steps - 1.
+EVERY_K = (2, 3, 4)
+for _k in EVERY_K[1:]:
+    _kw = {"triggers": ("always",), "min_gap": _k - 1, "hold": _k - 1}
+    ARMS[f"every{_k}_hold"] = dataclasses.replace(ENSEMBLE, name=f"every{_k}_hold", **_kw)
+    ARMS[f"every{_k}_pivot_hold"] = dataclasses.replace(PIVOT, name=f"every{_k}_pivot_hold", **_kw)
+    _rnd = {"triggers": ("random",), "random_p": 1 / _k, "min_gap": 0, "hold": _k - 1}
+    ARMS[f"random_every{_k}_hold"] = dataclasses.replace(ENSEMBLE, name=f"random_every{_k}_hold", **_rnd)
+    ARMS[f"random_every{_k}_pivot_hold"] = dataclasses.replace(PIVOT, name=f"random_every{_k}_pivot_hold", **_rnd)
 
 SHIFTED = ("PickCube-v1@qpos0.1", "PushCube-v1@qpos0.1")
 

@@ -15,7 +15,7 @@ import torch
 from eve_gym.eval.config import ArmConfig, EvalConfig
 from eve_gym.eval.records import make_record
 
-__all__ = ["ArmRuntime", "run_episode", "load_threshold"]
+__all__ = ["ArmRuntime", "arm_guidance_scale", "resolve_guidance_scales", "run_episode", "load_threshold"]
 
 logger = logging.getLogger(__name__)
 
@@ -41,6 +41,50 @@ def load_threshold(policy, mode: str, override: float | None, num_candidates: in
     logger.warning("no calibration.json for this policy: using the default %s threshold %s",
                    mode, DEFAULT_THRESHOLDS[mode])
     return DEFAULT_THRESHOLDS[mode], "default (uncalibrated)"
+
+
+def arm_guidance_scale(arm: ArmConfig, policy) -> tuple[float, str]:
+    """The guidance scale ``arm`` steers ``policy`` at, and where it came from: the arm's own (a preset's
+    ablation or ``--guidance-scale``), else the policy's (:func:`eve_gym.policies.cards.guidance_scale_of`)."""
+    if arm.guidance_scale is not None:
+        return float(arm.guidance_scale), "arm"
+    from eve_gym.policies.cards import guidance_scale_of
+
+    return guidance_scale_of(policy)
+
+
+def resolve_guidance_scales(cfg: EvalConfig) -> dict[str, dict[str, dict[str, Any]]]:
+    """``{task: {arm: {"scale", "source"}}}`` for every steered arm of ``cfg``: what its manifest records.
+
+    Loads each policy an arm without its own scale needs, once (a server: one connection, closed after); a
+    policy that does not load is recorded as ``{"scale": None, "source": "unresolved: <error>"}`` (its episodes
+    record the error itself).
+    """
+    from eve_gym.policies.factory import default_checkpoint, load_policy
+    from eve_gym.tasks.adapters import get_task
+
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    policies: dict[str, Any] = {}
+    try:
+        for task in cfg.tasks:
+            rows = out.setdefault(task, {})
+            for arm in (a for a in cfg.arms if a.verifiers):
+                try:
+                    policy = None
+                    if arm.guidance_scale is None:
+                        name = cfg.policy or default_checkpoint(get_task(task)[0].env_id)
+                        policy = policies[name] if name in policies else policies.setdefault(name, load_policy(name))
+                    scale, source = arm_guidance_scale(arm, policy)
+                    rows[arm.name] = {"scale": scale, "source": source}
+                except Exception as e:  # noqa: BLE001 - provenance only: the episodes report what broke
+                    msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+                    rows[arm.name] = {"scale": None, "source": f"unresolved: {msg}"}
+    finally:
+        for p in policies.values():
+            close = getattr(p, "close", None)
+            if callable(close):
+                close()
+    return out
 
 
 def _verifiers(arm: ArmConfig, cfg: EvalConfig, task, seed: int, env=None, policy=None):
@@ -105,6 +149,7 @@ class ArmRuntime:
                                        **({"max_episode_steps": horizon} if horizon else {}))
         self.threshold, self.threshold_source = load_threshold(self.policy, arm.mode, cfg.stac_threshold,
                                                                cfg.num_candidates)
+        self.guidance_scale, self.guidance_source = arm_guidance_scale(arm, self.policy)
         vs, weights = _verifiers(arm, cfg, self.task, cfg.seed, env=env, policy=self.policy)
         audit = None
         if vs and cfg.audit and out_dir:
@@ -115,7 +160,7 @@ class ArmRuntime:
                                 threshold=self.threshold * arm.threshold_scale, mode=arm.mode, triggers=arm.triggers,
                                 every=arm.every, weights=weights, incorporation=arm.incorporation,
                                 trigger_options=arm_trigger_options(arm, self.policy, cfg.num_candidates),
-                                guidance_scale=arm.guidance_scale, guidance_steps=arm.guidance_steps,
+                                guidance_scale=self.guidance_scale, guidance_steps=arm.guidance_steps,
                                 hold=arm.hold, audit=audit, seed=cfg.seed)
         self.arm, self.task_name, self.cfg, self.audit = arm, task_name, cfg, audit
 
@@ -170,6 +215,7 @@ def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = Non
             stac_max=_f(st["max_score"]), stac_cum=_f(st["cumulative"]), latency=lat,
             wall_s=time.perf_counter() - t0,
             extra={"cumulative_force": _f(ep["cumulative_force"]), "threshold": rt.threshold,
+                   **({"guidance_scale": rt.guidance_scale} if rt.arm.verifiers else {}),
                    **({"held": int(inc["num_held"][0])} if inc is not None and rt.arm.hold else {}),
                    **({"interventions": log} if (log := intervention_log(rt.env)) else {})})
     except Exception as e:  # noqa: BLE001 - an env or verifier failure must not end the evaluation

@@ -7,7 +7,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-__all__ = ["PolicyConfig", "load_config"]
+__all__ = ["DEFAULT_GUIDANCE_SCALE", "GUIDANCE_SCALE_BY_FAMILY", "PolicyConfig", "load_config"]
+
+#: The guidance scale each policy family is steered at when neither the user nor the checkpoint's card names
+#: one (``eve_gym.policies.cards.guidance_scale_of``). Flow guidance moves the sample about a third as far as
+#: DDIM guidance at equal scale (docs/diagnosis.md), so the flow family's scale is the one its committed
+#: results were measured at (7.5), and the diffusion family's the DDIM default every diffusion result used (2).
+#: Shipped cards carry the same number as ``"guidance_scale"``; a card's value wins over its family's.
+GUIDANCE_SCALE_BY_FAMILY: dict[str, float] = {"diffusion": 2.0, "flow_matching": 7.5}
+
+#: The scale of a policy with no card value and no known family (an SB3 agent, a scripted expert, a fake).
+DEFAULT_GUIDANCE_SCALE = 2.0
 
 
 @dataclass

@@ -495,9 +495,13 @@ def card_readme(card: dict) -> str:
 
 def card_training_facts(cfg: TrainConfig, num_demos: int, state: dict, policy, command: str) -> dict:
     """The training part of a checkpoint's ``card.json`` (eve-train's final card, and scripts/recard.py's for a run
-    that stopped before it): the settings, the command, the demos, the history and wall time, the size."""
+    that stopped before it): the settings, the command, the demos, the history and wall time, the size, and the
+    guidance scale the policy is steered at by default (its family's, ``GUIDANCE_SCALE_BY_FAMILY``)."""
+    from eve_gym.policies.configuration import GUIDANCE_SCALE_BY_FAMILY
+
     return {"env_id": cfg.env_id, "control_mode": cfg.control_mode, "policy_type": cfg.policy_type,
-            "command": command, "train_config": dataclasses.asdict(cfg), "seed": cfg.seed, "num_demos": num_demos,
+            "guidance_scale": GUIDANCE_SCALE_BY_FAMILY[cfg.policy_type], "command": command,
+            "train_config": dataclasses.asdict(cfg), "seed": cfg.seed, "num_demos": num_demos,
             "iterations": cfg.iterations, "best_iteration": state.get("best_iteration"),
             "wall_time_s": round(state["wall_s"], 1), "history": state["history"],
             "num_params": sum(p.numel() for p in _trainable(policy)), "torch_threads": cfg.num_threads}

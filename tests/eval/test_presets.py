@@ -63,7 +63,7 @@ def test_frontier_preset_has_the_controls_and_the_budget_sweeps():
 def test_alg1_is_the_papers_per_step_calibrated_ensemble_with_every_field_pinned():
     a = ARMS["alg1"]
     assert (a.verifiers, a.weights, a.incorporation, a.guidance_scale, a.guidance_steps) == (
-        ("pivot", "primitive"), {"pivot": 0.3, "primitive": 0.7}, "guided", 2.0, 6)
+        ("pivot", "primitive"), {"pivot": 0.3, "primitive": 0.7}, "guided", None, 6)  # None: the card's (issue 37)
     assert (a.triggers, a.mode, a.threshold_scale, a.num_paths, a.oracle_error_rate) == (
         ("stac",), "per_step", 1.0, 5, 0.0)
 
@@ -145,3 +145,24 @@ def test_always_pivot_select_is_always_pivot_with_the_choice_executed_as_sampled
     assert a.incorporation == "select" and b.incorporation == "guided"
     assert {k: v for k, v in vars(a).items() if k not in ("name", "incorporation")} == {
         k: v for k, v in vars(b).items() if k not in ("name", "incorporation")}
+
+
+def test_lower_rate_schedules_and_their_random_twins():
+    """every{k}_hold asks every k-th replan and holds the answer over the k - 1 between; its twin asks with
+    probability 1/k and the same hold; nothing else differs from the k = 2 arms (`ensemble`, `always_pivot_hold`
+    and their random controls)."""
+    from eve_gym.eval.presets import EVERY_K
+
+    assert EVERY_K == (2, 3, 4)
+    pairs = {"": ("ensemble", "random0.5_hold"), "_pivot": ("always_pivot_hold", "random0.5_pivot_hold")}
+    for who, (regular2, random2) in pairs.items():
+        for k in (3, 4):
+            regular, twin = ARMS[f"every{k}{who}_hold"], ARMS[f"random_every{k}{who}_hold"]
+            assert (regular.triggers, regular.min_gap, regular.hold) == (("always",), k - 1, k - 1)
+            assert (twin.triggers, twin.random_p, twin.min_gap, twin.hold) == (("random",), 1 / k, 0, k - 1)
+            same = {"triggers", "min_gap", "hold", "random_p", "name"}
+            assert {f: v for f, v in vars(regular).items() if f not in same} == {
+                f: v for f, v in vars(ARMS[regular2]).items() if f not in same}, regular.name
+            assert {f: v for f, v in vars(twin).items() if f not in same} == {
+                f: v for f, v in vars(ARMS[random2]).items() if f not in same}, twin.name
+        assert (ARMS[regular2].min_gap, ARMS[regular2].hold, ARMS[random2].random_p) == (1, 1, 0.5)  # k = 2

@@ -378,3 +378,22 @@ def test_guided_incorporation_without_hold_a_silent_replan_executes_the_agent_ch
 def test_guided_incorporation_rejects_a_negative_hold():
     with pytest.raises(ValueError, match="`hold` must be an int >= 0, got -1"):
         make_held(hold=-1, min_gap=0)
+
+
+@pytest.mark.parametrize("k", [2, 3, 4])
+def test_guided_incorporation_every_kth_replan_schedule_with_its_hold(k):
+    """The lower-rate regular schedules (eval.presets every{k}_hold: min_gap = hold = k - 1): one call every k-th
+    replan; the held answer guides the replan after it only, since a chunk of H = 4 rows, 2 executed per replan,
+    has rows left for one shift (then the policy's own chunk runs until the next answer)."""
+    env, rec = make_held(hold=k - 1, min_gap=k - 1)
+    _, info = env.reset(seed=0)
+    agent = 0.5 * torch.ones(1, H, A)
+    calls, applied = [], []
+    for _ in range(2 * k):
+        _, _, _, _, info = env.step(agent)
+        calls.append(int(info["eve"]["verifiers"]["num_calls"][0]))
+        applied.append(bool(inc(info)["applied"][0]))
+    # asked at replans 0, k, 2k (the call for replan i + 1 is made at the end of step i); the chunk executed at
+    # replan i was steered when it was asked (i % k == 0) or holds the answer of the replan before (i % k == 1)
+    assert calls == [1 + (i + 1) // k for i in range(2 * k)]
+    assert applied == [i % k in (0, 1) for i in range(2 * k)]
