@@ -102,3 +102,27 @@ def test_remote_policy_takes_the_scale_from_the_servers_card():
             remote.close()
     finally:
         server.close()
+
+
+def test_preflight_stops_on_a_broken_card_scale_before_any_episode(tmp_path):
+    import json
+    import shutil
+
+    from eve_gym.eval.preflight import ConfigError, preflight
+    from eve_gym.policies.factory import CHECKPOINT_DIR
+
+    folder = tmp_path / "flow"
+    shutil.copytree(CHECKPOINT_DIR / "PickCube-v1-flow", folder)
+    card = json.loads((folder / "card.json").read_text())
+    (folder / "card.json").write_text(json.dumps({**card, "guidance_scale": -1}))
+    cfg = EvalConfig(
+        tasks=("PickCube-v1@qpos0.1",),
+        arms=(ARMS["base"], ARMS["ensemble"]),
+        policy=str(folder),
+        out=str(tmp_path / "run"),
+    )
+    with pytest.raises(ConfigError, match="`guidance_scale` must be a finite number >= 0, got -1; fix the card"):
+        preflight(cfg, check_network=False)
+    fixed = dataclasses.replace(cfg, arms=(ARMS["base"], dataclasses.replace(ARMS["ensemble"], guidance_scale=7.5)))
+    preflight(fixed, check_network=False)  # an explicit scale does not read the card
+    assert not (tmp_path / "run" / "episodes.jsonl").exists()
