@@ -21,6 +21,7 @@ __all__ = [
     "conformal_threshold",
     "detection_metrics",
     "detection_time",
+    "fiper_thresholds",
 ]
 
 
@@ -91,6 +92,55 @@ def conformal_threshold(
     n = scores.size
     k = int(np.ceil((n + 1) * (1.0 - alpha) - 1e-9))
     return float("inf") if k > n else float(np.sort(scores)[k - 1])
+
+
+def fiper_thresholds(
+    ace_episodes: Sequence[Sequence[float]],
+    rnd_episodes: Sequence[Sequence[float]],
+    *,
+    window: int,
+    alpha: float = 0.05,
+) -> dict[str, float]:
+    """FIPER's two thresholds from successful nominal calibration episodes (Römer et al. 2025, from the paper).
+
+    Each episode's per-replan scores (action-chunk entropy, RND novelty: :mod:`eve_gym.ops.fiper`) are averaged
+    over the same sliding window the alarm uses (:func:`eve_gym.ops.fiper.windowed_mean`); an episode's statistic
+    is the largest windowed score it reaches, and each threshold is the split-conformal one over those
+    statistics (:func:`conformal_threshold`), so that a new successful episode crosses it with probability at most
+    ``alpha`` for each score (the alarm needs both).
+
+    Args:
+        ace_episodes, rnd_episodes: one sequence of per-replan scores per successful episode, in the same order.
+        window: replans per window (the alarm's).
+        alpha: allowed false-alarm rate on successes, per score.
+
+    Returns:
+        ``{"ace": threshold, "rnd": threshold, "window": window, "alpha": alpha, "episodes": n}``.
+
+    Example:
+        >>> ace = [[1.0, 2.0, 3.0], [0.5, 0.5], [2.0, 2.0, 1.0], [1.0], [4.0, 0.0]]
+        >>> # windowed maxima 2.5, 0.5, 2.0, 1.0, 4.0 (a window not yet full averages what it has, as the alarm
+        >>> # does); ceil(6 * 0.6) = the 4th smallest
+        >>> fiper_thresholds(ace, ace, window=2, alpha=0.4)["ace"]
+        2.5
+    """
+    from eve_gym.ops.fiper import windowed_mean
+
+    if len(ace_episodes) != len(rnd_episodes) or not ace_episodes:
+        raise ValueError(f"`ace_episodes` and `rnd_episodes` must be one non-empty list per episode, got "
+                         f"{len(ace_episodes)} and {len(rnd_episodes)}")
+
+    def episode_max(scores: Sequence[float]) -> float:
+        h = torch.as_tensor([float(v) for v in scores], dtype=torch.float32)
+        if h.numel() == 0:
+            raise ValueError("every calibration episode needs at least one scored replan")
+        # the windowed mean at every replan t: over scores [max(0, t - window + 1), t]
+        means = [windowed_mean(h[None, : t + 1], window)[0] for t in range(h.numel())]
+        return float(torch.stack(means).nan_to_num(float("-inf")).max())
+
+    out = {name: conformal_threshold([episode_max(e) for e in eps], alpha)
+           for name, eps in (("ace", ace_episodes), ("rnd", rnd_episodes))}
+    return {**out, "window": int(window), "alpha": float(alpha), "episodes": len(ace_episodes)}
 
 
 def alarm_rate_threshold(

@@ -114,3 +114,34 @@ def test_alarm_rate_threshold_alarms_at_the_target_rate():
         alarm_rate_threshold([NAN], 0.1)
     with pytest.raises(ValueError, match="`rate` must be in"):
         alarm_rate_threshold([0.1], 1.5)
+
+
+def test_fiper_thresholds_bound_the_false_alarm_rate_on_held_out_successes():
+    """Per score, the conformal threshold over successful episodes' windowed maxima: on held-out episodes from the
+    same distribution each score crosses it at a rate <= alpha (plus sampling error), and the alarm, which needs
+    both, no more often."""
+    from eve_gym.eval.trigger_calibration import fiper_thresholds
+    from eve_gym.ops.fiper import fiper_alarm
+
+    g = np.random.default_rng(0)
+
+    def episodes(n):
+        return [list(g.gamma(2.0, 1.0, size=g.integers(5, 20))) for _ in range(n)]
+
+    ace, rnd = episodes(200), episodes(200)
+    thr = fiper_thresholds(ace, rnd, window=3, alpha=0.1)
+    assert thr["window"] == 3 and thr["alpha"] == 0.1 and thr["episodes"] == 200
+    assert 0 < thr["ace"] < math.inf and 0 < thr["rnd"] < math.inf
+    held_a, held_r = episodes(1000), episodes(1000)
+    alarms = []  # an episode false-alarms if the alarm fires at any of its replans
+    for a, r in zip(held_a, held_r):
+        n = min(len(a), len(r))
+        ever = any(
+            bool(fiper_alarm(torch.tensor([a[: t + 1]]), torch.tensor([r[: t + 1]]), thr["ace"], thr["rnd"], 3)[0])
+            for t in range(n)
+        )
+        alarms.append(ever)
+    assert np.mean(alarms) <= 0.1 + 0.03
+    with pytest.raises(ValueError, match="one non-empty list per episode"):
+        fiper_thresholds([[1.0]], [], window=2)
+    assert fiper_thresholds([[1.0]] * 3, [[1.0]] * 3, window=2, alpha=0.05)["ace"] == math.inf  # too few episodes
