@@ -13,8 +13,11 @@ Examples::
 Bad input (unknown task, shift or arm, counts < 1, a policy that does not load, a calibration made
 for another K or policy, an unreachable VLM server, an --out that already holds results) stops
 with one line and exit status 2 before any env is built. The VLM API key is read from the
-environment variable EVE_VLM_API_KEY only. Exit status 1: every episode of some arm errored, or
-the run stopped after --max-consecutive-errors failed episodes in a row.
+environment variable EVE_VLM_API_KEY only. One process writes a folder at a time: an --out (or
+merge --out) that another live process writes is refused with its pid, exit 2; a killed run's lock
+is taken over. Exit status 1: every episode of some arm errored, the run stopped after
+--max-consecutive-errors failed episodes in a row, or the disk filled up (what was written stays
+whole; --resume after freeing space completes the run).
 """
 from __future__ import annotations
 
@@ -24,6 +27,7 @@ import datetime as dt
 import logging
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 from eve_gym.eval.evaluate import RunAborted, run_eval
@@ -81,6 +85,11 @@ class EvalArgs:
     """Stop after this many failed episodes in a row (default 10)."""
     max_episode_steps: int | None = None
     """Episode horizon in env steps (default: the task's own, ``TaskAdapter.horizon``)."""
+    episode_timeout_s: float | None = None
+    """Wall-clock limit of one episode in seconds: a worker still in it is killed and replaced, and the episode
+    is recorded as an error (episodes then run in worker processes, even with --workers 1). Default: none."""
+    accept_modified_weights: bool = False
+    """Load a checkpoint whose weights do not match the SHA-256 in its card.json (local experiments only)."""
 
 
 _COUNTS = {"episodes": 1, "workers": 1, "num_candidates": 2, "videos": 0, "seed": 0, "num_shards": 1,
@@ -129,8 +138,10 @@ def _resolve(args: EvalArgs):
             raise ConfigError(f"--sampling: {e}") from None
     over = {k: getattr(args, k) for k in ("tasks", "episodes", "seed", "out", "workers", "policy", "sampling",
                                           "stac_threshold", "num_candidates", "videos", "max_consecutive_errors",
-                                          "max_episode_steps")
+                                          "max_episode_steps", "episode_timeout_s")
             if getattr(args, k) is not None}
+    if args.accept_modified_weights:
+        over["accept_modified_weights"] = True
     if args.arms is not None:
         unknown = [a for a in args.arms if a not in ARMS]
         if unknown:
@@ -169,7 +180,12 @@ def _merge(argv: list[str]) -> None:
     p.add_argument("inputs", nargs="+")
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
-    stats = merge_runs(a.inputs, a.out)
+    from eve_gym.eval.records import RunLocked
+
+    try:
+        stats = merge_runs(a.inputs, a.out)
+    except RunLocked as e:
+        _fail(f"--out: {e}", 2)
     print(f"merged {stats}")
     print(format_table(write_report(a.out)))
     from eve_gym.eval.html_report import try_write_html_report
@@ -200,15 +216,27 @@ def main(argv: list[str] | None = None) -> None:
         report_main(argv[1:])
         return
     args = tyro.cli(EvalArgs, args=argv, description=__doc__)
+    from eve_gym.eval.records import DiskFull, RunLock, RunLocked
+
+    lock = None
     try:
         cfg = resolve(args)
+        if cfg.out is not None and Path(cfg.out).is_dir():  # held before preflight's checks and --overwrite
+            lock = RunLock(cfg.out).acquire()
         preflight(cfg)
     except ConfigError as e:
         _fail(str(e), 2)
+    except RunLocked as e:
+        _fail(f"--out: {e}", 2)
     try:
         summary = run_eval(cfg, argv=["eve-eval", *argv], executor=args.executor, ray_address=args.ray_address)
-    except RunAborted as e:
+    except RunLocked as e:  # the folder appeared (another run made it) after the check above
+        _fail(f"--out: {e}", 2)
+    except (RunAborted, DiskFull) as e:
         _fail(str(e), 1)
+    finally:
+        if lock is not None:
+            lock.release()
     bad = summary_errors(summary)
     if bad:
         _fail("; ".join(bad) + " (see error in episodes.jsonl)", 1)

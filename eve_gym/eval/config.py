@@ -192,6 +192,11 @@ class EvalConfig:
     """Replace the results already in ``out`` (without it, or ``resume``, such a folder is refused)."""
     max_consecutive_errors: int = 10
     """Stop the run after this many episodes in a row ended with an error (a broken env, not bad luck)."""
+    episode_timeout_s: float | None = None
+    """Wall-clock limit of one episode, in seconds: a worker still in it is killed and replaced, the episode
+    recorded as an error. Set, episodes run in worker processes even with ``workers=1``. None: no limit."""
+    accept_modified_weights: bool = False
+    """Load a checkpoint whose weights no longer match the SHA-256 in its card (local experiments only)."""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -215,6 +220,9 @@ class EvalConfig:
             raise ValueError(f"`torch_threads` must be >= 1, got {self.torch_threads}")
         if self.max_consecutive_errors < 1:
             raise ValueError(f"`max_consecutive_errors` must be >= 1, got {self.max_consecutive_errors}")
+        if self.episode_timeout_s is not None and not (math.isfinite(self.episode_timeout_s)
+                                                        and self.episode_timeout_s > 0):
+            raise ValueError(f"`episode_timeout_s` must be finite seconds > 0, got {self.episode_timeout_s}")
         if self.stac_threshold is not None and not (math.isfinite(self.stac_threshold) and self.stac_threshold >= 0):
             raise ValueError(f"`stac_threshold` must be finite and >= 0, got {self.stac_threshold}")
         if self.resume and self.overwrite:

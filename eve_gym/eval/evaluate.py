@@ -10,8 +10,8 @@ import collections
 import dataclasses
 import datetime as dt
 import logging
-import multiprocessing as mp
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from eve_gym.eval.worker import _init_worker, _job, close_runtimes
@@ -26,24 +26,51 @@ class RunAborted(RuntimeError):
 
 
 def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, executor: str = "local",
-             ray_address: str | None = None) -> dict:
+             ray_address: str | None = None, episode_fn: Callable | None = None) -> dict:
     """Runs (or resumes) ``cfg``; writes manifest first, one record per finished episode, the report.
 
     ``executor="ray"`` runs the episodes on Ray actors (:mod:`eve_gym.eval.ray_executor`) at
-    ``ray_address`` (None: a local Ray instance); this process still writes every record.
+    ``ray_address`` (None: a local Ray instance); this process still writes every record. With
+    ``cfg.workers > 1`` or ``cfg.episode_timeout_s`` set, episodes run in an
+    :class:`~eve_gym.eval.pool.EpisodePool`: a worker that dies in an episode (a native crash, a
+    kill) or overruns the limit costs that episode (an error record), not the run.
+
+    The run folder is locked (:class:`~eve_gym.eval.records.RunLock`) while it is written.
+    ``episode_fn`` replaces the worker's job function (``eve_gym.eval.worker._job``; importable by
+    name, it is sent to the workers): tests inject crashes and hangs with it.
 
     Raises:
         RunAborted: after ``cfg.max_consecutive_errors`` failed episodes in a row (the records so far
             and their report are written first, so ``--resume`` continues).
+        RunLocked: another live process writes ``cfg.out``; nothing was written.
+        DiskFull: the filesystem of ``cfg.out`` filled up; the records written are whole, and
+            ``--resume`` after freeing space runs the rest.
     """
     if executor not in ("local", "ray"):
         raise ValueError(f"`executor` must be 'local' or 'ray', got {executor!r}")
-    from tqdm import tqdm
-
-    from eve_gym.eval.records import RunDirectory, build_manifest, shard_episodes
-    from eve_gym.eval.report import format_table, write_report
+    from eve_gym.eval.records import RunDirectory, RunLock
 
     run = RunDirectory(cfg.out)
+    with RunLock(cfg.out):
+        return _run_locked(cfg, run, argv=argv, progress=progress, executor=executor, ray_address=ray_address,
+                           episode_fn=episode_fn or _job)
+
+
+def _lost_record(cfg, job, reason: str) -> dict:
+    """The error record of a job whose worker died or overran ``--episode-timeout-s``."""
+    from eve_gym.eval.records import make_record
+
+    task, arm_idx, episode_id, _ = job
+    return make_record(arm=cfg.arms[arm_idx].name, task=task, episode_id=episode_id, seed=cfg.seed + episode_id,
+                       error=reason)
+
+
+def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, episode_fn: Callable) -> dict:
+    from tqdm import tqdm
+
+    from eve_gym.eval.records import DiskFull, build_manifest, shard_episodes
+    from eve_gym.eval.report import format_table, write_report
+
     if cfg.resume:
         run.repair()
     episodes = shard_episodes(cfg.episodes, cfg.shard_id, cfg.num_shards)
@@ -90,21 +117,31 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, execu
         if executor == "ray":
             from eve_gym.eval.ray_executor import run_on_ray
 
-            run_on_ray(cfg, jobs, record, address=ray_address)
-        elif cfg.workers > 1 and len(jobs) > 1:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg, cfg.torch_threads)) as pool:
-                for rec in pool.imap_unordered(_job, jobs):
+            run_on_ray(cfg, jobs, record, address=ray_address, job_fn=episode_fn)
+        elif jobs and ((cfg.workers > 1 and len(jobs) > 1) or cfg.episode_timeout_s is not None):
+            from eve_gym.eval.pool import EpisodePool
+
+            with EpisodePool(min(cfg.workers, len(jobs)), target=episode_fn,
+                             on_lost=lambda job, why: _lost_record(cfg, job, why), initializer=_init_worker,
+                             initargs=(cfg, cfg.torch_threads), finalizer=close_runtimes,
+                             timeout_s=cfg.episode_timeout_s) as pool:
+                for rec in pool.run(jobs):
                     record(rec)
         else:
             _init_worker(cfg, cfg.torch_threads)
             for job in jobs:
-                record(_job(job))
-    except RunAborted as e:
+                record(episode_fn(job))
+    except (RunAborted, DiskFull) as e:
         aborted = e
     finally:
         close_runtimes()
         bar.close()
+    if isinstance(aborted, DiskFull):
+        try:  # the report too needs space; the records are what must stay whole
+            write_report(cfg.out)
+        except (DiskFull, OSError) as e:
+            logger.warning("could not write the report on the full disk: %s", e)
+        raise aborted
     summary = write_report(cfg.out)
     from eve_gym.eval.html_report import try_write_html_report
 

@@ -7,8 +7,10 @@ the command exits with status 2 before an env, a worker or a file exists. Checke
 1. tasks and shifts (``--tasks``): known env ids, shift tokens that parse and apply to the task;
 2. the output folder (``--out``): one that already holds results is refused unless
    ``--resume`` or ``--overwrite`` (which removes those results, once every check has passed);
-3. the policy (``--policy``, or each task's shipped default) loads, and its calibration file
-   (when an arm uses the calibrated STAC threshold) was made for this policy, its task and this K;
+3. the policy (``--policy``, or each task's shipped default) loads (its weights match the SHA-256 in
+   its card), observes what the task gives (a pixel policy needs a ``...Pixels-v1`` task), and its
+   calibration file (when an arm uses the calibrated STAC threshold) was made for this policy, its
+   task and this K;
 4. a VLM arm's endpoints (``--vlm-base-url``) answer ``GET /v1/models`` and serve ``--vlm-model``.
 
 Counts, weights and sizes are checked by the config dataclasses themselves (``__post_init__``).
@@ -190,18 +192,43 @@ def _check_dims(policy, name: str, tasks: list[str]) -> None:
                               f"{', '.join(bad)} for task {t!r}")
 
 
+def _check_observation(policy, name: str, tasks: list[str]) -> None:
+    """A pixel policy (``vision.json``) runs only on a task observed as flat pixels (a ``...Pixels-v1`` id).
+
+    Its card names the task it was trained on (``PutCubeOnPlate-v1``); the same task seen through the
+    policy camera is the ``Pixels`` id, which the message names.
+    """
+    from eve_gym.policies.vision import PixelLayout
+    from eve_gym.tasks.simpler import PIXEL_IDS, SIMPLER_IDS, pixel_id
+
+    layout = getattr(policy, "layout", None)
+    if not isinstance(layout, PixelLayout):
+        return
+    for t in tasks:
+        env_id, at, shift = t.partition("@")
+        if env_id in PIXEL_IDS:
+            continue
+        h, w, _ = layout.image_shape
+        hint = (f"evaluate it on {pixel_id(env_id) + at + shift!r}, the same task observed through its camera"
+                if env_id in SIMPLER_IDS else f"it runs on {list(PIXEL_IDS)}")
+        raise ConfigError(f"--policy {name!r} observes flat pixels ({layout.proprio_dim} proprioception + a "
+                          f"{h}x{w} image from {layout.camera!r}, {layout.dim} entries), which task {t!r} does not "
+                          f"give; {hint}")
+
+
 def check_policies(cfg) -> None:
     """Each policy the run needs loads, fits its tasks' sizes, and its calibration matches when used."""
     from eve_gym.policies.factory import load_policy
 
     for name, tasks in _policy_names(cfg).items():
         try:
-            policy = load_policy(name)
+            policy = load_policy(name, accept_modified_weights=getattr(cfg, "accept_modified_weights", False))
         except Exception as e:  # noqa: BLE001 - any load failure is a bad --policy
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise ConfigError(f"--policy {name!r} cannot be loaded (for {', '.join(tasks)}): {msg}") from None
         try:
             _check_dims(policy, name, tasks)
+            _check_observation(policy, name, tasks)
             if uses_calibrated_threshold(cfg):
                 _check_calibration(policy, name, cfg)
             _check_trigger_options(policy, name, cfg)

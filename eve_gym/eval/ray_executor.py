@@ -34,6 +34,7 @@ Change logs:
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -58,10 +59,11 @@ class EpisodeActor:
         'EpisodeActor'
     """
 
-    def __init__(self, cfg, threads: int) -> None:
+    def __init__(self, cfg, threads: int, job_fn=None) -> None:
         from eve_gym.eval import worker
 
         worker._init_worker(cfg, threads)
+        self.job_fn = job_fn or worker._job
 
     def pid(self) -> int:
         import os
@@ -70,9 +72,7 @@ class EpisodeActor:
 
     def run(self, job: Job) -> dict[str, Any]:
         """One episode's record; never raises for env, policy or verifier failures."""
-        from eve_gym.eval import worker
-
-        return worker._job(job)
+        return self.job_fn(job)
 
 
 def actor_count(*, workers: int, cluster_cpus: float, jobs: int) -> int:
@@ -83,7 +83,8 @@ def actor_count(*, workers: int, cluster_cpus: float, jobs: int) -> int:
 
 def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None], *,
                address: str | None = None, max_retries: int = 2,
-               on_submit: Callable[[Any, Job, int], None] | None = None) -> dict[str, int]:
+               on_submit: Callable[[Any, Job, int], None] | None = None,
+               job_fn: Callable[[Job], dict[str, Any]] | None = None) -> dict[str, int]:
     """Runs ``jobs`` on Ray actors and calls ``record(rec)`` in this process for each finished episode.
 
     Args:
@@ -95,21 +96,26 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
         max_retries: re-runs of an episode whose actor was lost; then an error record.
         on_submit: called as ``on_submit(actor, job, attempt)`` after each submission (tests use
             it to kill an actor mid-episode).
+        job_fn: the actors' job function (default ``eve_gym.eval.worker._job``; tests inject faults).
+
+    An episode still running ``cfg.episode_timeout_s`` seconds after its submission (when set) is
+    recorded as an error, not retried (a hang is no lost node), and its actor is killed and replaced.
 
     Returns:
         Counts: ``episodes`` recorded, ``retries`` made, ``lost`` (episodes recorded as errors
-        because their actors kept dying), ``actors`` started.
+        because their actors kept dying), ``timeouts`` (episodes past the limit), ``actors`` started.
     """
     if max_retries < 0:
         raise ValueError(f"`max_retries` must be >= 0, got {max_retries}")
     try:
         import ray
-        from ray.exceptions import RayActorError
+        from ray.exceptions import RayActorError, RayTaskError
     except ImportError:
         raise SystemExit("eve-eval: --executor ray needs Ray: pip install 'eve_gym[ray]'") from None
     from eve_gym.eval.records import make_record
 
-    stats = {"episodes": 0, "retries": 0, "lost": 0, "actors": 0}
+    stats = {"episodes": 0, "retries": 0, "lost": 0, "timeouts": 0, "actors": 0}
+    limit = getattr(cfg, "episode_timeout_s", None)
     if not jobs:
         return stats
     started = False
@@ -125,29 +131,59 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
 
     def new_actor():
         stats["actors"] += 1
-        return remote.remote(cfg, cfg.torch_threads)
+        return remote.remote(cfg, cfg.torch_threads, job_fn)
 
     pending = list(reversed(jobs))  # pop() from the end keeps submission order
     attempts: dict[Job, int] = {}
     running: dict[Any, tuple[Any, Job]] = {}  # object ref -> (actor, job)
+    since: dict[Any, float] = {}  # object ref -> time.monotonic() at submission
     idle = [new_actor() for _ in range(n)]
 
     def submit(actor, job: Job) -> None:
         attempts[job] = attempts.get(job, 0) + 1
         ref = actor.run.remote(job)
         running[ref] = (actor, job)
+        since[ref] = time.monotonic()
         if on_submit is not None:
             on_submit(actor, job, attempts[job])
+
+    def overdue() -> Any:
+        """A running ref past ``limit`` (its actor killed and replaced, its error record made), or None."""
+        now = time.monotonic()
+        ref = next((r for r in running if now - since[r] > limit), None) if limit is not None else None
+        if ref is None:
+            return None
+        actor, job = running.pop(ref)
+        task, arm_idx, episode_id, _ = job
+        logger.warning("episode %s/%s/%d ran past %g s; killing its actor", task, cfg.arms[arm_idx].name,
+                       episode_id, limit)
+        ray.kill(actor, no_restart=True)
+        idle.append(new_actor())
+        stats["timeouts"] += 1
+        return make_record(arm=cfg.arms[arm_idx].name, task=task, episode_id=episode_id, seed=cfg.seed + episode_id,
+                           error=f"episode ran past the {limit:g} s limit (--episode-timeout-s); its Ray actor "
+                                 "was killed")
 
     try:
         while pending or running:
             while pending and idle:
                 submit(idle.pop(), pending.pop())
-            done, _ = ray.wait(list(running), num_returns=1)
+            wait_s = None if limit is None else max(0.0, min(limit - (time.monotonic() - since[r]) for r in running))
+            done, _ = ray.wait(list(running), num_returns=1, timeout=None if wait_s is None else wait_s + 0.01)
+            if not done:
+                rec = overdue()
+                if rec is not None:
+                    record(rec)
+                    stats["episodes"] += 1
+                continue
             ref = done[0]
             actor, job = running.pop(ref)
+            since.pop(ref, None)
             try:
                 rec = ray.get(ref)
+            except RayTaskError as e:  # the job function raised (a full disk): stop the run
+                cause = getattr(e, "cause", None)
+                raise (cause if isinstance(cause, Exception) else RuntimeError(str(e).splitlines()[0])) from None
             except RayActorError as e:
                 task, arm_idx, episode_id, _ = job
                 logger.warning("actor lost on %s/%s/%d (attempt %d): %s", task, cfg.arms[arm_idx].name,

@@ -8,6 +8,13 @@ A run directory (``--out``) holds, in the order they are written:
   each episode finishes, so a crash loses at most the episode being written. A truncated last
   line (a crash mid-write) is skipped with a warning when read, and cut off before the next append.
 * ``summary.json``: the aggregates of :func:`eve_gym.eval.report.summarize`, written atomically.
+* ``.lock``: the writer's lock (:class:`RunLock`, ``fcntl.flock``) and its pid; one process writes a
+  folder at a time, and the kernel drops the lock of a process that dies, so a killed run's lock is
+  taken over by the next one (logged).
+
+A full filesystem (``ENOSPC``, ``EDQUOT``) while a line is appended cuts the file back to its last
+whole line and raises :class:`DiskFull` (one line, naming the file); ``--resume`` after space is
+freed reruns the episode that was not recorded.
 
 Episode record fields (one JSON object per line; every arm uses the same schema):
 
@@ -66,6 +73,8 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import errno
+import fcntl
 import json
 import logging
 import os
@@ -88,12 +97,19 @@ __all__ = [
     "COST_FIELDS",
     "EPISODES_NAME",
     "LATENCY_FIELDS",
+    "LOCK_NAME",
     "MANIFEST_NAME",
     "RECORD_FIELDS",
     "SUMMARY_NAME",
+    "DiskFull",
     "EpisodeRecord",
     "LatencyRecord",
     "RunDirectory",
+    "RunLock",
+    "RunLocked",
+    "append_line",
+    "is_disk_full",
+    "write_file_atomic",
     "build_manifest",
     "make_record",
     "merge_runs",
@@ -107,6 +123,7 @@ logger = logging.getLogger(__name__)
 MANIFEST_NAME = "manifest.json"
 EPISODES_NAME = "episodes.jsonl"
 SUMMARY_NAME = "summary.json"
+LOCK_NAME = ".lock"
 
 LATENCY_FIELDS: tuple[str, ...] = ("sample_s", "stac_s", "verify_s", "incorporate_s", "env_s", "total_s")
 """Keys of ``EpisodeRecord["latency"]``: seconds per stage, summed over the episode."""
@@ -326,12 +343,183 @@ def _dumps(obj: Any, **kwargs: Any) -> str:
     return json.dumps(_finite(obj), allow_nan=False, default=_json_default, **kwargs)
 
 
+class DiskFull(RuntimeError):
+    """A write found its filesystem full; the file was left whole (its last complete line, or as before)."""
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` is the OS saying the filesystem (or the user's quota) is full."""
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def _disk_full(path: Path | str, exc: OSError) -> DiskFull:
+    return DiskFull(f"no space left on the device of {path} ({exc.strerror or exc}); what was written before "
+                    "is kept whole: free space, then rerun with --resume")
+
+
+def append_line(path: str | os.PathLike[str], line: str, *, fsync: bool = True) -> None:
+    """Appends ``line`` (one text line ending in a newline) to ``path`` whole, or not at all.
+
+    A write that fails part-way (a full disk writes some bytes, then raises) cuts the file back to
+    its size before the call, so no half line stays behind.
+
+    Raises:
+        DiskFull: the filesystem (or quota) is full; the file is as it was.
+        OSError: any other failed write, after the same cut.
+
+    Example:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "a.jsonl"
+        >>> append_line(path, '{"a": 1}\\n'); append_line(path, '{"a": 2}\\n')
+        >>> path.read_text().splitlines()
+        ['{"a": 1}', '{"a": 2}']
+    """
+    if not line.endswith("\n"):
+        raise ValueError(f"`line` must end with a newline, got {line[-20:]!r}")
+    data = line.encode("utf-8")
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+    try:
+        start = os.fstat(fd).st_size
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+            if fsync:
+                os.fsync(fd)
+        except OSError as exc:
+            try:
+                os.ftruncate(fd, start)  # NOTE: shrinking needs no free space
+            except OSError:
+                logger.exception("could not cut %s back to %d bytes", path, start)
+            if is_disk_full(exc):
+                raise _disk_full(path, exc) from None
+            raise
+    finally:
+        os.close(fd)
+
+
+class RunLocked(RuntimeError):
+    """Another live process holds the run folder's lock (its pid is in the message and in ``pid``)."""
+
+    def __init__(self, message: str, pid: int | None = None) -> None:
+        super().__init__(message)
+        self.pid = pid
+
+
+class RunLock:
+    """The one-writer lock of a run folder: an exclusive ``fcntl.flock`` on ``<out>/.lock``.
+
+    The kernel releases the lock when its holder exits or is killed, so a stale lock cannot block:
+    the next run takes it over, and since a clean release empties the file, a pid still written
+    there names a holder that ended without releasing it (logged). Acquiring a folder this process
+    already holds nests (a count), so ``eve-eval``'s preflight and :func:`~eve_gym.eval.evaluate.run_eval`
+    can both hold it.
+
+    Example:
+        >>> import tempfile
+        >>> with RunLock(tempfile.mkdtemp()) as lock:
+        ...     lock.holder() == os.getpid()
+        True
+    """
+
+    _held: dict[str, list[int]] = {}  # real path of the lock file -> [fd, depth]
+
+    def __init__(self, out_dir: str | os.PathLike[str]) -> None:
+        self.path = Path(out_dir) / LOCK_NAME
+
+    def _key(self) -> str:
+        return os.path.realpath(self.path)
+
+    def acquire(self) -> RunLock:
+        """Takes the lock, or raises :class:`RunLocked` naming the live holder's pid."""
+        held = RunLock._held.get(self._key())
+        if held is not None:
+            held[1] += 1
+            return self
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            text = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip()
+            os.close(fd)
+            pid = _lock_pid(text)
+            raise RunLocked(f"{self.path.parent} is being written by another process (pid "
+                            f"{pid if pid is not None else 'unknown'}"
+                            f"{', ' + text.partition(' since ')[2] if ' since ' in text else ''}); wait for it "
+                            "to end, or pick another folder", pid) from None
+        except BaseException:
+            os.close(fd)
+            raise
+        previous = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip()
+        if previous:
+            logger.warning("%s: took over the lock of pid %s, which ended without releasing it (killed?)",
+                           self.path.parent, _lock_pid(previous))
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"pid {os.getpid()} host {socket.gethostname()} since "
+                          f"{datetime.now(timezone.utc).isoformat(timespec='seconds')}\n".encode(), 0)
+        except OSError:  # a full disk: the lock holds, only its note is missing
+            logger.warning("%s: could not write the holder's pid into the lock file", self.path.parent)
+        RunLock._held[self._key()] = [fd, 1]
+        return self
+
+    def release(self) -> None:
+        held = RunLock._held.get(self._key())
+        if held is None:
+            return
+        held[1] -= 1
+        if held[1] > 0:
+            return
+        del RunLock._held[self._key()]
+        fd = held[0]
+        try:
+            os.ftruncate(fd, 0)  # a clean release: no pid left behind
+        except OSError:
+            pass
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+    def holder(self) -> int | None:
+        """The pid written in the lock file (this process's while it holds it), or None."""
+        try:
+            return _lock_pid(self.path.read_text(encoding="utf-8", errors="replace"))
+        except OSError:
+            return None
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+def _lock_pid(text: str) -> int | None:
+    parts = text.split()
+    return int(parts[1]) if len(parts) > 1 and parts[0] == "pid" and parts[1].isdigit() else None
+
+
 def _atomic_write_text(path: Path, text: str) -> None:
-    """Writes ``text`` to a temp file next to ``path``, fsyncs it and renames it over ``path``."""
+    """Writes ``text`` to a temp file next to ``path``, fsyncs it and renames it over ``path``.
+
+    Raises:
+        DiskFull: the filesystem is full (``path`` is left as it was).
+    """
+    write_file_atomic(path, text.encode("utf-8"))
+
+
+def write_file_atomic(path: str | os.PathLike[str], data: bytes) -> None:
+    """Writes ``data`` to a temp file next to ``path``, fsyncs it and renames it over ``path``.
+
+    A failed write (a full disk) leaves ``path`` as it was and no temp file behind.
+
+    Raises:
+        DiskFull: the filesystem (or quota) is full.
+    """
+    path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         # NOTE: mkstemp creates the file 0600; give it the mode a plain open() would.
@@ -339,9 +527,11 @@ def _atomic_write_text(path: Path, text: str) -> None:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if is_disk_full(exc):
+            raise _disk_full(path, exc) from None
         raise
 
 
@@ -406,10 +596,7 @@ class RunDirectory:
         if not self._tail_checked:
             self._drop_partial_tail()
             self._tail_checked = True
-        with open(self.episodes_path, "a", encoding="utf-8") as f:
-            f.write(line)
-            f.flush()
-            os.fsync(f.fileno())
+        append_line(self.episodes_path, line)
 
     def _drop_partial_tail(self) -> int:
         """Cuts a last line without its newline (a crash mid-write) so new lines start cleanly.
@@ -647,9 +834,17 @@ def merge_runs(in_dirs: Sequence[str | os.PathLike[str]], out_dir: str | os.Path
 
     Raises:
         ValueError: if ``in_dirs`` is empty.
+        RunLocked: another live process writes ``out_dir`` (nothing is written).
     """
     if not in_dirs:
         raise ValueError("`in_dirs` must name at least one run directory, got []")
+    out = RunDirectory(out_dir)
+    with RunLock(out_dir):
+        return _merge_into(in_dirs, out)
+
+
+def _merge_into(in_dirs: Sequence[str | os.PathLike[str]], out: RunDirectory) -> dict[str, int]:
+    out_dir = out.out_dir
     merged: dict[tuple[str, str, int], EpisodeRecord] = {}
     sources = []
     duplicates = conflicts = 0
@@ -673,7 +868,6 @@ def merge_runs(in_dirs: Sequence[str | os.PathLike[str]], out_dir: str | os.Path
                     "merge: conflicting records for %s; keeping the first (from an earlier input)", key
                 )
     stats = {"records": len(merged), "duplicates": duplicates, "conflicts": conflicts}
-    out = RunDirectory(out_dir)
     out.write_manifest(
         {
             "merged_from": sources,

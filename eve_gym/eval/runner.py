@@ -92,7 +92,8 @@ class ArmRuntime:
         from eve_gym.tasks.adapters import get_task, make_task_env
 
         task, _ = get_task(task_name)
-        self.policy = load_policy(cfg.policy or default_checkpoint(task.env_id))
+        self.policy = load_policy(cfg.policy or default_checkpoint(task.env_id),
+                                  accept_modified_weights=getattr(cfg, "accept_modified_weights", False))
         if cfg.sampling:
             from eve_gym.policies.modeling import parse_sampling
 
@@ -173,6 +174,11 @@ def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = Non
                    **({"held": int(inc["num_held"][0])} if inc is not None and rt.arm.hold else {}),
                    **({"interventions": log} if (log := intervention_log(rt.env)) else {})})
     except Exception as e:  # noqa: BLE001 - an env or verifier failure must not end the evaluation
+        from eve_gym.eval.records import DiskFull, is_disk_full
+
+        if isinstance(e, DiskFull) or is_disk_full(e):  # a full disk (an audit file) stops the run, unrecorded
+            raise e if isinstance(e, DiskFull) else DiskFull(f"no space left on the device writing the outputs "
+                                                             f"of episode {episode_id} ({e})") from None
         lat["total_s"] = time.perf_counter() - t0
         logger.error("episode %s/%s/%d failed: %s", rt.task_name, rt.arm.name, episode_id, e)
         rec = make_record(arm=rt.arm.name, task=rt.task_name, episode_id=episode_id, seed=seed,
@@ -209,12 +215,21 @@ def _frame(rt: ArmRuntime, info: dict) -> np.ndarray:
 
 
 def _write_video(frames: list[np.ndarray], path: str) -> None:
+    """Encodes in memory, then writes the file atomically: a full disk raises DiskFull and leaves no half video."""
+    from eve_gym.eval.records import DiskFull, is_disk_full, write_file_atomic
+
     try:
-        import imageio.v2 as imageio
+        import imageio.v3 as iio
 
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         h = min(f.shape[0] for f in frames)
         w = min(f.shape[1] for f in frames)
-        imageio.mimsave(path, [f[:h, :w] for f in frames], fps=4, macro_block_size=1)
-    except Exception:  # noqa: BLE001 - a video is a by-product: log, keep the results
+        data = iio.imwrite("<bytes>", np.stack([f[:h, :w] for f in frames]), extension=".mp4", fps=4,
+                           macro_block_size=1)
+        write_file_atomic(path, data)
+    except DiskFull:
+        raise
+    except Exception as e:  # noqa: BLE001 - a video is a by-product: log, keep the results
+        if is_disk_full(e):
+            raise DiskFull(f"no space left on the device of {path} ({e})") from None
         logger.exception("could not write video %s", path)

@@ -1,11 +1,90 @@
-"""Prints the table of shipped checkpoints from their model cards (``python -m eve_gym.policies.cards``)."""
+"""Model cards of checkpoints: the weights' SHA-256 they record, and the table of shipped checkpoints.
+
+A card (``card.json``, written by ``eve-train``) records ``weights_sha256``: ``{file name: hex digest}``
+of the weights it describes. :func:`eve_gym.policies.factory.load_policy` calls :func:`verify_weights`,
+which refuses a checkpoint whose weights changed after its card was written (one line naming the
+file), unless ``accept_modified=True`` (``eve-eval --accept-modified-weights``, for local experiments;
+logged). A card without the field (written before it existed) loads with a logged warning; a folder
+without a card is not checked. ``python -m eve_gym.policies.cards`` prints the table of shipped
+checkpoints; ``python -m eve_gym.policies.cards --sha256 FOLDER...`` writes the digests into cards.
+"""
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
+import sys
+from pathlib import Path
 
 from eve_gym.policies.factory import CHECKPOINT_DIR, available_checkpoints
 
-__all__ = ["checkpoint_table"]
+__all__ = ["WEIGHT_FILES", "checkpoint_table", "record_weights_sha256", "verify_weights", "weights_sha256"]
+
+logger = logging.getLogger(__name__)
+
+WEIGHT_FILES = ("model.safetensors",)
+"""The files of a checkpoint folder whose digests a card records."""
+
+
+def weights_sha256(folder: str | Path) -> dict[str, str]:
+    """``{file name: SHA-256 hex}`` of the weight files present in ``folder``.
+
+    Example:
+        >>> sorted(weights_sha256(CHECKPOINT_DIR / "PickCube-v1-diffusion"))
+        ['model.safetensors']
+    """
+    out = {}
+    for name in WEIGHT_FILES:
+        path = Path(folder) / name
+        if path.is_file():
+            h = hashlib.sha256()
+            with path.open("rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+            out[name] = h.hexdigest()
+    return out
+
+
+def verify_weights(folder: str | Path, *, accept_modified: bool = False) -> None:
+    """Checks the weights in ``folder`` against the ``weights_sha256`` of its ``card.json``.
+
+    Raises:
+        eve_gym.policies.modeling.CheckpointError: a digest differs (one line naming the file), unless
+            ``accept_modified`` (then a warning is logged), or the card does not parse.
+    """
+    from eve_gym.policies.modeling import CheckpointError
+
+    folder = Path(folder)
+    card_path = folder / "card.json"
+    if not card_path.is_file():
+        return
+    try:
+        want = json.loads(card_path.read_text()).get("weights_sha256")
+    except (ValueError, AttributeError) as e:
+        raise CheckpointError(f"{card_path} does not parse: {e}") from None
+    if want is None:
+        logger.warning("%s records no weights_sha256 (an older card): the weights are not verified; add it with "
+                       "`python -m eve_gym.policies.cards --sha256 %s`", card_path, folder)
+        return
+    got = weights_sha256(folder)
+    for name, digest in sorted(dict(want).items()):
+        if got.get(name) == digest:
+            continue
+        msg = (f"{folder / name} does not match its card.json: SHA-256 {got.get(name, 'missing')[:16]}..., the card "
+               f"records {str(digest)[:16]}... (the weights changed after the card was written); restore them, or "
+               "pass --accept-modified-weights (load_policy(..., accept_modified_weights=True)) for a local experiment")
+        if not accept_modified:
+            raise CheckpointError(msg)
+        logger.warning("accepted modified weights: %s", msg)
+
+
+def record_weights_sha256(folder: str | Path) -> dict[str, str]:
+    """Writes the digests of ``folder``'s weights into its ``card.json`` (kept as ``json.dumps(indent=2)``)."""
+    card_path = Path(folder) / "card.json"
+    card = json.loads(card_path.read_text())
+    card["weights_sha256"] = weights_sha256(folder)
+    card_path.write_text(json.dumps(card, indent=2))
+    return card["weights_sha256"]
 
 
 def checkpoint_table() -> str:
@@ -28,4 +107,8 @@ def checkpoint_table() -> str:
 
 
 if __name__ == "__main__":
-    print(checkpoint_table())
+    if sys.argv[1:2] == ["--sha256"]:
+        for f in sys.argv[2:]:
+            print(f, record_weights_sha256(f))
+    else:
+        print(checkpoint_table())

@@ -46,13 +46,18 @@ def get_policy_class(policy_type: str):
     return POLICY_CLASSES[policy_type]
 
 
-def load_policy(name_or_path: str):
+def load_policy(name_or_path: str, *, accept_modified_weights: bool = False):
     """A shipped checkpoint by name (``"PickCube-v1-diffusion"``), a checkpoint folder by path, or a
     policy server by url (``"ws://host:port"``: a :class:`~eve_gym.policies.remote.RemoteChunkPolicy`,
     see ``docs/remote_policy.md``; options as a query string, ``ws://host:port?timeout_s=5``).
 
+    A folder's weights are checked against the SHA-256 its ``card.json`` records
+    (:func:`eve_gym.policies.cards.verify_weights`); ``accept_modified_weights=True`` loads changed
+    weights anyway (logged), for local experiments.
+
     Raises:
-        eve_gym.policies.modeling.CheckpointError: missing files or shapes that do not match.
+        eve_gym.policies.modeling.CheckpointError: missing files, shapes that do not match, or weights
+            that differ from their card's SHA-256.
         eve_gym.policies.remote.RemotePolicyError: the server cannot be reached.
     """
     if str(name_or_path).startswith("scripted:"):  # a SimplerEnv-style task's scripted expert (no weights)
@@ -63,7 +68,7 @@ def load_policy(name_or_path: str):
         from eve_gym.policies.remote import RemoteChunkPolicy
 
         return RemoteChunkPolicy(str(name_or_path))
-    from eve_gym.policies.modeling import CheckpointError, GenerativeChunkPolicy
+    from eve_gym.policies.modeling import CheckpointError
 
     path = Path(name_or_path)
     if not path.is_dir():
@@ -71,6 +76,16 @@ def load_policy(name_or_path: str):
     if not path.is_dir():
         raise CheckpointError(f"no checkpoint {name_or_path!r}: not a folder, and not among the shipped "
                               f"checkpoints {available_checkpoints()}")
+    policy = _load_folder(path)
+    from eve_gym.policies.cards import verify_weights
+
+    verify_weights(path, accept_modified=accept_modified_weights)  # NOTE: after the load's own, clearer checks
+    return policy
+
+
+def _load_folder(path: Path):
+    from eve_gym.policies.modeling import GenerativeChunkPolicy
+
     if '"type": "sb3"' in (path / "config.json").read_text() if (path / "config.json").is_file() else False:
         from eve_gym.policies.sb3 import load_sb3_policy  # an SB3 agent saved as safetensors + JSON
 

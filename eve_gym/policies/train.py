@@ -525,6 +525,9 @@ def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Pat
     card = {**card_training_facts(cfg, num_demos, state, policy, command),
             "replan_s_k40": round(replan_seconds(policy), 4),
             "eval": card_eval(res["success_once"], res["lengths"], cfg.final_eval_seed, cfg.max_episode_steps)}
+    from eve_gym.policies.cards import weights_sha256
+
+    card["weights_sha256"] = weights_sha256(best)  # load_policy verifies the weights against it
     k, n = card["eval"]["successes"], card["eval"]["episodes"]
     (best / "card.json").write_text(json.dumps(card, indent=2))
     (best / "README.md").write_text(card_readme(card))

@@ -62,6 +62,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from eve_gym.eval.records import append_line, write_file_atomic
 from eve_gym.verifiers.base import VerifierOutput
 
 __all__ = ["AuditLog"]
@@ -142,8 +143,11 @@ class AuditLog:
                 name = re.sub(r"[^A-Za-z0-9_.-]", "_", output.verifier)
                 image_rel = f"{IMAGES_DIR}/{index:06d}_p{os.getpid()}_{name}.png"
                 bgr = cv2.cvtColor(np.asarray(output.image_sent, np.uint8), cv2.COLOR_RGB2BGR)
-                if not cv2.imwrite(str(self.out_dir / image_rel), bgr):
-                    logger.warning("could not write %s", image_rel)
+                ok, png = cv2.imencode(".png", bgr)
+                if ok:  # NOTE: written by us, not cv2.imwrite, so that a full disk raises (DiskFull)
+                    write_file_atomic(self.out_dir / image_rel, png.tobytes())
+                else:
+                    logger.warning("could not encode %s", image_rel)
                     image_rel = None
             entry = {
                 "index": index,
@@ -164,7 +168,5 @@ class AuditLog:
                 "meta": _jsonable({**self.context, **(inp_meta or {})}),
             }
             line = self._scrub(json.dumps(entry, ensure_ascii=False))
-            with self.calls_path.open("a", encoding="utf-8") as f:
-                f.write(line + "\n")
-                f.flush()
+            append_line(self.calls_path, line + "\n", fsync=False)  # whole or not at all (a full disk)
         return json.loads(line)

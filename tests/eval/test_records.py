@@ -15,6 +15,7 @@ import eve_gym
 from eve_gym.eval.records import (
     EPISODES_NAME,
     LATENCY_FIELDS,
+    LOCK_NAME,
     MANIFEST_NAME,
     RECORD_FIELDS,
     RunDirectory,
@@ -321,7 +322,8 @@ def test_merge_deduplicates_and_counts_conflicts(tmp_path):
     assert merged[record_key(records[0])]["wall_s"] == records[0]["wall_s"]
     assert ("eve", "Other-v1", 0) in merged
     names = sorted(os.listdir(tmp_path / "merged"))
-    assert names == sorted([MANIFEST_NAME, EPISODES_NAME])
+    assert names == sorted([MANIFEST_NAME, EPISODES_NAME, LOCK_NAME])  # no temp file left
+    assert (tmp_path / "merged" / LOCK_NAME).read_text() == ""  # the writer's lock, released
 
 
 def test_merge_requires_inputs(tmp_path):

@@ -1,0 +1,208 @@
+"""A pool of worker processes that survives its workers: a dead or overrunning one is replaced.
+
+``multiprocessing.Pool`` and ``concurrent.futures.ProcessPoolExecutor`` cannot lose a worker: a
+process killed by a native crash (a SIGSEGV in PhysX or SAPIEN) or by the OOM killer leaves the
+first hanging on its result for ever and breaks the second whole (``BrokenProcessPool``), with
+every job in flight lost. :class:`EpisodePool` gives each worker a pipe of its own and watches
+its process: a worker that dies during a job, or runs one past ``timeout_s`` (then it is killed),
+turns that one job into ``on_lost(job, reason)`` (an error record for ``eve-eval``), a fresh
+worker takes its place, and the other jobs go on. Exceptions the job function raises in a worker
+are raised again in the caller (``eve-eval``'s full-disk stop), after every worker is stopped.
+
+Example:
+    >>> with EpisodePool(2, target=abs, on_lost=lambda job, why: why) as pool:
+    ...     sorted(pool.run([-1, -2, 3]))
+    [1, 2, 3]
+
+Change logs:
+    0.1.0: first version.
+"""
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import signal
+import time
+from collections.abc import Callable, Iterator, Sequence
+from multiprocessing.connection import wait
+from typing import Any
+
+__all__ = ["EpisodePool", "describe_exit"]
+
+logger = logging.getLogger(__name__)
+
+
+def describe_exit(exitcode: int | None) -> str:
+    """``"killed by SIGSEGV"`` for a negative exit code, ``"exited with status 3"`` otherwise.
+
+    Example:
+        >>> describe_exit(-11), describe_exit(1)
+        ('killed by SIGSEGV', 'exited with status 1')
+    """
+    if exitcode is not None and exitcode < 0:
+        try:
+            return f"killed by {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"killed by signal {-exitcode}"
+    return f"exited with status {exitcode}"
+
+
+def _serve(conn, target: Callable, initializer: Callable | None, initargs: tuple, finalizer: Callable | None) -> None:
+    """A worker's loop: ``("started", None)`` when it takes a job, then ``("ok", result)`` or ``("raise", exc)``."""
+    if initializer is not None:
+        initializer(*initargs)
+    try:
+        while True:
+            job = conn.recv()
+            if job is None:
+                return
+            conn.send(("started", None))
+            try:
+                out = ("ok", target(job))
+            except Exception as e:  # noqa: BLE001 - raised again in the caller
+                out = ("raise", e)
+            try:
+                conn.send(out)
+            except Exception as e:  # noqa: BLE001 - an exception that does not pickle
+                conn.send(("raise", RuntimeError(f"{type(out[1]).__name__}: {out[1]}")))
+                logger.debug("unpicklable result: %s", e)
+    except (EOFError, KeyboardInterrupt):  # the caller went away
+        return
+    finally:
+        if finalizer is not None:
+            finalizer()
+
+
+class _Worker:
+    def __init__(self, ctx, args: tuple, name: str) -> None:
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.proc = ctx.Process(target=_serve, args=(child, *args), name=name, daemon=True)
+        self.proc.start()
+        child.close()
+        self.job: Any = None
+        self.busy = False
+        self.since: float | None = None  # when the worker reported taking its job
+
+    def stop(self, *, kill: bool = False, grace_s: float = 30.0) -> None:
+        if kill:
+            self.proc.kill()
+        else:
+            try:
+                self.conn.send(None)
+            except OSError:
+                pass
+            self.proc.join(grace_s)
+            if self.proc.is_alive():
+                self.proc.kill()
+        self.proc.join()
+        self.conn.close()
+
+
+class EpisodePool:
+    """``n`` spawned worker processes running ``target(job)``; a lost worker costs one job, not the run.
+
+    Args:
+        n: worker processes (>= 1).
+        target: the job function, importable by name (it is pickled by reference to the workers).
+        on_lost: ``on_lost(job, reason) -> result`` for a job whose worker died or overran ``timeout_s``.
+        initializer, initargs: run once in each worker before its first job (a replacement too).
+        finalizer: run in a worker when it is stopped cleanly (closing its envs).
+        timeout_s: the most seconds a job may run, counted from when its worker takes it; None: no limit.
+
+    ``pids()`` lists the live workers' pids; ``stats`` counts ``started`` workers, ``lost`` jobs and
+    ``timeouts`` among them.
+    """
+
+    def __init__(self, n: int, *, target: Callable, on_lost: Callable[[Any, str], Any],
+                 initializer: Callable | None = None, initargs: tuple = (), finalizer: Callable | None = None,
+                 timeout_s: float | None = None, context: str = "spawn") -> None:
+        if n < 1:
+            raise ValueError(f"`n` must be >= 1, got {n}")
+        if timeout_s is not None and not timeout_s > 0:
+            raise ValueError(f"`timeout_s` must be > 0 or None, got {timeout_s}")
+        self.n, self.on_lost, self.timeout_s = n, on_lost, timeout_s
+        self._ctx = mp.get_context(context)
+        self._args = (target, initializer, initargs, finalizer)
+        self._workers: list[_Worker] = []
+        self.stats = {"started": 0, "lost": 0, "timeouts": 0}
+
+    def _spawn(self) -> _Worker:
+        self.stats["started"] += 1
+        return _Worker(self._ctx, self._args, name=f"eve-worker-{self.stats['started']}")
+
+    def pids(self) -> list[int]:
+        return [w.proc.pid for w in self._workers if w.proc.is_alive()]
+
+    def run(self, jobs: Sequence) -> Iterator:
+        """Yields one result per job (``target``'s, or ``on_lost``'s), in the order they finish."""
+        pending = list(reversed(jobs))
+        while pending or any(w.busy for w in self._workers):
+            while pending and (len(self._workers) < self.n or any(not w.busy for w in self._workers)):
+                w = next((w for w in self._workers if not w.busy), None)
+                if w is None:
+                    w = self._spawn()
+                    self._workers.append(w)
+                w.job, w.busy, w.since = pending.pop(), True, None
+                w.conn.send(w.job)
+            busy = [w for w in self._workers if w.busy]
+            ready = set(wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=self._wait_s(busy)))
+            for w in busy:
+                out = self._collect(w, ready)
+                if out is not None:
+                    yield out[0]
+
+    def _wait_s(self, busy: list[_Worker]) -> float | None:
+        if self.timeout_s is None:
+            return None
+        now = time.monotonic()
+        left = [self.timeout_s - (now - w.since) for w in busy if w.since is not None]
+        return max(0.0, min(left)) + 0.01 if left else 1.0  # a job not yet taken: look again soon
+
+    def _collect(self, w: _Worker, ready: set) -> tuple[Any] | None:
+        """The result of ``w``'s job as a 1-tuple when it is done (or lost), else None."""
+        if w.conn in ready or w.conn.poll():
+            try:
+                kind, value = w.conn.recv()
+            except (EOFError, OSError):  # its end of the pipe closed: the process is ending
+                kind, value = "dead", None
+                w.proc.join(10.0)
+            if kind == "started":
+                w.since = time.monotonic()
+                return None
+            if kind == "ok":
+                w.busy, w.job = False, None
+                return (value,)
+            if kind == "raise":
+                raise value
+        if not w.proc.is_alive():
+            w.proc.join()
+            return (self._replace(w, f"worker process {describe_exit(w.proc.exitcode)} during the episode"),)
+        if self.timeout_s is not None and w.since is not None and time.monotonic() - w.since > self.timeout_s:
+            self.stats["timeouts"] += 1
+            return (self._replace(w, f"episode ran past the {self.timeout_s:g} s limit (--episode-timeout-s); "
+                                     "its worker was killed", kill=True),)
+        return None
+
+    def _replace(self, w: _Worker, reason: str, *, kill: bool = False) -> Any:
+        job = w.job
+        self.stats["lost"] += 1
+        logger.warning("%s (pid %d, job %s); starting a new worker", reason, w.proc.pid, job)
+        if kill:
+            w.stop(kill=True)
+        else:
+            w.proc.join()
+            w.conn.close()
+        self._workers.remove(w)
+        return self.on_lost(job, reason)
+
+    def close(self) -> None:
+        """Stops every worker (cleanly, its ``finalizer`` run; a busy one is killed)."""
+        for w in self._workers:
+            w.stop(kill=w.busy)
+        self._workers.clear()
+
+    def __enter__(self) -> EpisodePool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
