@@ -17,6 +17,7 @@ Example:
 Change logs:
     0.1.0: first version.
 """
+
 from __future__ import annotations
 
 import logging
@@ -113,9 +114,18 @@ class EpisodePool:
     ``timeouts`` among them.
     """
 
-    def __init__(self, n: int, *, target: Callable, on_lost: Callable[[Any, str], Any],
-                 initializer: Callable | None = None, initargs: tuple = (), finalizer: Callable | None = None,
-                 timeout_s: float | None = None, context: str = "spawn") -> None:
+    def __init__(
+        self,
+        n: int,
+        *,
+        target: Callable,
+        on_lost: Callable[[Any, str], Any],
+        initializer: Callable | None = None,
+        initargs: tuple = (),
+        finalizer: Callable | None = None,
+        timeout_s: float | None = None,
+        context: str = "spawn",
+    ) -> None:
         if n < 1:
             raise ValueError(f"`n` must be >= 1, got {n}")
         if timeout_s is not None and not timeout_s > 0:
@@ -179,8 +189,13 @@ class EpisodePool:
             return (self._replace(w, f"worker process {describe_exit(w.proc.exitcode)} during the episode"),)
         if self.timeout_s is not None and w.since is not None and time.monotonic() - w.since > self.timeout_s:
             self.stats["timeouts"] += 1
-            return (self._replace(w, f"episode ran past the {self.timeout_s:g} s limit (--episode-timeout-s); "
-                                     "its worker was killed", kill=True),)
+            return (
+                self._replace(
+                    w,
+                    f"episode ran past the {self.timeout_s:g} s limit (--episode-timeout-s); its worker was killed",
+                    kill=True,
+                ),
+            )
         return None
 
     def _replace(self, w: _Worker, reason: str, *, kill: bool = False) -> Any:

@@ -98,7 +98,7 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
             it to kill an actor mid-episode).
         job_fn: the actors' job function (default ``eve_gym.eval.worker._job``; tests inject faults).
 
-    An episode still running ``cfg.episode_timeout_s`` seconds after its submission (when set) is
+    An episode still running ``cfg.episode_timeout_s`` seconds after its submission to a live actor (set) is
     recorded as an error, not retried (a hang is no lost node), and its actor is killed and replaced.
 
     Returns:
@@ -129,15 +129,25 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
     n = actor_count(workers=cfg.workers, cluster_cpus=ray.cluster_resources().get("CPU", 1), jobs=len(jobs))
     logger.info("running %d episodes on %d Ray actors", len(jobs), n)
 
+    def new_actors(k: int) -> list:
+        """``k`` new actors, once they are up (their imports and ``_init_worker`` done), so that an
+        episode's clock (``cfg.episode_timeout_s``) starts with the episode, not with the process."""
+        stats["actors"] += k
+        actors = [remote.remote(cfg, cfg.torch_threads, job_fn) for _ in range(k)]
+        try:
+            ray.get([a.pid.remote() for a in actors])
+        except RayActorError:  # one died at start: its first job will say so (and be retried)
+            pass
+        return actors
+
     def new_actor():
-        stats["actors"] += 1
-        return remote.remote(cfg, cfg.torch_threads, job_fn)
+        return new_actors(1)[0]
 
     pending = list(reversed(jobs))  # pop() from the end keeps submission order
     attempts: dict[Job, int] = {}
     running: dict[Any, tuple[Any, Job]] = {}  # object ref -> (actor, job)
     since: dict[Any, float] = {}  # object ref -> time.monotonic() at submission
-    idle = [new_actor() for _ in range(n)]
+    idle = new_actors(n)
 
     def submit(actor, job: Job) -> None:
         attempts[job] = attempts.get(job, 0) + 1

@@ -1,0 +1,86 @@
+"""Faults injected into worker processes by construction: a native crash or a hang inside an episode.
+
+Tests hand :class:`FaultyEpisodes` to :func:`eve_gym.eval.evaluate.run_eval` (``episode_fn``) or
+:func:`eve_gym.eval.ray_executor.run_on_ray` (``job_fn``); it is pickled to the workers and runs
+the real job (``eve_gym.eval.worker._job``), except that on the episodes it names the env's step
+(``ChunkExecution.step``) crashes the process with SIGSEGV, or blocks for ever, after
+``after_steps`` steps: the process dies in the middle of an episode, as with a PhysX crash, or
+hangs, as with a deadlocked renderer. No timing decides which episode fails.
+
+:func:`toy_job` is the same for plain values (the pool's own tests): ``("segv", x)``,
+``("kill", x)``, ``("hang", x)``, ``("raise", x)``, or ``("ok", x)`` which returns ``x``.
+
+Example:
+    >>> toy_job(("ok", 3))
+    3
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+from dataclasses import dataclass, field
+
+__all__ = ["FaultyEpisodes", "toy_job"]
+
+
+def _crash(kind: str) -> None:
+    if kind == "segv":
+        os.kill(os.getpid(), signal.SIGSEGV)
+    elif kind == "kill":
+        os.kill(os.getpid(), signal.SIGKILL)
+    elif kind == "hang":
+        threading.Event().wait()  # nothing sets it: blocks until the process is killed
+    else:
+        raise ValueError(f"unknown fault {kind!r}")
+
+
+def toy_job(job):
+    """``(kind, value)`` -> ``value`` for "ok"; crashes, hangs or raises (RuntimeError) for the others."""
+    kind, value = job
+    if kind == "ok":
+        return value
+    if kind == "raise":
+        raise RuntimeError(f"raised on {value!r}")
+    _crash(kind)
+    return value
+
+
+@dataclass(frozen=True)
+class FaultyEpisodes:
+    """The worker's job, with ``segv`` / ``kill`` / ``hang`` episodes (by episode id) failing in their env step.
+
+    Attributes:
+        segv, kill, hang: episode ids (any task and arm) whose step ``after_steps`` crashes the worker
+            (SIGSEGV, SIGKILL) or blocks for ever.
+        after_steps: env steps (replans) of the episode that run first.
+    """
+
+    segv: frozenset[int] = field(default_factory=frozenset)
+    kill: frozenset[int] = field(default_factory=frozenset)
+    hang: frozenset[int] = field(default_factory=frozenset)
+    after_steps: int = 2
+
+    def __call__(self, job):
+        from eve_gym.eval import worker
+        from eve_gym.wrappers import chunk_execution
+
+        episode_id = job[2]
+        kind = next((k for k in ("segv", "kill", "hang") if episode_id in getattr(self, k)), None)
+        if kind is None:
+            return worker._job(job)
+        cls = chunk_execution.ChunkExecution
+        real, steps = cls.step, [0]
+
+        def step(env, action):
+            steps[0] += 1
+            if steps[0] > self.after_steps:
+                _crash(kind)
+            return real(env, action)
+
+        cls.step = step
+        try:
+            return worker._job(job)
+        finally:
+            cls.step = real

@@ -1,0 +1,83 @@
+"""A worker that dies hard (SIGSEGV, SIGKILL) or hangs in an episode: an error record, a new worker, the run goes on.
+
+The faults are injected by construction (:class:`eve_gym.testing.faults.FaultyEpisodes`: the env step of
+the named episodes crashes the worker process or blocks for ever) in real worker processes
+(``--workers 2``) and real Ray actors. The per-episode limit only ends the hang, which never ends on its
+own; the other episodes are a few replans each.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from eve_gym.eval.config import EvalConfig
+from eve_gym.eval.presets import ARMS
+from eve_gym.eval.records import RunDirectory
+from eve_gym.testing.faults import FaultyEpisodes
+
+pytestmark = [pytest.mark.sim, pytest.mark.slow, pytest.mark.timeout(1800)]
+
+LIMIT_S = 60.0
+CFG = EvalConfig(
+    tasks=("PickCube-v1",),
+    arms=(ARMS["base"],),
+    episodes=5,
+    num_candidates=4,
+    workers=2,
+    max_episode_steps=24,
+    audit=False,
+    episode_timeout_s=LIMIT_S,
+)
+FAULTS = FaultyEpisodes(segv=frozenset({1}), kill=frozenset({2}), hang=frozenset({3}), after_steps=1)
+
+
+def _check(out) -> None:
+    recs = {r["episode_id"]: r for r in RunDirectory(out).read_records()}
+    assert sorted(recs) == [0, 1, 2, 3, 4]  # every episode has exactly one record
+    for i in (0, 4):  # the run went on around the lost workers
+        assert recs[i]["error"] is None and recs[i]["length"] == 24, recs[i]["error"]
+    assert "SIGSEGV" in recs[1]["error"] or "lost" in recs[1]["error"], recs[1]["error"]
+    assert "SIGKILL" in recs[2]["error"] or "lost" in recs[2]["error"], recs[2]["error"]
+    assert f"ran past the {LIMIT_S:g} s limit" in recs[3]["error"]
+    assert not any(recs[i]["success_once"] for i in (1, 2, 3))
+
+
+def test_workers_2_a_dead_or_hung_worker_is_an_error_record_and_the_run_goes_on(tmp_path):
+    from eve_gym.eval.evaluate import run_eval
+
+    out = tmp_path / "run"
+    summary = run_eval(dataclasses.replace(CFG, out=str(out)), argv=["test"], progress=False, episode_fn=FAULTS)
+    _check(out)
+    recs = {r["episode_id"]: r for r in RunDirectory(out).read_records()}
+    assert "killed by SIGSEGV during the episode" in recs[1]["error"]
+    assert "killed by SIGKILL during the episode" in recs[2]["error"]
+    s = summary["per_task"]["PickCube-v1"]["base"]["success"]
+    assert (s["n"], s["errors"]) == (2, 3)
+
+
+def test_ray_a_dead_or_hung_actor_is_an_error_record_and_the_run_goes_on(tmp_path):
+    ray = pytest.importorskip("ray")
+    from eve_gym.eval.evaluate import run_eval
+
+    out = tmp_path / "ray"
+    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=128 * 1024**2, log_to_driver=False)
+    try:
+        run_eval(
+            dataclasses.replace(CFG, out=str(out)), argv=["test"], progress=False, executor="ray", episode_fn=FAULTS
+        )
+    finally:
+        ray.shutdown()
+    _check(out)
+    recs = {r["episode_id"]: r for r in RunDirectory(out).read_records()}
+    assert "Ray actor lost 3 times" in recs[1]["error"] and "Ray actor lost 3 times" in recs[2]["error"]
+
+
+def test_episode_timeout_flag_is_checked(tmp_path):
+    from eve_gym.cli.eval import EvalArgs, resolve
+    from eve_gym.eval.preflight import ConfigError
+
+    assert resolve(EvalArgs(preset="smoke", episode_timeout_s=30.0, out=str(tmp_path))).episode_timeout_s == 30.0
+    with pytest.raises(ConfigError, match="episode_timeout_s.*> 0, got -1"):
+        resolve(EvalArgs(preset="smoke", episode_timeout_s=-1.0, out=str(tmp_path)))
