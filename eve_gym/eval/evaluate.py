@@ -68,7 +68,7 @@ def _lost_record(cfg, job, reason: str) -> dict:
 def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, episode_fn: Callable) -> dict:
     from tqdm import tqdm
 
-    from eve_gym.eval.records import DiskFull, build_manifest, shard_episodes
+    from eve_gym.eval.records import DiskFull, build_manifest, is_disk_full, shard_episodes
     from eve_gym.eval.report import format_table, write_report
 
     if cfg.resume:
@@ -142,7 +142,13 @@ def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, e
         except (DiskFull, OSError) as e:
             logger.warning("could not write the report on the full disk: %s", e)
         raise aborted
-    summary = write_report(cfg.out)
+    try:
+        summary = write_report(cfg.out)
+    except OSError as e:
+        if is_disk_full(e):  # the records are all written; --resume rewrites the report once there is space
+            raise DiskFull(f"no space left on the device of {cfg.out} writing the report ({e.strerror}); the "
+                           "records are whole: free space, then rerun with --resume") from None
+        raise
     from eve_gym.eval.html_report import try_write_html_report
 
     page = try_write_html_report(cfg.out)

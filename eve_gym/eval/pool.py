@@ -28,7 +28,7 @@ from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.connection import wait
 from typing import Any
 
-__all__ = ["EpisodePool", "describe_exit"]
+__all__ = ["EpisodePool", "describe_exit", "episode_started"]
 
 logger = logging.getLogger(__name__)
 
@@ -48,8 +48,23 @@ def describe_exit(exitcode: int | None) -> str:
     return f"exited with status {exitcode}"
 
 
+_CONN = None  # in a worker process: its pipe to the pool
+
+
+def episode_started() -> None:
+    """Called by a job in a pool worker: its time limit starts again from now (no-op outside a pool).
+
+    ``eve-eval``'s job calls it once the (task, arm) runtime is built, so a first episode's env build and
+    the episode itself each get the whole ``timeout_s``.
+    """
+    if _CONN is not None:
+        _CONN.send(("started", None))
+
+
 def _serve(conn, target: Callable, initializer: Callable | None, initargs: tuple, finalizer: Callable | None) -> None:
     """A worker's loop: ``("started", None)`` when it takes a job, then ``("ok", result)`` or ``("raise", exc)``."""
+    global _CONN
+    _CONN = conn
     if initializer is not None:
         initializer(*initargs)
     try:
@@ -108,7 +123,8 @@ class EpisodePool:
         on_lost: ``on_lost(job, reason) -> result`` for a job whose worker died or overran ``timeout_s``.
         initializer, initargs: run once in each worker before its first job (a replacement too).
         finalizer: run in a worker when it is stopped cleanly (closing its envs).
-        timeout_s: the most seconds a job may run, counted from when its worker takes it; None: no limit.
+        timeout_s: the most seconds a job may run, counted from when its worker takes it, and again from
+            each :func:`episode_started` the job calls; None: no limit.
 
     ``pids()`` lists the live workers' pids; ``stats`` counts ``started`` workers, ``lost`` jobs and
     ``timeouts`` among them.

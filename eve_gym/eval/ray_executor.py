@@ -70,6 +70,13 @@ class EpisodeActor:
 
         return os.getpid()
 
+    def prepare(self, job: Job) -> bool:
+        """Builds the job's (task, arm) runtime ahead of :meth:`run` (the episode's clock starts after it)."""
+        from eve_gym.eval import worker
+
+        worker._prepare(job)  # NOTE: a failed build is recorded by run(), which tries again
+        return True
+
     def run(self, job: Job) -> dict[str, Any]:
         """One episode's record; never raises for env, policy or verifier failures."""
         return self.job_fn(job)
@@ -149,11 +156,15 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
     since: dict[Any, float] = {}  # object ref -> time.monotonic() at submission
     idle = new_actors(n)
 
+    preparing: dict[Any, Any] = {}  # prepare() ref -> the run() ref it precedes on the same actor
+
     def submit(actor, job: Job) -> None:
         attempts[job] = attempts.get(job, 0) + 1
+        prep = actor.prepare.remote(job)  # the env build: the episode's clock starts when it is done
         ref = actor.run.remote(job)
         running[ref] = (actor, job)
-        since[ref] = time.monotonic()
+        preparing[prep] = ref
+        since[ref] = time.monotonic()  # the build's limit; the episode's starts when prepare() is done
         if on_submit is not None:
             on_submit(actor, job, attempts[job])
 
@@ -164,6 +175,7 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
         if ref is None:
             return None
         actor, job = running.pop(ref)
+        since.pop(ref)
         task, arm_idx, episode_id, _ = job
         logger.warning("episode %s/%s/%d ran past %g s; killing its actor", task, cfg.arms[arm_idx].name,
                        episode_id, limit)
@@ -178,8 +190,9 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
         while pending or running:
             while pending and idle:
                 submit(idle.pop(), pending.pop())
-            wait_s = None if limit is None else max(0.0, min(limit - (time.monotonic() - since[r]) for r in running))
-            done, _ = ray.wait(list(running), num_returns=1, timeout=None if wait_s is None else wait_s + 0.01)
+            clocks = [limit - (time.monotonic() - since[r]) for r in running]
+            wait_s = None if limit is None or not clocks else max(0.0, min(clocks)) + 0.01
+            done, _ = ray.wait(list(preparing) + list(running), num_returns=1, timeout=wait_s)
             if not done:
                 rec = overdue()
                 if rec is not None:
@@ -187,6 +200,11 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
                     stats["episodes"] += 1
                 continue
             ref = done[0]
+            if ref in preparing:  # built (or its actor died: run() says so)
+                run_ref = preparing.pop(ref)
+                if run_ref in running:
+                    since[run_ref] = time.monotonic()
+                continue
             actor, job = running.pop(ref)
             since.pop(ref, None)
             try:

@@ -70,10 +70,12 @@ def _episode_faults(rt) -> dict[str, int]:
     return {k: int(v) for k, v in sorted(faults.items())}
 
 
-def _job(job):
-    from eve_gym.eval.runner import ArmRuntime, run_episode
+def _prepare(job):
+    """Builds (or rebuilds a broken) runtime of the job's (task, arm); returns None, or the error record of a
+    build that failed."""
+    from eve_gym.eval.runner import ArmRuntime
 
-    task, arm_idx, episode_id, video = job
+    task, arm_idx, episode_id, _ = job
     key = (task, arm_idx)
     rt = _RUNTIMES.get(key)
     if rt is None or getattr(rt, "broken", False):
@@ -91,6 +93,19 @@ def _job(job):
             logger.error("building %s/%s failed: %s: %s", task, _CFG.arms[arm_idx].name, type(e).__name__, e)
             return make_record(arm=_CFG.arms[arm_idx].name, task=task, episode_id=episode_id,
                                seed=_CFG.seed + episode_id, error=f"building the arm failed: {type(e).__name__}: {e}")
+    return None
+
+
+def _job(job):
+    from eve_gym.eval.pool import episode_started
+    from eve_gym.eval.runner import run_episode
+
+    task, arm_idx, episode_id, video = job
+    failed = _prepare(job)
+    if failed is not None:
+        return failed
+    rt = _RUNTIMES[(task, arm_idx)]
+    episode_started()  # --episode-timeout-s counts the episode from here (the build had a limit of its own)
     _episode_faults(rt)  # drop counts left over from a previous (crashed) episode
     rec = run_episode(rt, episode_id, video_path=video)
     try:
