@@ -168,8 +168,16 @@ class EpisodePool:
                 if w is None:
                     w = self._spawn()
                     self._workers.append(w)
+                try:
+                    w.conn.send(pending[-1])
+                except OSError:  # it died while idle (killed between jobs): a new one takes the job
+                    logger.warning(
+                        "idle worker pid %d %s; starting a new worker", w.proc.pid, describe_exit(w.proc.exitcode)
+                    )
+                    w.stop(kill=True)
+                    self._workers.remove(w)
+                    continue
                 w.job, w.busy, w.since = pending.pop(), True, None
-                w.conn.send(w.job)
             busy = [w for w in self._workers if w.busy]
             ready = set(wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=self._wait_s(busy)))
             for w in busy:

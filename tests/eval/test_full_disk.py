@@ -140,7 +140,17 @@ def _records(out: Path) -> dict:
 
 
 def _pages(folder: Path) -> int:
-    """Bytes a tmpfs needs for ``folder``'s files (whole 4 KiB pages)."""
+    """Bytes a tmpfs needs for the files the episodes write (whole 4 KiB pages): records, videos, audit files."""
+    written = [
+        folder / "manifest.json",
+        folder / "episodes.jsonl",
+        *(folder / "videos").rglob("*"),
+        *(folder / "verifier_calls").rglob("*"),
+    ]
+    return sum(-(-p.stat().st_size // 4096) * 4096 for p in written if p.is_file())
+
+
+def _pages_all(folder: Path) -> int:
     return sum(-(-p.stat().st_size // 4096) * 4096 for p in folder.rglob("*") if p.is_file())
 
 
@@ -173,7 +183,7 @@ def test_a_run_on_a_full_filesystem_stops_whole_then_resumes_to_the_uninterrupte
     done = _cli(ref)
     assert done.returncode == 0, done.stderr[-2000:]
     need = _pages(ref)
-    disk = small_disk(need // 2)  # room for about half of the run's records, videos and audit files
+    disk = small_disk(need // 2)  # room for about half of what the episodes write (records, videos, audit files)
     out = disk / "run"
     full = _cli(out)
     assert full.returncode == 1, full.stderr[-3000:]
@@ -185,7 +195,7 @@ def test_a_run_on_a_full_filesystem_stops_whole_then_resumes_to_the_uninterrupte
     kept = _records(out) if text else {}
     assert len(kept) < len(_records(ref)) and not any(r["error"] for r in kept.values())
 
-    small_disk(need * 4)  # space freed
+    small_disk(need * 4 + _pages_all(ref))  # space freed
     resumed = _cli(out, "--resume")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     got = _records(out)
