@@ -1,6 +1,6 @@
 """Soak: one long eve-eval run (``--workers 2``) against a mixed-fault loopback VLM, with periodic worker kills.
 
-Runs ``--episodes`` episodes of one cheap steered arm (PickCube-v1, a short horizon, verifiers asked
+Runs ``--episodes`` episodes of one cheap steered arm (PickCube-v1, 8 steps, no scene rebuild, verifiers asked
 at every replan) through :func:`eve_gym.eval.evaluate.run_eval`, the VLM being a loopback
 :class:`~eve_gym.testing.vlm_server.ScriptedVLMServer` whose replies cycle through valid, fenced,
 malformed, invalid-choice, HTTP 500 and hanging answers. Every ``--kill-every`` recorded episodes
@@ -178,7 +178,7 @@ def soak(
     kill_every: int = 100,
     sample_every: int = 50,
     warmup: int = 100,
-    max_episode_steps: int = 16,
+    max_episode_steps: int = 8,
     episode_timeout_s: float = 300.0,
 ) -> dict[str, Any]:
     """Runs the soak and returns its figures and checks (see the module docstring)."""
@@ -207,6 +207,7 @@ def soak(
         out=out,
         episode_timeout_s=episode_timeout_s,
         max_consecutive_errors=max(10, episodes),
+        reconfigure=False,  # NOTE: a soak measures the machinery, not success rates: a cheap reset
     )
     monitor = Monitor(Path(out) / "episodes.jsonl", sample_every=sample_every, kill_every=kill_every)
     t0 = time.perf_counter()
@@ -252,7 +253,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--kill-every", type=int, default=100, help="SIGKILL a worker every this many records (0: never)")
     p.add_argument("--sample-every", type=int, default=50)
     p.add_argument("--warmup", type=int, default=100, help="growth is measured from this episode on")
-    p.add_argument("--max-episode-steps", type=int, default=16)
+    p.add_argument("--max-episode-steps", type=int, default=8)
     p.add_argument("--out", default="outputs/soak")
     p.add_argument("--json", default=None, help="also write the figures here")
     a = p.parse_args(argv)

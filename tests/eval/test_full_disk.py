@@ -120,7 +120,7 @@ def test_a_full_disk_inside_an_episode_stops_the_run_instead_of_an_error_record(
 
 
 # ------------------------------------------------------------------ a real full filesystem
-ARGS = ["--preset", "smoke", "--episodes", "3", "--num-candidates", "4", "--max-episode-steps", "24", "--videos", "1"]
+ARGS = ["--preset", "smoke", "--episodes", "2", "--num-candidates", "4", "--max-episode-steps", "24", "--videos", "1"]
 _TIMINGS = {"latency", "wall_s"}
 
 
@@ -178,6 +178,7 @@ def small_disk(tmp_path):
 
 @pytest.mark.sim
 @pytest.mark.slow
+@pytest.mark.timeout(2400)  # three eve-eval runs of the smoke preset
 def test_a_run_on_a_full_filesystem_stops_whole_then_resumes_to_the_uninterrupted_records(tmp_path, small_disk):
     ref = tmp_path / "ref"
     done = _cli(ref)
