@@ -4,7 +4,8 @@ Runs ``--episodes`` episodes of one cheap steered arm (PickCube-v1, 8 steps, no 
 at every replan) through :func:`eve_gym.eval.evaluate.run_eval`, the VLM being a loopback
 :class:`~eve_gym.testing.vlm_server.ScriptedVLMServer` whose replies cycle through valid, fenced,
 malformed, invalid-choice, HTTP 500 and hanging answers. Every ``--kill-every`` recorded episodes
-one worker process is killed (SIGKILL, the oldest first). A sampler thread reads, every
+one worker process is killed (SIGKILL, the youngest, so that the oldest lives through the run and its
+memory can be followed). A sampler thread reads, every
 ``--sample-every`` recorded episodes, each worker's resident memory and open file descriptors and
 the driver's (``/proc``). At the end it checks: one record per episode, no duplicate key, each
 killed worker's episode an error record; and it prints (``--json``: writes) the samples, the
@@ -94,7 +95,7 @@ class _Quiet:
 
 
 class Monitor(threading.Thread):
-    """Samples workers and driver every ``sample_every`` records; kills the oldest worker every ``kill_every``."""
+    """Samples workers and driver every ``sample_every`` records; kills the youngest worker every ``kill_every``."""
 
     def __init__(self, episodes_path: Path, *, sample_every: int, kill_every: int) -> None:
         super().__init__(daemon=True, name="soak-monitor")
@@ -129,7 +130,7 @@ class Monitor(threading.Thread):
                 )
                 next_sample = (n // self.sample_every + 1) * self.sample_every
             if self.kill_every and n >= next_kill and pids:
-                victim = min(pids, key=lambda p: self.born[p])
+                victim = max(pids, key=lambda p: self.born[p])  # the youngest: the oldest lives through the run
                 try:
                     os.kill(victim, signal.SIGKILL)
                     self.kills.append({"pid": victim, "at_episode": n})

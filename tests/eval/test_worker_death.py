@@ -20,6 +20,7 @@ from eve_gym.testing.faults import FaultyEpisodes
 pytestmark = [pytest.mark.sim, pytest.mark.slow, pytest.mark.timeout(1800)]
 
 LIMIT_S = 60.0
+RAY_LIMIT_S = 120.0
 CFG = EvalConfig(
     tasks=("PickCube-v1",),
     arms=(ARMS["base"],),
@@ -33,14 +34,14 @@ CFG = EvalConfig(
 FAULTS = FaultyEpisodes(segv=frozenset({1}), kill=frozenset({2}), hang=frozenset({3}), after_steps=1)
 
 
-def _check(out) -> None:
+def _check(out, limit_s: float = LIMIT_S) -> None:
     recs = {r["episode_id"]: r for r in RunDirectory(out).read_records()}
     assert sorted(recs) == [0, 1, 2, 3, 4]  # every episode has exactly one record
     for i in (0, 4):  # the run went on around the lost workers
         assert recs[i]["error"] is None and recs[i]["length"] == 24, recs[i]["error"]
     assert "SIGSEGV" in recs[1]["error"] or "lost" in recs[1]["error"], recs[1]["error"]
     assert "SIGKILL" in recs[2]["error"] or "lost" in recs[2]["error"], recs[2]["error"]
-    assert f"ran past the {LIMIT_S:g} s limit" in recs[3]["error"]
+    assert f"ran past the {limit_s:g} s limit" in recs[3]["error"]
     assert not any(recs[i]["success_once"] for i in (1, 2, 3))
 
 
@@ -64,12 +65,12 @@ def test_ray_a_dead_or_hung_actor_is_an_error_record_and_the_run_goes_on(tmp_pat
     out = tmp_path / "ray"
     ray.init(num_cpus=2, include_dashboard=False, object_store_memory=128 * 1024**2, log_to_driver=False)
     try:
-        run_eval(
-            dataclasses.replace(CFG, out=str(out)), argv=["test"], progress=False, executor="ray", episode_fn=FAULTS
-        )
+        # a longer limit than the local run's: 6 actors are lost and restarted around the episodes that finish
+        cfg = dataclasses.replace(CFG, out=str(out), episode_timeout_s=RAY_LIMIT_S)
+        run_eval(cfg, argv=["test"], progress=False, executor="ray", episode_fn=FAULTS)
     finally:
         ray.shutdown()
-    _check(out)
+    _check(out, RAY_LIMIT_S)
     recs = {r["episode_id"]: r for r in RunDirectory(out).read_records()}
     assert "Ray actor lost 3 times" in recs[1]["error"] and "Ray actor lost 3 times" in recs[2]["error"]
 
