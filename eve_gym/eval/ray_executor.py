@@ -190,7 +190,7 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
         while pending or running:
             while pending and idle:
                 submit(idle.pop(), pending.pop())
-            clocks = [limit - (time.monotonic() - since[r]) for r in running]
+            clocks = [limit - (time.monotonic() - since[r]) for r in running] if limit is not None else []
             wait_s = None if limit is None or not clocks else max(0.0, min(clocks)) + 0.01
             done, _ = ray.wait(list(preparing) + list(running), num_returns=1, timeout=wait_s)
             if not done:
