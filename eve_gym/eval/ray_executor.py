@@ -34,6 +34,7 @@ Change logs:
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -58,21 +59,27 @@ class EpisodeActor:
         'EpisodeActor'
     """
 
-    def __init__(self, cfg, threads: int) -> None:
+    def __init__(self, cfg, threads: int, job_fn=None) -> None:
         from eve_gym.eval import worker
 
         worker._init_worker(cfg, threads)
+        self.job_fn = job_fn or worker._job
 
     def pid(self) -> int:
         import os
 
         return os.getpid()
 
-    def run(self, job: Job) -> dict[str, Any]:
-        """One episode's record; never raises for env, policy or verifier failures."""
+    def prepare(self, job: Job) -> bool:
+        """Builds the job's (task, arm) runtime ahead of :meth:`run` (the episode's clock starts after it)."""
         from eve_gym.eval import worker
 
-        return worker._job(job)
+        worker._prepare(job)  # NOTE: a failed build is recorded by run(), which tries again
+        return True
+
+    def run(self, job: Job) -> dict[str, Any]:
+        """One episode's record; never raises for env, policy or verifier failures."""
+        return self.job_fn(job)
 
 
 def actor_count(*, workers: int, cluster_cpus: float, jobs: int) -> int:
@@ -83,7 +90,8 @@ def actor_count(*, workers: int, cluster_cpus: float, jobs: int) -> int:
 
 def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None], *,
                address: str | None = None, max_retries: int = 2,
-               on_submit: Callable[[Any, Job, int], None] | None = None) -> dict[str, int]:
+               on_submit: Callable[[Any, Job, int], None] | None = None,
+               job_fn: Callable[[Job], dict[str, Any]] | None = None) -> dict[str, int]:
     """Runs ``jobs`` on Ray actors and calls ``record(rec)`` in this process for each finished episode.
 
     Args:
@@ -95,21 +103,26 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
         max_retries: re-runs of an episode whose actor was lost; then an error record.
         on_submit: called as ``on_submit(actor, job, attempt)`` after each submission (tests use
             it to kill an actor mid-episode).
+        job_fn: the actors' job function (default ``eve_gym.eval.worker._job``; tests inject faults).
+
+    An episode still running ``cfg.episode_timeout_s`` seconds after its submission to a live actor (set) is
+    recorded as an error, not retried (a hang is no lost node), and its actor is killed and replaced.
 
     Returns:
         Counts: ``episodes`` recorded, ``retries`` made, ``lost`` (episodes recorded as errors
-        because their actors kept dying), ``actors`` started.
+        because their actors kept dying), ``timeouts`` (episodes past the limit), ``actors`` started.
     """
     if max_retries < 0:
         raise ValueError(f"`max_retries` must be >= 0, got {max_retries}")
     try:
         import ray
-        from ray.exceptions import RayActorError
+        from ray.exceptions import RayActorError, RayTaskError
     except ImportError:
         raise SystemExit("eve-eval: --executor ray needs Ray: pip install 'eve_gym[ray]'") from None
     from eve_gym.eval.records import make_record
 
-    stats = {"episodes": 0, "retries": 0, "lost": 0, "actors": 0}
+    stats = {"episodes": 0, "retries": 0, "lost": 0, "timeouts": 0, "actors": 0}
+    limit = getattr(cfg, "episode_timeout_s", None)
     if not jobs:
         return stats
     started = False
@@ -123,31 +136,82 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
     n = actor_count(workers=cfg.workers, cluster_cpus=ray.cluster_resources().get("CPU", 1), jobs=len(jobs))
     logger.info("running %d episodes on %d Ray actors", len(jobs), n)
 
+    def new_actors(k: int) -> list:
+        """``k`` new actors, once they are up (their imports and ``_init_worker`` done), so that an
+        episode's clock (``cfg.episode_timeout_s``) starts with the episode, not with the process."""
+        stats["actors"] += k
+        actors = [remote.remote(cfg, cfg.torch_threads, job_fn) for _ in range(k)]
+        try:
+            ray.get([a.pid.remote() for a in actors])
+        except RayActorError:  # one died at start: its first job will say so (and be retried)
+            pass
+        return actors
+
     def new_actor():
-        stats["actors"] += 1
-        return remote.remote(cfg, cfg.torch_threads)
+        return new_actors(1)[0]
 
     pending = list(reversed(jobs))  # pop() from the end keeps submission order
     attempts: dict[Job, int] = {}
     running: dict[Any, tuple[Any, Job]] = {}  # object ref -> (actor, job)
-    idle = [new_actor() for _ in range(n)]
+    since: dict[Any, float] = {}  # object ref -> time.monotonic() at submission
+    idle = new_actors(n)
+
+    preparing: dict[Any, Any] = {}  # prepare() ref -> the run() ref it precedes on the same actor
 
     def submit(actor, job: Job) -> None:
         attempts[job] = attempts.get(job, 0) + 1
+        prep = actor.prepare.remote(job)  # the env build: the episode's clock starts when it is done
         ref = actor.run.remote(job)
         running[ref] = (actor, job)
+        preparing[prep] = ref
+        since[ref] = time.monotonic()  # the build's limit; the episode's starts when prepare() is done
         if on_submit is not None:
             on_submit(actor, job, attempts[job])
+
+    def overdue() -> Any:
+        """A running ref past ``limit`` (its actor killed and replaced, its error record made), or None."""
+        now = time.monotonic()
+        ref = next((r for r in running if now - since[r] > limit), None) if limit is not None else None
+        if ref is None:
+            return None
+        actor, job = running.pop(ref)
+        since.pop(ref)
+        task, arm_idx, episode_id, _ = job
+        logger.warning("episode %s/%s/%d ran past %g s; killing its actor", task, cfg.arms[arm_idx].name,
+                       episode_id, limit)
+        ray.kill(actor, no_restart=True)
+        idle.append(new_actor())
+        stats["timeouts"] += 1
+        return make_record(arm=cfg.arms[arm_idx].name, task=task, episode_id=episode_id, seed=cfg.seed + episode_id,
+                           error=f"episode ran past the {limit:g} s limit (--episode-timeout-s); its Ray actor "
+                                 "was killed")
 
     try:
         while pending or running:
             while pending and idle:
                 submit(idle.pop(), pending.pop())
-            done, _ = ray.wait(list(running), num_returns=1)
+            clocks = [limit - (time.monotonic() - since[r]) for r in running] if limit is not None else []
+            wait_s = None if limit is None or not clocks else max(0.0, min(clocks)) + 0.01
+            done, _ = ray.wait(list(preparing) + list(running), num_returns=1, timeout=wait_s)
+            if not done:
+                rec = overdue()
+                if rec is not None:
+                    record(rec)
+                    stats["episodes"] += 1
+                continue
             ref = done[0]
+            if ref in preparing:  # built (or its actor died: run() says so)
+                run_ref = preparing.pop(ref)
+                if run_ref in running:
+                    since[run_ref] = time.monotonic()
+                continue
             actor, job = running.pop(ref)
+            since.pop(ref, None)
             try:
                 rec = ray.get(ref)
+            except RayTaskError as e:  # the job function raised (a full disk): stop the run
+                cause = getattr(e, "cause", None)
+                raise (cause if isinstance(cause, Exception) else RuntimeError(str(e).splitlines()[0])) from None
             except RayActorError as e:
                 task, arm_idx, episode_id, _ = job
                 logger.warning("actor lost on %s/%s/%d (attempt %d): %s", task, cfg.arms[arm_idx].name,
