@@ -10,7 +10,7 @@ seconds of each stage's last call.
 
 | sub-key | writer | leaves (shape, dtype) |
 |---|---|---|
-| ``chunk`` | ChunkExecution | ``steps`` (B,) long env steps run by the last chunk; ``replan`` (B,) long replans this episode; ``obs_history`` (B,O,D) float the policy's observation history (oldest first) |
+| ``chunk`` | ChunkExecution | ``steps`` (B,) long env steps run by the last chunk; ``replan`` (B,) long replans this episode; ``obs_history`` (B,O,D) float the policy's observation history (oldest first); ``idle`` (B,) bool rows that ended before this chunk and wait for their reset (B > 1) |
 | ``episode`` | EpisodeOutcome | ``success_once``, ``success_at_end``, ``done`` (B,) bool; ``return`` (B,) float; ``episode_len`` (B,) long; ``failure_mode`` (B,) long (codes of ``ops.failure_modes``), ``_failure_mode`` (B,) bool; ``cumulative_force`` (B,) float; ``labels``/``events``: lists of B python values (set at episode end only) |
 | ``candidates`` | CandidateSampling | ``chunks`` (B,K,H,A) float; ``nominal`` (B,) long; ``num_nonfinite`` (B,) long non-finite candidates replaced this episode |
 | ``stac`` | STACMonitor | ``score`` (B,) float; ``_score`` (B,) bool; ``cumulative`` (B,) float; ``triggered`` (B,) bool; ``num_triggers`` (B,) long; ``max_score`` (B,) float; ``dispersion`` (B,) float (within-replan spread of the K candidates) |
@@ -34,7 +34,7 @@ TIMING = "timing"
 
 #: sub-key -> (writer, leaves). A contract test holds the wrappers to this table.
 CONTRACT: dict[str, tuple[str, frozenset[str]]] = {
-    CHUNK: ("ChunkExecution", frozenset({"steps", "replan", "obs_history"})),
+    CHUNK: ("ChunkExecution", frozenset({"steps", "replan", "obs_history", "idle"})),
     EPISODE: ("EpisodeOutcome", frozenset({"success_once", "success_at_end", "done", "return", "episode_len",
                                            "failure_mode", "_failure_mode", "cumulative_force", "labels",
                                            "events"})),

@@ -1,4 +1,4 @@
-"""Building ManiSkill3 envs on the CPU, with clear errors for a broken machine (no task registration).
+"""Building ManiSkill3 envs (CPU, B CPU envs as one, or the GPU backend), with clear errors for a broken machine.
 
 :func:`build_env` builds an id that is already registered; :func:`eve_gym.envs.make_env` (the public
 entry) registers eve_gym's own tasks first. Task code (``eve_gym.tasks``) builds through
@@ -21,7 +21,13 @@ from typing import Any
 
 import gymnasium as gym
 
-__all__ = ["VULKAN_FIX", "MissingAssetError", "RenderingUnavailableError", "build_env", "state_layout"]
+__all__ = ["SIM_BACKENDS", "VULKAN_FIX", "MissingAssetError", "RenderingUnavailableError", "build_env",
+           "check_backend", "resolve_device", "state_layout"]
+
+#: ``sim_backend`` values: "cpu" (one SAPIEN CPU scene per env; B > 1 as a CPUVectorEnv), "gpu"
+#: (ManiSkill's batched PhysX GPU env, num_envs = B in one scene set; needs CUDA)
+SIM_BACKENDS = ("cpu", "gpu")
+DEVICES = ("cpu", "cuda", "auto")
 
 logger = logging.getLogger(__name__)
 
@@ -66,6 +72,43 @@ def _no_asset_prompt(env_id: str):
         builtins.input = real_input
 
 
+def _cuda_available() -> bool:
+    import torch
+
+    return bool(torch.cuda.is_available())  # a CPU build of torch answers without loading CUDA
+
+
+def check_backend(sim_backend: str = "cpu", device: str = "cpu", num_envs: int = 1) -> None:
+    """Raises ``ValueError`` (one line) for a backend, device or batch size this machine cannot run.
+
+    Example:
+        >>> check_backend("cpu", "cpu", 4)
+        >>> check_backend("tpu")
+        Traceback (most recent call last):
+        ...
+        ValueError: --sim-backend must be one of ('cpu', 'gpu'), got 'tpu'
+    """
+    if sim_backend not in SIM_BACKENDS:
+        raise ValueError(f"--sim-backend must be one of {SIM_BACKENDS}, got {sim_backend!r}")
+    if device not in DEVICES:
+        raise ValueError(f"--device must be one of {DEVICES}, got {device!r}")
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"--num-envs must be an int >= 1, got {num_envs!r}")
+    if sim_backend == "gpu" and not _cuda_available():
+        raise ValueError("--sim-backend gpu needs a CUDA device and a CUDA build of torch; this machine has "
+                         "none (use --sim-backend cpu, or install one: `make setup-gpu`)")
+    if device == "cuda" and not _cuda_available():
+        raise ValueError("--device cuda needs a CUDA device and a CUDA build of torch; this machine has none "
+                         "(use --device cpu or auto, or install one: `make setup-gpu`)")
+
+
+def resolve_device(device: str = "auto") -> str:
+    """``"cpu"`` or ``"cuda"``: ``"auto"`` is CUDA where there is one."""
+    if device == "auto":
+        return "cuda" if _cuda_available() else "cpu"
+    return device
+
+
 def _default_render_backend() -> str:
     import torch
 
@@ -74,8 +117,11 @@ def _default_render_backend() -> str:
 
 def build_env(env_id: str, *, control_mode: str | None = None, obs_mode: str = "state",
              max_episode_steps: int | None = None, render_mode: str | None = "rgb_array",
-             sensor_size: int | None = None, **kwargs: Any) -> gym.Env:
-    """``gym.make`` a ManiSkill3 env on the CPU backend (one env, batched torch tensors, B = 1).
+             sensor_size: int | None = None, num_envs: int = 1, sim_backend: str = "cpu",
+             **kwargs: Any) -> gym.Env:
+    """``gym.make`` a ManiSkill3 env: on the CPU backend one env (batched torch tensors, B = 1), or
+    ``num_envs`` of them as one :class:`~eve_gym.vector.CPUVectorEnv` (B = ``num_envs``); on the GPU
+    backend (``sim_backend="gpu"``) ManiSkill's own batched env with ``num_envs`` envs.
 
     Args:
         env_id: registered id, e.g. ``"PickCube-v1"`` or an eve_gym task id.
@@ -84,11 +130,21 @@ def build_env(env_id: str, *, control_mode: str | None = None, obs_mode: str = "
         max_episode_steps: the horizon; always pass it (registered limits are shorter than demos).
         render_mode: "rgb_array" keeps sensor rendering available on demand.
         sensor_size: square resolution of the sensor cameras (None = the task's default).
+        num_envs: B, the envs stepped together.
+        sim_backend: "cpu" or "gpu" (:data:`SIM_BACKENDS`).
         **kwargs: passed to ``gym.make``.
 
     Raises:
         RenderingUnavailableError, MissingAssetError: with the fix in the message.
+        ValueError: a backend this machine cannot run (:func:`check_backend`), before anything is built.
     """
+    check_backend(sim_backend, "cpu", num_envs)
+    if sim_backend == "cpu" and num_envs > 1:  # ManiSkill's CPU backend refuses num_envs > 1 in one env
+        from eve_gym.vector import CPUVectorEnv
+
+        one = dict(control_mode=control_mode, obs_mode=obs_mode, max_episode_steps=max_episode_steps,
+                   render_mode=render_mode, sensor_size=sensor_size)
+        return CPUVectorEnv.build(lambda: build_env(env_id, **one, **kwargs), num_envs)
     import mani_skill.envs  # noqa: F401  (registers the envs)
 
     if sensor_size is not None:
@@ -102,7 +158,9 @@ def build_env(env_id: str, *, control_mode: str | None = None, obs_mode: str = "
     kwargs.setdefault("render_backend", _default_render_backend())
     try:
         with _no_asset_prompt(env_id):
-            return gym.make(env_id, obs_mode=obs_mode, sim_backend="cpu", render_mode=render_mode, **kwargs)
+            if sim_backend == "gpu":
+                kwargs["num_envs"] = num_envs
+            return gym.make(env_id, obs_mode=obs_mode, sim_backend=sim_backend, render_mode=render_mode, **kwargs)
     except SystemExit as e:  # ManiSkill's prompt answered "no" elsewhere
         raise MissingAssetError(f"building {env_id} tried to exit ({e.code}): an asset is missing") from None
     except RuntimeError as e:

@@ -30,7 +30,7 @@ B, H, N_ACT, A, K = 2, 4, 2, 2, 4
 
 #: dtype family of every declared leaf; "list" = a list of B python values (episode end only).
 FAMILY: dict[str, dict[str, str]] = {
-    keys.CHUNK: {"steps": "long", "replan": "long", "obs_history": "float"},
+    keys.CHUNK: {"steps": "long", "replan": "long", "obs_history": "float", "idle": "bool"},
     keys.EPISODE: {"success_once": "bool", "success_at_end": "bool", "done": "bool", "return": "float",
                    "episode_len": "long", "failure_mode": "long", "_failure_mode": "bool",
                    "cumulative_force": "float", "labels": "list", "events": "list"},

@@ -5,13 +5,16 @@ Examples::
     eve-eval --preset demo
     eve-eval --preset table1 --episodes 100 --out outputs/table1
     eve-eval --tasks PickCube-v1@qpos0.2 --arms base ensemble resample --episodes 75 --workers 2
+    eve-eval --tasks PickCube-v1@qpos0.2 --arms base ensemble --episodes 40 --num-envs 4   # 4 envs, one stack
+    eve-eval --preset table1 --sim-backend gpu --num-envs 64 --device cuda                 # on a CUDA machine
     eve-eval --preset table1 --verifiers vlm --vlm-base-url http://127.0.0.1:8000/v1 --image-size 504 --sensor-size 512
     eve-eval --preset table1 --shard-id 0 --num-shards 2 --out outputs/s0   # on two machines, then:
     eve-eval merge outputs/s0 outputs/s1 --out outputs/merged
     eve-eval report outputs/merged   # (re)write report.html of a folder, finished or still running
 
 Bad input (unknown task, shift or arm, counts < 1, a policy that does not load, a calibration made
-for another K or policy, an unreachable VLM server, an --out that already holds results) stops
+for another K or policy, an unreachable VLM server, an --out that already holds results,
+--sim-backend gpu or --device cuda without CUDA, --num-envs > 1 with a task or arm that cannot batch) stops
 with one line and exit status 2 before any env is built. The VLM API key is read from the
 environment variable EVE_VLM_API_KEY only. Exit status 1: every episode of some arm errored, or
 the run stopped after --max-consecutive-errors failed episodes in a row.
@@ -81,11 +84,17 @@ class EvalArgs:
     """Stop after this many failed episodes in a row (default 10)."""
     max_episode_steps: int | None = None
     """Episode horizon in env steps (default: the task's own, ``TaskAdapter.horizon``)."""
+    num_envs: int | None = None
+    """Envs per worker stepped as one batch (B, default 1): B episodes at a time, the records of single-env runs."""
+    sim_backend: Literal["cpu", "gpu"] | None = None
+    """ManiSkill backend: "cpu" (default; B > 1 as B CPU envs) or "gpu" (its batched GPU env; needs CUDA)."""
+    device: Literal["cpu", "cuda", "auto"] | None = None
+    """Device of the policy, candidates, STAC, aggregation and guidance (default cpu; auto = cuda if present)."""
 
 
 _COUNTS = {"episodes": 1, "workers": 1, "num_candidates": 2, "videos": 0, "seed": 0, "num_shards": 1,
            "shard_id": 0, "image_size": 28, "sensor_size": 16, "guidance_steps": 1, "max_consecutive_errors": 1,
-           "max_episode_steps": 1}
+           "max_episode_steps": 1, "num_envs": 1}
 
 
 def _flag(name: str) -> str:
@@ -129,7 +138,7 @@ def _resolve(args: EvalArgs):
             raise ConfigError(f"--sampling: {e}") from None
     over = {k: getattr(args, k) for k in ("tasks", "episodes", "seed", "out", "workers", "policy", "sampling",
                                           "stac_threshold", "num_candidates", "videos", "max_consecutive_errors",
-                                          "max_episode_steps")
+                                          "max_episode_steps", "num_envs", "sim_backend", "device")
             if getattr(args, k) is not None}
     if args.arms is not None:
         unknown = [a for a in args.arms if a not in ARMS]

@@ -192,6 +192,13 @@ class EvalConfig:
     """Replace the results already in ``out`` (without it, or ``resume``, such a folder is refused)."""
     max_consecutive_errors: int = 10
     """Stop the run after this many episodes in a row ended with an error (a broken env, not bad luck)."""
+    num_envs: int = 1
+    """Envs stepped together in one stack per worker (B): its episodes run B at a time, each finished env
+    reset on its own with the next episode's seed; the records are those of single-env runs."""
+    sim_backend: str = "cpu"
+    """"cpu" (B SAPIEN CPU envs as one batched env) or "gpu" (ManiSkill's batched GPU env; needs CUDA)."""
+    device: str = "cpu"
+    """Where the policy and its candidates, STAC, aggregation and guidance run: "cpu", "cuda" or "auto"."""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -211,6 +218,12 @@ class EvalConfig:
             raise ValueError(f"`videos` must be >= 0, got {self.videos}")
         if self.seed < 0:
             raise ValueError(f"`seed` must be >= 0, got {self.seed}")
+        if isinstance(self.num_envs, bool) or not isinstance(self.num_envs, int) or self.num_envs < 1:
+            raise ValueError(f"`num_envs` must be an int >= 1, got {self.num_envs!r}")
+        if self.sim_backend not in ("cpu", "gpu"):
+            raise ValueError(f"`sim_backend` must be 'cpu' or 'gpu', got {self.sim_backend!r}")
+        if self.device not in ("cpu", "cuda", "auto"):
+            raise ValueError(f"`device` must be 'cpu', 'cuda' or 'auto', got {self.device!r}")
         if self.torch_threads < 1:
             raise ValueError(f"`torch_threads` must be >= 1, got {self.torch_threads}")
         if self.max_consecutive_errors < 1:

@@ -14,7 +14,7 @@ import multiprocessing as mp
 import sys
 from pathlib import Path
 
-from eve_gym.eval.worker import _init_worker, _job, close_runtimes
+from eve_gym.eval.worker import _init_worker, _job, close_runtimes, group_jobs
 
 __all__ = ["RunAborted", "run_eval"]
 
@@ -68,11 +68,18 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, execu
                          if i < cfg.videos else None)
                 jobs.append((task, a, i, video))
     logger.info("%d episodes to run (%d already recorded)", len(jobs), len(done))
+    n_jobs = len(jobs)
+    if getattr(cfg, "num_envs", 1) > 1:  # B envs in one stack: a job is a group of one (task, arm)'s episodes
+        jobs = group_jobs(jobs, 4 * cfg.num_envs)
     wins = collections.defaultdict(lambda: [0, 0])
-    bar = tqdm(total=len(jobs), desc="eve-eval", disable=not progress)
+    bar = tqdm(total=n_jobs, desc="eve-eval", disable=not progress)
     streak = [0, ""]
 
     def record(rec):
+        if isinstance(rec, list):  # a group's records (--num-envs > 1)
+            for r in rec:
+                record(r)
+            return
         run.append(rec)
         w = wins[rec["arm"]]
         w[0] += int(rec["success_once"] and not rec["error"])
@@ -99,7 +106,7 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, execu
         else:
             _init_worker(cfg, cfg.torch_threads)
             for job in jobs:
-                record(_job(job))
+                record(_job(job, emit=record))  # a group streams its records as its episodes end
     except RunAborted as e:
         aborted = e
     finally:

@@ -28,7 +28,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ConfigError", "RESULT_FILES", "check_output", "clear_results", "check_policies", "check_tasks", "check_vlm",
+__all__ = ["ConfigError", "RESULT_FILES", "check_output", "check_scaling", "clear_results", "check_policies",
+           "check_tasks", "check_vlm",
            "preflight", "summary_errors", "uses_calibrated_threshold"]
 
 logger = logging.getLogger(__name__)
@@ -242,8 +243,36 @@ def check_vlm(cfg, *, timeout_s: float = 10.0) -> None:
             raise ConfigError(f"--vlm-model {v.vlm_model!r} is not served by {url}; served: {served}")
 
 
+def check_scaling(cfg) -> None:
+    """``--sim-backend``, ``--device`` and ``--num-envs`` that this machine and these tasks can run.
+
+    Without CUDA, ``--sim-backend gpu`` and ``--device cuda`` are refused; ``--num-envs`` > 1 with a
+    task whose env cannot batch (a plain Gymnasium task) or an arm that cannot (the rollout verifier
+    clones one env's state) is refused. Nothing is built.
+    """
+    from eve_gym.sim import check_backend
+    from eve_gym.tasks.gym_tasks import is_gym_task
+
+    try:
+        check_backend(cfg.sim_backend, cfg.device, cfg.num_envs)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    if cfg.num_envs == 1 and cfg.sim_backend == "cpu":
+        return
+    flag = f"--num-envs {cfg.num_envs}" if cfg.num_envs > 1 else "--sim-backend gpu"
+    for name in cfg.tasks:
+        if is_gym_task(name):
+            raise ConfigError(f"{flag}: task {name!r} is a plain Gymnasium env, which cannot batch here "
+                              "(run it with --num-envs 1 --sim-backend cpu)")
+    for arm in cfg.arms:
+        if arm.verifiers == ("rollout",):
+            raise ConfigError(f"{flag}: arm {arm.name!r} uses the rollout verifier, which replays one env's "
+                              "state and cannot batch (run it with --num-envs 1)")
+
+
 def preflight(cfg, *, check_network: bool = True, load_policies: bool = True) -> None:
     """All checks of the module docstring, cheapest first; raises :class:`ConfigError` on the first problem."""
+    check_scaling(cfg)
     check_tasks(cfg)
     check_output(cfg)
     if load_policies:

@@ -150,7 +150,7 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
                 rec = ray.get(ref)
             except RayActorError as e:
                 task, arm_idx, episode_id, _ = job
-                logger.warning("actor lost on %s/%s/%d (attempt %d): %s", task, cfg.arms[arm_idx].name,
+                logger.warning("actor lost on %s/%s/%s (attempt %d): %s", task, cfg.arms[arm_idx].name,
                                episode_id, attempts[job], type(e).__name__)
                 try:
                     ray.kill(actor, no_restart=True)
@@ -162,10 +162,12 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
                     pending.append(job)  # next in line
                     continue
                 stats["lost"] += 1
-                rec = make_record(arm=cfg.arms[arm_idx].name, task=task, episode_id=episode_id,
-                                  seed=cfg.seed + episode_id,
-                                  error=f"Ray actor lost {attempts[job]} times (max_retries={max_retries}): "
-                                        f"{type(e).__name__}")
+                # a group job (--num-envs > 1) holds several episodes: one error record each
+                rec = [make_record(arm=cfg.arms[arm_idx].name, task=task, episode_id=ep, seed=cfg.seed + ep,
+                                   error=f"Ray actor lost {attempts[job]} times (max_retries={max_retries}): "
+                                         f"{type(e).__name__}")
+                       for ep in (episode_id if isinstance(episode_id, tuple) else (episode_id,))]
+                rec = rec if isinstance(episode_id, tuple) else rec[0]
             else:
                 idle.append(actor)
             record(rec)

@@ -15,7 +15,7 @@ import torch
 from eve_gym.eval.config import ArmConfig, EvalConfig
 from eve_gym.eval.records import make_record
 
-__all__ = ["ArmRuntime", "run_episode", "load_threshold"]
+__all__ = ["ArmRuntime", "run_batch", "run_episode", "load_threshold"]
 
 logger = logging.getLogger(__name__)
 
@@ -89,7 +89,7 @@ class ArmRuntime:
         from eve_gym.eval.calibrate import arm_trigger_options
         from eve_gym.policies.factory import default_checkpoint, load_policy
         from eve_gym.stack import make_steered
-        from eve_gym.tasks.adapters import get_task, make_task_env
+        from eve_gym.tasks.adapters import get_task
 
         task, _ = get_task(task_name)
         self.policy = load_policy(cfg.policy or default_checkpoint(task.env_id))
@@ -101,8 +101,11 @@ class ArmRuntime:
         if meta.env_id != task.env_id:
             logger.warning("policy trained on %s evaluated on %s", meta.env_id, task.env_id)
         horizon = getattr(cfg, "max_episode_steps", None)
-        self.task, env = make_task_env(task_name, meta.control_mode, sensor_size=cfg.verifier.sensor_size,
-                                       **({"max_episode_steps": horizon} if horizon else {}))
+        self.num_envs = int(getattr(cfg, "num_envs", 1))
+        self.task, env = _task_env(task_name, meta.control_mode, self.num_envs, getattr(cfg, "sim_backend", "cpu"),
+                                   sensor_size=cfg.verifier.sensor_size,
+                                   **({"max_episode_steps": horizon} if horizon else {}))
+        self.device = _place_policy(self.policy, getattr(cfg, "device", "cpu"))
         self.threshold, self.threshold_source = load_threshold(self.policy, arm.mode, cfg.stac_threshold,
                                                                cfg.num_candidates)
         vs, weights = _verifiers(arm, cfg, self.task, cfg.seed, env=env, policy=self.policy)
@@ -123,15 +126,48 @@ class ArmRuntime:
         self.env.close()
 
 
-def _f(x) -> float:
-    v = float(torch.as_tensor(x).reshape(-1)[0])
-    return v
+def _task_env(task_name: str, control_mode: str, num_envs: int, sim_backend: str, **kwargs):
+    """``(task, env)``: one task env, B of them as one :class:`~eve_gym.vector.CPUVectorEnv` (each with
+    its own shift wrappers, so every row draws its shift from its own episode seed), or the GPU env."""
+    from eve_gym.tasks.adapters import make_task_env
+
+    if sim_backend == "gpu":
+        from eve_gym.vector import ToCPU
+
+        task, env = make_task_env(task_name, control_mode, num_envs=num_envs, sim_backend="gpu", **kwargs)
+        return task, ToCPU(env)
+    if num_envs == 1:
+        return make_task_env(task_name, control_mode, **kwargs)
+    from eve_gym.vector import CPUVectorEnv
+
+    tasks = []
+
+    def one():
+        task, env = make_task_env(task_name, control_mode, **kwargs)
+        tasks.append(task)
+        return env
+
+    env = CPUVectorEnv.build(one, num_envs)
+    return tasks[0], env
+
+
+def _place_policy(policy, device: str) -> str:
+    """Moves a torch policy to ``device`` ("cpu", "cuda", "auto"); returns the device it runs on."""
+    from eve_gym.sim import resolve_device
+
+    dev = resolve_device(device)
+    if dev != "cpu" and callable(getattr(policy, "to", None)):
+        policy.to(dev)
+    return dev
+
+
+def _f(x, b: int = 0) -> float:
+    return float(torch.as_tensor(x).reshape(-1)[b])
 
 
 def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = None) -> dict[str, Any]:
     """Runs one episode of ``rt``'s arm with seed ``cfg.seed + episode_id``; never raises."""
     from eve_gym.wrappers import nominal_chunk
-    from eve_gym.wrappers.verifier_ensemble import intervention_log
 
     seed = rt.cfg.seed + episode_id
     if getattr(rt, "audit", None) is not None:  # every verifier call of this episode names it
@@ -155,23 +191,7 @@ def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = Non
             if bool(torch.as_tensor(term).any() or torch.as_tensor(trunc).any()):
                 break
         lat["total_s"] = time.perf_counter() - t0
-        ep, st = eve["episode"], eve["stac"]
-        v = eve.get("verifiers")
-        inc = eve.get("incorporation")
-        rec = make_record(
-            arm=rt.arm.name, task=rt.task_name, episode_id=episode_id, seed=seed,
-            success_once=bool(ep["success_once"][0]), success_at_end=bool(ep["success_at_end"][0]),
-            length=int(ep["episode_len"][0]), **{"return": _f(ep["return"])}, subtask=rt.task.subtask,
-            failure_label=(ep.get("labels") or [None])[0] or "unknown",
-            events=list((ep.get("events") or [[]])[0] or []),
-            triggers=int(st["num_triggers"][0]), interventions=interventions,
-            verifier_calls=int(v["num_calls"][0]) if v else 0, abstentions=int(v["num_abstentions"][0]) if v else 0,
-            fallbacks=int(v["num_fallbacks"][0]) if v else 0, diverged=int(inc["num_diverged"][0]) if inc else 0,
-            stac_max=_f(st["max_score"]), stac_cum=_f(st["cumulative"]), latency=lat,
-            wall_s=time.perf_counter() - t0,
-            extra={"cumulative_force": _f(ep["cumulative_force"]), "threshold": rt.threshold,
-                   **({"held": int(inc["num_held"][0])} if inc is not None and rt.arm.hold else {}),
-                   **({"interventions": log} if (log := intervention_log(rt.env)) else {})})
+        rec = _episode_record(rt, info, 0, episode_id, seed, lat, time.perf_counter() - t0, interventions)
     except Exception as e:  # noqa: BLE001 - an env or verifier failure must not end the evaluation
         lat["total_s"] = time.perf_counter() - t0
         logger.error("episode %s/%s/%d failed: %s", rt.task_name, rt.arm.name, episode_id, e)
@@ -184,25 +204,165 @@ def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = Non
     return rec
 
 
+def _episode_record(rt: ArmRuntime, info: dict, b: int, episode_id: int, seed: int, lat: dict, wall_s: float,
+                    interventions: int) -> dict[str, Any]:
+    """The record of the episode that env row ``b`` just ended (its last ``info``)."""
+    from eve_gym.wrappers.verifier_ensemble import intervention_log
+
+    eve = info["eve"]
+    ep, st = eve["episode"], eve["stac"]
+    v = eve.get("verifiers")
+    inc = eve.get("incorporation")
+    return make_record(
+        arm=rt.arm.name, task=rt.task_name, episode_id=episode_id, seed=seed,
+        success_once=bool(ep["success_once"][b]), success_at_end=bool(ep["success_at_end"][b]),
+        length=int(ep["episode_len"][b]), **{"return": _f(ep["return"], b)}, subtask=rt.task.subtask,
+        failure_label=(ep.get("labels") or [None] * (b + 1))[b] or "unknown",
+        events=list((ep.get("events") or [[]] * (b + 1))[b] or []),
+        triggers=int(st["num_triggers"][b]), interventions=interventions,
+        verifier_calls=int(v["num_calls"][b]) if v else 0, abstentions=int(v["num_abstentions"][b]) if v else 0,
+        fallbacks=int(v["num_fallbacks"][b]) if v else 0, diverged=int(inc["num_diverged"][b]) if inc else 0,
+        stac_max=_f(st["max_score"], b), stac_cum=_f(st["cumulative"], b), latency=lat,
+        wall_s=wall_s,
+        extra={"cumulative_force": _f(ep["cumulative_force"], b), "threshold": rt.threshold,
+               **({"held": int(inc["num_held"][b])} if inc is not None and rt.arm.hold else {}),
+               **({"interventions": log} if (log := intervention_log(rt.env, b)) else {})})
+
+
+def run_batch(rt: ArmRuntime, queue: list[int], *, videos: dict[int, str] | None = None, emit=None) -> list[dict]:
+    """Runs the episodes in ``queue`` (episode ids, consumed) B at a time in ``rt``'s batched env.
+
+    Every row starts an episode with its seed ``cfg.seed + episode_id``; when a row's episode ends,
+    its record is made from that step's info (row ``b``), and the row alone is reset with the next
+    episode's seed (``options["env_idx"]``) while the other rows go on. Every random stream of the
+    stack is per row (:mod:`eve_gym.seeding`), and a finished row is held at its end until the
+    chunk the others execute is done, so each record is the one the episode gives alone. The batch
+    timings of a replan are split equally among the rows running in it.
+
+    Returns the records (``emit(rec)`` instead, if given, as each episode ends). Never raises: an env
+    or verifier failure gives an error record for each episode running, sets ``rt.broken`` and stops
+    (the episodes left in ``queue`` are the caller's to run on a rebuilt runtime).
+    """
+    from eve_gym.wrappers import nominal_chunk
+
+    out: list[dict] = []
+    give = out.append if emit is None else emit
+    videos = videos or {}
+    b_n = rt.num_envs
+    rows: list[int | None] = [None] * b_n
+    lats = [_blank_latency() for _ in range(b_n)]
+    starts = [0.0] * b_n
+    frames: dict[int, list[np.ndarray]] = {}
+    cfg = rt.cfg
+
+    def start(bs: list[int]) -> None:
+        for b in bs:
+            rows[b] = queue.pop(0)
+            lats[b], starts[b] = _blank_latency(), time.perf_counter()
+            if rows[b] in videos:
+                frames[rows[b]] = []
+        rt.row_context = {b: {"episode_id": rows[b], "seed": cfg.seed + rows[b]} for b in range(b_n)
+                          if rows[b] is not None}
+
+    def finish(b: int, rec: dict) -> None:
+        ep = rows[b]
+        rows[b] = None
+        if ep in frames:
+            if frames[ep]:
+                _write_video(frames.pop(ep), videos[ep])
+            else:
+                frames.pop(ep)
+        try:
+            give(rec)
+        except Exception as e:  # the caller's (e.g. RunAborted): not an env failure, passed on as is
+            raise _EmitFailed() from e
+
+    try:
+        first = list(range(min(b_n, len(queue))))
+        start(first)
+        # rows without an episode (fewer episodes than envs) run a copy of the first one, never recorded
+        seeds = [cfg.seed + (rows[b] if rows[b] is not None else rows[0]) for b in range(b_n)]
+        opts = {"reconfigure": True} if cfg.reconfigure else None
+        obs, info = rt.env.reset(seed=seeds, options=opts)
+        _share_timing(lats, rows, info)
+        while any(r is not None for r in rows):
+            _add_frames(rt, info, rows, frames)
+            obs, _, term, trunc, info = rt.env.step(nominal_chunk(info))
+            _share_timing(lats, rows, info)
+            eve = info["eve"]
+            done = torch.as_tensor(eve["episode"]["done"]).reshape(-1)
+            ended = [b for b in range(b_n) if rows[b] is not None and bool(done[b])]
+            for b in ended:
+                lats[b]["total_s"] = time.perf_counter() - starts[b]
+                n_int = int(eve["incorporation"]["num_interventions"][b]) if "incorporation" in eve else 0
+                finish(b, _episode_record(rt, info, b, rows[b], cfg.seed + rows[b], lats[b],
+                                          time.perf_counter() - starts[b], n_int))
+            refill = ended[:len(queue)]
+            if refill:
+                start(refill)
+                idx = {**(opts or {}), "env_idx": torch.tensor(refill)}
+                obs, info = rt.env.reset(seed=[cfg.seed + rows[b] for b in refill], options=idx)
+                _share_timing(lats, rows, info, only=refill)
+    except _EmitFailed as e:
+        raise e.__cause__ from None
+    except Exception as e:  # noqa: BLE001 - an env or verifier failure must not end the evaluation
+        logger.error("batch of %s/%s (episodes %s) failed: %s", rt.task_name, rt.arm.name,
+                     [r for r in rows if r is not None], e)
+        err = f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}"
+        for b in range(b_n):
+            if rows[b] is not None:
+                lats[b]["total_s"] = time.perf_counter() - starts[b]
+                finish(b, make_record(arm=rt.arm.name, task=rt.task_name, episode_id=rows[b],
+                                      seed=cfg.seed + rows[b], error=err, wall_s=time.perf_counter() - starts[b],
+                                      latency=lats[b]))
+        rt.broken = True
+    return out
+
+
+class _EmitFailed(Exception):
+    """``emit`` raised (the cause): run_batch passes it on instead of recording it as an env failure."""
+
+
+def _blank_latency() -> dict:
+    return {"sample_s": 0.0, "stac_s": 0.0, "verify_s": 0.0, "incorporate_s": 0.0, "env_s": 0.0, "total_s": 0.0}
+
+
+def _share_timing(lats: list[dict], rows: list, info: dict, only: list[int] | None = None) -> None:
+    """Adds a batch replan's timings to the rows running in it (``only``: a partial reset's rows), split equally."""
+    running = [b for b in (range(len(rows)) if only is None else only) if rows[b] is not None]
+    for k, v in info.get("eve", {}).get("timing", {}).items():
+        if running and math.isfinite(v):
+            for b in running:
+                if k in lats[b]:
+                    lats[b][k] += v / len(running)
+
+
+def _add_frames(rt: ArmRuntime, info: dict, rows: list, frames: dict) -> None:
+    if frames and hasattr(rt.env.unwrapped, "get_sensor_images"):  # no camera: no video
+        for b, ep in enumerate(rows):
+            if ep in frames:
+                frames[ep].append(_frame(rt, info, b))
+
+
 def _add_timing(lat: dict, info: dict) -> None:
     for k, v in info.get("eve", {}).get("timing", {}).items():
         if k in lat and math.isfinite(v):
             lat[k] += v
 
 
-def _frame(rt: ArmRuntime, info: dict) -> np.ndarray:
-    """The verifier camera now; at an intervention, the image the verifiers were sent."""
+def _frame(rt: ArmRuntime, info: dict, b: int = 0) -> np.ndarray:
+    """Env row ``b``'s verifier camera now; at an intervention, the image the verifiers were sent."""
     try:
         outs = rt.env.get_wrapper_attr("last_outputs")
     except AttributeError:
         outs = {}
-    for o in outs.get(0, []):
+    for o in outs.get(b, []):
         if o.image_sent is not None:
             return np.asarray(o.image_sent, np.uint8)
-    img = rt.env.unwrapped.get_sensor_images()[rt.task.camera]["rgb"][0]
+    img = rt.env.unwrapped.get_sensor_images()[rt.task.camera]["rgb"][b]
     frame = img.cpu().numpy().astype(np.uint8)
     v = info["eve"].get("verifiers")
-    if v is not None and bool(v["_reference"][0]):
+    if v is not None and bool(v["_reference"][b]):
         import cv2
         frame = cv2.rectangle(frame.copy(), (1, 1), (frame.shape[1] - 2, frame.shape[0] - 2), (255, 200, 0), 3)
     return frame

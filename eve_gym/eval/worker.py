@@ -2,6 +2,9 @@
 
 The same code runs in this process (``--workers 1``), in ``multiprocessing`` workers and in Ray actors
 (:mod:`eve_gym.eval.ray_executor`): :func:`_init_worker` once per process, :func:`_job` per episode.
+With ``--num-envs B`` > 1 a job is a group of episodes of one (task, arm) (:func:`group_jobs`), run B
+at a time in one batched stack (:func:`eve_gym.eval.runner.run_batch`); :func:`_job` then returns
+their records as a list (or hands each to ``emit`` as it ends).
 """
 from __future__ import annotations
 
@@ -10,7 +13,7 @@ import logging
 
 from eve_gym.wrappers._util import find_wrapper
 
-__all__ = ["close_runtimes"]
+__all__ = ["close_runtimes", "group_jobs"]
 
 logger = logging.getLogger(__name__)
 
@@ -31,8 +34,8 @@ def _init_worker(cfg, threads: int) -> None:
 class _FaultCounter:
     """Stands in for the verifier ensemble's audit log: counts each abstention by kind, then forwards."""
 
-    def __init__(self, inner) -> None:
-        self.inner, self.counts = inner, collections.Counter()
+    def __init__(self, inner, rt=None) -> None:
+        self.inner, self.counts, self.rt = inner, collections.Counter(), rt
 
     def record(self, output, meta=None):
         from eve_gym.verifiers.client import fault_kind
@@ -40,6 +43,10 @@ class _FaultCounter:
         kind = fault_kind(output)
         if kind is not None:
             self.counts[kind] += 1
+        rows = getattr(self.rt, "row_context", None) or {}  # env row -> its episode (run_batch, B > 1)
+        row = (meta or {}).get("env_idx")
+        if row in rows:  # a batched stack: the call names the episode its row runs
+            meta = {**meta, **rows[row]}
         return self.inner.record(output, meta) if self.inner is not None else None
 
 
@@ -49,7 +56,7 @@ def _instrument(rt) -> None:
 
     ens = find_wrapper(rt.env, VerifierEnsemble)
     if ens is not None and not isinstance(ens.audit, _FaultCounter):
-        ens.audit = _FaultCounter(ens.audit)
+        ens.audit = _FaultCounter(ens.audit, rt)
 
 
 def _episode_faults(rt) -> dict[str, int]:
@@ -70,9 +77,84 @@ def _episode_faults(rt) -> dict[str, int]:
     return {k: int(v) for k, v in sorted(faults.items())}
 
 
-def _job(job):
+def group_jobs(jobs: list[tuple], size: int) -> list[tuple]:
+    """Per-episode jobs ``(task, arm, episode, video)`` as groups ``(task, arm, (episodes...), (videos...))``
+    of at most ``size`` episodes of one (task, arm), in the order given."""
+    groups: dict[tuple, list] = collections.defaultdict(list)
+    for task, arm, ep, video in jobs:
+        groups[(task, arm)].append((ep, video))
+    out = []
+    for (task, arm), items in groups.items():
+        for i in range(0, len(items), size):
+            part = items[i:i + size]
+            out.append((task, arm, tuple(e for e, _ in part), tuple(v for _, v in part)))
+    return out
+
+
+def _runtime(task: str, arm_idx: int):
+    """The (task, arm) runtime of this process (rebuilt if broken), or the error message of its build."""
+    from eve_gym.eval.runner import ArmRuntime
+
+    key = (task, arm_idx)
+    rt = _RUNTIMES.get(key)
+    if rt is None or getattr(rt, "broken", False):
+        if rt is not None:
+            try:
+                rt.close()
+            except Exception:  # noqa: BLE001
+                pass
+        try:
+            rt = _RUNTIMES[key] = ArmRuntime(task, _CFG.arms[arm_idx], _CFG, _CFG.out)
+            _instrument(rt)
+        except Exception as e:  # noqa: BLE001 - a broken env build is recorded, not raised
+            _RUNTIMES.pop(key, None)
+            logger.error("building %s/%s failed: %s: %s", task, _CFG.arms[arm_idx].name, type(e).__name__, e)
+            return f"building the arm failed: {type(e).__name__}: {e}"
+    return rt
+
+
+def _group_job(job, emit=None) -> list[dict]:
+    """A group of episodes in one batched stack; rebuilds the runtime and goes on after a failure."""
+    from eve_gym.eval.records import make_record
+    from eve_gym.eval.runner import run_batch
+
+    task, arm_idx, episodes, videos = job
+    queue = list(episodes)
+    vids = {e: v for e, v in zip(episodes, videos) if v is not None}
+    out: list[dict] = []
+    give = out.append if emit is None else emit
+
+    def with_faults(rt):
+        # NOTE: at B > 1 the counters are shared by the rows: a record carries the faults counted
+        # since the previous record ended (exact at B = 1)
+        def one(rec):
+            try:
+                faults = _episode_faults(rt)
+            except Exception:  # noqa: BLE001 - counting must never cost an episode
+                logger.exception("could not read the fault counters")
+                faults = {}
+            if faults and not rec.get("error"):
+                rec["faults"] = faults
+                logger.warning("episode %s/%s/%d: counted faults %s", task, rec["arm"], rec["episode_id"], faults)
+            give(rec)
+        return one
+
+    while queue:  # run_batch consumes the queue; after a failure the rest runs on a rebuilt runtime
+        rt = _runtime(task, arm_idx)
+        if isinstance(rt, str):
+            for ep in queue:
+                give(make_record(arm=_CFG.arms[arm_idx].name, task=task, episode_id=ep, seed=_CFG.seed + ep, error=rt))
+            break
+        _episode_faults(rt)  # drop counts left over from a previous (crashed) batch
+        run_batch(rt, queue, videos=vids, emit=with_faults(rt))
+    return out
+
+
+def _job(job, emit=None):
     from eve_gym.eval.runner import ArmRuntime, run_episode
 
+    if isinstance(job[2], tuple):  # a group of episodes (--num-envs > 1)
+        return _group_job(job, emit)
     task, arm_idx, episode_id, video = job
     key = (task, arm_idx)
     rt = _RUNTIMES.get(key)

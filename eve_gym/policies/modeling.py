@@ -213,6 +213,17 @@ class GenerativeChunkPolicy(nn.Module):
     supports_mix: bool = False
     """Whether ``_integrate`` implements :attr:`SamplingOptions.mix`."""
 
+    @property
+    def noise_only(self) -> bool:
+        """Whether ``sample`` / ``guided_sample`` draw nothing from ``generator`` when given ``noise``
+        (a deterministic integrator and no stochastic sampling option), so one batched call with
+        each row's noise drawn from its own generator serves B env rows."""
+        mixing = self.sampling.mix > 0 and self.sampling.mix_steps > 0
+        return not mixing and self._deterministic_integrator()
+
+    def _deterministic_integrator(self) -> bool:
+        return False
+
     # ------------------------------------------------------------------ conditioning
     def encode_obs(self, obs_history: torch.Tensor) -> torch.Tensor:
         """(B, O, D_raw) raw env observations -> (B, O * D) normalised condition."""

@@ -65,6 +65,9 @@ class ScriptedPolicy:
         torch.Size([3, 5, 4, 2])
     """
 
+    noise_only = True
+    """Its samples are a function of the initial noise alone (one batched call can serve B rows)."""
+
     def __init__(self, chunk_size: int = 8, n_action_steps: int = 4, n_obs_steps: int = 1,
                  spread: float = 0.1, action_dim: int = 2) -> None:
         self.spread = spread

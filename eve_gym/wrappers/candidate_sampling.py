@@ -8,7 +8,7 @@ import gymnasium as gym
 import torch
 
 from eve_gym.keys import CANDIDATES, CHUNK, EVE, claim
-from eve_gym.wrappers._util import reset_index, set_timing
+from eve_gym.wrappers._util import reset_index, row_generators, sample_rows, seed_rows, set_timing
 
 __all__ = ["CandidateSampling", "nominal_chunk"]
 
@@ -30,7 +30,11 @@ class CandidateSampling(gym.Wrapper):
     the K, not a separate sample as in STAC): the base arm then executes exactly what the monitor
     and the verifiers see, and no extra policy call is spent. The sampler owns a ``torch.Generator``
     reseeded by ``reset(seed=...)``, so candidates replay exactly, and two arms run on the same
-    seed draw the same candidates until one of them changes the executed chunk. Cost: one batched
+    seed draw the same candidates until one of them changes the executed chunk. With B envs there
+    is one generator per row, reseeded from that row's episode seed, so an episode's candidates do
+    not depend on the other rows: one policy call per row (``batched_rows=True``: one call for all
+    rows, each with its own noise, when the policy's noise determines its samples; rounding may
+    then differ from the single-env call by ~1e-6). Cost: one batched
     denoising call per replan (DDIM-10, K = 40, 1.2 M-parameter UNet: ~0.1-0.2 s on 2 CPU cores).
     A partial reset (``options["env_idx"]``) samples only the reset rows, in one call; the other
     rows keep the candidates they are acting on.
@@ -64,9 +68,11 @@ class CandidateSampling(gym.Wrapper):
         v0.1.0: a partial reset resamples only the reset rows.
         v0.1.0: non-finite candidates are replaced and counted (``num_nonfinite``).
         v0.1.0: the observation history is read from ``info["eve"]["chunk"]`` (the contract).
+        v0.4.0: one generator per env row (``generators``), seeded from the row's episode seed.
     """
 
-    def __init__(self, env: gym.Env, policy, *, num_candidates: int = 40, seed: int = 0) -> None:
+    def __init__(self, env: gym.Env, policy, *, num_candidates: int = 40, seed: int = 0,
+                 batched_rows: bool = False) -> None:
         if num_candidates < 1:
             raise ValueError(f"`num_candidates` must be >= 1, got {num_candidates}")
         if not env.has_wrapper_attr("obs_history"):
@@ -75,24 +81,33 @@ class CandidateSampling(gym.Wrapper):
         if not callable(getattr(policy, "sample", None)):
             raise TypeError(f"`policy` must implement ChunkPolicy.sample, got {type(policy).__name__}")
         super().__init__(env)
-        self.policy, self.num_candidates = policy, num_candidates
-        self.generator = torch.Generator().manual_seed(seed)
+        self.policy, self.num_candidates, self.batched_rows = policy, num_candidates, batched_rows
         self.num_envs = int(getattr(env.unwrapped, "num_envs", 1))
+        self.generators = row_generators(seed, self.num_envs)
         self.last_chunks: torch.Tensor | None = None
         self.num_nonfinite_candidates = torch.zeros(self.num_envs, dtype=torch.long)
 
+    @property
+    def generator(self) -> torch.Generator:
+        """Row 0's generator (the only one at B = 1)."""
+        return self.generators[0]
+
     def reset(self, *, seed=None, options=None):
-        if seed is not None:
-            self.generator.manual_seed(int(seed))
-        obs, info = self.env.reset(seed=seed, options=options)
         idx = reset_index(options, self.num_envs)
+        if seed is not None:
+            seed_rows(self.generators, seed, idx)
+        obs, info = self.env.reset(seed=seed, options=options)
         self.num_nonfinite_candidates[idx] = 0
         self._sample(info, None if self.last_chunks is None or len(idx) == self.num_envs else idx)
         return obs, info
 
     def step(self, action):
         obs, reward, term, trunc, info = self.env.step(action)
-        self._sample(info)
+        idle = info[EVE][CHUNK].get("idle")
+        if idle is not None and bool(idle.any()) and self.last_chunks is not None:
+            self._sample(info, (~idle).nonzero().reshape(-1))  # an ended row waiting for its reset: no call
+        else:
+            self._sample(info)
         return obs, reward, term, trunc, info
 
     def _sample(self, info: dict, idx: torch.Tensor | None = None) -> None:
@@ -100,11 +115,13 @@ class CandidateSampling(gym.Wrapper):
         t0 = time.perf_counter()
         hist = info[EVE][CHUNK]["obs_history"]
         if idx is None:
-            chunks = self.policy.sample(hist, self.num_candidates, generator=self.generator).float()
+            chunks = sample_rows(self.policy, hist, self.num_candidates, self.generators,
+                                 batched=self.batched_rows).float()
         else:
             chunks = self.last_chunks.clone()
             if len(idx):
-                new = self.policy.sample(hist[idx], self.num_candidates, generator=self.generator)
+                new = sample_rows(self.policy, hist[idx], self.num_candidates,
+                                  [self.generators[i] for i in idx.tolist()], batched=self.batched_rows)
                 chunks[idx] = new.float()
         chunks = self._finite(chunks)
         self.last_chunks = chunks

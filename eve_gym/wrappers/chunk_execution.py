@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from eve_gym.keys import CHUNK, claim
-from eve_gym.wrappers._util import as_bool, reset_index, set_timing
+from eve_gym.wrappers._util import as_bool, reset_index, runs_whole_chunk, set_timing
 
 __all__ = ["ChunkExecution"]
 
@@ -19,7 +19,11 @@ class ChunkExecution(gym.Wrapper):
     ``step(chunk)`` executes rows ``[action_offset, action_offset + n_action_steps)`` of the chunk
     as consecutive env steps (Diffusion Policy's convention: row ``n_obs_steps - 1`` is "now"),
     sums the rewards, and stops early as soon as any env terminates or truncates, so no env is
-    stepped past its episode end; the caller then (partially) resets the finished envs. It keeps the
+    stepped past its episode end; the caller then (partially) resets the finished envs. On an env
+    that holds finished rows (:class:`~eve_gym.vector.CPUVectorEnv`) or a batched ManiSkill GPU env
+    (``whole_chunk``) it executes the chunk to its end for the rows still going, a finished row's
+    history, steps and reward stay as they were at its end, and ``terminated`` / ``truncated`` report
+    each row's end within the chunk: every episode then runs the chunks it runs alone. It keeps the
     last ``n_obs_steps`` observations as ``obs_history`` (B, O, D) for the policy, and publishes a
     copy in ``info`` (what CandidateSampling and GuidedIncorporation condition on).
 
@@ -28,7 +32,9 @@ class ChunkExecution(gym.Wrapper):
     Writes:
         info["eve"]["chunk"]: ``steps`` (B,) long, env steps executed by this chunk;
         ``replan`` (B,) long, chunks executed this episode; ``obs_history`` (B, O, D) float, the
-        last ``n_obs_steps`` observations, oldest first (a copy).
+        last ``n_obs_steps`` observations, oldest first (a copy); ``idle`` (B,) bool, rows whose
+        episode had ended before this chunk and that were not reset (``whole_chunk`` only; the
+        wrappers above skip them: no candidates, no trigger, no verifier call).
         info["eve"]["timing"]["env_s"]: float.
     Spaces:
         action space becomes Box (B, H, A); observation space unchanged.
@@ -44,6 +50,7 @@ class ChunkExecution(gym.Wrapper):
     Change logs:
         v0.1.0: added.
         v0.1.0: ``obs_history`` is in ``info["eve"]["chunk"]`` (the contract), not only an attribute.
+        v0.4.0: ``whole_chunk``: on an env that can go on with the other rows, a chunk runs to its end.
     """
 
     def __init__(self, env: gym.Env, *, chunk_size: int, n_action_steps: int, action_offset: int = 0,
@@ -69,6 +76,8 @@ class ChunkExecution(gym.Wrapper):
         self.action_offset, self.n_obs_steps = action_offset, n_obs_steps
         self.obs_history: torch.Tensor | None = None
         self.replan = torch.zeros(self.num_envs, dtype=torch.long)
+        self.whole_chunk = runs_whole_chunk(env)
+        self.finished = torch.zeros(self.num_envs, dtype=torch.bool)  # ended since its reset (whole_chunk)
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -79,8 +88,10 @@ class ChunkExecution(gym.Wrapper):
         else:
             self.obs_history[idx] = obs[idx, None].repeat(1, self.n_obs_steps, 1)
         self.replan[idx] = 0
+        self.finished[idx] = False
         claim(info, CHUNK, {"steps": torch.zeros(self.num_envs, dtype=torch.long), "replan": self.replan.clone(),
-                            "obs_history": self.obs_history.clone()}, writer="ChunkExecution")
+                            "obs_history": self.obs_history.clone(), "idle": self.finished.clone()},
+              writer="ChunkExecution")
         return obs, info
 
     def step(self, action):
@@ -93,17 +104,31 @@ class ChunkExecution(gym.Wrapper):
         total = torch.zeros(self.num_envs)
         steps = torch.zeros(self.num_envs, dtype=torch.long)
         t0 = time.perf_counter()
+        idle = self.finished.clone()  # rows that had ended before this chunk and were not reset
+        ended_term = torch.zeros(self.num_envs, dtype=torch.bool)
+        ended_trunc = torch.zeros(self.num_envs, dtype=torch.bool)
         for j in range(rows.shape[1]):
+            live = ~(ended_term | ended_trunc | idle)
             obs, reward, term, trunc, info = self.env.step(rows[:, j])
             obs = torch.as_tensor(obs).float().reshape(self.num_envs, -1)
-            total += torch.as_tensor(reward, dtype=torch.float32).reshape(-1).expand(self.num_envs)
-            steps += 1
-            self.obs_history = torch.cat([self.obs_history[:, 1:], obs[:, None]], dim=1)
+            r = torch.as_tensor(reward, dtype=torch.float32).reshape(-1).expand(self.num_envs)
+            total += torch.where(live, r, torch.zeros_like(r))
+            steps += live.long()
+            new = torch.cat([self.obs_history[:, 1:], obs[:, None]], dim=1)
+            self.obs_history = torch.where(live[:, None, None], new, self.obs_history)
             term, trunc = as_bool(term, self.num_envs), as_bool(trunc, self.num_envs)
-            if bool((term | trunc).any()):
+            ended_term |= term & live
+            ended_trunc |= trunc & live
+            if not self.whole_chunk and bool((term | trunc).any()):
                 break
+            if self.whole_chunk and bool((ended_term | ended_trunc | idle).all()):
+                break
+        if self.whole_chunk:  # each row's own end, wherever in the chunk it came
+            term = ended_term | (idle & term)
+            trunc = ended_trunc | (idle & ~term)  # an idle row reports its end at every chunk
+            self.finished |= term | trunc
         self.replan += 1
-        claim(info, CHUNK, {"steps": steps, "replan": self.replan.clone(), "obs_history": self.obs_history.clone()},
-              writer="ChunkExecution")
+        claim(info, CHUNK, {"steps": steps, "replan": self.replan.clone(), "obs_history": self.obs_history.clone(),
+                            "idle": idle}, writer="ChunkExecution")
         set_timing(info, "env_s", time.perf_counter() - t0)
         return obs, total, term, trunc, info

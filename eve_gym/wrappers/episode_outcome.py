@@ -1,12 +1,14 @@
 """Tracks each episode's success and MS-HAB events, and labels it when it ends."""
 from __future__ import annotations
 
+import copy
+
 import gymnasium as gym
 import torch
 
 from eve_gym.keys import EPISODE, claim
 from eve_gym.ops.failure_modes import EpisodeEventRecorder, label_code
-from eve_gym.wrappers._util import as_bool, reset_index
+from eve_gym.wrappers._util import as_bool, reset_index, row_info, runs_whole_chunk
 
 __all__ = ["EpisodeOutcome"]
 
@@ -39,8 +41,13 @@ class EpisodeOutcome(gym.Wrapper):
         >>> info["eve"]["episode"]["done"].tolist(), info["eve"]["episode"]["episode_len"].tolist()
         ([True], [2])
 
+    On an env that goes on with the other rows after one ended (``runs_whole_chunk``: a
+    :class:`~eve_gym.vector.CPUVectorEnv`, a batched ManiSkill GPU env) a row's episode is frozen at
+    its end until that row is reset: its counters stop, ``done`` stays True, its label stays.
+
     Change logs:
         v0.1.0: added.
+        v0.4.0: a finished row is frozen until its reset (envs that step the other rows on).
     """
 
     def __init__(self, env: gym.Env, *, subtask: str | None = None, signals=None,
@@ -57,6 +64,14 @@ class EpisodeOutcome(gym.Wrapper):
         self.length = torch.zeros(b, dtype=torch.long)
         self.cum_force = torch.full((b,), float("nan"))
         self.recorders = [EpisodeEventRecorder() for _ in range(b)]
+        # an env that goes on with the other rows after one ended: that row's episode is frozen at its end
+        self.hold_finished = runs_whole_chunk(env)
+        self.finished = torch.zeros(b, dtype=torch.bool)
+        self.labels: list = [None] * b
+        self.events: list = [None] * b
+        subs = getattr(env.unwrapped, "sub_envs", None)
+        # a vector of one-env envs: one signals object per row, each reading its own env
+        self.row_signals = None if (signals is None or subs is None) else [copy.deepcopy(signals) for _ in subs]
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -68,7 +83,13 @@ class EpisodeOutcome(gym.Wrapper):
         self.cum_force[idx] = float("nan")
         for i in idx.tolist():
             self.recorders[i].reset()
-        if self.signals is not None:
+        self.finished[idx] = False
+        for i in idx.tolist():
+            self.labels[i] = self.events[i] = None
+        if self.row_signals is not None:
+            for i in idx.tolist():
+                self.row_signals[i].reset(torch.zeros(1, dtype=torch.long))
+        elif self.signals is not None:
             self.signals.reset(idx)
         claim(info, EPISODE, self._payload(torch.zeros(self.num_envs, dtype=torch.bool), None, None),
               writer="EpisodeOutcome")
@@ -78,26 +99,45 @@ class EpisodeOutcome(gym.Wrapper):
         obs, reward, term, trunc, info = self.env.step(action)
         b = self.num_envs
         success = as_bool(info.get("success", False), b)
-        self.success_now = success
-        self.success_once |= success
-        self.ret += torch.as_tensor(reward, dtype=torch.float32).reshape(-1).expand(b)
-        self.length += 1
+        live = ~self.finished if self.hold_finished else torch.ones(b, dtype=torch.bool)
+        self.success_now = torch.where(live, success, self.success_now)
+        self.success_once |= success & live
+        r = torch.as_tensor(reward, dtype=torch.float32).reshape(-1).expand(b)
+        self.ret += torch.where(live, r, torch.zeros_like(r))
+        self.length += live.long()
         if self.signals is not None:
-            sig = self.signals.step(self.env.unwrapped, info)
+            sig = self._signals(info)
             if "robot_cumulative_force" in sig:
-                self.cum_force = torch.as_tensor(sig["robot_cumulative_force"], dtype=torch.float32).reshape(b)
-            for i in range(b):
+                force = torch.as_tensor(sig["robot_cumulative_force"], dtype=torch.float32).reshape(b)
+                self.cum_force = torch.where(live, force, self.cum_force)
+            for i in live.nonzero().reshape(-1).tolist():
                 self.recorders[i].append(bool(success[i]), **{k: float(v.reshape(b)[i]) for k, v in sig.items()})
         done = as_bool(term, b) | as_bool(trunc, b)
+        if self.hold_finished:
+            new = done & live
+            done = self.finished | new
+        else:
+            new = done
         labels, events = (None, None)
         if bool(done.any()):
-            labels, events = [None] * b, [None] * b
             if self.signals is not None:
-                for i in done.nonzero().reshape(-1).tolist():
-                    labels[i], events[i] = self.recorders[i].label(self.subtask,
-                                                                   cumulative_force_limit=self.force_limit)
+                for i in new.nonzero().reshape(-1).tolist():
+                    self.labels[i], self.events[i] = self.recorders[i].label(
+                        self.subtask, cumulative_force_limit=self.force_limit)
+            labels = [self.labels[i] if bool(done[i]) else None for i in range(b)]
+            events = [self.events[i] if bool(done[i]) else None for i in range(b)]
+        if self.hold_finished:
+            self.finished = done.clone()
         claim(info, EPISODE, self._payload(done, labels, events), writer="EpisodeOutcome")
         return obs, reward, term, trunc, info
+
+    def _signals(self, info: dict) -> dict:
+        """This step's MS-HAB signals, (B,) each: one call on a batched env, one per row on a vector."""
+        if self.row_signals is None:
+            return self.signals.step(self.env.unwrapped, info)
+        rows = [s.step(e, row_info(info, i)) for i, (s, e) in enumerate(zip(self.row_signals,
+                                                                          self.env.unwrapped.sub_envs))]
+        return {k: torch.cat([torch.as_tensor(r[k]).reshape(-1) for r in rows]) for k in rows[0]}
 
     def _payload(self, done, labels, events) -> dict:
         codes = torch.full((self.num_envs,), -1, dtype=torch.long)

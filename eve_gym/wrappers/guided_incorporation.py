@@ -9,7 +9,7 @@ import torch
 
 from eve_gym.keys import CANDIDATES, CHUNK, INCORPORATION, VERIFIERS, claim
 from eve_gym.ops.incorporation import average, masked_rms, override, select_nearest, shift_reference
-from eve_gym.wrappers._util import reset_index, set_timing
+from eve_gym.wrappers._util import reset_index, row_generators, seed_rows, set_timing
 
 __all__ = ["GuidedIncorporation", "METHODS"]
 
@@ -87,11 +87,13 @@ class GuidedIncorporation(gym.Wrapper):
         v0.1.0: a non-finite steered chunk falls back to the nominal chunk (``num_nonfinite``).
         v0.2.0: ``hold``: an answer keeps guiding the next replans, shifted (``held``, ``num_held``).
         v0.2.0: the observation history is read from ``info["eve"]["chunk"]`` (the contract).
+        v0.4.0: one generator per env row, seeded from the row's episode seed (+ 7919).
     """
 
     def __init__(self, env: gym.Env, policy, *, method: str = "guided", guidance_scale: float = 1.0,
                  guidance_steps: int | None = None, average_weight: float = 0.5,
-                 divergence_threshold: float = 5.0, hold: int = 0, seed: int = 0) -> None:
+                 divergence_threshold: float = 5.0, hold: int = 0, seed: int = 0,
+                 batched_rows: bool = False) -> None:
         if method not in METHODS:
             raise ValueError(f"`method` must be one of {METHODS}, got {method!r}")
         if method == "guided" and not callable(getattr(policy, "guided_sample", None)):
@@ -109,10 +111,10 @@ class GuidedIncorporation(gym.Wrapper):
         self.policy, self.method = policy, method
         self.guidance_scale, self.guidance_steps = float(guidance_scale), guidance_steps
         self.average_weight, self.divergence_threshold = average_weight, divergence_threshold
-        self.generator = torch.Generator().manual_seed(seed + 7919)
-        self.hold = hold
+        self.hold, self.batched_rows = hold, batched_rows
         self.shift = int(env.get_wrapper_attr("n_action_steps")) if hold else 0
         b = self.num_envs = int(getattr(env.unwrapped, "num_envs", 1))
+        self.generators = row_generators(seed, b, offset=7919)
         self.num_interventions = torch.zeros(b, dtype=torch.long)
         self.num_held = torch.zeros(b, dtype=torch.long)
         self.held_age = torch.full((b,), hold + 1, dtype=torch.long)  # replans since the held answer
@@ -120,11 +122,16 @@ class GuidedIncorporation(gym.Wrapper):
         self.num_nonfinite_guided = torch.zeros(b, dtype=torch.long)
         self._pending: dict | None = None
 
+    @property
+    def generator(self) -> torch.Generator:
+        """Row 0's generator (the only one at B = 1)."""
+        return self.generators[0]
+
     def reset(self, *, seed=None, options=None):
-        if seed is not None:
-            self.generator.manual_seed(int(seed) + 7919)
-        obs, info = self.env.reset(seed=seed, options=options)
         idx = reset_index(options, self.num_envs)
+        if seed is not None:
+            seed_rows(self.generators, seed, idx, lambda s: s + 7919)
+        obs, info = self.env.reset(seed=seed, options=options)
         self.num_interventions[idx] = 0
         self.num_held[idx] = 0
         self.num_diverged[idx] = 0
@@ -173,11 +180,7 @@ class GuidedIncorporation(gym.Wrapper):
     def _incorporate(self, nominal: torch.Tensor, p: dict, idx: torch.Tensor):
         ref, mask = p["reference"][idx].nan_to_num(0.0), p["mask"][idx]
         if self.method == "guided":
-            hist = p["obs_history"][idx]
-            out = self.policy.guided_sample(hist, ref, guidance_scale=self.guidance_scale,
-                                            guidance_steps=self.guidance_steps, mask=mask,
-                                            generator=self.generator)
-            return out.actions.float(), out.max_abs.float()
+            return self._guided(p["obs_history"][idx], ref, mask, idx)
         if self.method == "average":
             new = average(nominal, ref, mask, self.average_weight)
         elif self.method == "override":
@@ -186,6 +189,22 @@ class GuidedIncorporation(gym.Wrapper):
             cands = p["candidates"][idx]
             new = cands[torch.arange(len(idx)), select_nearest(cands, ref, mask)]
         return new, self._normalised_max(new)
+
+    def _guided(self, hist, ref, mask, idx):
+        """Guided re-denoising of rows ``idx``, row ``i`` from its own generator (see CandidateSampling)."""
+        gens = [self.generators[i] for i in idx.tolist()]
+        kw = {"guidance_scale": self.guidance_scale, "guidance_steps": self.guidance_steps}
+        if len(gens) == 1 or (self.batched_rows and getattr(self.policy, "noise_only", False)):
+            if len(gens) == 1:
+                out = self.policy.guided_sample(hist, ref, mask=mask, generator=gens[0], **kw)
+            else:
+                m = self.policy.metadata
+                noise = torch.cat([torch.randn((1, m.chunk_size, m.action_dim), generator=g) for g in gens])
+                out = self.policy.guided_sample(hist, ref, mask=mask, noise=noise, **kw)
+            return out.actions.float(), out.max_abs.float()
+        outs = [self.policy.guided_sample(hist[i:i + 1], ref[i:i + 1], mask=None if mask is None else mask[i:i + 1],
+                                          generator=g, **kw) for i, g in enumerate(gens)]
+        return torch.cat([o.actions.float() for o in outs]), torch.cat([o.max_abs.float() for o in outs])
 
     def _normalised_max(self, chunk: torch.Tensor) -> torch.Tensor:
         m = self.policy.metadata

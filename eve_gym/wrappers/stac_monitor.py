@@ -22,7 +22,7 @@ from eve_gym.ops.triggers import (
     refractory,
 )
 from eve_gym.seeding import derive_seed
-from eve_gym.wrappers._util import reset_index, set_timing
+from eve_gym.wrappers._util import per_row, reset_index, seed_rows, set_timing
 
 __all__ = ["STACMonitor"]
 
@@ -96,6 +96,7 @@ class STACMonitor(gym.Wrapper):
         v0.1.0: a partial reset no longer scores, triggers or shifts the progress window of the other envs.
         v0.2.0: "random", "first_n", "budget" and "dispersion" triggers; ``dispersion`` score in info.
         v0.3.0: "event" trigger (before the task's key event) and ``min_gap`` (refractory period).
+        v0.4.0: one random-trigger generator per env row, seeded from the row's episode seed.
     """
 
     def __init__(self, env: gym.Env, *, threshold: float, n_action_steps: int,
@@ -150,8 +151,8 @@ class STACMonitor(gym.Wrapper):
         if action_offset is None:
             action_offset = int(env.get_wrapper_attr("action_offset")) if env.has_wrapper_attr("action_offset") else 0
         self.action_offset = action_offset
-        self.generator = torch.Generator().manual_seed(self._random_seed(seed))
         b = self.num_envs = int(getattr(env.unwrapped, "num_envs", 1))
+        self.generators = [torch.Generator().manual_seed(self._random_seed(seed + i)) for i in range(b)]
         self.prev: torch.Tensor | None = None
         self.cumulative = torch.zeros(b)
         self.max_score = torch.full((b,), float("nan"))
@@ -168,11 +169,16 @@ class STACMonitor(gym.Wrapper):
         """The random trigger's seed for episode seed ``seed`` (an int or a batched reset's array)."""
         return derive_seed(seed, RANDOM_STREAM)
 
+    @property
+    def generator(self) -> torch.Generator:
+        """Row 0's random-trigger generator (the only one at B = 1)."""
+        return self.generators[0]
+
     def reset(self, *, seed=None, options=None):
-        if seed is not None:
-            self.generator.manual_seed(self._random_seed(seed))
-        obs, info = self.env.reset(seed=seed, options=options)
         idx = reset_index(options, self.num_envs)
+        if seed is not None:
+            seed_rows(self.generators, seed, idx, self._random_seed)
+        obs, info = self.env.reset(seed=seed, options=options)
         self.cumulative[idx] = 0.0
         self.max_score[idx] = float("nan")
         self.num_triggers[idx] = 0
@@ -212,6 +218,8 @@ class STACMonitor(gym.Wrapper):
         if first and reset_idx is not None:
             active = torch.zeros(b, dtype=torch.bool)
             active[reset_idx] = True
+        elif not first and info["eve"].get("chunk", {}).get("idle") is not None:
+            active = ~info["eve"]["chunk"]["idle"]  # ended rows waiting for their reset never trigger
         valid = self.has_prev & ~torch.as_tensor(first)
         if self.prev is not None and bool(valid.any()):
             s = stac_score(self.prev.float(), curr.float(), self.n_action_steps, gamma=self.gamma,
@@ -230,7 +238,7 @@ class STACMonitor(gym.Wrapper):
                  else per_step_trigger(score, self.threshold))
             masks.append(m & valid)
         if "progress" in self.triggers:
-            p = torch.as_tensor(self.progress_fn(self.env.unwrapped), dtype=torch.float32).reshape(b)
+            p = torch.as_tensor(per_row(self.progress_fn, self.env.unwrapped), dtype=torch.float32).reshape(b)
             if first and self.progress and not bool(active.all()):
                 # partial reset: restart the reset rows' window in place; the others keep theirs
                 self.progress[-1] = torch.where(active, p, self.progress[-1])
@@ -245,15 +253,19 @@ class STACMonitor(gym.Wrapper):
         if "never" in self.triggers:
             masks.append(torch.zeros(b, dtype=torch.bool))
         if "random" in self.triggers:
-            # one draw per env at every replan (the reset's included), so the schedule depends only
-            # on (episode seed, replan index), whatever the other triggers do
-            masks.append(random_trigger(self.random_p, b, self.generator))
+            # one draw per env at every replan (the reset's included), from the env's own generator,
+            # so the schedule depends only on (episode seed, replan index), whatever the other
+            # triggers and the other rows do (a partial reset draws for the reset rows alone)
+            fired = torch.zeros(b, dtype=torch.bool)
+            for i in active.nonzero().reshape(-1).tolist():
+                fired[i] = random_trigger(self.random_p, 1, self.generators[i])[0]
+            masks.append(fired)
         if "first_n" in self.triggers:
             masks.append(first_n_trigger(self.replan, self.first_n))
         if "dispersion" in self.triggers:
             masks.append(per_step_trigger(dispersion, self.dispersion_threshold))
         if "event" in self.triggers:
-            masks.append(~torch.as_tensor(self.event_fn(self.env.unwrapped), dtype=torch.bool).reshape(b))
+            masks.append(~torch.as_tensor(per_row(self.event_fn, self.env.unwrapped), dtype=torch.bool).reshape(b))
         budget_mask = None
         if "budget" in self.triggers:
             s = score if self.budget_score == "stac" else dispersion

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import asyncio
+import copy
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -12,9 +13,9 @@ import torch
 
 from eve_gym.keys import CANDIDATES, STAC, VERIFIERS, claim
 from eve_gym.ops.aggregation import aggregate
-from eve_gym.seeding import reseed_all
+from eve_gym.seeding import Reseedable, reseed_all
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, aclose_clients
-from eve_gym.wrappers._util import find_wrapper, reset_index, set_timing
+from eve_gym.wrappers._util import find_wrapper, reset_index, row_env, row_info, set_timing
 from eve_gym.wrappers.stac_monitor import STACMonitor
 
 __all__ = ["VerifierEnsemble", "intervention_log"]
@@ -114,12 +115,19 @@ class VerifierEnsemble(gym.Wrapper):
         self.intervention_log: list[list[dict]] = [[] for _ in range(b)]
         self._replan = torch.zeros(b, dtype=torch.long)
         self._last_inputs: dict = {}
+        # one set of verifiers per env row, so each episode's random answers come from its own stream;
+        # rows > 0 are shallow copies (they share clients and target functions, reseed rebinds the rng)
+        self.row_verifiers = [self.verifiers] + [
+            [copy.copy(v) if isinstance(v, Reseedable) else v for v in self.verifiers] for _ in range(b - 1)]
 
     def reset(self, *, seed=None, options=None):
-        if seed is not None:  # every verifier's random stream is a function of the episode seed
-            reseed_all(self.verifiers, seed)
-        obs, info = self.env.reset(seed=seed, options=options)
         idx = reset_index(options, self.num_envs)
+        if seed is not None:  # every verifier's random stream is a function of its row's episode seed
+            from eve_gym.vector import row_seeds
+
+            for i, s in zip(idx.tolist(), row_seeds(seed, len(idx))):
+                reseed_all(self.row_verifiers[i], s)
+        obs, info = self.env.reset(seed=seed, options=options)
         for t in (self.num_calls, self.num_abstentions, self.num_fallbacks):
             t[idx] = 0
         for i in idx.tolist():
@@ -202,7 +210,10 @@ class VerifierEnsemble(gym.Wrapper):
         errors: dict[int, str] = {}  # env -> why its input could not be built
         for env_i in envs:
             try:
-                inputs[env_i] = self.context_fn(self.env.unwrapped, env_i, info)
+                u, j = row_env(self.env.unwrapped, env_i)
+                inputs[env_i] = self.context_fn(u, j, info if j == env_i else row_info(info, env_i))
+                if j != env_i and isinstance(getattr(inputs[env_i], "meta", None), dict):
+                    inputs[env_i].meta["env_idx"] = env_i
             except Exception as e:  # noqa: BLE001 - a broken context must not end the evaluation
                 logger.exception("building the verifier input for env %d failed", env_i)
                 inputs[env_i] = None
@@ -226,10 +237,10 @@ class VerifierEnsemble(gym.Wrapper):
         async def run() -> list[list[VerifierOutput]]:
             try:
                 return list(await asyncio.gather(*[
-                    asyncio.gather(*[one(v, inputs[e], errors.get(e)) for v in self.verifiers])
+                    asyncio.gather(*[one(v, inputs[e], errors.get(e)) for v in self.row_verifiers[e]])
                     for e in envs]))
             finally:
-                await aclose_clients(self.verifiers)
+                await aclose_clients(self.verifiers)  # the row copies share these clients
 
         outs = asyncio.run(run())
         results = {e: list(o) for e, o in zip(envs, outs)}

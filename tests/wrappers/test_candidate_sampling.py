@@ -23,15 +23,15 @@ class SpyPolicy(ScriptedPolicy):
         return super().sample(obs_history, num_samples, generator=generator, noise=noise)
 
 
-def make(num_envs: int = 2, k: int = 6, policy=None, seed: int = 0, n_obs_steps: int = 1):
+def make(num_envs: int = 2, k: int = 6, policy=None, seed: int = 0, n_obs_steps: int = 1, batched_rows=False):
     policy = policy or SpyPolicy(chunk_size=4, n_action_steps=2, n_obs_steps=n_obs_steps)
     inner = ChunkExecution(FakeChunkEnv(num_envs=num_envs), chunk_size=4, n_action_steps=2,
                            action_offset=n_obs_steps - 1, n_obs_steps=n_obs_steps)
-    return CandidateSampling(inner, policy, num_candidates=k, seed=seed), policy
+    return CandidateSampling(inner, policy, num_candidates=k, seed=seed, batched_rows=batched_rows), policy
 
 
-def test_candidate_sampling_makes_one_batched_call_per_replan():
-    env, spy = make(num_envs=3, k=7)
+def test_candidate_sampling_makes_one_batched_call_per_replan_with_batched_rows():
+    env, spy = make(num_envs=3, k=7, batched_rows=True)
     _, info = env.reset(seed=0)
     assert spy.calls == [(3, 7)]
     for i in range(3):
@@ -39,13 +39,35 @@ def test_candidate_sampling_makes_one_batched_call_per_replan():
         assert spy.calls == [(3, 7)] * (i + 2)  # one call of all B envs and all K candidates, no loop
 
 
+def test_candidate_sampling_draws_each_row_from_its_own_episode_stream():
+    """B rows seeded s, s+1, ... give each row the chunks it gets alone at B = 1 with that seed,
+    one policy call per row by default, the same noise in one call with ``batched_rows``."""
+    env, spy = make(num_envs=3, k=5)
+    _, info = env.reset(seed=10)  # one int: rows 10, 11, 12
+    assert spy.calls == [(1, 5)] * 3
+    batched, _ = make(num_envs=3, k=5, batched_rows=True)
+    _, info_b = batched.reset(seed=10)
+
+    def noise(inf, e):  # ScriptedPolicy: chunk = clip(-obs) + spread * noise; the fake env's obs differ by B
+        obs = inf["eve"]["chunk"]["obs_history"][:, -1]
+        return inf["eve"]["candidates"]["chunks"] - (-obs).clamp(-1, 1)[:, None, None, :]
+
+    rows, rows_b = noise(info, env), noise(info_b, batched)
+    for b in range(3):
+        alone, _ = make(num_envs=1, k=5)
+        _, one = alone.reset(seed=10 + b)
+        torch.testing.assert_close(rows[b], noise(one, alone)[0])
+        torch.testing.assert_close(rows_b[b], noise(one, alone)[0])
+    assert not torch.allclose(rows[0], rows[1])  # not one stream shared by the rows
+
+
 def test_candidate_sampling_conditions_on_the_obs_history():
     env, spy = make(num_envs=2, n_obs_steps=2)
     env.reset(seed=0)
-    torch.testing.assert_close(spy.histories[-1], env.get_wrapper_attr("obs_history"), rtol=0, atol=0)
+    torch.testing.assert_close(torch.cat(spy.histories[-2:]), env.get_wrapper_attr("obs_history"), rtol=0, atol=0)
     env.step(torch.zeros(2, 4, 2))
-    assert spy.histories[-1].shape == (2, 2, 2)
-    torch.testing.assert_close(spy.histories[-1], env.get_wrapper_attr("obs_history"), rtol=0, atol=0)
+    assert torch.cat(spy.histories[-2:]).shape == (2, 2, 2)  # one call per row
+    torch.testing.assert_close(torch.cat(spy.histories[-2:]), env.get_wrapper_attr("obs_history"), rtol=0, atol=0)
 
 
 def test_candidate_sampling_shapes_dtype_and_nominal():

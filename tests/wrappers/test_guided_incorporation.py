@@ -191,10 +191,12 @@ def test_guided_incorporation_scale_zero_is_the_unguided_sample_path_of_the_real
     env, rec = make_real(policy, guidance_scale=0.0)
     _, info = env.reset(seed=5)
     hist = env.get_wrapper_attr("obs_history").clone()
-    stream = torch.Generator()
-    stream.set_state(env.generator.get_state())  # the wrapper's stream, wherever its seed comes from
+    streams = [torch.Generator() for _ in env.generators]
+    for stream, g in zip(streams, env.generators):  # each row's stream, wherever its seed comes from
+        stream.set_state(g.get_state())
     env.step(nominal_chunk(info))
-    expected = policy.sample(hist, 1, generator=stream)[:, 0, m.action_offset:m.action_offset + m.n_action_steps]
+    expected = torch.cat([policy.sample(hist[i:i + 1], 1, generator=s) for i, s in enumerate(streams)])
+    expected = expected[:, 0, m.action_offset:m.action_offset + m.n_action_steps]
     torch.testing.assert_close(_executed(policy, rec), expected, rtol=0, atol=0)
     assert not torch.equal(expected, nominal_chunk(info)[:, m.action_offset:m.action_offset + m.n_action_steps])
     # another reference changes nothing at scale 0; the same reset seed replays the same chunk

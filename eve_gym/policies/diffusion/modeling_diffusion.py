@@ -46,6 +46,9 @@ class DiffusionPolicy(GenerativeChunkPolicy, policy_type="diffusion"):
         self.infer_scheduler = (DDIMScheduler(**common, set_alpha_to_one=True) if config.scheduler == "ddim"
                                 else DDPMScheduler(**common))
 
+    def _deterministic_integrator(self) -> bool:
+        return self.config.scheduler == "ddim"  # DDPM draws per-step noise from the generator
+
     def _integrate(self, cond, x, guidance, generator):
         sched = self.infer_scheduler
         sched.set_timesteps(self.config.num_inference_steps)

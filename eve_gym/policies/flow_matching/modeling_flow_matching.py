@@ -47,6 +47,9 @@ class FlowMatchingPolicy(GenerativeChunkPolicy, policy_type="flow_matching"):
     def __init__(self, config: PolicyConfig, *args, **kwargs) -> None:
         super().__init__(config, *args, **kwargs)
 
+    def _deterministic_integrator(self) -> bool:
+        return True  # Euler; only the `mix` option draws more noise (GenerativeChunkPolicy.noise_only)
+
     def _integrate(self, cond, x, guidance, generator, stochastic: StochasticSteps | None = None):
         n = self.config.num_inference_steps
         guided = guided_step_mask(n, guidance.steps if guidance else None)
