@@ -3,9 +3,20 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-fast lint format-check bench
+.PHONY: setup setup-gpu gpu-check demo test test-fast lint format-check bench
 setup:
 	bash scripts/setup.sh
+
+## A CUDA machine: `make setup`, then a CUDA build of the same torch in its place (docs/scaling.md).
+## Not run on the project's CPU machines; pick the index of your CUDA version with TORCH_CUDA_INDEX.
+TORCH_CUDA_INDEX ?= https://download.pytorch.org/whl/cu126
+setup-gpu: setup
+	$(PY) -m pip install --force-reinstall --no-deps --index-url $(TORCH_CUDA_INDEX) "torch==$$($(PY) -c 'import torch; print(torch.__version__.split("+")[0])')"
+	$(PY) -c "import torch; assert torch.cuda.is_available(), 'torch sees no CUDA device'; print('[setup-gpu] ok:', torch.__version__, torch.cuda.get_device_name(0))"
+
+## On a CUDA machine: steered vs nominal replan time at B = 1, 16, 64 on ManiSkill's GPU backend (< 8 min).
+gpu-check:
+	bash scripts/gpu_check.sh outputs/gpu_check.json
 
 ## The main job: a steered vs unsteered evaluation on the embedded defaults (prints the table).
 demo: setup

@@ -1,4 +1,5 @@
 """B single-env ManiSkill CPU envs presented as one batched torch env (``num_envs = B``)."""
+
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
@@ -107,10 +108,12 @@ class CPUVectorEnv(gym.Env):
             raise TypeError(f"CPUVectorEnv needs a Box action space, got {single}")
         self.single_action_space = single
         shape = (self.num_envs, *single.shape)
-        self.action_space = gym.spaces.Box(np.broadcast_to(single.low, shape), np.broadcast_to(single.high, shape),
-                                           dtype=np.float32)
-        self.single_observation_space = getattr(first.unwrapped, "single_observation_space", None) or \
-            first.observation_space
+        self.action_space = gym.spaces.Box(
+            np.broadcast_to(single.low, shape), np.broadcast_to(single.high, shape), dtype=np.float32
+        )
+        self.single_observation_space = (
+            getattr(first.unwrapped, "single_observation_space", None) or first.observation_space
+        )
         self.spec = getattr(first.unwrapped, "spec", None)
         b = self.num_envs
         self._obs: list[Any] = [None] * b
@@ -172,7 +175,7 @@ class CPUVectorEnv(gym.Env):
         for b, env in enumerate(self.envs):
             if bool(self._term[b] | self._trunc[b]):
                 continue  # held at its episode's end
-            obs, r, term, trunc, info = env.step(a[b:b + 1])
+            obs, r, term, trunc, info = env.step(a[b : b + 1])
             self._obs[b], self._info[b] = obs, info
             reward[b] = float(torch.as_tensor(r).reshape(-1)[0])
             self._term[b] = bool(torch.as_tensor(term).reshape(-1)[0])

@@ -52,7 +52,7 @@ def test_rows_are_the_envs_they_are_alone():
         assert obs.shape[0] == 3 and info["success"].shape == (3,)
         for b, s in enumerate([11, 12, 13]):
             o, _ = alone.reset(seed=s)
-            torch.testing.assert_close(obs[b:b + 1], o, rtol=0, atol=0)
+            torch.testing.assert_close(obs[b : b + 1], o, rtol=0, atol=0)
         assert not torch.equal(obs[0], obs[1])
         act = torch.zeros(3, 4)
         act[:, 0] = 0.5
@@ -66,8 +66,7 @@ def test_rows_are_the_envs_they_are_alone():
         assert j == 0 and u is env.envs[2].unwrapped
         tcp = per_row(lambda e: e.agent.tcp.pose.p[:, 0], env)
         assert tcp.shape == (3,)
-        assert row_info({"x": torch.arange(3), "y": [1, 2, 3], "z": 5}, 1) == {"x": torch.tensor([1]), "y": [2],
-                                                                               "z": 5}
+        assert row_info({"x": torch.arange(3), "y": [1, 2, 3], "z": 5}, 1) == {"x": torch.tensor([1]), "y": [2], "z": 5}
     finally:
         env.close()
         alone.close()

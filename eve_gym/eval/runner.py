@@ -300,7 +300,9 @@ def run_batch(rt: ArmRuntime, queue: list[int], *, videos: dict[int, str] | None
             refill = ended[:len(queue)]
             if refill:
                 start(refill)
-                idx = {**(opts or {}), "env_idx": torch.tensor(refill)}
+                # ManiSkill's GPU backend rebuilds every scene at a reconfigure: a partial reset there keeps them
+                part = opts if getattr(cfg, "sim_backend", "cpu") == "cpu" else None
+                idx = {**(part or {}), "env_idx": torch.tensor(refill)}
                 obs, info = rt.env.reset(seed=[cfg.seed + rows[b] for b in refill], options=idx)
                 _share_timing(lats, rows, info, only=refill)
     except _EmitFailed as e:

@@ -235,11 +235,15 @@ class GenerativeChunkPolicy(nn.Module):
 
     def _noise(self, shape: tuple[int, ...], noise: torch.Tensor | None,
                generator: torch.Generator | None) -> torch.Tensor:
+        dev = self.obs_keep.device
         if noise is not None:
             if tuple(noise.shape) != shape:
                 raise ValueError(f"`noise` must have shape {shape}, got {tuple(noise.shape)}")
-            return noise.float()
-        return torch.randn(shape, generator=generator, device=self.obs_keep.device)
+            return noise.float().to(dev)
+        # drawn on the generator's device (the wrappers' generators are CPU ones), then moved: the same
+        # numbers whatever device the network runs on
+        on = generator.device if generator is not None else dev
+        return torch.randn(shape, generator=generator, device=on).to(dev)
 
     # ------------------------------------------------------------------ ChunkPolicy
     @torch.no_grad()
@@ -260,6 +264,7 @@ class GenerativeChunkPolicy(nn.Module):
         """
         b, k = obs_history.shape[0], num_samples
         h, a = self.config.chunk_size, self.config.action_dim
+        caller, obs_history = obs_history.device, obs_history.to(self.obs_keep.device)  # --device: in, and back out
         x = self._noise((b, k, h, a), noise, generator)
         opts, explore = self.sampling, None
         if not opts.is_default:
@@ -276,7 +281,7 @@ class GenerativeChunkPolicy(nn.Module):
             x = self._integrate(cond, x, None, generator, stochastic=steps)
         else:
             x = self._integrate(cond, x, None, generator)
-        return self.action_normalizer.unnormalize(x).reshape(b, k, h, a)
+        return self.action_normalizer.unnormalize(x).reshape(b, k, h, a).to(caller)
 
     @torch.no_grad()
     def guided_sample(self, obs_history: torch.Tensor, reference: torch.Tensor, *,
@@ -299,6 +304,9 @@ class GenerativeChunkPolicy(nn.Module):
             raise ValueError(f"`reference` must be ({b}, {h}, {a}), got {tuple(reference.shape)}")
         if guidance_scale < 0:
             raise ValueError(f"`guidance_scale` must be >= 0, got {guidance_scale}")
+        caller, dev = obs_history.device, self.obs_keep.device
+        obs_history, reference = obs_history.to(dev), reference.to(dev)
+        mask = None if mask is None else mask.to(dev)
         x = self._noise((b, 1, h, a), None if noise is None else noise.reshape(b, 1, h, a), generator)
         x = x.reshape(b, h, a)
         z = self.action_normalizer.normalize(reference.float())
@@ -306,7 +314,7 @@ class GenerativeChunkPolicy(nn.Module):
         guidance = Guidance(reference=z, scale=guidance_scale, steps=guidance_steps, mask=m)
         x = self._integrate(self.encode_obs(obs_history), x, guidance, generator)
         actions = self.action_normalizer.unnormalize(x)
-        return GuidedSampleOutput(actions=actions, max_abs=x.abs().amax(dim=(1, 2)))
+        return GuidedSampleOutput(actions=actions.to(caller), max_abs=x.abs().amax(dim=(1, 2)).to(caller))
 
     def _integrate(self, cond, x, guidance, generator,
                    stochastic: StochasticSteps | None = None):  # pragma: no cover - abstract

@@ -64,7 +64,8 @@ class FlowMatchingPolicy(GenerativeChunkPolicy, policy_type="flow_matching"):
                 if guidance is not None and guided[i]:
                     v = guided_velocity(v, x, tau, guidance.reference, guidance.scale, guidance.mask)
             if stochastic is not None and i < stochastic.steps:
-                xi = torch.randn(x.shape, generator=stochastic.generator, device=x.device)
+                g = stochastic.generator
+                xi = torch.randn(x.shape, generator=g, device=g.device if g is not None else x.device).to(x.device)
                 step = stochastic_flow_step(x, v, tau, tau + dt, xi, stochastic.mix)
                 x = torch.where(stochastic.rows[:, None, None], step, x + dt * v)
             else:
