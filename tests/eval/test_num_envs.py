@@ -88,33 +88,41 @@ def test_eve_eval_stops_with_one_line_and_exit_2_before_any_env_is_built(tmp_pat
 
 @pytest.mark.sim
 @pytest.mark.slow
-def test_num_envs_4_gives_the_records_of_single_env_runs(tmp_path):
-    """base, ensemble, always and always_err0.5 on PickCube-v1@qpos0.1 and StackCube-v1, B = 1 against B = 4:
-    the same record, episode by episode. 5 episodes, so one row is reset alone with the fifth episode's seed
-    while the other rows go on; PickCube's episodes end at different steps within the batch."""
+@pytest.mark.parametrize("task, horizon", [("PickCube-v1@qpos0.1", 64), ("StackCube-v1", 40)])
+def test_num_envs_4_gives_the_records_of_single_env_runs(tmp_path, monkeypatch, task, horizon):
+    """base, ensemble, always and always_err0.5 at B = 1 and at B = 4: the same record, episode by episode.
+
+    5 episodes, so one row is reset alone with the fifth episode's seed while the other rows go on;
+    on PickCube the steered arms' episodes end at different steps within the batch. Cheap settings
+    that both runs share: K = 4, short horizons, and the verifier input rendered from the sensor view
+    alone (one render per call, not two). The scene is rebuilt at every reset (ManiSkill's protocol,
+    the default): without it an env's next episode depends on the one before (PhysX keeps state),
+    and the records of B = 1 and B = 4 were seen to differ."""
+    import dataclasses
+
     from eve_gym.eval.evaluate import run_eval
 
+    monkeypatch.setenv("EVE_VERIFIER_VIEW", "sensor")
     cfg = EvalConfig(
-        tasks=("PickCube-v1@qpos0.1", "StackCube-v1"),
+        tasks=(task,),
         arms=tuple(ARMS[a] for a in ("base", "ensemble", "always", "always_err0.5")),
         episodes=5,
         num_candidates=4,
-        max_episode_steps=64,
+        max_episode_steps=horizon,
         audit=False,
         seed=1000,
         out=str(tmp_path / "b1"),
     )
     run_eval(cfg, argv=["test"], progress=False)
-    import dataclasses
-
     run_eval(dataclasses.replace(cfg, num_envs=4, out=str(tmp_path / "b4")), argv=["test"], progress=False)
     one, four = _records(tmp_path / "b1"), _records(tmp_path / "b4")
-    assert set(one) == set(four) and len(one) == 2 * 4 * 5
+    assert set(one) == set(four) and len(one) == 4 * 5
     for key, rec in one.items():
         assert rec["error"] is None, (key, rec["error"])
         assert {f: rec[f] for f in SAME} == {f: four[key][f] for f in SAME}, key
-    pick = [one[("PickCube-v1@qpos0.1", "base", i)]["length"] for i in range(5)]
-    assert len(set(pick)) > 1, pick  # episodes of different lengths in one batch
     assert any(r["verifier_calls"] for r in one.values())  # the steered arms asked
+    assert any(r["interventions"] for r in one.values())
+    if task.startswith("PickCube"):  # episodes of different lengths in one batch
+        assert any(len({one[(task, arm, i)]["length"] for i in range(4)}) > 1 for arm in ("ensemble", "always"))
     manifest = json.loads((tmp_path / "b4" / "manifest.json").read_text())
     assert manifest["config"]["num_envs"] == 4
