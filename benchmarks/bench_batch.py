@@ -10,12 +10,14 @@ prints the ratios measured in this one run:
   each row's noise from its own generator, the network's rounding may differ by ~1e-6);
 * ``procs``: ``--workers B`` processes of one env each (``eve_gym.eval.evaluate.run_eval``).
 
-Every figure includes building the envs and the policy (the processes also pay their start-up).
-Policy calls per replan count ``policy.sample`` and ``policy.guided_sample`` calls per replan of
-the batch (a replan of B rows: ideal 1 sample call, plus 1 guided call when a row is steered).
+Every figure includes building the envs and the policy (the processes also pay their start-up);
+"run only" leaves the stack's build out (B envs take B builds, which a short run does not amortise).
+Policy calls per replan count ``policy.sample`` and ``policy.guided_sample`` calls per sampling
+event of the batch (a step of the B rows, or a reset, full or of the rows whose episode ended):
+ideal 1 sample call, plus 1 guided call when a row is steered. A warm-up episode runs first.
 
     python benchmarks/bench_batch.py [--sizes 1 2 4 8] [--episodes 8] [--steps 32] [--num-candidates 16]
-                                     [--arm always] [--task PickCube-v1@qpos0.1] [--json out.json]
+                                     [--arm base] [--task PickCube-v1@qpos0.1] [--json out.json]
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ def run_stack(cfg: EvalConfig, batched: bool) -> dict:
 
     t0 = time.perf_counter()
     rt = ArmRuntime(cfg.tasks[0], cfg.arms[0], cfg, None)
+    build_s = time.perf_counter() - t0
     for cls in (CandidateSampling, GuidedIncorporation):
         w = find_wrapper(rt.env, cls)
         if w is not None:
@@ -65,17 +68,25 @@ def run_stack(cfg: EvalConfig, batched: bool) -> dict:
         counts["replans"] += 1
         return step(action)
 
-    rt.env.step = counted_step
+    reset = rt.env.reset
+
+    def counted_reset(**kw):
+        counts["replans"] += 1  # a reset samples too (a partial one, its rows only)
+        return reset(**kw)
+
+    rt.env.step, rt.env.reset = counted_step, counted_reset
     recs = run_batch(rt, list(range(cfg.episodes)))
     rt.close()
     wall = time.perf_counter() - t0
     errors = [r["error"] for r in recs if r["error"]]
     if errors:
         raise RuntimeError(errors[0])
-    replans = max(counts["replans"] + 1, 1)  # + the reset's sampling
+    replans = max(counts["replans"], 1)
     return {
         "wall_s": wall,
+        "build_s": build_s,
         "episodes_per_min": 60 * len(recs) / wall,
+        "run_episodes_per_min": 60 * len(recs) / (wall - build_s),
         "calls_per_replan": (counts["sample"] + counts["guided_sample"]) / replans,
         "sample_calls_per_replan": counts["sample"] / replans,
         "successes": sum(r["success_once"] for r in recs),
@@ -100,7 +111,7 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--steps", type=int, default=32, help="episode horizon (env steps)")
     p.add_argument("--num-candidates", type=int, default=16)
-    p.add_argument("--arm", default="always")
+    p.add_argument("--arm", default="base")
     p.add_argument("--task", default="PickCube-v1@qpos0.1")
     p.add_argument("--json", default=None)
     a = p.parse_args()
@@ -120,6 +131,7 @@ def main() -> None:
         f"machine: {m['cpu']} x{m['nproc']}, torch {m['torch']}, load {m['load_avg_1min']}; {a.task}, arm "
         f"{a.arm}, {a.episodes} episodes of {a.steps} steps, K={a.num_candidates}, oracle verifiers"
     )
+    run_stack(dataclasses.replace(base, episodes=1), batched=False)  # warm-up: imports, first build, caches
     rows = []
     for b in a.sizes:
         cfg = dataclasses.replace(base, num_envs=b)
@@ -134,17 +146,17 @@ def main() -> None:
         )
     one = rows[0]["stack"]["episodes_per_min"]
     print(
-        "\n| B | stack: ep/min (x B=1) | stack: policy calls / replan | ideal: ep/min (x stack) | ideal: calls / "
-        "replan | B procs: ep/min (stack / procs) |"
+        "\n| B | stack: ep/min (x B=1) | stack: run only | stack: policy calls / replan | ideal: ep/min (x stack) "
+        "| ideal: run only | ideal: calls / replan | B procs: ep/min (stack / procs) |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         s, i, q = r["stack"], r["ideal"], r["procs"]
         print(
             f"| {r['B']} | {s['episodes_per_min']:.1f} ({s['episodes_per_min'] / one:.2f}x) | "
-            f"{s['calls_per_replan']:.2f} | {i['episodes_per_min']:.1f} "
-            f"({i['episodes_per_min'] / s['episodes_per_min']:.2f}x)"
-            f" | {i['calls_per_replan']:.2f} | {q['episodes_per_min']:.1f} "
+            f"{s['run_episodes_per_min']:.1f} | {s['calls_per_replan']:.2f} | {i['episodes_per_min']:.1f} "
+            f"({i['episodes_per_min'] / s['episodes_per_min']:.2f}x) | {i['run_episodes_per_min']:.1f} | "
+            f"{i['calls_per_replan']:.2f} | {q['episodes_per_min']:.1f} "
             f"({s['episodes_per_min'] / q['episodes_per_min']:.2f}x) |"
         )
     write_json(a.json, {"machine": m, "args": vars(a), "rows": rows})

@@ -283,7 +283,7 @@ def run_batch(rt: ArmRuntime, queue: list[int], *, videos: dict[int, str] | None
         # rows without an episode (fewer episodes than envs) run a copy of the first one, never recorded
         seeds = [cfg.seed + (rows[b] if rows[b] is not None else rows[0]) for b in range(b_n)]
         opts = {"reconfigure": True} if cfg.reconfigure else None
-        obs, info = rt.env.reset(seed=seeds, options=opts)
+        obs, info = rt.env.reset(seed=seeds if b_n > 1 else seeds[0], options=opts)  # B = 1: a plain env's int
         _share_timing(lats, rows, info)
         while any(r is not None for r in rows):
             _add_frames(rt, info, rows, frames)
@@ -303,7 +303,8 @@ def run_batch(rt: ArmRuntime, queue: list[int], *, videos: dict[int, str] | None
                 # ManiSkill's GPU backend rebuilds every scene at a reconfigure: a partial reset there keeps them
                 part = opts if getattr(cfg, "sim_backend", "cpu") == "cpu" else None
                 idx = {**(part or {}), "env_idx": torch.tensor(refill)}
-                obs, info = rt.env.reset(seed=[cfg.seed + rows[b] for b in refill], options=idx)
+                new_seeds = [cfg.seed + rows[b] for b in refill]
+                obs, info = rt.env.reset(seed=new_seeds if b_n > 1 else new_seeds[0], options=idx)
                 _share_timing(lats, rows, info, only=refill)
     except _EmitFailed as e:
         raise e.__cause__ from None
