@@ -14,7 +14,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from eve_gym.eval.worker import _init_worker, _job, close_runtimes
+from eve_gym.eval.worker import _init_worker, _job, close_runtimes, group_jobs
 from eve_gym.numerics import numerics_report
 
 __all__ = ["RunAborted", "run_eval"]
@@ -57,13 +57,16 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, execu
                            episode_fn=episode_fn or _job)
 
 
-def _lost_record(cfg, job, reason: str) -> dict:
-    """The error record of a job whose worker died or overran ``--episode-timeout-s``."""
+def _lost_record(cfg, job, reason: str) -> dict | list[dict]:
+    """The error record of a job whose worker died or overran ``--episode-timeout-s`` (one per episode of a
+    group job, ``--num-envs`` > 1)."""
     from eve_gym.eval.records import make_record
 
-    task, arm_idx, episode_id, _ = job
-    return make_record(arm=cfg.arms[arm_idx].name, task=task, episode_id=episode_id, seed=cfg.seed + episode_id,
-                       error=reason)
+    task, arm_idx, episodes, _ = job
+    ids = episodes if isinstance(episodes, tuple) else (episodes,)
+    recs = [make_record(arm=cfg.arms[arm_idx].name, task=task, episode_id=i, seed=cfg.seed + i, error=reason)
+            for i in ids]
+    return recs if isinstance(episodes, tuple) else recs[0]
 
 
 def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, episode_fn: Callable) -> dict:
@@ -99,11 +102,18 @@ def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, e
                          if i < cfg.videos else None)
                 jobs.append((task, a, i, video))
     logger.info("%d episodes to run (%d already recorded)", len(jobs), len(done))
+    n_jobs = len(jobs)
+    if getattr(cfg, "num_envs", 1) > 1:  # B envs in one stack: a job is a group of one (task, arm)'s episodes
+        jobs = group_jobs(jobs, 4 * cfg.num_envs)
     wins = collections.defaultdict(lambda: [0, 0])
-    bar = tqdm(total=len(jobs), desc="eve-eval", disable=not progress)
+    bar = tqdm(total=n_jobs, desc="eve-eval", disable=not progress)
     streak = [0, ""]
 
     def record(rec):
+        if isinstance(rec, list):  # a group's records (--num-envs > 1)
+            for r in rec:
+                record(r)
+            return
         run.append(rec)
         w = wins[rec["arm"]]
         w[0] += int(rec["success_once"] and not rec["error"])
@@ -134,7 +144,8 @@ def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, e
         else:
             _init_worker(cfg, cfg.torch_threads)
             for job in jobs:
-                record(episode_fn(job))
+                # a group (--num-envs > 1) streams its records as its episodes end
+                record(episode_fn(job, emit=record) if episode_fn is _job else episode_fn(job))
     except (RunAborted, DiskFull) as e:
         aborted = e
     finally:

@@ -47,6 +47,9 @@ class FlowMatchingPolicy(GenerativeChunkPolicy, policy_type="flow_matching"):
     def __init__(self, config: PolicyConfig, *args, **kwargs) -> None:
         super().__init__(config, *args, **kwargs)
 
+    def _deterministic_integrator(self) -> bool:
+        return True  # Euler; only the `mix` option draws more noise (GenerativeChunkPolicy.noise_only)
+
     def _integrate(self, cond, x, guidance, generator, stochastic: StochasticSteps | None = None):
         n = self.config.num_inference_steps
         guided = guided_step_mask(n, guidance.steps if guidance else None)
@@ -61,7 +64,8 @@ class FlowMatchingPolicy(GenerativeChunkPolicy, policy_type="flow_matching"):
                 if guidance is not None and guided[i]:
                     v = guided_velocity(v, x, tau, guidance.reference, guidance.scale, guidance.mask)
             if stochastic is not None and i < stochastic.steps:
-                xi = torch.randn(x.shape, generator=stochastic.generator, device=x.device)
+                g = stochastic.generator
+                xi = torch.randn(x.shape, generator=g, device=g.device if g is not None else x.device).to(x.device)
                 step = stochastic_flow_step(x, v, tau, tau + dt, xi, stochastic.mix)
                 x = torch.where(stochastic.rows[:, None, None], step, x + dt * v)
             else:
