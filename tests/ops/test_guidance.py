@@ -159,10 +159,14 @@ def test_ddim_error_factor_matches_scheduler_step():
 
 
 def test_ddim_error_factor_below_one_for_default_guidance():
-    """The eval defaults (ArmConfig: scale 2, last 6 of 10 DDIM steps) contract on every guided step."""
+    """The eval defaults for a diffusion policy (ArmConfig takes the policy's scale: 2 for the diffusion family;
+    the last 6 of 10 DDIM steps) contract on every guided step."""
+    from eve_gym.policies.configuration import GUIDANCE_SCALE_BY_FAMILY
+
     arm = ArmConfig()
+    assert arm.guidance_scale is None  # the policy's own
     guided = guided_step_mask(NUM_INFERENCE_STEPS, arm.guidance_steps)
-    factors = _factors(arm.guidance_scale)
+    factors = _factors(GUIDANCE_SCALE_BY_FAMILY["diffusion"])
     assert all(abs(f) < 1 for f, on in zip(factors, guided) if on), factors
 
 
