@@ -328,7 +328,8 @@ class SimplerTabletopEnv(BaseEnv):
             for i, light in enumerate(lights):
                 light.color = (np.ones(3) * scale * tint).astype(np.float32).tolist()
                 if i == 0:
-                    light.pose = sapien.Pose(light.pose.p, _quat_from_x(key_dir))
+                    # NOTE: entity_pose, what the deprecated component .pose meant (sapien 3.0 warns on .pose)
+                    light.entity_pose = sapien.Pose(light.entity_pose.p, _quat_from_x(key_dir))
 
     def _vary_table(self, rng, s: float) -> None:
         textured = [m for m in _shape_materials(self.table_scene.table) if m.base_color_texture is not None]
