@@ -149,27 +149,14 @@ def _group_job(job, emit=None) -> list[dict]:
 def _prepare(job):
     """Builds (or rebuilds a broken) runtime of the job's (task, arm); returns None, or the error record of a
     build that failed."""
-    from eve_gym.eval.runner import ArmRuntime
-
     task, arm_idx, episode_id, _ = job
-    key = (task, arm_idx)
-    rt = _RUNTIMES.get(key)
-    if rt is None or getattr(rt, "broken", False):
-        if rt is not None:
-            try:
-                rt.close()
-            except Exception:  # noqa: BLE001
-                pass
-        try:
-            rt = _RUNTIMES[key] = ArmRuntime(task, _CFG.arms[arm_idx], _CFG, _CFG.out)
-            _instrument(rt)
-        except Exception as e:  # noqa: BLE001 - a broken env build is recorded, not raised
-            from eve_gym.eval.records import make_record
-            _RUNTIMES.pop(key, None)
-            logger.error("building %s/%s failed: %s: %s", task, _CFG.arms[arm_idx].name, type(e).__name__, e)
-            return make_record(arm=_CFG.arms[arm_idx].name, task=task, episode_id=episode_id,
-                               seed=_CFG.seed + episode_id, error=f"building the arm failed: {type(e).__name__}: {e}")
-    return None
+    rt = _runtime(task, arm_idx)
+    if not isinstance(rt, str):
+        return None
+    from eve_gym.eval.records import make_record
+
+    return make_record(arm=_CFG.arms[arm_idx].name, task=task, episode_id=episode_id, seed=_CFG.seed + episode_id,
+                       error=rt)
 
 
 def _job(job, emit=None):
