@@ -73,6 +73,20 @@ def _episode_faults(rt) -> dict[str, int]:
     return {k: int(v) for k, v in sorted(faults.items())}
 
 
+def _attach_faults(rt, rec: dict) -> dict:
+    """Moves the faults counted since the last call into ``rec`` (not into an error record); counting never
+    costs an episode."""
+    try:
+        faults = _episode_faults(rt)
+    except Exception:  # noqa: BLE001 - counting must never cost an episode
+        logger.exception("could not read the fault counters")
+        faults = {}
+    if faults and not rec.get("error"):
+        rec["faults"] = faults
+        logger.warning("episode %s/%s/%d: counted faults %s", rec["task"], rec["arm"], rec["episode_id"], faults)
+    return rec
+
+
 def group_jobs(jobs: list[tuple], size: int) -> list[tuple]:
     """Per-episode jobs ``(task, arm, episode, video)`` as groups ``(task, arm, (episodes...), (videos...))``
     of at most ``size`` episodes of one (task, arm), in the order given."""
@@ -124,15 +138,7 @@ def _group_job(job, emit=None) -> list[dict]:
         # NOTE: at B > 1 the counters are shared by the rows: a record carries the faults counted
         # since the previous record ended (exact at B = 1)
         def one(rec):
-            try:
-                faults = _episode_faults(rt)
-            except Exception:  # noqa: BLE001 - counting must never cost an episode
-                logger.exception("could not read the fault counters")
-                faults = {}
-            if faults and not rec.get("error"):
-                rec["faults"] = faults
-                logger.warning("episode %s/%s/%d: counted faults %s", task, rec["arm"], rec["episode_id"], faults)
-            give(rec)
+            give(_attach_faults(rt, rec))
         return one
 
     while queue:  # run_batch consumes the queue; after a failure the rest runs on a rebuilt runtime
@@ -172,16 +178,7 @@ def _job(job, emit=None):
     rt = _RUNTIMES[(task, arm_idx)]
     episode_started()  # --episode-timeout-s counts the episode from here (the build had a limit of its own)
     _episode_faults(rt)  # drop counts left over from a previous (crashed) episode
-    rec = run_episode(rt, episode_id, video_path=video)
-    try:
-        faults = _episode_faults(rt)
-    except Exception:  # noqa: BLE001 - counting must never cost an episode
-        logger.exception("could not read the fault counters")
-        faults = {}
-    if faults and not rec.get("error"):
-        rec["faults"] = faults
-        logger.warning("episode %s/%s/%d: counted faults %s", task, rec["arm"], episode_id, faults)
-    return rec
+    return _attach_faults(rt, run_episode(rt, episode_id, video_path=video))
 
 
 def close_runtimes() -> None:

@@ -24,6 +24,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from eve_gym.ops.triggers import chunk_features
+
 __all__ = [
     "action_chunk_entropy",
     "fiper_alarm",
@@ -76,17 +78,10 @@ def action_chunk_entropy(
         >>> bool(abs(float(action_chunk_entropy(2 * x)[0] - h[0]) - 2 * math.log(2)) < 1e-4)  # + d log 2
         True
     """
-    x = torch.as_tensor(chunks)
-    if x.ndim != 4:
-        raise ValueError(f"`chunks` must be (B, K, H, A), got {tuple(x.shape)}")
-    if rows is not None:
-        x = x[:, :, rows]
-    if action_dims is not None:
-        x = x[..., list(action_dims)]
+    x = chunk_features(chunks, rows=rows, action_dims=action_dims)
     b, n = x.shape[:2]
     if not 1 <= k < n:
         raise ValueError(f"`k` must be in [1, K) with K = {n} candidates, got {k}")
-    x = x.reshape(b, n, -1).double()
     d = x.shape[-1]
     dist = torch.cdist(x, x)
     dist.diagonal(dim1=1, dim2=2).fill_(float("inf"))  # a candidate is not its own neighbour

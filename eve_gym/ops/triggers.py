@@ -19,6 +19,7 @@ from collections.abc import Sequence
 import torch
 
 __all__ = [
+    "chunk_features",
     "any_of",
     "budget_trigger",
     "chunk_dispersion",
@@ -241,6 +242,23 @@ def budget_trigger(score: torch.Tensor, history: torch.Tensor, used: torch.Tenso
     return torch.isfinite(s) & (torch.as_tensor(used) < budget) & (s >= q - 1e-12 * q.abs())
 
 
+def chunk_features(chunks, *, rows=None, action_dims=None) -> torch.Tensor:
+    """(B, K, H, A) candidate chunks -> (B, K, F) float64 features: the chosen ``rows`` (H) and ``action_dims``
+    (A) of each candidate, flattened (what the dispersion and FIPER's entropy are computed on).
+
+    Raises:
+        ValueError: if ``chunks`` is not 4-D.
+    """
+    x = torch.as_tensor(chunks)
+    if x.ndim != 4:
+        raise ValueError(f"`chunks` must be (B, K, H, A), got {tuple(x.shape)}")
+    if rows is not None:
+        x = x[:, :, rows]
+    if action_dims is not None:
+        x = x[..., list(action_dims)]
+    return x.reshape(x.shape[0], x.shape[1], -1).double()
+
+
 def chunk_dispersion(chunks: torch.Tensor, *, rows: slice | None = None,
                      action_dims: Sequence[int] | None = None) -> torch.Tensor:
     """FIPER-style dispersion of the K candidates of ONE replan: the trace of their covariance.
@@ -270,14 +288,7 @@ def chunk_dispersion(chunks: torch.Tensor, *, rows: slice | None = None,
         >>> chunk_dispersion(c), chunk_dispersion(c, rows=slice(0, 1), action_dims=[0])
         (tensor([3.]), tensor([0.5000]))
     """
-    x = torch.as_tensor(chunks)
-    if x.ndim != 4:
-        raise ValueError(f"`chunks` must be (B, K, H, A), got {tuple(x.shape)}")
-    if rows is not None:
-        x = x[:, :, rows]
-    if action_dims is not None:
-        x = x[..., list(action_dims)]
-    x = x.reshape(x.shape[0], x.shape[1], -1).double()
+    x = chunk_features(chunks, rows=rows, action_dims=action_dims)
     if x.shape[1] < 2:
         return torch.full((x.shape[0],), float("nan"))
     return x.var(dim=1, unbiased=True).sum(dim=-1).float()
