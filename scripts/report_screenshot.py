@@ -30,8 +30,8 @@ def main() -> None:
         sys.exit("report_screenshot: chromium is not installed (apt-get install -y chromium)")
     from eve_gym.eval.config import EvalConfig, VerifierBackendConfig
     from eve_gym.eval.evaluate import run_eval
-    from eve_gym.eval.html_report import write_html_report
     from eve_gym.eval.presets import ARMS
+    from eve_gym.reporting.html_report import write_html_report
     from eve_gym.testing import ScriptedVLMServer
 
     task = "PickCube-v1@qpos0.2"

@@ -1,7 +1,7 @@
 """Published numbers agree with the committed records they are generated from.
 
 Chain: ``docs/results/<run>/episodes.jsonl`` (one record per episode) -> ``summary.json``
-(:func:`eve_gym.eval.report.summarize`) -> the tables of README.md and docs/results.md
+(:func:`eve_gym.reporting.report.summarize`) -> the tables of README.md and docs/results.md
 (``scripts/tables.py``, ``scripts/results_doc.py``); ``eve_gym/checkpoints/*/card.json`` -> the card's
 README.md and the checkpoint table (``python -m eve_gym.policies.cards``). Each link is regenerated
 here and compared with what is committed. Layout (column widths) is compared with runs of spaces
@@ -18,11 +18,15 @@ from pathlib import Path
 
 import pytest
 
+from eve_gym.cli.report import main as report_main
 from eve_gym.eval.metrics import wilson_interval
 from eve_gym.eval.records import RunDirectory
-from eve_gym.eval.report import summarize
 from eve_gym.policies.cards import checkpoint_table
 from eve_gym.policies.factory import CHECKPOINT_DIR, available_checkpoints
+from eve_gym.reporting import results_doc
+from eve_gym.reporting.headline import Records, load_spec, render_table
+from eve_gym.reporting.report import summarize
+from eve_gym.reporting.results_doc import table_command
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "docs" / "results"
@@ -80,28 +84,27 @@ def test_published_summary_is_the_summary_of_its_records(run):
 
 
 def _readme_table_commands(text: str) -> list[tuple[list[str], str]]:
-    """``(argv, the markdown table after the block)`` for every ``python scripts/tables.py`` line."""
+    """``(argv, the name of the generated table that follows)`` for every ``eve-report tables`` line in a bash
+    block of ``text``."""
     out = []
-    for m in re.finditer(r"```bash\n(.*?)```\n(.*?)(?=\n\n[^|]|\Z)", text, re.S):
-        table = "\n".join(line for line in m.group(2).splitlines() if line.startswith("|"))
+    for m in re.finditer(r"```bash\n(.*?)```\n\n<!-- eve-report:([\w.-]+) -->", text, re.S):
         for line in m.group(1).splitlines():
-            if line.startswith("python scripts/tables.py"):
-                out.append((line.split()[1:], table))
+            if line.startswith("eve-report tables"):
+                out.append((line.split()[1:], m.group(2)))
     return out
 
 
-def _run_tables(argv: list[str]) -> str:
-    proc = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    return proc.stdout
-
-
-def test_readme_tables_are_regenerated_by_their_commands():
+def test_readme_table_commands_are_the_spec_and_print_its_tables(capsys):
+    """The `eve-report tables` line above each README table is the spec's, and prints (from summary.json) the
+    table that eve-report headline generates from the records."""
     commands = _readme_table_commands(README)
     assert len(commands) == 3  # Table 1, the shift x task grid, the ablations
-    for argv, table in commands:
-        assert table, f"no table follows `{' '.join(argv)}` in README.md"
-        assert _norm(_run_tables(argv)) == _norm(table), " ".join(argv)
+    spec = load_spec(RESULTS / "tables.json")
+    for argv, name in commands:
+        assert " ".join(["eve-report", *argv]) == table_command(spec["tables"][name]), name
+        assert report_main(argv) == 0
+        printed = capsys.readouterr().out
+        assert _norm(printed) == _norm(render_table(name, spec, Records(RESULTS))), " ".join(argv)
 
 
 def test_checkpoint_table_in_readme_and_results_is_the_cards():
@@ -111,13 +114,10 @@ def test_checkpoint_table_in_readme_and_results_is_the_cards():
     assert table in _norm(RESULTS_MD)
 
 
-def test_results_doc_is_regenerated_by_its_script():
-    proc = subprocess.run([sys.executable, "scripts/results_doc.py"], cwd=ROOT, capture_output=True, text=True,
-                          timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    got, want = _norm(proc.stdout).splitlines(), _norm(RESULTS_MD).splitlines()
-    diff = [f"line {i + 1}: script {a!r} != committed {b!r}" for i, (a, b) in enumerate(zip(got, want)) if a != b]
-    assert diff == [] and len(got) == len(want), diff[:5] or (len(got), len(want))
+def test_results_doc_is_regenerated_from_the_records(capsys):
+    """`eve-report results-doc --check`: every table, run section and templated note from the records."""
+    code = results_doc.main(RESULTS, check=True, doc=ROOT / "docs" / "results.md")
+    assert code == 0, capsys.readouterr().out[:4000]
 
 
 @pytest.mark.parametrize("name", CARDS)
@@ -149,25 +149,25 @@ def test_camera_shift_leaves_the_state_policies_episodes_unchanged(env):
 
 
 def _check_command_blocks(path: Path, scripts: str, at_least: int) -> None:
-    """Each `python scripts/<scripts>.py ...` line of ``path`` is followed by a block equal to what it prints."""
+    """Each `eve-report <scripts> ...` line of ``path`` is followed by a block equal to what it prints."""
     text = path.read_text()
-    blocks = re.findall(rf"`(python scripts/(?:{scripts})\.py [^`]+)`\n\n```\n(.*?)```", text, flags=re.S)
+    blocks = re.findall(rf"`(eve-report (?:{scripts}) [^`]+)`\n\n```\n(.*?)```", text, flags=re.S)
     assert len(blocks) >= at_least
     for command, block in blocks:
-        proc = subprocess.run([sys.executable, *command.split()[1:]], cwd=ROOT, capture_output=True, text=True,
-                              timeout=300)
+        proc = subprocess.run([sys.executable, "-m", "eve_gym.cli.report", *command.split()[1:]], cwd=ROOT,
+                              capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert _norm(proc.stdout) == _norm(block), command
 
 
 def test_phase_diagnosis_is_regenerated_by_its_commands():
     """docs/results/diagnosis/phases.md: each command's output block equals what it prints on the committed records."""
-    _check_command_blocks(RESULTS / "diagnosis" / "phases.md", "diagnose_phases", 4)
+    _check_command_blocks(RESULTS / "diagnosis" / "phases.md", "diagnose-phases", 4)
 
 
 def test_pixel_verifier_results_are_regenerated_by_their_commands():
     """docs/results/pixel/pixel.md: each command's output block equals what it prints on the committed records."""
-    _check_command_blocks(RESULTS / "pixel" / "pixel.md", "pixel_compare", 2)
+    _check_command_blocks(RESULTS / "pixel" / "pixel.md", "pixel-compare", 2)
 
 
 def test_legibility_agreement_is_regenerated_from_its_committed_calls():
@@ -175,9 +175,9 @@ def test_legibility_agreement_is_regenerated_from_its_committed_calls():
     folder = RESULTS / "legibility_agreement"
     text = (folder / "legibility_agreement.md").read_text()
     command = text.splitlines()[0].strip("`")
-    assert command.startswith("python scripts/legibility_agreement.py docs/results/legibility_agreement")
-    proc = subprocess.run([sys.executable, "scripts/legibility_agreement.py", str(folder)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=300)
+    assert command.startswith("eve-report legibility-agreement docs/results/legibility_agreement")
+    proc = subprocess.run([sys.executable, "-m", "eve_gym.cli.report", "legibility-agreement", str(folder)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     body = lambda s: _norm("\n".join(s.splitlines()[1:]))  # noqa: E731 - the first line is the command itself
     assert body(proc.stdout) == body(text)

@@ -186,7 +186,7 @@ def _resolve(args: EvalArgs):
 
 def _merge(argv: list[str]) -> None:
     from eve_gym.eval.records import merge_runs
-    from eve_gym.eval.report import format_table, write_report
+    from eve_gym.reporting.report import format_table, write_report
 
     p = argparse.ArgumentParser(prog="eve-eval merge", description="join shard outputs, de-duplicated")
     p.add_argument("inputs", nargs="+")
@@ -200,7 +200,7 @@ def _merge(argv: list[str]) -> None:
         _fail(f"--out: {e}", 2)
     print(f"merged {stats}")
     print(format_table(write_report(a.out)))
-    from eve_gym.eval.html_report import try_write_html_report
+    from eve_gym.reporting.html_report import try_write_html_report
 
     page = try_write_html_report(a.out)
     if page is not None:
@@ -223,9 +223,10 @@ def main(argv: list[str] | None = None) -> None:
         _merge(argv[1:])
         return
     if argv and argv[0] == "report":
-        from eve_gym.eval.html_report import main as report_main
+        from eve_gym.cli.report import main as report_main  # `eve-eval report` is `eve-report html`
 
-        report_main(argv[1:])
+        if report_main(["html", *argv[1:]]):
+            raise SystemExit(1)
         return
     args = tyro.cli(EvalArgs, args=argv, description=__doc__)
     from eve_gym.eval.records import DiskFull, RunLock, RunLocked

@@ -73,7 +73,7 @@ def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, e
     from tqdm import tqdm
 
     from eve_gym.eval.records import DiskFull, build_manifest, is_disk_full, shard_episodes
-    from eve_gym.eval.report import format_table, write_report
+    from eve_gym.reporting.report import format_table, write_report
 
     if cfg.resume:
         run.repair()
@@ -164,7 +164,7 @@ def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, e
             raise DiskFull(f"no space left on the device of {cfg.out} writing the report ({e.strerror}); the "
                            "records are whole: free space, then rerun with --resume") from None
         raise
-    from eve_gym.eval.html_report import try_write_html_report
+    from eve_gym.reporting.html_report import try_write_html_report
 
     page = try_write_html_report(cfg.out)
     if progress:

@@ -7,7 +7,7 @@ A run directory (``--out``) holds, in the order they are written:
 * ``episodes.jsonl``: one :class:`EpisodeRecord` per line, appended, flushed and ``fsync``-ed as
   each episode finishes, so a crash loses at most the episode being written. A truncated last
   line (a crash mid-write) is skipped with a warning when read, and cut off before the next append.
-* ``summary.json``: the aggregates of :func:`eve_gym.eval.report.summarize`, written atomically.
+* ``summary.json``: the aggregates of :func:`eve_gym.reporting.report.summarize`, written atomically.
 * ``.lock``: the writer's lock (:class:`RunLock`, ``fcntl.flock``) and its pid; one process writes a
   folder at a time, and the kernel drops the lock of a process that dies, so a killed run's lock is
   taken over by the next one (logged).

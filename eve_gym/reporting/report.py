@@ -2,7 +2,7 @@
 
 :func:`summarize` turns episode records (:mod:`eve_gym.eval.records`) into ``summary.json``;
 :func:`format_table` and :func:`failure_mode_table` render it for a terminal; :func:`write_report`
-writes both and the Sankey diagrams of :mod:`eve_gym.eval.sankey`.
+writes both and the Sankey diagrams of :mod:`eve_gym.reporting.sankey`.
 
 Conventions:
 
@@ -54,8 +54,8 @@ from typing import Any
 import numpy as np
 
 from eve_gym.eval.metrics import auroc, mcnemar_exact, percentiles, summarize_arm
-from eve_gym.eval.outcomes import ERROR_LABEL, is_success, label_is_success, label_order, outcome_label
 from eve_gym.eval.records import COST_FIELDS, LATENCY_FIELDS, EpisodeRecord, RunDirectory, record_key
+from eve_gym.reporting.outcomes import ERROR_LABEL, is_success, label_is_success, label_order, outcome_label
 
 __all__ = [
     "COST_FIELDS",
@@ -338,6 +338,11 @@ def _safe_name(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "unnamed"
 
 
+def summary_text(summary: dict[str, Any]) -> str:
+    """A run's ``summary.txt``: :func:`format_table`, a blank line, :func:`failure_mode_table`."""
+    return format_table(summary) + "\n\n" + failure_mode_table(summary) + "\n"
+
+
 def write_report(
     out_dir: str | os.PathLike[str],
     records: Iterable[EpisodeRecord] | None = None,
@@ -353,7 +358,7 @@ def write_report(
       (:func:`eve_gym.verifiers.legibility.legibility_by_arm`; arms with image calls only).
     * ``summary.txt``: :func:`format_table`, a blank line, :func:`failure_mode_table`.
     * ``sankey/<task>__<base_arm>_to_<arm>.html`` and ``.png``: the outcome labels of each paired
-      episode under the base arm and under each steered arm (:mod:`eve_gym.eval.sankey`); only for
+      episode under the base arm and under each steered arm (:mod:`eve_gym.reporting.sankey`); only for
       tasks that have the base arm.
 
     Args:
@@ -361,7 +366,7 @@ def write_report(
         records: the records to summarise; read from ``out_dir/episodes.jsonl`` when None.
         base_arm: the unsteered arm.
     """
-    from eve_gym.eval import sankey  # plotly and matplotlib are imported only when drawing
+    from eve_gym.reporting import sankey  # plotly and matplotlib are imported only when drawing
 
     run = RunDirectory(out_dir)
     records = run.read_records() if records is None else list(records)
@@ -370,8 +375,7 @@ def write_report(
 
     summary["legibility"] = legibility_by_arm(run.out_dir, summary["tasks"])
     run.write_summary(summary)
-    text = format_table(summary) + "\n\n" + failure_mode_table(summary) + "\n"
-    (run.out_dir / "summary.txt").write_text(text, encoding="utf-8")
+    (run.out_dir / "summary.txt").write_text(summary_text(summary), encoding="utf-8")
     for task in summary["tasks"]:
         arms = summary["per_task"][task]
         if base_arm not in arms:

@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eve_gym.eval.html_report import ASSETS_DIR, REPORT_NAME, main, write_html_report
+from eve_gym.cli.report import main as report_main
 from eve_gym.eval.records import RunDirectory, make_record, merge_runs
+from eve_gym.reporting.html_report import ASSETS_DIR, REPORT_NAME, write_html_report
 
 
 def _data(page: Path) -> dict:
@@ -94,7 +95,7 @@ def test_html_report_matches_calls_to_episodes_by_order_and_links_images(tmp_pat
 
 
 def test_html_report_splits_calls_into_files_of_bounded_size(tmp_path, monkeypatch):
-    import eve_gym.eval.html_report as hr
+    import eve_gym.reporting.html_report as hr
 
     monkeypatch.setattr(hr, "CHUNK_BYTES", 1)
     run = _run(tmp_path, "r", episodes=3)
@@ -216,7 +217,7 @@ def test_eve_eval_report_command(tmp_path, capsys):
     cli_main(["report", str(run.out_dir)])
     assert f"report: {(run.out_dir / REPORT_NAME).resolve()}" in capsys.readouterr().out
     with pytest.raises(SystemExit) as e:
-        main([str(tmp_path / "nothing")])
+        report_main(["html", str(tmp_path / "nothing")])
     assert e.value.code == 2
     assert "is not an evaluation folder" in capsys.readouterr().err
 
@@ -344,7 +345,7 @@ def test_report_of_a_real_run_renders_in_headless_chromium(tmp_path, capsys):
 
 
 def test_run_eval_report_failure_does_not_end_the_run(tmp_path, monkeypatch, caplog):
-    import eve_gym.eval.html_report as hr
+    import eve_gym.reporting.html_report as hr
 
     run = _run(tmp_path, "r", episodes=1, arms=("base",))
     run.append(make_record(arm="base", task="T@s", episode_id=0, seed=0))

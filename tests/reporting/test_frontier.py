@@ -1,24 +1,21 @@
-"""scripts/frontier.py: the success-vs-calls frontier, its matched random control and the issue-13 goal."""
+"""eve_gym.reporting.frontier: the success-vs-calls frontier, its matched random control and the issue-13 goal."""
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
 from eve_gym.eval.records import _dumps, make_record
+from eve_gym.reporting import frontier as frontier_module
+from eve_gym.reporting.tables import parse_labels
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "frontier.py"
 TASK = "PickCube-v1@qpos0.1"
 
 
 @pytest.fixture(scope="module")
 def frontier():
-    spec = importlib.util.spec_from_file_location("frontier", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return frontier_module
 
 
 def write_run(folder: Path, arms: dict[str, tuple[int, float]], n: int = 40, errors: dict | None = None) -> Path:
@@ -38,7 +35,7 @@ def test_frontier_pairs_arms_and_picks_the_matched_random_control(frontier, tmp_
     run = write_run(tmp_path / "run", {"base": (10, 0), "always": (30, 20), "good": (28, 6),
                                        "random0.35": (12, 7), "random0.65": (20, 13), "late": (14, 12)},
                     errors={"good": 39})
-    table = frontier.main([str(run), "--out", str(tmp_path / "out")])
+    table = frontier.write([run], tmp_path / "out", command=f"eve-report frontier {run} --out {tmp_path / 'out'}")
     rows = {r["arm"]: r for r in table[TASK]}
     good = rows["good"]
     assert (good["k"], good["n"]) == (28, 39)  # the crashed episode is left out
@@ -87,7 +84,7 @@ def test_labels_rename_an_arm_in_the_named_folder_only(frontier, tmp_path):
     as `alg1`, while `ensemble` recorded in another folder (the recommended schedule) keeps its name."""
     old = write_run(tmp_path / "old", {"base": (10, 0), "ensemble": (11, 2)})
     new = write_run(tmp_path / "new", {"ensemble": (25, 12)})
-    labels = frontier.parse_labels(["old:ensemble=alg1"])
+    labels = parse_labels(["old:ensemble=alg1"])
     assert labels == {"old": {"ensemble": "alg1"}}
     data = frontier.load([old, new], labels)[TASK]
     assert sorted(data) == ["alg1", "base", "ensemble"]
@@ -96,4 +93,4 @@ def test_labels_rename_an_arm_in_the_named_folder_only(frontier, tmp_path):
     assert frontier.family("ensemble") == "reference hold" and frontier.kind("ensemble") == "_hold"
     assert frontier.family("alg1") == "STAC per-step"
     with pytest.raises(SystemExit, match="RECORDED=SHOWN"):
-        frontier.parse_labels(["ensemble"])
+        parse_labels(["ensemble"])

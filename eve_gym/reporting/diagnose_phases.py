@@ -13,15 +13,16 @@ still failed. A second table gives, per phase, the interventions, each verifier'
 the fallbacks (no reference), the share that changed the chunk and the mean ``z_nominal``; a third
 the phase of the last intervention of lost and of still-failed episodes (where they end).
 
-    .venv/bin/python scripts/diagnose_phases.py outputs/eval/RUN [--base base] [--base-from RUN0] [--json out.json]
+    eve-report diagnose-phases outputs/eval/RUN [--base base] [--base-from RUN0] [--json out.json]
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections import Counter, defaultdict
 from pathlib import Path
+
+from eve_gym.eval.records import RunDirectory
 
 PHASE_ORDER = ["pre-grasp", "descend", "close", "carry", "release", "reposition", "push", None]
 
@@ -100,32 +101,19 @@ def report(result: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("run", nargs="+", help="run folders (their episodes.jsonl are read together)")
-    ap.add_argument("--base", default="base")
-    ap.add_argument("--base-from", default=None, help="take the base arm's records from this run folder (e.g. "
-                    "for a --sampling run of steered arms only: its base arm is the shipped one)")
-    ap.add_argument("--eps", type=float, default=1e-6, help="z_nominal above this changed the chunk")
-    ap.add_argument("--json", default=None)
-    args = ap.parse_args(argv)
-    from eve_gym.eval.records import RunDirectory
-
-    records = [r for run in args.run for r in RunDirectory(run).read_records()
-               if args.base_from is None or r["arm"] != args.base]
-    if args.base_from is not None:
-        records += [r for r in RunDirectory(args.base_from).read_records() if r["arm"] == args.base]
+def run(runs: list[str], *, base: str = "base", base_from: str | None = None, eps: float = 1e-6,
+        json_out: str | None = None) -> int:
+    """``eve-report diagnose-phases``: prints the tables of ``runs`` (read together); 1 when they hold no record."""
+    records = [r for run in runs for r in RunDirectory(run).read_records() if base_from is None or r["arm"] != base]
+    if base_from is not None:
+        records += [r for r in RunDirectory(base_from).read_records() if r["arm"] == base]
     if not records:
-        print(f"no records in {args.run}", file=sys.stderr)
+        print(f"no records in {runs}", file=sys.stderr)
         return 1
-    result = diagnose(records, args.base, args.eps)
-    print(f"runs: {', '.join(args.run)} ({len(records)} records)" + report(result))
-    if args.json:
-        Path(args.json).write_text(json.dumps({f"{t}|{a}": {k: (dict(v) if isinstance(v, dict) else v)
-                                                            for k, v in d.items()}
-                                               for (t, a), d in result.items()}, indent=1, default=dict))
+    result = diagnose(records, base, eps)
+    print(f"runs: {', '.join(runs)} ({len(records)} records)" + report(result))
+    if json_out:
+        Path(json_out).write_text(json.dumps({f"{t}|{a}": {k: (dict(v) if isinstance(v, dict) else v)
+                                                           for k, v in d.items()}
+                                              for (t, a), d in result.items()}, indent=1, default=dict))
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

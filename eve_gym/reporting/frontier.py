@@ -1,6 +1,6 @@
 """The cost-benefit frontier of when to ask: success gain against verifier calls, one point per arm.
 
-    python scripts/frontier.py FOLDER... [--out docs/results/frontier] [--base base] [--full always]
+    eve-report frontier FOLDER... [--out docs/results/frontier] [--base base] [--full always]
 
 Reads the ``episodes.jsonl`` of one or more eve-eval run folders (when a (task, arm, episode) is in
 several, the first folder named wins; crashed episodes are left out) and writes, under ``--out``:
@@ -19,23 +19,15 @@ better than the matched random arm with McNemar p < 0.05.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import re
-import sys
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from eve_gym.eval.metrics import mcnemar_exact  # noqa: E402
-
-if str(ROOT / "scripts") not in sys.path:
-    sys.path.insert(0, str(ROOT / "scripts"))
-from tables import folder_labels, parse_labels  # noqa: E402  (the one --label syntax, shared with tables.py)
+from eve_gym.eval.metrics import mcnemar_exact
+from eve_gym.eval.records import RunDirectory
+from eve_gym.reporting.tables import folder_labels  # the one --label syntax, shared with the tables
 
 #: trigger family of an arm name (colour and legend of the plot); first match wins
 FAMILIES = (("base", r"^base$"), ("every replan", r"^always$"), ("random (blind)", r"^random"),
@@ -70,10 +62,8 @@ def load(folders: list[Path], labels: dict[str, dict[str, str]] | None = None) -
     """task -> arm -> episode_id -> record, the first folder holding a key winning; errors dropped.
 
     ``labels``: folder name ("" = every folder) -> {recorded arm name: the name to show} (``--label``,
-    :func:`tables.parse_labels`).
+    :func:`eve_gym.reporting.tables.parse_labels`).
     """
-    from eve_gym.eval.records import RunDirectory
-
     out: dict[str, dict[str, dict[int, dict]]] = {}
     for folder in folders:
         records = RunDirectory(folder).read_records()
@@ -251,37 +241,30 @@ def plot_html(table: dict[str, list[dict]], path: Path) -> None:
     fig.write_html(path, include_plotlyjs="cdn", full_html=True)
 
 
-def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("folders", nargs="+", type=Path)
-    ap.add_argument("--out", type=Path, default=Path("outputs/frontier"))
-    ap.add_argument("--base", default="base")
-    ap.add_argument("--full", default="always", help="the every-replan arm whose gain and calls are the 100 %%")
-    ap.add_argument("--arms", nargs="*", default=None, help="only these arms (base and --full are kept)")
-    ap.add_argument("--no-plots", action="store_true")
-    ap.add_argument("--label", nargs="*", default=[], metavar="[FOLDER:]RECORDED=SHOWN",
-                    help="show a recorded arm under another name, in one folder (its name) or in all, e.g. "
-                         "steering_PickCube-v1_qpos0.1:ensemble=alg1 (folders recorded before 2026-12-16, when the "
-                         "STAC-triggered ensemble was named ensemble)")
-    args = ap.parse_args(argv)
-    labels = parse_labels(args.label)
-    data = load(args.folders, labels)
-    if args.arms:
+def compute(folders: list[Path], *, base: str = "base", full: str = "always", arms: list[str] | None = None,
+            labels: dict[str, dict[str, str]] | None = None) -> dict:
+    """The frontier rows of ``folders`` (:func:`frontier`), only ``arms`` (and base, full and the shown names of
+    ``labels``) when given."""
+    labels = labels or {}
+    data = load(folders, labels)
+    if arms:
         shown = {v for names in labels.values() for v in names.values()}
-        keep = set(args.arms) | shown | {args.base, args.full}
-        data = {t: {a: e for a, e in arms.items() if a in keep} for t, arms in data.items()}
-    table = frontier(data, base=args.base, full=args.full)
-    args.out.mkdir(parents=True, exist_ok=True)
-    command = "python scripts/frontier.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    (args.out / "frontier.md").write_text(markdown(table, command))
-    (args.out / "frontier.json").write_text(json.dumps({"command": command, "tasks": table}, indent=1,
-                                                       allow_nan=False))
-    if not args.no_plots:
-        plot_png(table, args.out / "frontier.png")
-        plot_html(table, args.out / "frontier.html")
+        keep = set(arms) | shown | {base, full}
+        data = {t: {a: e for a, e in row.items() if a in keep} for t, row in data.items()}
+    return frontier(data, base=base, full=full)
+
+
+def write(folders: list[Path], out: Path, *, command: str, base: str = "base", full: str = "always",
+          arms: list[str] | None = None, plots: bool = True,
+          labels: dict[str, dict[str, str]] | None = None) -> dict:
+    """``eve-report frontier``: the frontier of ``folders`` into ``out`` (frontier.md / .json, and the plots unless
+    ``plots`` is false); prints the table and returns its numbers. ``command`` is the line written beside them."""
+    table = compute(folders, base=base, full=full, arms=arms, labels=labels)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "frontier.md").write_text(markdown(table, command))
+    (out / "frontier.json").write_text(json.dumps({"command": command, "tasks": table}, indent=1, allow_nan=False))
+    if plots:
+        plot_png(table, out / "frontier.png")
+        plot_html(table, out / "frontier.html")
     print(markdown(table, command))
     return table
-
-
-if __name__ == "__main__":
-    main()

@@ -6,12 +6,11 @@ interval, the paired difference to base with its exact McNemar p (rescued/lost),
 the oracle's gain the pixel verifier reaches, and the legibility of the images it answered (the
 pixel run's ``summary.json["legibility"]``).
 
-    python scripts/pixel_compare.py outputs/pixel/PickCube-v1_qpos0.1 docs/results/steering_PickCube-v1_qpos0.1
+    eve-report pixel-compare outputs/pixel/PickCube-v1_qpos0.1 docs/results/steering_PickCube-v1_qpos0.1
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
@@ -29,20 +28,16 @@ def _records(folder: str, arm: str) -> dict[int, bool]:
     return out
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("pixel_run")
-    p.add_argument("oracle_run")
-    p.add_argument("--arm", default="always")
-    a = p.parse_args(argv)
-    pixel = _records(a.pixel_run, a.arm)
-    base, oracle = _records(a.oracle_run, "base"), _records(a.oracle_run, a.arm)
+def compare(pixel_run: str, oracle_run: str, arm: str = "always") -> None:
+    """``eve-report pixel-compare``: prints the paired comparison of a pixel run with its oracle run."""
+    pixel = _records(pixel_run, arm)
+    base, oracle = _records(oracle_run, "base"), _records(oracle_run, arm)
     eps = sorted(set(pixel) & set(base) & set(oracle))
     if not eps:
         raise SystemExit("no episode is in both runs")
     print(f"{len(eps)} paired episodes (ids {eps[0]}..{eps[-1]})")
     rates = {}
-    for name, rec in (("base", base), (f"oracle {a.arm}", oracle), (f"pixel {a.arm}", pixel)):
+    for name, rec in (("base", base), (f"oracle {arm}", oracle), (f"pixel {arm}", pixel)):
         k = sum(rec[e] for e in eps)
         lo, hi = wilson_interval(k, len(eps))
         rates[name] = k / len(eps)
@@ -53,13 +48,13 @@ def main(argv: list[str] | None = None) -> None:
             pval = binomtest(rescued, rescued + lost, 0.5).pvalue if rescued + lost else 1.0
             line += f"; {rates[name] - rates['base']:+.2f}, McNemar p = {pval:.2g} ({rescued}/{lost})"
         print(line)
-    gain = rates[f"oracle {a.arm}"] - rates["base"]
+    gain = rates[f"oracle {arm}"] - rates["base"]
     if gain > 0:
-        print(f"pixel reaches {(rates[f'pixel {a.arm}'] - rates['base']) / gain:.2f} of the oracle's gain")
-    summary = Path(a.pixel_run, "summary.json")
+        print(f"pixel reaches {(rates[f'pixel {arm}'] - rates['base']) / gain:.2f} of the oracle's gain")
+    summary = Path(pixel_run, "summary.json")
     legibility = json.loads(summary.read_text()).get("legibility", {}) if summary.is_file() else {}
     for _task, arms in legibility.items():  # what the images it answered carried (summary.json["legibility"])
-        for kind, leg in arms.get(a.arm, {}).items():
+        for kind, leg in arms.get(arm, {}).items():
             print(
                 f"legibility {kind:9} {leg['calls']} calls: end markers >= 20 px apart in "
                 f"{leg['frac_separation_ok']:.2f} (mean / min smallest separation "
@@ -68,6 +63,3 @@ def main(argv: list[str] | None = None) -> None:
                 f"{leg['mean_min_path_length_px']:.0f} px, mean min visible {leg['mean_min_visible']:.2f}"
             )
 
-
-if __name__ == "__main__":
-    main()

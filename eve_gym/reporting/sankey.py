@@ -2,7 +2,7 @@
 
 Each paired episode (same ``episode_id`` in both arms) is one unit of flow from its outcome label
 under ``from_arm`` (left) to its label under ``to_arm`` (right); labels are those of
-:func:`eve_gym.eval.outcomes.outcome_label`. Two renderings:
+:func:`eve_gym.reporting.outcomes.outcome_label`. Two renderings:
 
 * :func:`write_sankey_html`: an interactive ``plotly`` Sankey, self-contained (plotly.js inlined,
   about 4 MB), so it opens offline.
@@ -26,8 +26,8 @@ import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
-from eve_gym.eval.outcomes import ERROR_LABEL, label_is_success, label_order, outcome_label
 from eve_gym.eval.records import EpisodeRecord
+from eve_gym.reporting.outcomes import ERROR_LABEL, label_is_success, label_order, outcome_label
 
 __all__ = ["sankey_counts", "write_sankey_html", "write_sankey_png"]
 

@@ -6,9 +6,9 @@ path, and an oracle's of the same kind on the same input), bins the calls by a l
 and prints per bin the number of calls and the agreement rate with its Wilson 95 % interval. It
 writes the table (Markdown), the numbers (JSON) and a figure (PNG) under ``--out``.
 
-    python scripts/legibility_agreement.py outputs/legibility/PickCube-v1_qpos0.1_pixel \
+    eve-report legibility-agreement outputs/legibility/PickCube-v1_qpos0.1_pixel \
         outputs/legibility/PushCube-v1_qpos0.1_pixel --out docs/results/legibility_agreement
-    python scripts/legibility_agreement.py docs/results/legibility_agreement   # again, from its calls.jsonl
+    eve-report legibility-agreement docs/results/legibility_agreement   # again, from its calls.jsonl
 
 ``--out`` also gets ``calls.jsonl``: each call's legibility figures and both choices, no images (what
 the second form reads back).
@@ -23,16 +23,10 @@ reported apart.
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from eve_gym.eval.metrics import wilson_interval  # noqa: E402
+from eve_gym.eval.metrics import wilson_interval
 
 #: figure -> bin edges (the last bin is open); chosen before looking at the data, around the 20 px goal
 BINS = {"min_end_separation_px": (0, 20, 30, 45, 60), "min_visible": (0.0, 0.25, 0.5, 0.75, 1.0),
@@ -147,30 +141,22 @@ def plot(res: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("folders", nargs="+", type=Path, help="output folders of scripts/legibility_run.py --pixel")
-    ap.add_argument("--out", type=Path, default=None, help="write legibility_agreement.{md,json,png} here")
-    a = ap.parse_args(argv)
-    calls = load_calls(a.folders)
+def run(folders: list[Path], *, command: str, out: Path | None = None) -> dict:
+    """``eve-report legibility-agreement``: prints the table of ``folders``' calls; with ``out``, writes
+    legibility_agreement.{md,json,png} and calls.jsonl there."""
+    calls = load_calls(folders)
     res = summarise(calls)
-    command = "python scripts/legibility_agreement.py " + " ".join(str(f) for f in a.folders) + (
-        f" --out {a.out}" if a.out else "")
     text = markdown(res, command)
     print(text)
-    if a.out:
-        a.out.mkdir(parents=True, exist_ok=True)
-        (a.out / "legibility_agreement.md").write_text(text + "\n")
-        (a.out / "legibility_agreement.json").write_text(json.dumps(res, indent=2) + "\n")
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "legibility_agreement.md").write_text(text + "\n")
+        (out / "legibility_agreement.json").write_text(json.dumps(res, indent=2) + "\n")
         keep = ("min_end_separation_px", "min_path_separation_px", "min_path_length_px", "min_visible", "num_paths",
                 "all_named_in_frame", "pixel_choice", "oracle_choice", "agree", "oracle_in_drawn")
-        if not (a.out / "calls.jsonl").is_file() or all(f != a.out for f in a.folders):
-            (a.out / "calls.jsonl").write_text("".join(
+        if not (out / "calls.jsonl").is_file() or all(f != out for f in folders):
+            (out / "calls.jsonl").write_text("".join(
                 json.dumps({"task": t, "probe": pr, "legibility": {k: c.get(k) for k in keep}}) + "\n"
                 for t, probes in sorted(calls.items()) for pr, cs in sorted(probes.items()) for c in cs))
-        plot(res, a.out / "legibility_agreement.png")
+        plot(res, out / "legibility_agreement.png")
     return res
-
-
-if __name__ == "__main__":
-    main()

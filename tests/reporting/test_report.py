@@ -1,4 +1,4 @@
-"""Tests for eve_gym.eval.report and eve_gym.eval.sankey on a small hand-computed paired set."""
+"""Tests for eve_gym.reporting.report and eve_gym.reporting.sankey on a small hand-computed paired set."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from matplotlib import image as mpimg
 
 from eve_gym.eval.metrics import wilson_interval
 from eve_gym.eval.records import RunDirectory, make_record
-from eve_gym.eval.report import (
+from eve_gym.reporting.report import (
     ERROR_LABEL,
     failure_mode_table,
     format_table,
@@ -22,7 +22,7 @@ from eve_gym.eval.report import (
     summarize,
     write_report,
 )
-from eve_gym.eval.sankey import sankey_counts, write_sankey_html, write_sankey_png
+from eve_gym.reporting.sankey import sankey_counts, write_sankey_html, write_sankey_png
 
 # Ten paired episodes of task "T". Episode 9 of "eve" says success_once but crashed: a failure.
 BASE_OK = [1, 1, 1, 0, 0, 0, 0, 0, 0, 0]
@@ -223,7 +223,7 @@ def test_summarize_without_base_arm_has_no_pairs():
 def test_summarize_counts_duplicates_once(caplog):
     records = paired_records()
     dup = dict(records[3], success_once=True)
-    with caplog.at_level(logging.WARNING, logger="eve_gym.eval.report"):
+    with caplog.at_level(logging.WARNING, logger="eve_gym.reporting.report"):
         s = summarize([*records, dup])
     assert s["per_task"]["T"]["base"]["success"]["k"] == 3 and s["num_records"] == 21
     assert "duplicate record" in caplog.text

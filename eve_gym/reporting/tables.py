@@ -1,8 +1,8 @@
-"""Markdown tables across eve-eval run folders, from their ``summary.json``.
+"""Markdown tables across eve-eval run folders, from their ``summary.json`` (or their records, ``summaries``).
 
-    python scripts/tables.py shifts FOLDER... [--arms base ceiling]   # rows: task and shift variant
-    python scripts/tables.py arms FOLDER... --arms base pivot ...     # rows: arm; columns: task
-    python scripts/tables.py grid FOLDER... [--arms base ceiling]     # rows: shift; columns: env and arm
+    eve-report tables shifts FOLDER... [--arms base ceiling]   # rows: task and shift variant
+    eve-report tables arms FOLDER... --arms base pivot ...     # rows: arm; columns: task
+    eve-report tables grid FOLDER... [--arms base ceiling]     # rows: shift; columns: env and arm
 
 When a task and arm appear in several folders, the first folder named wins (name the base-arm sweep
 first). ``shifts``: a non-base arm's cell also gives the base arm's k/n on the same episodes of the
@@ -11,9 +11,9 @@ same run (its paired reference). ``arms``: each cell is k/n, rate, the paired di
 """
 from __future__ import annotations
 
-import argparse
 import json
 import re
+from collections.abc import Callable
 from pathlib import Path
 
 
@@ -36,7 +36,17 @@ def folder_labels(labels: dict[str, dict[str, str]] | None, folder: Path | str) 
     return {**labels.get("", {}), **labels.get(Path(folder).name, {})}
 
 
-def collect(folders: list[Path], labels: dict[str, dict[str, str]] | None = None) -> dict[tuple[str, str], dict]:
+def read_summary(folder: Path | str) -> dict:
+    """A run folder's committed ``summary.json``."""
+    return json.loads((Path(folder) / "summary.json").read_text())
+
+
+#: folder -> its summary (:func:`read_summary`, or :func:`eve_gym.reporting.report.summarize` of its records)
+Summaries = Callable[[Path], dict]
+
+
+def collect(folders: list[Path], labels: dict[str, dict[str, str]] | None = None,
+            summaries: Summaries = read_summary) -> dict[tuple[str, str], dict]:
     """(task, arm) -> that arm's summary row (success, paired, cost) from the first of ``folders`` that has it.
 
     ``labels`` (:func:`parse_labels`) renames recorded arms (``ensemble`` -> ``alg1``), so a renamed arm and one
@@ -44,7 +54,7 @@ def collect(folders: list[Path], labels: dict[str, dict[str, str]] | None = None
     best: dict[tuple[str, str], dict] = {}
     for folder in folders:
         names = folder_labels(labels, folder)
-        summary = json.loads((Path(folder) / "summary.json").read_text())
+        summary = summaries(Path(folder))
         for task, arms in summary["per_task"].items():
             for recorded, row in arms.items():
                 arm = names.get(recorded, recorded)
@@ -70,8 +80,8 @@ def _success_cell(row: dict | None, *, missing: str, interval: bool = True) -> s
     return out
 
 
-def shift_table(folders: list[Path], arms: list[str]) -> str:
-    best = collect(folders)
+def shift_table(folders: list[Path], arms: list[str], summaries: Summaries = read_summary) -> str:
+    best = collect(folders, summaries=summaries)
 
     def order(t: str):  # task; nominal first; then shift kind and level (numerically)
         env_id, _, shift = t.partition("@")
@@ -90,9 +100,9 @@ def _shift_order(shift: str):
     return (shift != "", m.group(1), float(m.group(2)), shift) if m else (shift != "", shift, 0.0, shift)
 
 
-def grid_table(folders: list[Path], arms: list[str]) -> str:
+def grid_table(folders: list[Path], arms: list[str], summaries: Summaries = read_summary) -> str:
     """Compact: one row per shift variant, one column per (env, arm) that has data; cells k/n = rate."""
-    best = collect(folders)
+    best = collect(folders, summaries=summaries)
     envs = sorted({t.partition("@")[0] for t, _ in best})
     cols = [(e, a) for e in envs for a in arms if any(t.partition("@")[0] == e and b == a for t, b in best)]
     shifts = sorted({t.partition("@")[2] for t, _ in best}, key=_shift_order)
@@ -107,10 +117,10 @@ def grid_table(folders: list[Path], arms: list[str]) -> str:
 
 
 def arm_table(folders: list[Path], arms: list[str], tasks: list[str] | None = None,
-              labels: dict[str, dict[str, str]] | None = None) -> str:
+              labels: dict[str, dict[str, str]] | None = None, summaries: Summaries = read_summary) -> str:
     """``labels`` (:func:`parse_labels`): the name a row shows for a recorded arm (``ensemble=alg1``: folders
     recorded before 2026-12-16, when the STAC-triggered ensemble was named ``ensemble``)."""
-    best = collect(folders, labels)
+    best = collect(folders, labels, summaries)
     shown = {k: v for names in (labels or {}).values() for k, v in names.items()}
     arms = list(dict.fromkeys(shown.get(a, a) for a in arms))
     tasks = tasks or sorted({t for t, _ in best})
@@ -132,24 +142,3 @@ def arm_table(folders: list[Path], arms: list[str], tasks: list[str] | None = No
         lines.append(f"| `{a}` | " + " | ".join(cell(best.get((t, a))) for t in tasks) + " |")
     return "\n".join(lines)
 
-
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("kind", choices=["shifts", "arms", "grid"])
-    ap.add_argument("folders", nargs="+", type=Path)
-    ap.add_argument("--arms", nargs="+", default=["base"])
-    ap.add_argument("--tasks", nargs="+", default=None)
-    ap.add_argument("--label", nargs="*", default=[], metavar="[FOLDER:]RECORDED=SHOWN",
-                    help="show a recorded arm under another name (arms tables), in one folder or in all, e.g. "
-                         "ensemble=alg1")
-    args = ap.parse_args()
-    if args.kind == "shifts":
-        print(shift_table(args.folders, args.arms))
-    elif args.kind == "grid":
-        print(grid_table(args.folders, args.arms))
-    else:
-        print(arm_table(args.folders, args.arms, args.tasks, labels=parse_labels(args.label)))
-
-
-if __name__ == "__main__":
-    main()

@@ -4,7 +4,7 @@
 output of ``eve-eval merge``) and writes, under it:
 
 * ``report.html``: the page. Static parts: the run's provenance (``manifest.json``), the paired
-  table (:func:`eve_gym.eval.report.summarize`: k/n, Wilson interval, difference to the base arm,
+  table (:func:`eve_gym.reporting.report.summarize`: k/n, Wilson interval, difference to the base arm,
   exact McNemar p, rescued/lost, cost per episode), the outcome-label counts, the Sankey of each
   steered arm (``sankey/*.png`` by relative link, its interactive ``.html`` linked, and the
   transition counts as a table, which exists even before the run has written its Sankeys) and,
@@ -59,12 +59,12 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from eve_gym.eval.outcomes import is_success, label_is_success, outcome_label
 from eve_gym.eval.records import EpisodeRecord, RunDirectory, record_key, shard_episodes
-from eve_gym.eval.report import _safe_name, summarize
-from eve_gym.eval.sankey import sankey_counts
+from eve_gym.reporting.outcomes import is_success, label_is_success, outcome_label
+from eve_gym.reporting.report import _safe_name, summarize
+from eve_gym.reporting.sankey import sankey_counts
 
-__all__ = ["ASSETS_DIR", "REPORT_NAME", "collect_episodes", "main", "read_calls", "try_write_html_report",
+__all__ = ["ASSETS_DIR", "REPORT_NAME", "collect_episodes", "read_calls", "try_write_html_report",
            "write_html_report"]
 
 logger = logging.getLogger(__name__)
@@ -361,7 +361,7 @@ def _provenance(manifest: Mapping[str, Any] | None, n_records: int, expected: in
 
 
 def _asset(name: str) -> str:
-    return resources.files("eve_gym.eval").joinpath("report_assets", name).read_text(encoding="utf-8")
+    return resources.files("eve_gym.reporting").joinpath("report_assets", name).read_text(encoding="utf-8")
 
 
 def _json_for_script(obj: Any) -> str:
@@ -549,23 +549,3 @@ def try_write_html_report(out_dir: str | os.PathLike[str], *, base_arm: str = "b
     except Exception:  # noqa: BLE001
         logger.exception("could not write %s in %s", REPORT_NAME, out_dir)
         return None
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    """``eve-eval report DIR [DIR ...]``: (re)writes ``report.html`` of existing evaluation folders."""
-    import argparse
-    import sys
-
-    p = argparse.ArgumentParser(prog="eve-eval report", description="write report.html of evaluation folders "
-                                "(finished, in progress or merged) from what is on disk")
-    p.add_argument("dirs", nargs="+", help="evaluation output folders (--out of eve-eval or eve-eval merge)")
-    p.add_argument("--base-arm", default="base", help="the unsteered arm the others are paired with")
-    p.add_argument("--page-size", type=int, default=25, help="episode-table rows per page")
-    a = p.parse_args(list(sys.argv[1:] if argv is None else argv))
-    if a.page_size < 1:
-        p.error(f"--page-size must be >= 1, got {a.page_size}")
-    for d in a.dirs:
-        if not Path(d, "episodes.jsonl").is_file() and not Path(d, "manifest.json").is_file():
-            p.error(f"{d!r} is not an evaluation folder (no manifest.json or episodes.jsonl)")
-    for d in a.dirs:
-        print(f"report: {write_html_report(d, base_arm=a.base_arm, page_size=a.page_size).resolve()}")

@@ -1,6 +1,6 @@
 """An episode's outcome label: its MS-HAB failure label, ``"error"`` for a crash, and their order.
 
-Shared by the tables (:mod:`eve_gym.eval.report`), the Sankey diagrams (:mod:`eve_gym.eval.sankey`)
+Shared by the tables (:mod:`eve_gym.reporting.report`), the Sankey diagrams (:mod:`eve_gym.reporting.sankey`)
 and the HTML report.
 """
 from __future__ import annotations

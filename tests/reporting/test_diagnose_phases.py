@@ -1,20 +1,14 @@
-"""Tests for scripts/diagnose_phases.py: rescued / lost by the phase where a steered episode left its base twin."""
+"""eve_gym.reporting.diagnose_phases: rescued / lost by the phase where a steered episode left its base twin."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
+from eve_gym.cli.report import main as report_main
 from eve_gym.eval.records import RunDirectory, make_record
-
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "diagnose_phases.py"
+from eve_gym.reporting import diagnose_phases
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location("diagnose_phases", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return diagnose_phases
 
 
 def _entry(replan, phase, z, pivot="red", primitive="up"):
@@ -56,7 +50,7 @@ def test_cli_reads_a_run_folder(tmp_path, capsys):
     run.write_manifest({"test": True})
     for r in _records():
         run.append(r)
-    assert _load().main([str(tmp_path), "--json", str(tmp_path / "d.json")]) == 0
+    assert report_main(["diagnose-phases", str(tmp_path), "--json", str(tmp_path / "d.json")]) == 0
     text = capsys.readouterr().out
     assert "T | always vs base: 5 episodes, 1 without an intervention log" in text
     assert (tmp_path / "d.json").is_file()
@@ -68,6 +62,6 @@ def test_base_from_another_run(tmp_path, capsys):
         run.write_manifest({"test": True})
     for r in _records():
         (base_run if r["arm"] == "base" else steered_run).append(r)
-    assert _load().main([str(tmp_path / "s"), "--base-from", str(tmp_path / "b")]) == 0
+    assert report_main(["diagnose-phases", str(tmp_path / "s"), "--base-from", str(tmp_path / "b")]) == 0
     text = capsys.readouterr().out
     assert "5 episodes, 1 without an intervention log" in text and "without a base twin" not in text

@@ -1,0 +1,160 @@
+"""eve-report headline: the published tables regenerate from the committed records, and the check fails when a
+record, the aggregation rule or a table cell disagrees (each perturbed here on a copy)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from eve_gym.cli.report import main as report_main
+from eve_gym.reporting import headline
+from eve_gym.reporting.headline import NotRun, Records, SpecError, format_p, render_template
+
+ROOT = Path(__file__).resolve().parents[2]
+RESULTS = ROOT / "docs" / "results"
+SPEC = RESULTS / "tables.json"
+DOCS = [ROOT / "README.md", ROOT / "docs" / "results.md"]
+#: the run folder perturbed below and a README cell it fills ("Where steering pays", PickCube diffusion)
+FOLDER, ARM, TASK = "hold_PickCube-v1_qpos0.1", "always_pivot_hold", "PickCube-v1@qpos0.1"
+
+
+def _check(capsys, results=RESULTS, docs=DOCS, spec=SPEC) -> tuple[int, str]:
+    code = headline.main(spec, results, docs, check=True)
+    return code, capsys.readouterr().out
+
+
+def _results_copy(tmp_path: Path, perturbed: str) -> Path:
+    """docs/results as links to the committed folders, but ``perturbed``, copied (episodes.jsonl, summary.json)."""
+    out = tmp_path / "results"
+    out.mkdir()
+    for entry in RESULTS.iterdir():
+        if entry.name != perturbed:
+            (out / entry.name).symlink_to(entry)
+    (out / perturbed).mkdir()
+    for name in ("episodes.jsonl", "summary.json"):
+        shutil.copy(RESULTS / perturbed / name, out / perturbed / name)
+    return out
+
+
+def test_headline_tables_agree_with_the_committed_records(capsys):
+    """Every table between markers in README.md and docs/results.md is what the records give today."""
+    code, diff = _check(capsys)
+    assert code == 0, diff[:4000]
+    names = {n for doc in DOCS for n in headline.marker_names(doc.read_text())}
+    assert {"where-steering-pays", "table1", "shift-grid", "frontier", "checkpoints"} <= names
+    assert names == set(headline.load_spec(SPEC)["tables"])
+
+
+def test_check_fails_when_a_record_changes(capsys, tmp_path):
+    results = _results_copy(tmp_path, FOLDER)
+    path = results / FOLDER / "episodes.jsonl"
+    lines = path.read_text().splitlines()
+    for i, line in enumerate(lines):  # the first successful always_pivot_hold episode now fails
+        rec = json.loads(line)
+        if rec["arm"] == ARM and rec["task"] == TASK and rec["success_once"]:
+            rec["success_once"] = rec["success_at_end"] = False
+            lines[i] = json.dumps(rec)
+            break
+    else:
+        pytest.fail(f"no successful {ARM} episode in {FOLDER}")
+    path.write_text("\n".join(lines) + "\n")
+    code, diff = _check(capsys, results=results)
+    assert code == 1
+    assert "-| PickCube-v1@qpos0.1, diffusion | 51/100 |" in diff
+    assert "| 82/100 (+0.31, p = " in diff  # 83/100 -> 82/100, from the perturbed record
+    assert "+  | dear (a remote 8B VLM" in diff  # the README's which-arm table reads the same arm
+
+
+def test_check_fails_when_the_aggregation_rule_changes(capsys, monkeypatch):
+    """A summary rule that drops each arm's last episode is not the one the tables were made with."""
+    real = headline.summarize
+
+    def drop_last(records, base_arm="base"):
+        records = list(records)
+        last = max(r["episode_id"] for r in records)
+        return real([r for r in records if r["episode_id"] != last], base_arm=base_arm)
+
+    monkeypatch.setattr(headline, "summarize", drop_last)
+    code, diff = _check(capsys)
+    assert code == 1 and "/99" in diff
+
+
+def test_check_fails_when_a_table_cell_is_edited_and_write_mends_it(capsys, tmp_path):
+    readme = tmp_path / "README.md"
+    text = (ROOT / "README.md").read_text()
+    cell = "| 83/100 (+0.32, p = 4.4e-7) |"
+    assert text.count(cell) == 1
+    readme.write_text(text.replace(cell, "| 84/100 (+0.33, p = 4.4e-7) |"))
+    code, diff = _check(capsys, docs=[readme])
+    assert code == 1 and "-| PickCube-v1@qpos0.1, diffusion" in diff and "84/100" in diff
+    assert headline.main(SPEC, RESULTS, [readme], write=True) == 0
+    assert readme.read_text() == text
+
+
+def test_cli_check_exits_1_with_a_diff(capsys, tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text((ROOT / "README.md").read_text().replace("| 93/100 |", "| 94/100 |", 1))
+    args = ["headline", "--check", "--spec", str(SPEC), "--results", str(RESULTS), "--docs", str(readme)]
+    assert report_main(args) == 1
+    assert "+| PickCube-v1@qpos0.1, diffusion" in capsys.readouterr().out
+
+
+def test_a_cell_whose_run_does_not_exist_prints_not_run(tmp_path):
+    spec = {
+        "tables": {
+            "t": {
+                "kind": "cells",
+                "columns": ["row", "a", "b"],
+                "rows": [
+                    {
+                        "row": "r",
+                        "folder": FOLDER,
+                        "cells": [
+                            {"folder": "no_such_folder", "cell": "{{paired ensemble}}"},
+                            {"cell": "{{paired no_such_arm}}", "else": "not run (held: {{kn always_pivot_hold}})"},
+                        ],
+                    }
+                ],
+            }
+        }
+    }
+    table = headline.render_table("t", spec, Records(RESULTS))
+    assert table.splitlines()[-1] == "| r | not run | not run (held: 83/100) |"
+
+
+def test_templates_read_each_field_from_the_records():
+    rec = Records(RESULTS)
+    got = render_template(
+        "{{kn always_pivot_hold}}; {{dp always_pivot_hold}}; {{rl always_pivot_hold}}; "
+        "{{calls always_pivot_hold}}; {{against always_pivot_hold}}",
+        rec,
+        FOLDER,
+    )
+    assert got == "83/100; +0.32, p = 4.4e-7; 37/5; 6.5; 83/100 against 51/100"
+    ceiling = "{{against simpler_variants_PutCubeOnPlatePixels-v1 ceiling PutCubeOnPlatePixels-v1@light0.5}}"
+    assert render_template(ceiling, rec) == "11/20 against 7/20"
+    with pytest.raises(NotRun):
+        render_template("{{kn nothing_run_here}}", rec, FOLDER)
+    with pytest.raises(SpecError, match="unknown field"):
+        render_template("{{kdq always_pivot_hold}}", rec, FOLDER)
+    with pytest.raises(SpecError, match="name the task"):
+        render_template("{{kn simpler_variants_PutCubeOnPlatePixels-v1 ceiling}}", rec)
+
+
+@pytest.mark.parametrize(
+    ("p", "text"),
+    [
+        (1.0, "1.0"),
+        (0.2999, "0.30"),
+        (0.0224609375, "0.022"),
+        (0.02, "0.020"),
+        (0.0015, "0.0015"),
+        (1.2e-4, "1.2e-4"),
+        (7.8e-10, "7.8e-10"),
+    ],
+)
+def test_format_p_prints_two_significant_figures(p, text):
+    assert format_p(p) == text
