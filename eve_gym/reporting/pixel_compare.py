@@ -62,4 +62,3 @@ def compare(pixel_run: str, oracle_run: str, arm: str = "always") -> None:
                 f"named objects in frame {leg['frac_all_named_in_frame']:.3f}, mean shortest path "
                 f"{leg['mean_min_path_length_px']:.0f} px, mean min visible {leg['mean_min_visible']:.2f}"
             )
-
