@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import logging
 
-from eve_gym.eval.calibrate import CalibrateConfig, calibrate, format_report
+from eve_gym.eval.calibrate import CalibrateConfig, calibrate
+from eve_gym.reporting.calibration import format_report
 
 __all__ = ["main"]
 

@@ -1,10 +1,12 @@
 """eve_gym.reporting: what is published from eve-eval run folders (``eve-report``, :mod:`eve_gym.cli.report`).
 
 Reads the records that evaluation writes (:mod:`eve_gym.eval.records`, with the statistics of
-:mod:`eve_gym.eval.metrics`) and imports nothing else of :mod:`eve_gym.eval` but the calibration report's
-formatter; evaluation calls :func:`eve_gym.reporting.report.write_report` at the end of a run.
+:mod:`eve_gym.eval.metrics`) and imports nothing else of :mod:`eve_gym.eval`; evaluation calls
+:func:`eve_gym.reporting.report.write_report` at the end of a run, eve-calibrate
+:func:`eve_gym.reporting.calibration.format_report`.
 
 * :mod:`~eve_gym.reporting.report`: ``summary.json`` / ``summary.txt`` of a run (k/n, Wilson, McNemar, failure modes)
+* :mod:`~eve_gym.reporting.calibration`: the text of an eve-calibrate result
 * :mod:`~eve_gym.reporting.outcomes`: an episode's outcome label, shared by the tables, the Sankey and the page
 * :mod:`~eve_gym.reporting.sankey`, :mod:`~eve_gym.reporting.html_report`: the diagrams and ``report.html``
 * :mod:`~eve_gym.reporting.tables`: Markdown tables across run folders (``eve-report tables``)

@@ -8,8 +8,8 @@ import json
 import sys
 from pathlib import Path
 
-from eve_gym.eval.calibrate import format_report
 from eve_gym.reporting import headline
+from eve_gym.reporting.calibration import format_report
 from eve_gym.reporting.report import summary_text
 
 #: the committed run folders, relative to the repository root (where ``eve-report`` runs)

@@ -9,10 +9,10 @@ import pytest
 from eve_gym.eval.calibrate import (
     CalibrateConfig,
     calibration_statistics,
-    format_report,
     thresholds_from,
     trigger_report,
 )
+from eve_gym.reporting.calibration import format_report
 
 NAN = float("nan")
 
