@@ -22,6 +22,8 @@ Spec (JSON): ``{"tables": {NAME: TABLE}}``, a TABLE one of
 * ``{"kind": "frontier", "folders": [...], "arms": [...], "labels": {FOLDER: {RECORDED: SHOWN}}, "command": ...}``:
   :func:`eve_gym.reporting.frontier.markdown` (``eve-report frontier``).
 * ``{"kind": "checkpoints"}``: :func:`eve_gym.policies.cards.checkpoint_table` (from the cards).
+* ``{"kind": "default-rule", "candidates": [...], "present": ARM, "rows": [...]}``: issue 37's rule for the
+  default arm applied to the rows (:func:`eve_gym.reporting.default_rule.rule_table`).
 
 Templates: ``{{ FIELD [FOLDER] ARM [TASK] }}`` reads one figure of one (task, arm) of a run folder (FOLDER is a
 name under docs/results; without it, the row's or the section's folder; without TASK, the folder's only task).
@@ -45,7 +47,7 @@ from pathlib import Path
 
 from eve_gym.eval.records import RunDirectory
 from eve_gym.policies.cards import checkpoint_table
-from eve_gym.reporting import frontier, tables
+from eve_gym.reporting import default_rule, frontier, tables
 from eve_gym.reporting.report import summarize
 
 #: the committed run folders and the spec, relative to the repository root (where ``eve-report`` runs)
@@ -223,6 +225,11 @@ def render_table(name: str, spec: dict, records: Records) -> str:
         return frontier.markdown(table, t["command"]).rstrip()
     if kind == "checkpoints":
         return checkpoint_table()
+    if kind == "default-rule":
+        try:
+            return default_rule.rule_table(t, lambda folder, arm, task: records.row(folder, arm, task)[0])
+        except (KeyError, ValueError) as e:
+            raise SpecError(f"table {name!r}: {e}") from e
     raise SpecError(f"table {name!r}: unknown kind {kind!r}")
 
 
