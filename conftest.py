@@ -9,8 +9,8 @@ import pytest
 SIM_DOCTESTS = frozenset(
     {
         "README.md",
-        "eve_gym.eval.controller_gain.calibrate_ee_gain",
-        "eve_gym.eval.controller_gain.calibrate_joint_gain",
+        "eve_gym.robots.controller_gain.calibrate_ee_gain",
+        "eve_gym.robots.controller_gain.calibrate_joint_gain",
         "eve_gym.tasks.shifts.SceneShift",
     }
 )

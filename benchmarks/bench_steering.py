@@ -22,9 +22,10 @@ import torch
 from _common import LimitedVLMServer, build_stack, machine, median, peak_rss_mb, rss_mb, write_json
 
 from eve_gym.ops.mmd import stac_score
+from eve_gym.ops.selection import select_diverse
 from eve_gym.verifiers.client import encode_image, resize_for_vlm
 from eve_gym.verifiers.inputs import make_context_fn
-from eve_gym.verifiers.pivot import project_points, render_pivot_image, select_diverse
+from eve_gym.verifiers.pivot import project_points, render_pivot_image
 from eve_gym.wrappers import nominal_chunk
 
 
@@ -54,8 +55,8 @@ def _run(env, replans: int, seed: int = 0) -> list[dict]:
 
 
 def stages(replans: int) -> dict:
-    from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN
-    from eve_gym.ops.path_decoder import make_path_decoder
+    from eve_gym.robots.panda import EE_DELTA_POS_GAIN
+    from eve_gym.robots.path_decoder import make_path_decoder
 
     rss0 = rss_mb()
     with LimitedVLMServer(latency_s=0.0, concurrency=64) as server:

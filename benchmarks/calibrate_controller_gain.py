@@ -2,7 +2,7 @@
 
 Prints, per control mode and seed, the least-squares gain, the cosine between commanded and
 realised steps, and the 8-step TCP endpoint error of the gain model, next to the constants that
-``eve_gym.ops.ee_control`` and ``eve_gym.ops.panda`` ship (``EE_DELTA_POS_GAIN``, ``JOINT_DELTA_POS_GAIN``).
+``eve_gym.ops.ee_control`` and ``eve_gym.robots.panda`` ship (``EE_DELTA_POS_GAIN``, ``JOINT_DELTA_POS_GAIN``).
 
 Usage::
 
@@ -14,9 +14,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from eve_gym.eval.controller_gain import calibrate_ee_gain, calibrate_joint_gain
-from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN
-from eve_gym.ops.panda import JOINT_DELTA_POS_GAIN
+from eve_gym.robots.controller_gain import calibrate_ee_gain, calibrate_joint_gain
+from eve_gym.robots.panda import EE_DELTA_POS_GAIN, JOINT_DELTA_POS_GAIN
 
 
 def main() -> None:

@@ -103,9 +103,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
 
     import eve_gym.tasks  # noqa: F401  (registers the tasks)
-    from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN
-    from eve_gym.ops.path_decoder import make_path_decoder
     from eve_gym.policies.factory import load_policy
+    from eve_gym.robots.panda import EE_DELTA_POS_GAIN
+    from eve_gym.robots.path_decoder import make_path_decoder
     from eve_gym.stack import make_steered
     from eve_gym.tasks.adapters import make_task_env
     from eve_gym.wrappers import nominal_chunk

@@ -31,23 +31,23 @@ def main(argv: list[str] | None = None) -> dict:
     a = p.parse_args(argv)
     torch.set_num_threads(1)
 
-    from eve_gym.policies.dataset import load_demos
-    from eve_gym.policies.demos import demo_files
     from eve_gym.policies.factory import load_policy
+    from eve_gym.training.dataset import load_demos
+    from eve_gym.training.demos import demo_files
 
     policy = load_policy(a.checkpoint)
     cfg = policy.config
     pixel = hasattr(policy, "image_encoder")  # a pixel policy (eve-train --obs-mode rgb) reads rgb demos
     env_id = cfg.env_id
     if pixel:  # trained on the rgb demos of the task, evaluated (and named in its config) as its ...Pixels-v1 id
-        from eve_gym.tasks.simpler import SIMPLER_IDS, pixel_id
+        from eve_gym.tasks.simpler_scene import SIMPLER_IDS, pixel_id
 
         env_id = {pixel_id(i): i for i in SIMPLER_IDS}.get(env_id, env_id)
     files = demo_files(a.demos_dir, env_id, cfg.control_mode, obs_mode="rgb" if pixel else "state")
     if not files:
         raise SystemExit(f"no {env_id} / {cfg.control_mode} demos under {a.demos_dir}")
     if pixel:
-        from eve_gym.policies.vision import load_pixel_demos
+        from eve_gym.training.dataset import load_pixel_demos
 
         data, _ = load_pixel_demos(files, n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size,
                                    num_demos=a.num_demos, gripper_index=cfg.gripper_index)

@@ -2,7 +2,7 @@
 
 For each seed, the scripted expert runs ``--steps`` steps of FetchPick-v1 (or ``--env``); its actions
 are cut into ``--chunk``-row chunks, each decoded from the qpos at its start with the calibrated model
-and with the commanded targets (:mod:`eve_gym.ops.fetch_decoder`), and compared with the TCP the
+and with the commanded targets (:mod:`eve_gym.robots.fetch_decoder`), and compared with the TCP the
 simulator reached after every row. Prints the per-chunk max error's median / 90th percentile / max.
 
     .venv/bin/python scripts/fetch_decoder_error.py --seeds 5
@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 import eve_gym.tasks  # noqa: F401  (registers the envs)
-from eve_gym.ops.fetch_decoder import CALIBRATED, COMMANDED, FetchPathDecoder
-from eve_gym.ops.fetch_kinematics import FetchKinematics
+from eve_gym.robots.fetch_decoder import CALIBRATED, COMMANDED, FetchPathDecoder
+from eve_gym.robots.fetch_kinematics import FetchKinematics
 from eve_gym.tasks.fetch_expert import FetchExpert
 
 

@@ -3,7 +3,7 @@
 For the arm (shoulder pan), the torso, the base's forward velocity and its yaw rate: from FetchPick-v1
 (seed 1) after 5 steps holding the head and torso, 8 steps of one constant command on that row; prints
 the realised fraction of the commanded motion after each step (cumulative), beside what
-:class:`eve_gym.ops.fetch_decoder.FetchGains` models. These are the numbers in fetch_decoder's doc.
+:class:`eve_gym.robots.fetch_decoder.FetchGains` models. These are the numbers in fetch_decoder's doc.
 
     .venv/bin/python scripts/fetch_gain_probe.py
 """
@@ -14,8 +14,8 @@ import numpy as np
 import torch
 
 import eve_gym.tasks.fetch_home  # noqa: F401  (registers the envs)
-from eve_gym.ops.fetch_decoder import CALIBRATED, integrate_chain
-from eve_gym.ops.fetch_kinematics import FetchKinematics, chain_qpos
+from eve_gym.robots.fetch_decoder import CALIBRATED, integrate_chain
+from eve_gym.robots.fetch_kinematics import FetchKinematics, chain_qpos
 from eve_gym.tasks.fetch_home import REST_QPOS
 
 

@@ -13,7 +13,7 @@ import types
 
 import torch
 
-from eve_gym.policies.train import TrainConfig, _build, _env_facts
+from eve_gym.training.train import TrainConfig, _build, _env_facts
 
 
 def main(out: str) -> None:

@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from eve_gym.eval.metrics import wilson_interval  # noqa: E402
+from eve_gym.stats import wilson_interval  # noqa: E402
 
 #: figure -> bin edges (the last bin is open); chosen before looking at the data, around the 20 px goal
 BINS = {"min_end_separation_px": (0, 20, 30, 45, 60), "min_visible": (0.0, 0.25, 0.5, 0.75, 1.0),

@@ -45,7 +45,8 @@ class LegibilityProbe:
         self.name = f"{'legibility' if view == 'framed' else 'sensor'}-{kind}"
 
     async def averify(self, inp: VerifierInput) -> VerifierOutput:
-        from eve_gym.verifiers.pivot import PivotVerifier, project_points, render_pivot_image, select_diverse
+        from eve_gym.ops.selection import select_diverse
+        from eve_gym.verifiers.pivot import PivotVerifier, project_points, render_pivot_image
         from eve_gym.verifiers.primitive import PRIMITIVE_MARKS, primitive_displacement, render_primitive_image
 
         cam = next(iter(inp.camera_params))

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from scipy.stats import binomtest
 
-from eve_gym.eval.metrics import wilson_interval
+from eve_gym.stats import wilson_interval
 
 
 def _records(folder: str, arm: str) -> dict[int, bool]:

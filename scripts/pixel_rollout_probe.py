@@ -31,8 +31,8 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)
 
     from eve_gym.envs import make_env
+    from eve_gym.pixels import PROPRIO_KEYS
     from eve_gym.policies.factory import load_policy
-    from eve_gym.policies.vision import PROPRIO_KEYS
 
     policy = load_policy(a.checkpoint)
     meta = policy.metadata

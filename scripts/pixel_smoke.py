@@ -34,9 +34,10 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)
     torch.manual_seed(0)
 
-    from eve_gym.policies.demos import generate_demos
-    from eve_gym.policies.vision import fit_normalizers, load_pixel_demos, make_pixel_policy
-    from eve_gym.tasks.simpler import pixel_id
+    from eve_gym.policies.vision import fit_normalizers, make_pixel_policy
+    from eve_gym.tasks.simpler_scene import pixel_id
+    from eve_gym.training.dataset import load_pixel_demos
+    from eve_gym.training.demos import generate_demos
 
     t0 = time.process_time()
     files = generate_demos(a.env, a.demos, ["pd_ee_delta_pos"], a.demo_dir, obs_mode="rgb")

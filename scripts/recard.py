@@ -6,7 +6,7 @@
 The sampler is part of a policy's config (``config.json``: ``scheduler``, ``num_inference_steps``), not of its
 weights, and ``eve-train`` evaluates with the one it was trained with. This sets them in the checkpoint's
 ``config.json``, runs the card's evaluation again (the same held-out seeds, horizon and unsteered protocol as
-``eve-train``'s final evaluation, :func:`eve_gym.policies.rollout.evaluate_policy`; ``--workers`` split the seeds
+``eve-train``'s final evaluation, :func:`eve_gym.training.rollout.evaluate_policy`; ``--workers`` split the seeds
 into contiguous blocks, one process each), re-measures ``replan_s_k40``, and rewrites ``card.json`` and
 ``README.md``: the training facts are kept, ``eval`` is replaced, and ``inference`` records the settings, the
 evaluation the card had before and this command. Choose the settings on other seeds than the card's (eve-train's
@@ -28,7 +28,7 @@ def _evaluate(folder: str, env_id: str, seed: int, episodes: int, horizon: int) 
 
     torch.set_num_threads(1)
     from eve_gym.policies.factory import load_policy
-    from eve_gym.policies.rollout import evaluate_policy
+    from eve_gym.training.rollout import evaluate_policy
 
     return evaluate_policy(load_policy(folder), env_id, num_episodes=episodes, seed=seed, max_episode_steps=horizon)
 
@@ -37,15 +37,15 @@ def _card_from_training(best: Path) -> dict:
     """The training facts of a card, for a ``best/`` whose eve-train run stopped before its final evaluation.
 
     From the run folder (``best/..``): ``train_config.json``, the resume state's history and wall time
-    (``resume.json``, :func:`eve_gym.policies.train.load_resume`) and the demos it trained on. ``eval`` holds no
+    (``resume.json``, :func:`eve_gym.training.train.load_resume`) and the demos it trained on. ``eval`` holds no
     result (``successes`` None) until this script's evaluation replaces it.
     """
     import dataclasses
 
-    from eve_gym.policies.dataset import successful_episodes
-    from eve_gym.policies.demos import demo_files
     from eve_gym.policies.factory import load_policy
-    from eve_gym.policies.train import TrainConfig, card_training_facts, load_resume
+    from eve_gym.training.dataset import successful_episodes
+    from eve_gym.training.demos import demo_files
+    from eve_gym.training.train import TrainConfig, card_training_facts, load_resume
 
     run = best.parent
     if not (run / "train_config.json").is_file():
@@ -93,7 +93,7 @@ def _probe(folder: Path, config: dict, card: dict, seed0: int, n: int, workers: 
     import shutil
     import tempfile
 
-    from eve_gym.policies.train import TrainConfig, eval_env_id
+    from eve_gym.training.train import TrainConfig, eval_env_id
 
     env_id = eval_env_id(TrainConfig(**card["train_config"]))
     with tempfile.TemporaryDirectory() as tmp:
@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     torch.set_num_threads(1)
     from eve_gym.policies.factory import load_policy
-    from eve_gym.policies.train import TrainConfig, card_eval, card_readme, eval_env_id, replan_seconds
+    from eve_gym.training.train import TrainConfig, card_eval, card_readme, eval_env_id, replan_seconds
 
     folder = Path(a.checkpoint)
     card_path, config_path = folder / "card.json", folder / "config.json"

@@ -21,7 +21,7 @@ from pathlib import Path
 
 def success(tasks: list[str], seeds: int) -> list[dict]:
     from eve_gym.tasks.adapters import make_task_env
-    from eve_gym.tasks.simpler import run_expert_episode
+    from eve_gym.tasks.simpler_expert import run_expert_episode
 
     rows = []
     for name in tasks:
@@ -42,7 +42,7 @@ def demo_cost(env_id: str, n: int) -> list[dict]:
     import gymnasium as gym
     from mani_skill.utils.wrappers.record import RecordEpisode
 
-    from eve_gym.tasks.simpler import run_expert_episode
+    from eve_gym.tasks.simpler_expert import run_expert_episode
 
     rows = []
     for obs_mode in ("state", "rgb"):
@@ -72,7 +72,7 @@ def demo_cost(env_id: str, n: int) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from eve_gym.tasks.simpler import SIMPLER_IDS
+    from eve_gym.tasks.simpler_scene import SIMPLER_IDS
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", nargs="+", default=list(SIMPLER_IDS))

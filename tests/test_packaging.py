@@ -50,7 +50,7 @@ def test_the_wheel_holds_every_subpackage_and_data_file(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
     for pkg in sorted({p.parent.relative_to(ROOT) for p in (ROOT / "eve_gym").rglob("__init__.py")}):
         assert f"{pkg.as_posix()}/__init__.py" in names, pkg
-    for required in ("eve_gym/policies/factory.py", "eve_gym/policies/train.py", "eve_gym/py.typed",
+    for required in ("eve_gym/policies/factory.py", "eve_gym/training/train.py", "eve_gym/py.typed",
                      "eve_gym/checkpoints/PickCube-v1-diffusion/model.safetensors",
                      "eve_gym/checkpoints/PickCube-v1-diffusion/calibration.json",
                      "eve_gym/verifiers/prompts/pivot.txt"):

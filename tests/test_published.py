@@ -18,11 +18,11 @@ from pathlib import Path
 
 import pytest
 
-from eve_gym.eval.metrics import wilson_interval
 from eve_gym.eval.records import RunDirectory
 from eve_gym.eval.report import summarize
 from eve_gym.policies.cards import checkpoint_table
 from eve_gym.policies.factory import CHECKPOINT_DIR, available_checkpoints
+from eve_gym.stats import wilson_interval
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "docs" / "results"

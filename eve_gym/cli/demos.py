@@ -1,11 +1,11 @@
-"""``eve-demos``: demonstrations where ``eve-train`` looks (:mod:`eve_gym.policies.demos`)."""
+"""``eve-demos``: demonstrations where ``eve-train`` looks (:mod:`eve_gym.training.demos`)."""
 
 from __future__ import annotations
 
 import argparse
 import logging
 
-from eve_gym.policies import demos
+from eve_gym.training import demos
 
 __all__ = ["main"]
 

@@ -1,14 +1,14 @@
 """``eve-train``: train a diffusion or flow-matching chunk policy on ManiSkill3 demos (resumable).
 
-The options are those of :class:`eve_gym.policies.train.TrainConfig`; the training loop is
-:func:`eve_gym.policies.train.train`.
+The options are those of :class:`eve_gym.training.train.TrainConfig`; the training loop is
+:func:`eve_gym.training.train.train`.
 """
 
 from __future__ import annotations
 
 import logging
 
-from eve_gym.policies.train import TrainConfig, check_config, train
+from eve_gym.training.train import TrainConfig, check_config, train
 
 __all__ = ["main"]
 

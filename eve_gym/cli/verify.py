@@ -76,12 +76,13 @@ def _build_verifiers(args: VerifyArgs, task):
 def verify_once(args: VerifyArgs) -> list[dict]:
     import cv2
 
+    from eve_gym.ops.selection import select_diverse
     from eve_gym.policies.factory import default_checkpoint, load_policy
     from eve_gym.stack import make_steered
     from eve_gym.tasks.adapters import get_task, make_task_env
     from eve_gym.verifiers.base import aclose_clients
     from eve_gym.verifiers.inputs import make_context_fn
-    from eve_gym.verifiers.pivot import render_pivot_image, select_diverse
+    from eve_gym.verifiers.pivot import render_pivot_image
     from eve_gym.wrappers import nominal_chunk
 
     task, _ = get_task(args.task)

@@ -226,8 +226,8 @@ def _check_observation(policy, name: str, tasks: list[str]) -> None:
     Its card names the task it was trained on (``PutCubeOnPlate-v1``); the same task seen through the
     policy camera is the ``Pixels`` id, which the message names.
     """
-    from eve_gym.policies.vision import PixelLayout
-    from eve_gym.tasks.simpler import PIXEL_IDS, SIMPLER_IDS, pixel_id
+    from eve_gym.pixels import PixelLayout
+    from eve_gym.tasks.simpler_scene import PIXEL_IDS, SIMPLER_IDS, pixel_id
 
     layout = getattr(policy, "layout", None)
     if not isinstance(layout, PixelLayout):

@@ -33,14 +33,21 @@ Change logs:
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from eve_gym.verifiers.base import VerifierOutput
-
 __all__ = ["aggregate"]
+
+
+class _Output(Protocol):
+    """What :func:`aggregate` reads of a verifier's output (:class:`eve_gym.verifiers.base.VerifierOutput`):
+    the maths stays below the verifiers, which import it."""
+
+    verifier: str
+    trajectory: Any
+    mask: Any
+    abstained: bool
 
 
 def _weight(weights: Mapping[str, float], name: str) -> float:
@@ -53,7 +60,7 @@ def _weight(weights: Mapping[str, float], name: str) -> float:
 
 
 def aggregate(
-    outputs: Sequence[VerifierOutput],
+    outputs: Sequence[_Output],
     weights: Mapping[str, float],
     *,
     nominal: np.ndarray | None = None,

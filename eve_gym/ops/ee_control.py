@@ -5,7 +5,8 @@ normalised command ``a`` in [-1, 1] asks for ``scale * a`` metres (``scale`` = 0
 the current TCP, in the robot root frame. The PD loop does not reach that target within one
 control step; we model the realised step as ``gain * scale * R_base @ a``
 (:func:`integrate_ee_delta_pos`), with the gain fitted on a real env by
-:func:`eve_gym.eval.controller_gain.calibrate_ee_gain` (:data:`EE_DELTA_POS_GAIN`).
+:func:`eve_gym.robots.controller_gain.calibrate_ee_gain` (the Panda's:
+:data:`eve_gym.robots.panda.EE_DELTA_POS_GAIN`).
 
 The gain is a first-order model, with no state: the arm's inertia makes the realised motion lag a
 changing command, which a single gain cannot express. Measured 8-step endpoint errors:
@@ -20,17 +21,7 @@ import torch
 
 from eve_gym.ops.rotations import Array, as_like, is_torch, rotate, rotate_inv
 
-__all__ = ["EE_DELTA_POS_GAIN", "displacement_to_ee_actions", "integrate_ee_delta_pos"]
-
-EE_DELTA_POS_GAIN: float = 0.39
-"""Realised fraction of a ``pd_ee_delta_pos``/``pd_ee_delta_pose`` translation command per control
-step on the Panda (PickCube-v1, CPU sim). ``calibrate_ee_gain(num_episodes=20, steps=40)`` gave
-0.386 and 0.383 (seeds 0 and 100; cosine 0.99; 8-step endpoint error median 6 mm, max 2 cm);
-least squares over motion-planned demos gave 0.391, and 8-step endpoints of those demos are
-predicted to 2.7 mm median, 1 cm at worst. ``pd_ee_delta_pose`` gives the same value. It is
-close to ``1 - exp(-dt * stiffness / damping) = 1 - exp(-0.05 * 1e3 / 1e2) = 0.393``,
-the first-order response of the joint PD drives within one 50 ms control step. Recalibrate when
-the robot, the controller gains or the control frequency change."""
+__all__ = ["displacement_to_ee_actions", "integrate_ee_delta_pos"]
 
 
 def integrate_ee_delta_pos(

@@ -61,7 +61,7 @@ def load_policy(name_or_path: str, *, accept_modified_weights: bool = False):
         eve_gym.policies.remote.RemotePolicyError: the server cannot be reached.
     """
     if str(name_or_path).startswith("scripted:"):  # a SimplerEnv-style task's scripted expert (no weights)
-        from eve_gym.tasks.simpler import scripted_policy
+        from eve_gym.policies.scripted import scripted_policy
 
         return scripted_policy(str(name_or_path)[len("scripted:"):])
     if str(name_or_path).startswith(("ws://", "wss://")):

@@ -168,7 +168,7 @@ def check_inputs(inputs: dict[str, InputSpec], env: EnvFields, n_obs_steps: int)
     """Raises ValueError, one line naming the key, for a declared field ``env`` cannot give.
 
     Example:
-        >>> from eve_gym.policies.vision import PixelLayout
+        >>> from eve_gym.pixels import PixelLayout
         >>> env = EnvFields(25 + 64 * 64 * 3, PixelLayout(25, (64, 64, 3)), "put the red cube on the plate")
         >>> check_inputs(parse_inputs({"observation/wrist_image": {"type": "image", "shape": [224, 224, 3]}}), env, 2)
         Traceback (most recent call last):
@@ -341,8 +341,8 @@ def task_fields(task_name: str) -> EnvFields:
     spec = REGISTERED_ENVS.get(task.env_id)
     cls = getattr(spec, "cls", None)
     if cls is not None and getattr(cls, "flat_pixels", False):
-        from eve_gym.policies.vision import PixelLayout
-        from eve_gym.tasks.simpler import POLICY_CAMERA, POLICY_IMAGE_SIZE
+        from eve_gym.pixels import PixelLayout
+        from eve_gym.tasks.simpler_scene import POLICY_CAMERA, POLICY_IMAGE_SIZE
 
         size = int((getattr(spec, "default_kwargs", None) or {}).get("policy_image_size", POLICY_IMAGE_SIZE))
         layout = PixelLayout(25, (size, size, 3), POLICY_CAMERA)

@@ -3,7 +3,8 @@
 The steering stack keeps observations as one flat (B, O, D) history (``ChunkExecution``), so an image
 observation travels flattened: :class:`FlatPixelObs` turns a ManiSkill ``obs_mode="rgb"`` dict into
 ``[proprioception (P) | image (H * W * 3, uint8 values as float)]`` with the layout in a
-:class:`PixelLayout`. A pixel policy (:class:`PixelDiffusionPolicy`, :class:`PixelFlowMatchingPolicy`)
+:class:`~eve_gym.pixels.PixelLayout`. A pixel policy (:class:`PixelDiffusionPolicy`,
+:class:`PixelFlowMatchingPolicy`)
 splits that vector again in ``encode_obs``: the proprioception is min-max normalised as in the state
 policies (``config.obs_keep`` are its indices), the image goes through :class:`SpatialSoftmaxEncoder`
 (Diffusion Policy's ResNet-lite idea, kept to a few conv layers for the CPU), and the condition is
@@ -17,7 +18,6 @@ layout and the encoder size); :func:`load_pixel_policy` reads them, and
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
@@ -25,70 +25,14 @@ import numpy as np
 import torch
 from torch import nn
 
+from eve_gym.pixels import PixelLayout
 from eve_gym.policies.configuration import PolicyConfig, load_config
 from eve_gym.policies.normalize import MinMaxNormalizer
 from eve_gym.policies.unet1d import ConditionalUnet1D
 
-__all__ = ["FlatPixelObs", "PixelDiffusionPolicy", "PixelFlowMatchingPolicy", "PixelLayout",
-           "SpatialSoftmaxEncoder", "fit_normalizers", "load_pixel_demos", "load_pixel_policy", "make_pixel_policy",
+__all__ = ["FlatPixelObs", "PixelDiffusionPolicy", "PixelFlowMatchingPolicy",
+           "SpatialSoftmaxEncoder", "fit_normalizers", "load_pixel_policy", "make_pixel_policy",
            "random_shift"]
-
-PROPRIO_KEYS = ("agent/qpos", "agent/qvel", "extra/tcp_pose")
-
-
-@dataclass(frozen=True)
-class PixelLayout:
-    """Where the proprioception and the image sit in a flat pixel observation.
-
-    Attributes:
-        proprio_dim: P, the leading entries (qpos, qvel, tcp_pose: 25 on the Panda).
-        image_shape: (H, W, C) of the image that follows, row-major, values 0..255.
-        camera: the sensor the image comes from.
-    """
-
-    proprio_dim: int
-    image_shape: tuple[int, int, int]
-    camera: str = "policy_camera"
-
-    @property
-    def image_dim(self) -> int:
-        h, w, c = self.image_shape
-        return h * w * c
-
-    @property
-    def dim(self) -> int:
-        return self.proprio_dim + self.image_dim
-
-    def split(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(..., D) -> proprio (..., P) and images (..., C, H, W) in [0, 1]."""
-        if obs.shape[-1] != self.dim:
-            raise ValueError(f"pixel observation must have {self.dim} entries (P {self.proprio_dim} + "
-                             f"image {self.image_shape}), got {obs.shape[-1]}")
-        h, w, c = self.image_shape
-        img = obs[..., self.proprio_dim:].reshape(*obs.shape[:-1], h, w, c)
-        return obs[..., :self.proprio_dim], img.movedim(-1, -3) / 255.0
-
-    def flatten(self, obs: dict) -> torch.Tensor:
-        """A ManiSkill rgb-mode obs dict (batched) -> (B, D) float32."""
-        rgb = torch.as_tensor(obs["sensor_data"][self.camera]["rgb"])
-        n = rgb.shape[0]
-        parts = [torch.as_tensor(obs[k.split("/")[0]][k.split("/")[1]]).float().reshape(n, -1) for k in PROPRIO_KEYS]
-        if tuple(rgb.shape[1:]) != tuple(self.image_shape):
-            raise ValueError(f"camera {self.camera!r} gives {tuple(rgb.shape[1:])}, the layout says {self.image_shape}")
-        flat = torch.cat(parts + [rgb.reshape(rgb.shape[0], -1).float()], dim=1)
-        if flat.shape[1] != self.dim:
-            raise ValueError(f"proprioception has {flat.shape[1] - self.image_dim} entries, the layout says "
-                             f"{self.proprio_dim}")
-        return flat
-
-    def to_dict(self) -> dict:
-        return {"proprio_dim": self.proprio_dim, "image_shape": list(self.image_shape), "camera": self.camera}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> PixelLayout:
-        shape = tuple(int(x) for x in d["image_shape"])
-        return cls(int(d["proprio_dim"]), shape, str(d.get("camera", "policy_camera")))
-
 
 def random_shift(obs: torch.Tensor, layout: PixelLayout, pad: int,
                  generator: torch.Generator | None = None) -> torch.Tensor:
@@ -128,7 +72,7 @@ def random_shift(obs: torch.Tensor, layout: PixelLayout, pad: int,
 class FlatPixelObs(gym.ObservationWrapper):
     """A ManiSkill env in ``obs_mode="rgb"`` (dict observations) as flat pixel observations (B, D).
 
-    Example (needs a SimplerEnv-style task, :mod:`eve_gym.tasks.simpler`)::
+    Example (needs a SimplerEnv-style task, :mod:`eve_gym.tasks.simpler_scene`)::
 
         env = FlatPixelObs(make_env("PutCubeOnPlate-v1", obs_mode="rgb", control_mode="pd_ee_delta_pos"))
         obs, info = env.reset(seed=0)   # (1, 25 + 64 * 64 * 3)
@@ -287,31 +231,6 @@ def load_pixel_policy(folder) -> _PixelConditioning:
     model.card = json.loads(card.read_text()) if card.is_file() else {}
     model.checkpoint_dir = str(folder)
     return model
-
-
-def load_pixel_demos(files, *, n_obs_steps: int, chunk_size: int, camera: str = "policy_camera",
-                     num_demos: int | None = None, gripper_index: int | None = -1):
-    """Training windows from rgb demos (``eve-demos --obs-mode rgb``): obs are flat pixel observations.
-
-    Returns ``(DemoDataset, PixelLayout)``; windows as :func:`eve_gym.policies.dataset.load_demos`.
-    """
-    from eve_gym.policies.dataset import DemoDataset, _episode_windows, successful_episodes
-
-    obs_all, act_all, n, layout = [], [], 0, None
-    for g in successful_episodes(files, num_demos):
-        rgb = np.asarray(g[f"obs/sensor_data/{camera}/rgb"])
-        prop = np.concatenate([np.asarray(g[f"obs/{k}"], np.float32) for k in PROPRIO_KEYS], axis=1)
-        layout = layout or PixelLayout(prop.shape[1], tuple(rgb.shape[1:]), camera)
-        flat = np.concatenate([prop, rgb.reshape(rgb.shape[0], -1).astype(np.float32)], axis=1)
-        o, a = _episode_windows(flat[:-1], np.asarray(g["actions"], np.float32), n_obs_steps, chunk_size,
-                                gripper_index)
-        obs_all.append(o)
-        act_all.append(a)
-        n += 1
-    if n == 0:
-        raise ValueError(f"no successful rgb demos in {[str(f) for f in files]}")
-    data = DemoDataset(torch.from_numpy(np.concatenate(obs_all)), torch.from_numpy(np.concatenate(act_all)), n)
-    return data, layout
 
 
 def fit_normalizers(data, layout: PixelLayout, *, obs_min_range: float = 0.05, action_min_range: float = 0.05):

@@ -9,7 +9,7 @@ from eve_gym.tasks import (
     drawer,  # noqa: F401  (registers OpenDrawer-v1, CloseDrawer-v1)
     external,  # noqa: F401,E402  (MS-HAB and SimplerEnv adapters)
     fetch_home,  # noqa: F401  (registers FetchPick-v1, FetchPlace-v1, FetchOpen-v1, FetchClose-v1)
-    simpler,  # noqa: F401  (registers PutCubeOnPlate-v1, PutSphereInBasket-v1, StackGreenOnYellow-v1)
+    simpler_scene,  # noqa: F401  (registers PutCubeOnPlate-v1, PutSphereInBasket-v1, StackGreenOnYellow-v1)
 )
 from eve_gym.tasks.adapters import TASKS, TaskAdapter, get_task, make_task_env, register_task
 

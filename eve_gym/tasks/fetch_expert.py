@@ -1,7 +1,7 @@
 """Scripted expert for the Fetch subtasks, acting in joint space (``pd_joint_delta_pos``, 13-D).
 
 The arm follows TCP waypoints through damped-least-squares IK on Fetch's URDF
-(:class:`eve_gym.ops.fetch_kinematics.FetchKinematics`, pytorch-kinematics), one clipped DLS step
+(:class:`eve_gym.robots.fetch_kinematics.FetchKinematics`, pytorch-kinematics), one clipped DLS step
 (<= 0.1 rad, the controller's full delta) per env step; it ends by driving the arm joints back to
 the rest keyframe in joint space, which is what MS-HAB's ``ee_rest`` and ``robot_rest`` require.
 The base approaches by a simple rule before the arm moves: turn to face the target, then drive
@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from eve_gym.ops.fetch_kinematics import FetchKinematics, chain_qpos
+from eve_gym.robots.fetch_kinematics import FetchKinematics, chain_qpos
 from eve_gym.tasks.fetch_home import ARM_QPOS_IDX, REST_QPOS
 
 __all__ = ["FetchExpert"]

@@ -234,7 +234,7 @@ class FetchHomeEnv(DrawerQuantities, BaseEnv):
     def ee_rest_world_pos(self) -> torch.Tensor:
         """(B, 3) where the TCP would be at the rest keyframe with the base where it is now."""
         if not hasattr(self, "_ee_rest_local"):
-            from eve_gym.ops.fetch_kinematics import FetchKinematics, chain_qpos
+            from eve_gym.robots.fetch_kinematics import FetchKinematics, chain_qpos
 
             pos, _ = FetchKinematics().fk(chain_qpos(REST_QPOS.astype(np.float64)))
             self._ee_rest_local = torch.as_tensor(pos, dtype=torch.float32, device=self.device)

@@ -22,7 +22,7 @@ A shift is written after the task id: ``"PickCube-v1@qpos0.2"``. Several combine
 ``basexy``, ``baseyaw`` and ``ddamp`` apply to the Fetch subtasks only
 (:mod:`eve_gym.tasks.fetch_home`).
 The last row (lighting, table texture, background, distractors, policy camera pose) applies to the
-SimplerEnv-style tasks only; :mod:`eve_gym.tasks.simpler` documents each.
+SimplerEnv-style tasks only; :mod:`eve_gym.tasks.simpler_variants` documents each.
 
 Every random draw comes from a generator seeded by ``reset(seed=...)``, so every arm of a paired
 evaluation sees the same noise, goal displacement and camera for the same episode. ``cam`` changes
@@ -45,7 +45,7 @@ _KEYS = {"qpos": "robot_init_qpos_noise", "anoise": "action_noise", "delay": "ac
          "table": "table_height", "size": "object_scale", "mass": "mass_scale", "fric": "friction",
          "goal": "goal_offset", "cam": "camera_jitter", "basexy": "base_xy_noise", "baseyaw": "base_yaw_noise",
          "ddamp": "drawer_damping_scale",
-         **{k: "visual_" + k for k in ("light", "tabletex", "bg", "distract", "pcam")}}  # eve_gym.tasks.simpler
+         **{k: "visual_" + k for k in ("light", "tabletex", "bg", "distract", "pcam")}}  # simpler_variants
 _SCENE_KEYS = ("table_height", "mass_scale", "friction", "goal_offset", "camera_jitter")
 # passed to gym.make as they are
 _ENV_KEYS = ("robot_init_qpos_noise", "base_xy_noise", "base_yaw_noise", "drawer_damping_scale")
@@ -318,6 +318,6 @@ def env_kwargs(shift: dict) -> dict:
     """The ``gym.make`` keyword parts of ``shift``."""
     out = {k: v for k, v in shift.items() if k in _ENV_KEYS}
     visual = {k[len("visual_"):]: v for k, v in shift.items() if k.startswith("visual_")}
-    if visual:  # only the SimplerEnv-style tasks (eve_gym.tasks.simpler) take this kwarg
+    if visual:  # only the SimplerEnv-style tasks (eve_gym.tasks.simpler_scene) take this kwarg
         out["visual_variants"] = visual
     return out

@@ -9,18 +9,12 @@ their answers, and `AuditLog` records every call.
 
 from __future__ import annotations
 
+from eve_gym.ops.selection import select_diverse
 from eve_gym.verifiers.audit import AuditLog
 from eve_gym.verifiers.base import Verifier, VerifierInput, VerifierOutput, abstain, verify
 from eve_gym.verifiers.client import ChatResult, VLMClient, VLMRequestError
 from eve_gym.verifiers.parsing import parse_json_reply, validate_choice
-from eve_gym.verifiers.pivot import (
-    PivotVerifier,
-    build_pivot_prompt,
-    draw_paths,
-    project_points,
-    render_pivot_image,
-    select_diverse,
-)
+from eve_gym.verifiers.pivot import PivotVerifier, build_pivot_prompt, draw_paths, project_points, render_pivot_image
 from eve_gym.verifiers.primitive import PRIMITIVES, PrimitiveVerifier, primitive_displacement
 
 __all__ = [

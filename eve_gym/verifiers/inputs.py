@@ -6,7 +6,7 @@
 
 - the candidates, read from the contract (``info["eve"]["candidates"]["chunks"]``, :mod:`eve_gym.keys`);
 - the robot's poses (TCP, joints, root) from the simulator;
-- the candidates decoded into world TCP paths (:mod:`eve_gym.ops.path_decoder`, with the calibrated
+- the candidates decoded into world TCP paths (:mod:`eve_gym.robots.path_decoder`, with the calibrated
   gain of the policy's control mode) and a primitive mapper (displacement -> action chunk,
   :func:`primitive_mapper_factory`);
 - the camera, rendered on demand and framed on the gripper, the paths and the objects the task names
@@ -27,10 +27,13 @@ import numpy as np
 import torch
 
 from eve_gym.keys import CANDIDATES, EVE
-from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN, displacement_to_ee_actions
-from eve_gym.ops.fetch_decoder import fetch_context_parts, is_fetch
-from eve_gym.ops.panda import JOINT_DELTA_POS_GAIN, PandaKinematics
-from eve_gym.ops.path_decoder import make_path_decoder
+from eve_gym.ops.camera import project_points
+from eve_gym.ops.ee_control import displacement_to_ee_actions
+from eve_gym.ops.legibility import SEPARATION_GOAL_PX, choose_framing, crop_intrinsic
+from eve_gym.ops.selection import select_diverse, select_legible
+from eve_gym.robots.fetch_decoder import fetch_context_parts, is_fetch
+from eve_gym.robots.panda import EE_DELTA_POS_GAIN, JOINT_DELTA_POS_GAIN, PandaKinematics
+from eve_gym.robots.path_decoder import make_path_decoder
 from eve_gym.verifiers.base import CONTEXT_SUFFIX, VerifierInput
 
 if TYPE_CHECKING:
@@ -147,7 +150,7 @@ def build_verifier_input(task: TaskAdapter, env, b: int, info: dict, *, policy: 
         b: the env index.
         info: the step's info, with ``info["eve"]["candidates"]``.
         policy: the ChunkPolicy (its metadata: control mode, action bounds, chunk rows).
-        decoder: ``(chunks, tcp_pose, qpos, base_pose) -> paths`` (:mod:`eve_gym.ops.path_decoder`).
+        decoder: ``(chunks, tcp_pose, qpos, base_pose) -> paths`` (:mod:`eve_gym.robots.path_decoder`).
         mapper_factory: :func:`primitive_mapper_factory`'s result.
         step: the env step, recorded in ``meta``.
     """
@@ -192,13 +195,9 @@ def frame_view(env, camera: str, b: int, tcp: np.ndarray, chunks: np.ndarray, pa
     Widest first: the gripper, every candidate's path, the named object and goal ("scene");
     without the goal ("object"); the gripper and the ``num_paths`` most diverse paths alone
     ("paths"). The first under which the paths Pivot would draw there
-    (:func:`~eve_gym.verifiers.pivot.select_legible`) keep their end markers >= 20 px apart
+    (:func:`~eve_gym.ops.selection.select_legible`) keep their end markers >= 20 px apart
     (on 512 px) wins (:func:`eve_gym.ops.legibility.choose_framing`).
     """
-    from eve_gym.ops.camera import project_points
-    from eve_gym.ops.legibility import SEPARATION_GOAL_PX, choose_framing
-    from eve_gym.verifiers.pivot import select_diverse, select_legible
-
     sensor = env._sensors.get(camera)
     if sensor is None:
         return None, "sensor"
@@ -240,8 +239,6 @@ def render_view(env, camera: str, b: int = 0, focus: np.ndarray | None = None, *
         ``sensor_intrinsic_cv`` (3, 3) the sensor's own K (the view before framing);
         ``segmentation`` (H, W) int per-actor ids when asked.
     """
-    from eve_gym.ops.legibility import crop_intrinsic
-
     sensors = env._sensors
     if camera not in sensors:
         raise KeyError(f"camera {camera!r} not among the env's sensors {sorted(sensors)}")

@@ -25,9 +25,10 @@ from typing import Literal
 
 import numpy as np
 
+from eve_gym.ops.selection import select_diverse
 from eve_gym.seeding import numpy_generator
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, timed
-from eve_gym.verifiers.pivot import path_colours, select_diverse
+from eve_gym.verifiers.pivot import path_colours
 from eve_gym.verifiers.primitive import PRIMITIVES, primitive_displacement
 
 __all__ = ["OracleVerifier", "pivot_costs", "primitive_costs"]

@@ -47,6 +47,7 @@ import cv2
 import numpy as np
 
 from eve_gym.ops.legibility import legibility
+from eve_gym.seeding import numpy_generator
 from eve_gym.verifiers.base import CONTEXT_SUFFIX, VerifierInput, VerifierOutput, abstain, ask_json, timed
 from eve_gym.verifiers.parsing import validate_choice
 from eve_gym.verifiers.pivot import (
@@ -373,8 +374,6 @@ class PrimitiveVerifier:
 
     def reseed(self, seed: int) -> None:
         """Re-seeds the noise generator from the episode seed (called at every ``reset(seed=...)``)."""
-        from eve_gym.seeding import numpy_generator
-
         self._rng = numpy_generator(seed, self.name)
 
     def _horizon(self, inp: VerifierInput) -> int | None:

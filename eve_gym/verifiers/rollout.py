@@ -35,6 +35,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from eve_gym.ops.selection import select_diverse
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, timed
 
 __all__ = ["RolloutVerifier", "state_functions", "env_chain"]
@@ -340,8 +341,6 @@ class RolloutVerifier:
         if self.num_paths is None or self.num_paths >= k:
             drawn = np.arange(k)
         else:
-            from eve_gym.verifiers.pivot import select_diverse
-
             drawn = np.asarray(select_diverse(cands, self.num_paths))
         meta = inp.meta or {}
         try:

@@ -1,4 +1,4 @@
-"""Tests for the robot maths in eve_gym.ops (camera, ee_control, panda, path_decoder): pure maths first,
+"""Tests for the robot maths (eve_gym.ops camera, ee_control; eve_gym.robots panda, path_decoder): pure maths first,
 then checks against real ManiSkill3 envs."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from eve_gym.ops.camera import project_points
-from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN, displacement_to_ee_actions, integrate_ee_delta_pos
-from eve_gym.ops.panda import JOINT_DELTA_POS_GAIN, PandaKinematics
-from eve_gym.ops.path_decoder import SUPPORTED_CONTROL_MODES, make_path_decoder
+from eve_gym.ops.ee_control import displacement_to_ee_actions, integrate_ee_delta_pos
+from eve_gym.robots.panda import EE_DELTA_POS_GAIN, JOINT_DELTA_POS_GAIN, PandaKinematics
+from eve_gym.robots.path_decoder import SUPPORTED_CONTROL_MODES, make_path_decoder
 
 # Quaternion (wxyz) of +90 degrees about world z: root x -> world y, root y -> world -x.
 QUAT_Z90 = np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])

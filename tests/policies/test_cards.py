@@ -68,7 +68,7 @@ def test_trained_cards_get_their_familys_scale():
 
     from torch import nn
 
-    from eve_gym.policies.train import TrainConfig, card_training_facts
+    from eve_gym.training.train import TrainConfig, card_training_facts
 
     for family, scale in GUIDANCE_SCALE_BY_FAMILY.items():
         facts = card_training_facts(

@@ -236,7 +236,7 @@ def test_shipped_checkpoint_guidance_converges_up_to_five(name, guidance_steps):
 @pytest.mark.sim
 @pytest.mark.parametrize("name", GENERATIVE)
 def test_shipped_checkpoint_rollout(name):
-    from eve_gym.policies.rollout import evaluate_policy
+    from eve_gym.training.rollout import evaluate_policy
 
     policy = factory.load_policy(name)
     res = evaluate_policy(policy, policy.metadata.env_id, num_episodes=1, seed=0, max_episode_steps=16)
@@ -248,7 +248,7 @@ def test_shipped_checkpoint_rollout(name):
 @pytest.mark.sim
 def test_card_with_a_perfect_score_succeeds_on_its_evaluation_seeds():
     """PickCube-v1-flow's card says 100/100 on seeds 1000..1099: its first two seeds must succeed."""
-    from eve_gym.policies.rollout import evaluate_policy
+    from eve_gym.training.rollout import evaluate_policy
 
     card = json.loads((factory.CHECKPOINT_DIR / "PickCube-v1-flow" / "card.json").read_text())["eval"]
     assert (card["successes"], card["episodes"], card["seed"]) == (100, 100, 1000)
@@ -282,7 +282,7 @@ def test_fetch_joint_space_card_holds_on_its_first_evaluation_seeds(env_id, succ
     """FetchPick-v1-flow's card says 98/100 and FetchOpen-v1-flow's 97/100 on seeds 1000..1099 (horizon 200): the
     first two seeds succeed, through the 13-D joint-space controller, with the checkpoint's gripper row (7) from the
     controller layout."""
-    from eve_gym.policies.rollout import evaluate_policy
+    from eve_gym.training.rollout import evaluate_policy
 
     name = factory.default_checkpoint(env_id)
     card = json.loads((factory.CHECKPOINT_DIR / name / "card.json").read_text())["eval"]
@@ -301,7 +301,7 @@ def test_pixel_policy_card_holds_on_its_first_evaluation_seeds(name, successes):
     """The pixel policies (flow: 86/100 on seeds 1000..1099, the default of PutCubeOnPlatePixels-v1; diffusion: 94/100,
     its image encoder started from the flow policy's): policies that see only the 64 x 64 policy camera and
     proprioception, whose first two card seeds succeed, with the card's training cost and per-replan sampling time."""
-    from eve_gym.policies.rollout import evaluate_policy
+    from eve_gym.training.rollout import evaluate_policy
 
     if name.endswith("flow"):
         assert factory.default_checkpoint("PutCubeOnPlatePixels-v1") == name

@@ -1,4 +1,4 @@
-"""Tests for eve_gym.policies.dataset.load_demos on synthetic ManiSkill-layout ``.h5`` files.
+"""Tests for eve_gym.training.dataset.load_demos on synthetic ManiSkill-layout ``.h5`` files.
 
 Layout written here (what ``replay_trajectory -o state`` produces): one group ``traj_<i>`` per
 episode, holding ``obs`` (T+1, D) float32, ``actions`` (T, A) float32 and ``success`` (T,) bool.
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from eve_gym.policies.dataset import DemoDataset, load_demos
+from eve_gym.training.dataset import DemoDataset, load_demos
 
 D, A, GRASP = 5, 3, 4  # the is_grasped flag sits at obs index 4; the gripper is action index -1
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from eve_gym.envs import make_env
-from eve_gym.policies.train import gripper_index
+from eve_gym.training.train import gripper_index
 
 
 @pytest.mark.sim

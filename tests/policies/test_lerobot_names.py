@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
+from eve_gym.pixels import PixelLayout
 from eve_gym.policies import fields
 from eve_gym.policies.lerobot_names import lerobot_inputs, lerobot_key, to_lerobot
-from eve_gym.policies.vision import PixelLayout
 
 LAYOUT = PixelLayout(25, (64, 64, 3))
 ENV = fields.EnvFields(LAYOUT.dim, LAYOUT, "put the red cube on the plate")

@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 import torch
 
+from eve_gym.pixels import PixelLayout
 from eve_gym.policies import fields, wire
 from eve_gym.policies.fields import EnvFields, check_inputs, parse_inputs
 from eve_gym.policies.remote import RemoteChunkPolicy, RemotePolicyError
 from eve_gym.policies.serve import PolicyServer
-from eve_gym.policies.vision import PixelLayout, make_pixel_policy
+from eve_gym.policies.vision import make_pixel_policy
 from eve_gym.testing import ScriptedPolicy
 from eve_gym.testing.policy_servers import ScriptedServer
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from eve_gym.policies.train import RESUME_NAME, ResumeError, _check_resume_matches, load_resume, save_resume
+from eve_gym.training.train import RESUME_NAME, ResumeError, _check_resume_matches, load_resume, save_resume
 
 
 def _parts(seed: int = 0):
@@ -113,7 +113,7 @@ _SAVER = textwrap.dedent("""
     import sys, torch
     sys.path.insert(0, {tests!r})
     from test_train_resume import _objects, _parts, _steps
-    from eve_gym.policies.train import save_resume
+    from eve_gym.training.train import save_resume
     parts = _parts()
     big = {{"pad": torch.zeros(2_000_000)}}  # ~8 MB per save, so that a kill lands inside a write
     it = 0

@@ -7,7 +7,8 @@ import json
 import pytest
 import torch
 
-from eve_gym.policies.vision import PixelLayout, SpatialSoftmaxEncoder, fit_normalizers, make_pixel_policy, random_shift
+from eve_gym.pixels import PixelLayout
+from eve_gym.policies.vision import SpatialSoftmaxEncoder, fit_normalizers, make_pixel_policy, random_shift
 
 LAYOUT = PixelLayout(4, (16, 16, 3))
 ENC = {"feature_dim": 16, "channels": 8, "num_keypoints": 4}
@@ -102,7 +103,7 @@ def test_pixel_policy_learns_an_image_only_rule_and_round_trips_through_load_pol
 def test_init_image_encoder_copies_a_checkpoints_encoder_and_refuses_another_layout_or_size(tmp_path):
     """``eve-train --init-encoder``: the image encoder starts from another pixel checkpoint's (e.g. the flow variant's
     for a diffusion one) and nothing else does; another camera layout or encoder size is refused by name."""
-    from eve_gym.policies.train import TrainConfig, check_encoder_options, init_image_encoder
+    from eve_gym.training.train import TrainConfig, check_encoder_options, init_image_encoder
 
     torch.manual_seed(0)
     source = make_pixel_policy(LAYOUT, policy_type="flow_matching", encoder=ENC, **SMALL)
@@ -145,7 +146,7 @@ def test_eve_train_refuses_settings_that_cannot_train_in_one_line_before_writing
 
 def test_card_readme_writes_the_inference_and_encoder_lines_only_when_the_card_has_them():
     """One README format for eve-train's card and scripts/recard.py's re-evaluated one."""
-    from eve_gym.policies.train import card_readme
+    from eve_gym.training.train import card_readme
 
     card = {"policy_type": "diffusion", "env_id": "PutCubeOnPlate-v1", "control_mode": "pd_ee_delta_pos",
             "train_config": {"batch_size": 64, "demos_dir": "d", "num_threads": 1, "init_encoder": None},
@@ -181,7 +182,7 @@ def test_a_pixel_policy_runs_in_the_eval_runner_on_a_pixels_task_with_a_visual_v
     from eve_gym.eval.presets import ARMS
     from eve_gym.eval.records import validate_record
     from eve_gym.eval.runner import ArmRuntime, run_episode
-    from eve_gym.tasks.simpler import PIXEL_IDS
+    from eve_gym.tasks.simpler_scene import PIXEL_IDS
 
     torch.manual_seed(0)
     lay = PixelLayout(25, (64, 64, 3))
@@ -235,10 +236,10 @@ def test_flat_pixel_obs_carries_the_policy_camera_through_chunk_execution():
 def test_eve_train_trains_a_pixel_policy_on_rgb_demos_and_writes_a_pixel_card(tmp_path):
     """``eve-train --obs-mode rgb``: rgb demos of a SimplerEnv-style task in, a pixel checkpoint out (vision.json,
     the encoder's weights trained, not only the denoiser's), evaluated on the task's flat-pixel id."""
-    from eve_gym.policies.demos import demo_files, generate_demos
     from eve_gym.policies.factory import load_policy
-    from eve_gym.policies.train import TrainConfig, train
-    from eve_gym.tasks.simpler import SIMPLER_IDS, pixel_id
+    from eve_gym.tasks.simpler_scene import SIMPLER_IDS, pixel_id
+    from eve_gym.training.demos import demo_files, generate_demos
+    from eve_gym.training.train import TrainConfig, train
 
     env_id = SIMPLER_IDS[0]
     generate_demos(env_id, 2, ["pd_ee_delta_pos"], tmp_path / "demos", obs_mode="rgb")
@@ -256,8 +257,8 @@ def test_eve_train_trains_a_pixel_policy_on_rgb_demos_and_writes_a_pixel_card(tm
     assert card["replan_s_k40"] > 0 and card["train_config"]["image_shift"] == 4  # the card says what sampling costs
     assert "s per replan of 40 candidates" in (best / "README.md").read_text()
     # the encoder was trained (optimiser and EMA follow it): its weights left those it starts from with this seed
-    from eve_gym.policies.train import _build, _env_facts
-    from eve_gym.policies.vision import load_pixel_demos
+    from eve_gym.training.dataset import load_pixel_demos
+    from eve_gym.training.train import _build, _env_facts
 
     facts = _env_facts(cfg)
     data, layout = load_pixel_demos(demo_files(cfg.demos_dir, env_id, cfg.control_mode, obs_mode="rgb"),

@@ -147,8 +147,8 @@ def test_place_expert_releases_at_the_goal() -> None:
 @pytest.mark.slow
 def test_eve_demos_writes_fetch_expert_demos_where_eve_train_reads(tmp_path) -> None:
     from eve_gym.cli.demos import main
-    from eve_gym.policies.dataset import load_demos
-    from eve_gym.policies.demos import demo_files
+    from eve_gym.training.dataset import load_demos
+    from eve_gym.training.demos import demo_files
 
     main(["--env", "FetchPick-v1", "--num", "1", "--out", str(tmp_path)])
     files = demo_files(tmp_path, "FetchPick-v1", "pd_joint_delta_pos")

@@ -9,8 +9,8 @@ import torch
 
 import eve_gym.tasks  # noqa: F401  (registers the Fetch envs and their adapters)
 from eve_gym.keys import CANDIDATES, EVE
-from eve_gym.ops.fetch_decoder import BASE_FORWARD_ROW, BASE_YAW_ROW, GRIPPER_ROW, FetchPrimitiveMapper
 from eve_gym.policies.base import PolicyMetadata
+from eve_gym.robots.fetch_decoder import BASE_FORWARD_ROW, BASE_YAW_ROW, GRIPPER_ROW, FetchPrimitiveMapper
 from eve_gym.tasks.adapters import TASKS, make_task_env
 from eve_gym.tasks.fetch_home import REST_QPOS
 from eve_gym.tasks.fetch_oracle import FETCH_PHASES

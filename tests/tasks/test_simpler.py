@@ -1,4 +1,4 @@
-"""SimplerEnv-style tasks (eve_gym.tasks.simpler) on real ManiSkill3 CPU envs: scoring, expert, eval path."""
+"""SimplerEnv-style tasks (eve_gym.tasks.simpler_*) on real ManiSkill3 CPU envs: scoring, expert, eval path."""
 
 from __future__ import annotations
 
@@ -7,14 +7,9 @@ import pytest
 import torch
 
 from eve_gym.envs import make_env, state_layout
-from eve_gym.tasks.simpler import (
-    POLICY_CAMERA,
-    SIMPLER_IDS,
-    VERIFIER_CAMERA,
-    expert_action,
-    generate_simpler_demos,
-    run_expert_episode,
-)
+from eve_gym.tasks.simpler_expert import expert_action, run_expert_episode
+from eve_gym.tasks.simpler_scene import POLICY_CAMERA, SIMPLER_IDS, VERIFIER_CAMERA
+from eve_gym.training.demos import generate_simpler_demos
 
 pytestmark = pytest.mark.sim
 
@@ -98,8 +93,8 @@ def test_sensor_size_sets_the_verifier_camera_only_and_rgb_obs_carry_no_privileg
 def test_demos_record_the_policy_camera_and_the_state_file_loads_for_training(tmp_path):
     import h5py
 
-    from eve_gym.policies.dataset import load_demos
-    from eve_gym.policies.demos import demo_files, generate_demos
+    from eve_gym.training.dataset import load_demos
+    from eve_gym.training.demos import demo_files, generate_demos
 
     rgb = generate_demos("PutCubeOnPlate-v1", 1, ["pd_ee_delta_pos"], tmp_path, obs_mode="rgb")[0]
     with h5py.File(rgb, "r") as h5:

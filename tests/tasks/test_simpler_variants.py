@@ -8,7 +8,9 @@ import torch
 
 from eve_gym.envs import make_env
 from eve_gym.tasks.adapters import get_task, make_task_env
-from eve_gym.tasks.simpler import POLICY_CAMERA, VISUAL_KINDS, expert_action
+from eve_gym.tasks.simpler_expert import expert_action
+from eve_gym.tasks.simpler_scene import POLICY_CAMERA
+from eve_gym.tasks.simpler_variants import VISUAL_KINDS
 
 pytestmark = pytest.mark.sim
 
@@ -106,7 +108,7 @@ def test_the_verifier_camera_sees_the_policy_cameras_frame_under_the_variants():
     policy's image up to resampling (far closer to it than the nominal scene's image is)."""
     import cv2
 
-    from eve_gym.tasks.simpler import VERIFIER_CAMERA
+    from eve_gym.tasks.simpler_scene import VERIFIER_CAMERA
     from eve_gym.verifiers.inputs import render_view
 
     def frames(**variants):

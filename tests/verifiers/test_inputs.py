@@ -63,10 +63,10 @@ def test_the_primitive_mapper_fills_only_the_rows_executed_next():
 @pytest.mark.sim
 def test_verifier_input_from_a_real_env_renders_and_decodes():
     from eve_gym.envs import make_env
-    from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN
-    from eve_gym.ops.path_decoder import make_path_decoder
     from eve_gym.policies.configuration import PolicyConfig
     from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from eve_gym.robots.panda import EE_DELTA_POS_GAIN
+    from eve_gym.robots.path_decoder import make_path_decoder
     from eve_gym.stack import make_steered
 
     keep = [i for i in range(42) if not 9 <= i < 18]

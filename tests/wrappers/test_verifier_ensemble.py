@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 import torch
 
+from eve_gym.ops.selection import select_diverse
 from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
 from eve_gym.verifiers.client import VLMClient
-from eve_gym.verifiers.pivot import PivotVerifier, select_diverse
+from eve_gym.verifiers.pivot import PivotVerifier
 from eve_gym.wrappers import CandidateSampling, ChunkExecution, STACMonitor, VerifierEnsemble, nominal_chunk
 
 H, N_ACT, A, K = 4, 2, 2, 6

@@ -28,6 +28,14 @@ from typing import Any, Literal
 
 import torch
 
+from eve_gym.envs import make_env, state_layout
+from eve_gym.policies.cards import weights_sha256
+from eve_gym.policies.configuration import GUIDANCE_SCALE_BY_FAMILY, PolicyConfig
+from eve_gym.policies.factory import get_policy_class, load_policy
+from eve_gym.policies.normalize import MinMaxNormalizer
+from eve_gym.training.demos import demo_files
+from eve_gym.training.rollout import evaluate_policy
+
 __all__ = ["RESUME_NAME", "ResumeError", "TrainConfig", "load_resume", "replan_seconds", "save_resume", "train"]
 
 RESUME_NAME = "resume.json"
@@ -240,7 +248,7 @@ def eval_env_id(cfg: TrainConfig) -> str:
     """The env a trained policy is evaluated on: the task itself, or its flat-pixel id for ``obs_mode="rgb"``."""
     if cfg.obs_mode == "state":
         return cfg.env_id
-    from eve_gym.tasks.simpler import SIMPLER_IDS, pixel_id
+    from eve_gym.tasks.simpler_scene import SIMPLER_IDS, pixel_id
 
     if cfg.env_id not in SIMPLER_IDS:
         raise ValueError(f"obs_mode='rgb' trains on SimplerEnv-style tasks {list(SIMPLER_IDS)}, got {cfg.env_id!r}")
@@ -280,7 +288,7 @@ def init_image_encoder(model, folder: str | os.PathLike[str]) -> None:
 
     Raises ValueError naming what differs when the camera layout or the encoder's size is not ``model``'s.
     """
-    from eve_gym.policies.vision import load_pixel_policy
+    from eve_gym.policies.vision import load_pixel_policy  # pulls diffusers: imported for pixel policies only
 
     source = load_pixel_policy(folder)
     if source.layout != model.layout:
@@ -292,8 +300,6 @@ def init_image_encoder(model, folder: str | os.PathLike[str]) -> None:
 
 
 def _env_facts(cfg: TrainConfig) -> dict:
-    from eve_gym.envs import make_env, state_layout
-
     env = make_env(cfg.env_id, control_mode=cfg.control_mode, render_mode=None)
     env.reset(seed=0)
     layout = state_layout(env)
@@ -309,12 +315,8 @@ def _env_facts(cfg: TrainConfig) -> dict:
 
 
 def _build(cfg: TrainConfig, facts: dict, data, layout=None):
-    from eve_gym.policies.configuration import PolicyConfig
-    from eve_gym.policies.factory import get_policy_class
-    from eve_gym.policies.normalize import MinMaxNormalizer
-
     if layout is not None:  # obs_mode="rgb": image + proprioception
-        from eve_gym.policies.vision import fit_normalizers, make_pixel_policy
+        from eve_gym.policies.vision import fit_normalizers, make_pixel_policy  # diffusers: for pixel policies only
 
         obs_n, act_n = fit_normalizers(data, layout)
         return make_pixel_policy(layout, policy_type=cfg.policy_type, env_id=eval_env_id(cfg),
@@ -345,9 +347,7 @@ def train(cfg: TrainConfig) -> Path:
     from diffusers.training_utils import EMAModel
     from tqdm import tqdm
 
-    from eve_gym.policies.dataset import load_demos
-    from eve_gym.policies.demos import demo_files
-    from eve_gym.policies.rollout import evaluate_policy
+    from eve_gym.training.dataset import load_demos, load_pixel_demos  # h5py, the `demos` extra: when training
 
     check_config(cfg)
     torch.set_num_threads(cfg.num_threads)
@@ -363,7 +363,7 @@ def train(cfg: TrainConfig) -> Path:
     facts = _env_facts(cfg)
     layout = None
     if cfg.obs_mode == "rgb":
-        from eve_gym.policies.vision import load_pixel_demos, random_shift
+        from eve_gym.policies.vision import random_shift  # diffusers: for pixel policies only
 
         data, layout = load_pixel_demos(files, n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size,
                                         num_demos=cfg.num_demos, gripper_index=facts["gripper_index"])
@@ -497,8 +497,6 @@ def card_training_facts(cfg: TrainConfig, num_demos: int, state: dict, policy, c
     """The training part of a checkpoint's ``card.json`` (eve-train's final card, and scripts/recard.py's for a run
     that stopped before it): the settings, the command, the demos, the history and wall time, the size, and the
     guidance scale the policy is steered at by default (its family's, ``GUIDANCE_SCALE_BY_FAMILY``)."""
-    from eve_gym.policies.configuration import GUIDANCE_SCALE_BY_FAMILY
-
     return {"env_id": cfg.env_id, "control_mode": cfg.control_mode, "policy_type": cfg.policy_type,
             "guidance_scale": GUIDANCE_SCALE_BY_FAMILY[cfg.policy_type], "command": command,
             "train_config": dataclasses.asdict(cfg), "seed": cfg.seed, "num_demos": num_demos,
@@ -509,7 +507,7 @@ def card_training_facts(cfg: TrainConfig, num_demos: int, state: dict, policy, c
 
 def card_eval(success_once: list[bool], lengths: list[int], seed: int, max_episode_steps: int) -> dict:
     """A card's ``eval`` block from an unsteered evaluation's per-episode outcomes (seeds ``seed``, ``seed + 1``...)."""
-    from eve_gym.eval.metrics import wilson_interval
+    from eve_gym.stats import wilson_interval  # scipy: when a card is written
 
     k, n = sum(success_once), len(success_once)
     lo, hi = wilson_interval(k, n)
@@ -518,9 +516,6 @@ def card_eval(success_once: list[bool], lengths: list[int], seed: int, max_episo
 
 
 def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Path:
-    from eve_gym.policies.factory import load_policy
-    from eve_gym.policies.rollout import evaluate_policy
-
     best = out / "best"
     policy = load_policy(str(best))
     res = evaluate_policy(policy, eval_env_id(cfg), num_episodes=cfg.final_eval_episodes, seed=cfg.final_eval_seed,
@@ -529,8 +524,6 @@ def _final_card(cfg: TrainConfig, out: Path, num_demos: int, state: dict) -> Pat
     card = {**card_training_facts(cfg, num_demos, state, policy, command),
             "replan_s_k40": round(replan_seconds(policy), 4),
             "eval": card_eval(res["success_once"], res["lengths"], cfg.final_eval_seed, cfg.max_episode_steps)}
-    from eve_gym.policies.cards import weights_sha256
-
     card["weights_sha256"] = weights_sha256(best)  # load_policy verifies the weights against it
     k, n = card["eval"]["successes"], card["eval"]["episodes"]
     (best / "card.json").write_text(json.dumps(card, indent=2))

@@ -11,7 +11,7 @@ controller order of ``mani_skill.agents.robots.fetch.Fetch``)::
 
 :class:`FetchPathDecoder` runs a chunk through a per-channel model of these controllers from the
 current qpos and maps every modelled configuration through Fetch's FK
-(:class:`~eve_gym.ops.fetch_kinematics.FetchKinematics`, whose chain includes the base's x, y, yaw
+(:class:`~eve_gym.robots.fetch_kinematics.FetchKinematics`, whose chain includes the base's x, y, yaw
 root joints and the torso), then to the world with the robot's root pose. The model
 (:class:`FetchGains`, measured by ``scripts/fetch_gain_probe.py``, FetchPick-v1, CPU, seed 1, 8
 steps of a constant command from a still robot):
@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from eve_gym.ops.fetch_kinematics import ARM_SLICE, FetchKinematics, chain_qpos, dls_step, rotation_error
+from eve_gym.robots.fetch_kinematics import ARM_SLICE, FetchKinematics, chain_qpos, dls_step, rotation_error
 
 __all__ = [
     "ACTION_DIM",
@@ -123,7 +123,7 @@ def integrate_chain(q11: np.ndarray, actions: np.ndarray, kin: FetchKinematics, 
     """(..., H+1, 11) modelled chain joints (base x, y, yaw, torso, arm 7) of 13-D action chunks.
 
     Args:
-        q11: (11,) chain joints now (:func:`~eve_gym.ops.fetch_kinematics.chain_qpos`).
+        q11: (11,) chain joints now (:func:`~eve_gym.robots.fetch_kinematics.chain_qpos`).
         actions: (..., H, 13) normalised actions (clipped to [-1, 1], as the env does).
         kin: supplies the torso and arm limits.
         gains: the controller model.
@@ -157,7 +157,7 @@ def integrate_chain(q11: np.ndarray, actions: np.ndarray, kin: FetchKinematics, 
 class FetchPathDecoder:
     """``decode(chunks, tcp_pose, qpos, base_pose) -> (..., N, H+1, 3)`` world TCP paths on Fetch.
 
-    The signature of :class:`eve_gym.ops.path_decoder.PathDecoder`: ``qpos`` is ManiSkill's 15-joint
+    The signature of :class:`eve_gym.robots.path_decoder.PathDecoder`: ``qpos`` is ManiSkill's 15-joint
     Fetch qpos, ``base_pose`` the robot's root pose (``agent.robot.pose``; the base's own motion is in
     the qpos), ``tcp_pose`` is unused (FK gives the start). ``gripper_index`` tells the verifier
     input which row is the gripper (policies trained by ``eve-train`` record -1, which on Fetch is

@@ -1,12 +1,11 @@
-"""Tests for eve_gym.eval.controller_gain: the gain fits on real ManiSkill3 envs match the shipped gains."""
+"""Tests for eve_gym.robots.controller_gain: the gain fits on real ManiSkill3 envs match the shipped gains."""
 
 from __future__ import annotations
 
 import pytest
 
-from eve_gym.eval.controller_gain import calibrate_ee_gain, calibrate_joint_gain
-from eve_gym.ops.ee_control import EE_DELTA_POS_GAIN
-from eve_gym.ops.panda import JOINT_DELTA_POS_GAIN
+from eve_gym.robots.controller_gain import calibrate_ee_gain, calibrate_joint_gain
+from eve_gym.robots.panda import EE_DELTA_POS_GAIN, JOINT_DELTA_POS_GAIN
 
 
 @pytest.mark.sim

@@ -1,7 +1,7 @@
 """Fit the Panda's controller gains (``EE_DELTA_POS_GAIN``, ``JOINT_DELTA_POS_GAIN``) on a real env.
 
 The gains are the realised fraction of a delta command per control step, used by
-:mod:`eve_gym.ops.ee_control` and :mod:`eve_gym.ops.panda`. Each fit builds a ManiSkill3 CPU env,
+:mod:`eve_gym.ops.ee_control` and :mod:`eve_gym.robots.panda`. Each fit builds a ManiSkill3 CPU env,
 runs smooth random commands and solves a least-squares problem; ``benchmarks/calibrate_controller_gain.py``
 prints both fits.
 """
@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 
 from eve_gym.ops.ee_control import integrate_ee_delta_pos
-from eve_gym.ops.panda import PandaKinematics
 from eve_gym.ops.rotations import rotate, rotate_inv
+from eve_gym.robots.panda import PandaKinematics
 
 __all__ = ["calibrate_ee_gain", "calibrate_joint_gain"]
 

@@ -11,7 +11,7 @@ The chain is read with ``pytorch_kinematics`` from the URDF ManiSkill simulates
 so FK gives the TCP in the frame of the robot's root (``agent.robot.pose``, fixed at spawn), and
 the base's planar motion is part of the chain. ManiSkill orders the 15 simulated joints
 differently (breadth first); :func:`chain_qpos` picks the chain's 11 from a (..., 15) qpos.
-``tests/ops/test_fetch_kinematics.py`` pins :func:`fk` against the simulator's own link poses.
+``tests/robots/test_fetch_kinematics.py`` pins :func:`fk` against the simulator's own link poses.
 
 All maths runs in float64 on the CPU; inputs may be numpy or torch; outputs are numpy.
 

@@ -1,4 +1,4 @@
-"""Fetch joint-space decoding and primitives (eve_gym.ops.fetch_decoder), pinned on a real FetchPick-v1 env."""
+"""Fetch joint-space decoding and primitives (eve_gym.robots.fetch_decoder), pinned on a real FetchPick-v1 env."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import eve_gym.tasks  # noqa: F401  (registers the Fetch envs and their adapters)
-from eve_gym.ops.fetch_decoder import (
+from eve_gym.robots.fetch_decoder import (
     BASE_FORWARD_ROW,
     BASE_YAW_ROW,
     CALIBRATED,
@@ -21,7 +21,7 @@ from eve_gym.ops.fetch_decoder import (
     FetchPrimitiveMapper,
     integrate_chain,
 )
-from eve_gym.ops.fetch_kinematics import ARM_SLICE, CHAIN_JOINTS, MANISKILL_QPOS_ORDER, FetchKinematics, chain_qpos
+from eve_gym.robots.fetch_kinematics import ARM_SLICE, CHAIN_JOINTS, MANISKILL_QPOS_ORDER, FetchKinematics, chain_qpos
 from eve_gym.tasks.fetch_home import ARM_QPOS_IDX, REST_QPOS
 
 CHAIN_IDX = [MANISKILL_QPOS_ORDER.index(n) for n in CHAIN_JOINTS]

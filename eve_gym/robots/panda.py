@@ -1,9 +1,10 @@
-"""The Panda's kinematics: forward kinematics, Jacobians, joint-delta paths and DLS inverse.
+"""The Panda's kinematics (forward kinematics, Jacobians, joint-delta paths, DLS inverse) and its controllers'
+calibrated gains (:data:`EE_DELTA_POS_GAIN`, :data:`JOINT_DELTA_POS_GAIN`).
 
 ``pd_joint_delta_pos``: arm command ``a`` in [-1, 1] asks for ``scale * a`` rad per joint
 (``scale`` = 0.1) relative to the current joint positions; we model the realised joint step as
 ``gain * scale * a`` (:data:`JOINT_DELTA_POS_GAIN`, fitted by
-:func:`eve_gym.eval.controller_gain.calibrate_joint_gain`) and map joints to the TCP with the
+:func:`eve_gym.robots.controller_gain.calibrate_joint_gain`) and map joints to the TCP with the
 Panda URDF (:class:`PandaKinematics`). From rest the first step realises 0.25-0.34 of a joint
 command instead of 0.39 (the arm's inertia), which a single gain cannot express.
 Frames: positions are metres; quaternions are ``wxyz``; a pose is ``(7,)`` = position then quaternion.
@@ -19,7 +20,7 @@ import torch
 
 from eve_gym.ops.rotations import Array, is_torch, rotate, rotate_inv
 
-__all__ = ["JOINT_DELTA_POS_GAIN", "PandaKinematics", "panda_urdf_path"]
+__all__ = ["EE_DELTA_POS_GAIN", "JOINT_DELTA_POS_GAIN", "PandaKinematics", "panda_urdf_path"]
 
 JOINT_DELTA_POS_GAIN: float = 0.39
 """Realised fraction of a ``pd_joint_delta_pos`` arm command per control step on the Panda
@@ -28,6 +29,16 @@ and 100; cosine 0.996; 8-step TCP endpoint error median 5 mm); least squares ove
 demos gave 0.393 (their 8-step TCP endpoints predicted to 2.5 mm median, 1 cm at worst). These
 are the same PD drives as in the end-effector modes, hence the same ~0.39. From rest the first step
 realises only 0.25-0.34 of its command and the third about 0.39 (the arm's inertia)."""
+
+EE_DELTA_POS_GAIN: float = 0.39
+"""Realised fraction of a ``pd_ee_delta_pos``/``pd_ee_delta_pose`` translation command per control
+step on the Panda (PickCube-v1, CPU sim). ``calibrate_ee_gain(num_episodes=20, steps=40)`` gave
+0.386 and 0.383 (seeds 0 and 100; cosine 0.99; 8-step endpoint error median 6 mm, max 2 cm);
+least squares over motion-planned demos gave 0.391, and 8-step endpoints of those demos are
+predicted to 2.7 mm median, 1 cm at worst. ``pd_ee_delta_pose`` gives the same value. It is
+close to ``1 - exp(-dt * stiffness / damping) = 1 - exp(-0.05 * 1e3 / 1e2) = 0.393``,
+the first-order response of the joint PD drives within one 50 ms control step. Recalibrate when
+the robot, the controller gains or the control frequency change."""
 
 
 def panda_urdf_path() -> str:

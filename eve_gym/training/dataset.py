@@ -9,7 +9,9 @@ import h5py
 import numpy as np
 import torch
 
-__all__ = ["DemoDataset", "load_demos"]
+from eve_gym.pixels import PROPRIO_KEYS, PixelLayout
+
+__all__ = ["DemoDataset", "load_demos", "load_pixel_demos", "successful_episodes"]
 
 logger = logging.getLogger(__name__)
 
@@ -98,3 +100,26 @@ def load_demos(files: list[str | Path], *, n_obs_steps: int, chunk_size: int, nu
         raise ValueError(f"no successful demos in {[str(f) for f in files]}")
     logger.info("loaded %d demos, %d windows", n, sum(len(o) for o in obs_all))
     return DemoDataset(torch.from_numpy(np.concatenate(obs_all)), torch.from_numpy(np.concatenate(act_all)), n)
+
+
+def load_pixel_demos(files, *, n_obs_steps: int, chunk_size: int, camera: str = "policy_camera",
+                     num_demos: int | None = None, gripper_index: int | None = -1):
+    """Training windows from rgb demos (``eve-demos --obs-mode rgb``): obs are flat pixel observations.
+
+    Returns ``(DemoDataset, PixelLayout)``; windows as :func:`load_demos`.
+    """
+    obs_all, act_all, n, layout = [], [], 0, None
+    for g in successful_episodes(files, num_demos):
+        rgb = np.asarray(g[f"obs/sensor_data/{camera}/rgb"])
+        prop = np.concatenate([np.asarray(g[f"obs/{k}"], np.float32) for k in PROPRIO_KEYS], axis=1)
+        layout = layout or PixelLayout(prop.shape[1], tuple(rgb.shape[1:]), camera)
+        flat = np.concatenate([prop, rgb.reshape(rgb.shape[0], -1).astype(np.float32)], axis=1)
+        o, a = _episode_windows(flat[:-1], np.asarray(g["actions"], np.float32), n_obs_steps, chunk_size,
+                                gripper_index)
+        obs_all.append(o)
+        act_all.append(a)
+        n += 1
+    if n == 0:
+        raise ValueError(f"no successful rgb demos in {[str(f) for f in files]}")
+    data = DemoDataset(torch.from_numpy(np.concatenate(obs_all)), torch.from_numpy(np.concatenate(act_all)), n)
+    return data, layout

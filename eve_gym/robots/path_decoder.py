@@ -4,7 +4,7 @@ A verifier that draws or scores candidate chunks needs each chunk as a path of t
 point (TCP) in the world: end-effector modes integrate the commands
 (:func:`eve_gym.ops.ee_control.integrate_ee_delta_pos`), the joint mode runs the joint-delta model
 through the Panda's forward kinematics
-(:meth:`eve_gym.ops.panda.PandaKinematics.tcp_path_from_joint_deltas`).
+(:meth:`eve_gym.robots.panda.PandaKinematics.tcp_path_from_joint_deltas`).
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from __future__ import annotations
 from typing import Literal
 
 from eve_gym.ops.ee_control import integrate_ee_delta_pos
-from eve_gym.ops.panda import PandaKinematics
 from eve_gym.ops.rotations import Array, as_like, is_torch
+from eve_gym.robots.panda import PandaKinematics
 
 __all__ = ["SUPPORTED_CONTROL_MODES", "ControlMode", "PathDecoder", "make_path_decoder"]
 

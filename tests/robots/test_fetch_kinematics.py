@@ -1,11 +1,11 @@
-"""Tests for eve_gym.ops.fetch_kinematics: pure maths, then FK pinned to the simulator's link poses."""
+"""Tests for eve_gym.robots.fetch_kinematics: pure maths, then FK pinned to the simulator's link poses."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from eve_gym.ops.fetch_kinematics import (
+from eve_gym.robots.fetch_kinematics import (
     ARM_SLICE,
     CHAIN_JOINTS,
     MANISKILL_QPOS_ORDER,

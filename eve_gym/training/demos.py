@@ -17,7 +17,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["demo_files", "generate_demos"]
+__all__ = ["demo_files", "generate_demos", "generate_fetch_demos", "generate_simpler_demos", "record_scripted_demos"]
 
 logger = logging.getLogger(__name__)
 
@@ -43,8 +43,6 @@ def generate_demos(env_id: str, num: int, control_modes: list[str], out: str | P
     """
     out = Path(out)
     if env_id in _simpler_ids():  # SimplerEnv-style tasks: the scripted expert, state or rgb observations
-        from eve_gym.tasks.simpler import generate_simpler_demos
-
         if list(control_modes) != ["pd_ee_delta_pos"]:
             raise ValueError(f"--control-mode {control_modes}: the {env_id} expert acts in pd_ee_delta_pos only")
         return [generate_simpler_demos(env_id, num, out, obs_mode=obs_mode, seed_offset=seed_offset)]
@@ -71,7 +69,7 @@ def generate_demos(env_id: str, num: int, control_modes: list[str], out: str | P
 
 
 def _simpler_ids() -> tuple[str, ...]:
-    from eve_gym.tasks.simpler import SIMPLER_IDS
+    from eve_gym.tasks.simpler_scene import SIMPLER_IDS  # the simulator: imported only when demos are made
 
     return SIMPLER_IDS
 
@@ -147,3 +145,27 @@ def record_scripted_demos(env_id: str, out, episode, *, num: int, obs_mode: str,
     if kept < num:
         raise RuntimeError(f"only {kept}/{num} expert episodes of {env_id} succeeded in {tries} seeds ({path})")
     return path
+
+
+def generate_simpler_demos(env_id: str, num: int, out="demos", *, obs_mode: str = "state", seed_offset: int = 0,
+                           max_tries: int | None = None, horizon: int = 160):
+    """Records ``num`` successful expert episodes (``pd_ee_delta_pos``) with ManiSkill's ``RecordEpisode``.
+
+    ``obs_mode="state"`` writes ``trajectory.state.pd_ee_delta_pos.physx_cpu.h5`` (what eve-train reads);
+    ``"rgb"`` writes ``trajectory.rgb.pd_ee_delta_pos.physx_cpu.h5``, whose observations hold the policy
+    camera's uint8 image (``obs/sensor_data/policy_camera/rgb``), qpos, qvel and tcp_pose. Both under
+    ``<out>/<env_id>/motionplanning/`` (the layout of :func:`demo_files`). An existing file is kept.
+
+    Raises:
+        RuntimeError: fewer than ``num`` successes within ``max_tries`` seeds (default 3 num); the
+            successful ones are still saved.
+    """
+    from eve_gym.tasks.simpler_expert import run_expert_episode  # the simulator: imported when demos are recorded
+    from eve_gym.tasks.simpler_scene import SIMPLER_IDS
+
+    if env_id not in SIMPLER_IDS:
+        raise KeyError(f"{env_id!r} is not a SimplerEnv-style task; known: {sorted(SIMPLER_IDS)}")
+    return record_scripted_demos(env_id, out, lambda env, seed: run_expert_episode(env, seed, horizon)["success_once"],
+                                 num=num, obs_mode=obs_mode, control_mode="pd_ee_delta_pos",
+                                 source_desc="eve_gym.tasks.simpler_expert.expert_action", seed_offset=seed_offset,
+                                 max_tries=max_tries, max_episode_steps=horizon)
