@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from eve_gym.ops.camera import project_points
+
 __all__ = [
     "SEPARATION_GOAL_PX",
     "choose_framing",
@@ -153,8 +155,6 @@ def choose_framing(
         select: K' (3, 3) -> indices of the paths drawn under that framing (when the choice of
             paths depends on the view, as `PivotVerifier`'s spacing rule does).
     """
-    from eve_gym.ops.camera import project_points
-
     goal = SEPARATION_GOAL_PX * size / 512.0
     best: tuple[str, np.ndarray, float | None] | None = None
     for name, focus in levels:

@@ -30,6 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from eve_gym.pixels import PixelLayout
+from eve_gym.policies.configuration import load_config
+from eve_gym.policies.factory import CHECKPOINT_DIR, DEFAULTS
+
 __all__ = [
     "EnvFields",
     "InputSpec",
@@ -333,15 +337,12 @@ def task_fields(task_name: str) -> EnvFields:
     """The :class:`EnvFields` of a task (``--tasks`` name), read from its registration: no env is built."""
     from mani_skill.utils.registration import REGISTERED_ENVS
 
-    from eve_gym.policies.configuration import load_config
-    from eve_gym.policies.factory import CHECKPOINT_DIR, DEFAULTS
     from eve_gym.tasks.adapters import get_task
 
     task, _ = get_task(task_name)
     spec = REGISTERED_ENVS.get(task.env_id)
     cls = getattr(spec, "cls", None)
     if cls is not None and getattr(cls, "flat_pixels", False):
-        from eve_gym.pixels import PixelLayout
         from eve_gym.tasks.simpler_scene import POLICY_CAMERA, POLICY_IMAGE_SIZE
 
         size = int((getattr(spec, "default_kwargs", None) or {}).get("policy_image_size", POLICY_IMAGE_SIZE))

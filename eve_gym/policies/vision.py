@@ -27,6 +27,9 @@ from torch import nn
 
 from eve_gym.pixels import PixelLayout
 from eve_gym.policies.configuration import PolicyConfig, load_config
+from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from eve_gym.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
+from eve_gym.policies.modeling import CheckpointError
 from eve_gym.policies.normalize import MinMaxNormalizer
 from eve_gym.policies.unet1d import ConditionalUnet1D
 
@@ -160,16 +163,6 @@ class _PixelConditioning:
             indent=2))
 
 
-def _classes():
-    from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
-    from eve_gym.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
-
-    return DiffusionPolicy, FlowMatchingPolicy
-
-
-DiffusionPolicy, FlowMatchingPolicy = _classes()
-
-
 class PixelDiffusionPolicy(_PixelConditioning, DiffusionPolicy):
     """Diffusion Policy over chunks, conditioned on images and proprioception (see the module docs)."""
 
@@ -208,8 +201,6 @@ def make_pixel_policy(layout: PixelLayout, *, policy_type: str = "diffusion", en
 def load_pixel_policy(folder) -> _PixelConditioning:
     """Loads a pixel policy checkpoint folder (``config.json``, ``model.safetensors``, ``vision.json``)."""
     from safetensors.torch import load_file
-
-    from eve_gym.policies.modeling import CheckpointError
 
     folder = Path(folder)
     for name in ("config.json", "model.safetensors", "vision.json"):

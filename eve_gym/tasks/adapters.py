@@ -19,6 +19,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from eve_gym.sim import build_env
+from eve_gym.tasks.fetch_oracle import fetch_extra_state, fetch_oracle
+from eve_gym.tasks.gym_tasks import get_gym_task, is_gym_task, make_gym_task_env
+from eve_gym.tasks.shifts import apply_shift, env_kwargs, parse_shift, sized_env_id
+from eve_gym.tasks.signals import EventSignals
+
 __all__ = ["TaskAdapter", "TASKS", "get_task", "make_task_env", "register_task"]
 
 logger = logging.getLogger(__name__)
@@ -115,8 +121,6 @@ class TaskAdapter:
 
     def signals(self):
         """MS-HAB per-step signals for :class:`~eve_gym.wrappers.EpisodeOutcome`."""
-        from eve_gym.tasks.signals import EventSignals
-
         return EventSignals(target=self.target, goal=self.goal, goal_radius=self.goal_radius,
                             articulation=self.articulation)
 
@@ -256,14 +260,10 @@ register_task(TaskAdapter("CloseDrawer-v1", "push the drawer closed", "close", 2
 
 def _fetch_oracle(state: dict):
     """Fetch subtasks: the expert's phases (approach, grasp, lift / pull, ...; eve_gym.tasks.fetch_oracle)."""
-    from eve_gym.tasks.fetch_oracle import fetch_oracle
-
     return fetch_oracle(state)
 
 
 def _fetch_extra(env, b: int) -> dict:
-    from eve_gym.tasks.fetch_oracle import fetch_extra_state
-
     return fetch_extra_state(env, b)
 
 
@@ -287,9 +287,6 @@ def get_task(name: str) -> tuple[TaskAdapter, dict]:
         >>> task.horizon, shift
         (150, {'robot_init_qpos_noise': 0.2})
     """
-    from eve_gym.tasks.gym_tasks import get_gym_task, is_gym_task
-    from eve_gym.tasks.shifts import parse_shift
-
     if is_gym_task(name):  # a plain Gymnasium task (Pendulum-v1, ...): eve_gym.tasks.gym_tasks
         return get_gym_task(name)  # type: ignore[return-value]
     env_id, _, shift_name = name.partition("@")
@@ -302,10 +299,6 @@ def make_task_env(name: str, control_mode: str, **kwargs) -> tuple[TaskAdapter, 
     """Builds ``"<env id>[@<shift>]"`` for a controller: the task's horizon and kwargs, the shift's
     kwargs and wrappers. ``kwargs`` go to :func:`eve_gym.sim.build_env` (``render_mode``,
     ``sensor_size``, ``max_episode_steps`` to replace the task's horizon, ...). Returns ``(task, env)``."""
-    from eve_gym.sim import build_env
-    from eve_gym.tasks.gym_tasks import is_gym_task, make_gym_task_env
-    from eve_gym.tasks.shifts import apply_shift, env_kwargs, sized_env_id
-
     if is_gym_task(name):  # a plain Gymnasium env as a BatchedEnv; ManiSkill-only kwargs are ignored
         return make_gym_task_env(name, max_episode_steps=kwargs.get("max_episode_steps"))  # type: ignore[return-value]
     task, shift = get_task(name)

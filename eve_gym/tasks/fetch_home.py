@@ -47,6 +47,7 @@ from mani_skill.utils.building.ground import build_ground
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 
+from eve_gym.robots.fetch_kinematics import FetchKinematics, chain_qpos
 from eve_gym.tasks.drawer import (
     DRAWER_DAMPING,
     HANDLE_GRASP_LOCAL,
@@ -234,8 +235,6 @@ class FetchHomeEnv(DrawerQuantities, BaseEnv):
     def ee_rest_world_pos(self) -> torch.Tensor:
         """(B, 3) where the TCP would be at the rest keyframe with the base where it is now."""
         if not hasattr(self, "_ee_rest_local"):
-            from eve_gym.robots.fetch_kinematics import FetchKinematics, chain_qpos
-
             pos, _ = FetchKinematics().fk(chain_qpos(REST_QPOS.astype(np.float64)))
             self._ee_rest_local = torch.as_tensor(pos, dtype=torch.float32, device=self.device)
         base = self.base_pose

@@ -27,7 +27,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from eve_gym.batched import BatchedEnv
 from eve_gym.seeding import numpy_generator
+from eve_gym.tasks.shifts import ActionPerturbation
 
 __all__ = ["GYM_TASKS", "GymTask", "MassShift", "SuccessInfo", "get_gym_task", "is_gym_task", "make_gym_task_env",
            "parse_gym_shift"]
@@ -209,9 +211,6 @@ def make_gym_task_env(name: str, *, max_episode_steps: int | None = None, **_ign
         >>> obs.shape, bool(info["success"].shape == (1,)), task.horizon
         (torch.Size([1, 3]), True, 200)
     """
-    from eve_gym.batched import BatchedEnv
-    from eve_gym.tasks.shifts import ActionPerturbation
-
     task, shift = get_gym_task(name)
     env = gym.make(task.env_id, max_episode_steps=max_episode_steps or task.horizon, **task.env_kwargs)
     if "mass" in shift:

@@ -4,6 +4,8 @@ from __future__ import annotations
 import gymnasium as gym
 import torch
 
+from eve_gym.vector import row_seeds
+
 __all__ = ["as_bool", "find_wrapper", "per_row", "reset_index", "row_env", "row_generators", "row_info",
            "runs_whole_chunk", "sample_rows", "seed_rows", "set_timing"]
 
@@ -95,8 +97,6 @@ def row_generators(seed: int, num_envs: int, offset: int = 0) -> list[torch.Gene
 def seed_rows(generators: list[torch.Generator], seed, idx: torch.Tensor, fn=lambda s: s) -> None:
     """Re-seeds the generators of rows ``idx`` from their episodes' seeds (``fn(seed)`` each): ``seed``
     is one int per reset row, or one int for ``idx[0]`` with ``+1`` per next row (eve_gym.vector.row_seeds)."""
-    from eve_gym.vector import row_seeds
-
     for b, s in zip(idx.tolist(), row_seeds(seed, len(idx))):
         generators[b].manual_seed(int(fn(s)))
 

@@ -14,6 +14,7 @@ import torch
 from eve_gym.keys import CANDIDATES, STAC, VERIFIERS, claim
 from eve_gym.ops.aggregation import aggregate
 from eve_gym.seeding import Reseedable, reseed_all
+from eve_gym.vector import row_seeds
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain, aclose_clients
 from eve_gym.wrappers._util import find_wrapper, reset_index, row_env, row_info, set_timing
 from eve_gym.wrappers.stac_monitor import STACMonitor
@@ -123,8 +124,6 @@ class VerifierEnsemble(gym.Wrapper):
     def reset(self, *, seed=None, options=None):
         idx = reset_index(options, self.num_envs)
         if seed is not None:  # every verifier's random stream is a function of its row's episode seed
-            from eve_gym.vector import row_seeds
-
             for i, s in zip(idx.tolist(), row_seeds(seed, len(idx))):
                 reseed_all(self.row_verifiers[i], s)
         obs, info = self.env.reset(seed=seed, options=options)
