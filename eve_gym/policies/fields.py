@@ -95,7 +95,7 @@ class EnvFields:
 
     Attributes:
         obs_dim: D of the flat observation the stack keeps.
-        layout: a :class:`~eve_gym.policies.vision.PixelLayout` (a ``...Pixels-v1`` task), or None (state).
+        layout: a :class:`~eve_gym.pixels.PixelLayout` (a ``...Pixels-v1`` task), or None (state).
         instruction: the task's language instruction, or None.
     """
 
