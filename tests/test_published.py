@@ -2,7 +2,7 @@
 
 Chain: ``docs/results/<run>/episodes.jsonl`` (one record per episode) -> ``summary.json``
 (:func:`eve_gym.reporting.report.summarize`) -> the tables of README.md and docs/results.md
-(``scripts/tables.py``, ``scripts/results_doc.py``); ``eve_gym/checkpoints/*/card.json`` -> the card's
+(``eve-report tables``, ``eve-report results-doc``); ``eve_gym/checkpoints/*/card.json`` -> the card's
 README.md and the checkpoint table (``python -m eve_gym.policies.cards``). Each link is regenerated
 here and compared with what is committed. Layout (column widths) is compared with runs of spaces
 collapsed: a wider column is not a different number.
@@ -19,7 +19,6 @@ from pathlib import Path
 import pytest
 
 from eve_gym.cli.report import main as report_main
-from eve_gym.eval.metrics import wilson_interval
 from eve_gym.eval.records import RunDirectory
 from eve_gym.policies.cards import checkpoint_table
 from eve_gym.policies.factory import CHECKPOINT_DIR, available_checkpoints
@@ -27,6 +26,7 @@ from eve_gym.reporting import results_doc
 from eve_gym.reporting.headline import Records, load_spec, render_table
 from eve_gym.reporting.report import summarize
 from eve_gym.reporting.results_doc import table_command
+from eve_gym.stats import wilson_interval
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "docs" / "results"

@@ -30,6 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from eve_gym.pixels import PixelLayout
+from eve_gym.policies.configuration import load_config
+from eve_gym.policies.factory import CHECKPOINT_DIR, DEFAULTS
+
 __all__ = [
     "EnvFields",
     "InputSpec",
@@ -91,7 +95,7 @@ class EnvFields:
 
     Attributes:
         obs_dim: D of the flat observation the stack keeps.
-        layout: a :class:`~eve_gym.policies.vision.PixelLayout` (a ``...Pixels-v1`` task), or None (state).
+        layout: a :class:`~eve_gym.pixels.PixelLayout` (a ``...Pixels-v1`` task), or None (state).
         instruction: the task's language instruction, or None.
     """
 
@@ -168,7 +172,7 @@ def check_inputs(inputs: dict[str, InputSpec], env: EnvFields, n_obs_steps: int)
     """Raises ValueError, one line naming the key, for a declared field ``env`` cannot give.
 
     Example:
-        >>> from eve_gym.policies.vision import PixelLayout
+        >>> from eve_gym.pixels import PixelLayout
         >>> env = EnvFields(25 + 64 * 64 * 3, PixelLayout(25, (64, 64, 3)), "put the red cube on the plate")
         >>> check_inputs(parse_inputs({"observation/wrist_image": {"type": "image", "shape": [224, 224, 3]}}), env, 2)
         Traceback (most recent call last):
@@ -333,16 +337,13 @@ def task_fields(task_name: str) -> EnvFields:
     """The :class:`EnvFields` of a task (``--tasks`` name), read from its registration: no env is built."""
     from mani_skill.utils.registration import REGISTERED_ENVS
 
-    from eve_gym.policies.configuration import load_config
-    from eve_gym.policies.factory import CHECKPOINT_DIR, DEFAULTS
     from eve_gym.tasks.adapters import get_task
 
     task, _ = get_task(task_name)
     spec = REGISTERED_ENVS.get(task.env_id)
     cls = getattr(spec, "cls", None)
     if cls is not None and getattr(cls, "flat_pixels", False):
-        from eve_gym.policies.vision import PixelLayout
-        from eve_gym.tasks.simpler import POLICY_CAMERA, POLICY_IMAGE_SIZE
+        from eve_gym.tasks.simpler_scene import POLICY_CAMERA, POLICY_IMAGE_SIZE
 
         size = int((getattr(spec, "default_kwargs", None) or {}).get("policy_image_size", POLICY_IMAGE_SIZE))
         layout = PixelLayout(25, (size, size, 3), POLICY_CAMERA)

@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from eve_gym.eval.metrics import wilson_interval
+from eve_gym.stats import wilson_interval
 
 #: figure -> bin edges (the last bin is open); chosen before looking at the data, around the 20 px goal
 BINS = {"min_end_separation_px": (0, 20, 30, 45, 60), "min_visible": (0.0, 0.25, 0.5, 0.75, 1.0),
