@@ -14,6 +14,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from eve_gym.eval.pool import WorkersCannotStart
 from eve_gym.eval.worker import _init_worker, _job, close_runtimes, group_jobs
 from eve_gym.numerics import numerics_report
 
@@ -148,6 +149,8 @@ def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, e
                 record(episode_fn(job, emit=record) if episode_fn is _job else episode_fn(job))
     except (RunAborted, DiskFull) as e:
         aborted = e
+    except WorkersCannotStart as e:  # the pool's workers hang at start-up: the run stops in one line
+        aborted = RunAborted(str(e))
     finally:
         close_runtimes()
         bar.close()

@@ -6,7 +6,11 @@ first hanging on its result for ever and breaks the second whole (``BrokenProces
 every job in flight lost. :class:`EpisodePool` gives each worker a pipe of its own and watches
 its process: a worker that dies during a job, or runs one past ``timeout_s`` (then it is killed),
 turns that one job into ``on_lost(job, reason)`` (an error record for ``eve-eval``), a fresh
-worker takes its place, and the other jobs go on. Exceptions the job function raises in a worker
+worker takes its place, and the other jobs go on. A worker that hangs at start-up (its imports or
+its initializer block, so it never takes its first job) is killed after ``startup_timeout_s``
+(default ``timeout_s``) and replaced, its job given to the new worker (no episode is lost); after
+``max_startup_failures`` such workers in a row the pool raises :class:`WorkersCannotStart` (one
+line: ``eve-eval`` stops, exit 1, the records so far kept). Exceptions the job function raises in a worker
 are raised again in the caller (``eve-eval``'s full-disk stop), after every worker is stopped.
 
 Example:
@@ -28,7 +32,7 @@ from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.connection import wait
 from typing import Any
 
-__all__ = ["EpisodePool", "describe_exit", "episode_started"]
+__all__ = ["EpisodePool", "WorkersCannotStart", "describe_exit", "episode_started"]
 
 logger = logging.getLogger(__name__)
 
@@ -46,6 +50,10 @@ def describe_exit(exitcode: int | None) -> str:
         except ValueError:
             return f"killed by signal {-exitcode}"
     return f"exited with status {exitcode}"
+
+
+class WorkersCannotStart(RuntimeError):
+    """Worker processes kept hanging at start-up (before their first job) past the pool's limit."""
 
 
 _CONN = None  # in a worker process: its pipe to the pool
@@ -98,6 +106,8 @@ class _Worker:
         self.job: Any = None
         self.busy = False
         self.since: float | None = None  # when the worker reported taking its job
+        self.sent: float | None = None  # when its job was sent (the start-up clock until it takes it)
+        self.key: int | None = None  # the job's index in the run
 
     def stop(self, *, kill: bool = False, grace_s: float = 30.0) -> None:
         if kill:
@@ -125,9 +135,13 @@ class EpisodePool:
         finalizer: run in a worker when it is stopped cleanly (closing its envs).
         timeout_s: the most seconds a job may run, counted from when its worker takes it, and again from
             each :func:`episode_started` the job calls; None: no limit.
+        startup_timeout_s: the most seconds a worker may take to start (spawn, imports, ``initializer``)
+            and take the job it was sent; default ``timeout_s``.
+        max_startup_failures: workers in a row that do not start within ``startup_timeout_s`` before the pool
+            raises :class:`WorkersCannotStart`; each one's job goes to the next worker.
 
-    ``pids()`` lists the live workers' pids; ``stats`` counts ``started`` workers, ``lost`` jobs and
-    ``timeouts`` among them.
+    ``pids()`` lists the live workers' pids; ``stats`` counts ``started`` workers, ``lost`` jobs,
+    ``timeouts`` among them, and ``startup_timeouts`` (workers killed before they took a job).
     """
 
     def __init__(
@@ -140,17 +154,26 @@ class EpisodePool:
         initargs: tuple = (),
         finalizer: Callable | None = None,
         timeout_s: float | None = None,
+        startup_timeout_s: float | None = None,
+        max_startup_failures: int = 3,
         context: str = "spawn",
     ) -> None:
         if n < 1:
             raise ValueError(f"`n` must be >= 1, got {n}")
         if timeout_s is not None and not timeout_s > 0:
             raise ValueError(f"`timeout_s` must be > 0 or None, got {timeout_s}")
+        if startup_timeout_s is not None and not startup_timeout_s > 0:
+            raise ValueError(f"`startup_timeout_s` must be > 0 or None, got {startup_timeout_s}")
+        self.startup_timeout_s = startup_timeout_s if startup_timeout_s is not None else timeout_s
+        if max_startup_failures < 1:
+            raise ValueError(f"`max_startup_failures` must be >= 1, got {max_startup_failures}")
+        self.max_startup_failures = max_startup_failures
+        self._startup_streak = 0  # workers in a row killed at start-up
         self.n, self.on_lost, self.timeout_s = n, on_lost, timeout_s
         self._ctx = mp.get_context(context)
         self._args = (target, initializer, initargs, finalizer)
         self._workers: list[_Worker] = []
-        self.stats = {"started": 0, "lost": 0, "timeouts": 0}
+        self.stats = {"started": 0, "lost": 0, "timeouts": 0, "startup_timeouts": 0}
 
     def _spawn(self) -> _Worker:
         self.stats["started"] += 1
@@ -161,7 +184,7 @@ class EpisodePool:
 
     def run(self, jobs: Sequence) -> Iterator:
         """Yields one result per job (``target``'s, or ``on_lost``'s), in the order they finish."""
-        pending = list(reversed(jobs))
+        pending = list(reversed(list(enumerate(jobs))))  # (index, job); pop() from the end keeps the order
         while pending or any(w.busy for w in self._workers):
             while pending and (len(self._workers) < self.n or any(not w.busy for w in self._workers)):
                 w = next((w for w in self._workers if not w.busy), None)
@@ -169,7 +192,7 @@ class EpisodePool:
                     w = self._spawn()
                     self._workers.append(w)
                 try:
-                    w.conn.send(pending[-1])
+                    w.conn.send(pending[-1][1])
                 except OSError:  # it died while idle (killed between jobs): a new one takes the job
                     logger.warning(
                         "idle worker pid %d %s; starting a new worker", w.proc.pid, describe_exit(w.proc.exitcode)
@@ -177,20 +200,25 @@ class EpisodePool:
                     w.stop(kill=True)
                     self._workers.remove(w)
                     continue
-                w.job, w.busy, w.since = pending.pop(), True, None
+                (w.key, w.job), w.busy, w.since, w.sent = pending.pop(), True, None, time.monotonic()
             busy = [w for w in self._workers if w.busy]
             ready = set(wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=self._wait_s(busy)))
             for w in busy:
                 out = self._collect(w, ready)
                 if out is not None:
                     yield out[0]
+                elif self._startup_overdue(w):
+                    pending.append(self._restart(w))  # next in line, on a new worker
 
     def _wait_s(self, busy: list[_Worker]) -> float | None:
-        if self.timeout_s is None:
-            return None
         now = time.monotonic()
-        left = [self.timeout_s - (now - w.since) for w in busy if w.since is not None]
-        return max(0.0, min(left)) + 0.01 if left else 1.0  # a job not yet taken: look again soon
+        left = [self.timeout_s - (now - w.since) for w in busy if w.since is not None and self.timeout_s is not None]
+        left += [
+            self.startup_timeout_s - (now - w.sent)
+            for w in busy
+            if w.since is None and w.sent is not None and self.startup_timeout_s is not None
+        ]
+        return max(0.0, min(left)) + 0.01 if left else None
 
     def _collect(self, w: _Worker, ready: set) -> tuple[Any] | None:
         """The result of ``w``'s job as a 1-tuple when it is done (or lost), else None."""
@@ -202,6 +230,7 @@ class EpisodePool:
                 w.proc.join(10.0)
             if kind == "started":
                 w.since = time.monotonic()
+                self._startup_streak = 0
                 return None
             if kind == "ok":
                 w.busy, w.job = False, None
@@ -221,6 +250,43 @@ class EpisodePool:
                 ),
             )
         return None
+
+    def _startup_overdue(self, w: _Worker) -> bool:
+        """``w`` was sent a job more than ``startup_timeout_s`` ago and has not taken it: it hangs at start-up."""
+        return (
+            self.startup_timeout_s is not None
+            and w in self._workers
+            and w.busy
+            and w.since is None
+            and w.sent is not None
+            and time.monotonic() - w.sent > self.startup_timeout_s
+        )
+
+    def _restart(self, w: _Worker) -> tuple[int, Any]:
+        """Kills ``w`` (hung before its first job) and gives back its (index, job) for the next worker.
+
+        Raises:
+            WorkersCannotStart: ``max_startup_failures`` workers in a row hung at start-up.
+        """
+        self.stats["startup_timeouts"] += 1
+        self._startup_streak += 1
+        logger.warning(
+            "worker pid %d did not start within the %g s limit (--episode-timeout-s): its imports or "
+            "initializer hang; killed, its job %s goes to a new worker",
+            w.proc.pid,
+            self.startup_timeout_s,
+            w.job,
+        )
+        w.stop(kill=True)
+        self._workers.remove(w)
+        if self._startup_streak >= self.max_startup_failures:
+            raise WorkersCannotStart(
+                f"{self._startup_streak} worker processes in a row did not start within the "
+                f"{self.startup_timeout_s:g} s limit (--episode-timeout-s): their imports or initializer hang "
+                "(a stuck import, GPU or renderer driver?); the records so far are kept, rerun with --resume "
+                "once workers start"
+            )
+        return w.key, w.job
 
     def _replace(self, w: _Worker, reason: str, *, kill: bool = False) -> Any:
         job = w.job

@@ -7,6 +7,11 @@ the real job (``eve_gym.eval.worker._job``), except that on the episodes it name
 ``after_steps`` steps: the process dies in the middle of an episode, as with a PhysX crash, or
 hangs, as with a deadlocked renderer. No timing decides which episode fails.
 
+:class:`HangAtStartUp` wraps a job function so that a worker process (or Ray actor) blocks for
+ever while it starts: unpickling the job function is the child's first import of the worker's code,
+and there it hangs, as with an import or a driver that blocks (the first process only, claimed by
+an exclusive file create, or every one).
+
 :func:`toy_job` is the same for plain values (the pool's own tests): ``("segv", x)``,
 ``("kill", x)``, ``("hang", x)``, ``("raise", x)``, or ``("ok", x)`` which returns ``x``.
 
@@ -20,9 +25,10 @@ from __future__ import annotations
 import os
 import signal
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
-__all__ = ["FaultyEpisodes", "toy_job"]
+__all__ = ["FaultyEpisodes", "HangAtStartUp", "toy_job"]
 
 
 def _crash(kind: str) -> None:
@@ -84,3 +90,40 @@ class FaultyEpisodes:
             return worker._job(job)
         finally:
             cls.step = real
+
+
+@dataclass(frozen=True)
+class HangAtStartUp:
+    """A job function whose unpickling, in the process that starts to run it, blocks for ever.
+
+    A pool worker or Ray actor unpickles its job function as it starts (before its first job): the
+    first process to do so (it creates ``marker`` exclusively; the parent only pickles) hangs there,
+    the ones after it run ``job_fn`` (default ``eve_gym.eval.worker._job``). ``always``: every one hangs.
+
+    Attributes:
+        marker: a path that does not exist yet (the first unpickler creates it).
+        job_fn: the job function run by the processes that do not hang.
+        always: every process that unpickles it hangs.
+    """
+
+    marker: str
+    job_fn: Callable | None = None
+    always: bool = False
+
+    def __setstate__(self, state: dict) -> None:
+        for k, v in state.items():
+            object.__setattr__(self, k, v)
+        try:
+            os.close(os.open(self.marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            first = True
+        except FileExistsError:
+            first = False
+        if first or self.always:
+            _crash("hang")
+
+    def __call__(self, job):
+        if self.job_fn is not None:
+            return self.job_fn(job)
+        from eve_gym.eval import worker
+
+        return worker._job(job)

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import pytest
 
-from eve_gym.eval.pool import EpisodePool
-from eve_gym.testing.faults import toy_job
+from eve_gym.eval.pool import EpisodePool, WorkersCannotStart
+from eve_gym.testing.faults import HangAtStartUp, toy_job
+
+# a healthy worker's start-up (spawn, import eve_gym) takes seconds: the limits are there for the hangs only
+STARTUP_S = 120.0
 
 
 def _lost(job, reason):
@@ -15,7 +18,7 @@ def _lost(job, reason):
 def test_a_worker_that_dies_or_hangs_costs_its_job_and_is_replaced():
     jobs = [("ok", 0), ("segv", 1), ("ok", 2), ("kill", 3), ("ok", 4), ("hang", 5), ("ok", 6), ("ok", 7)]
     # the limit only ends the hang (which never ends by construction); the other jobs take milliseconds
-    with EpisodePool(2, target=toy_job, on_lost=_lost, timeout_s=10.0) as pool:
+    with EpisodePool(2, target=toy_job, on_lost=_lost, timeout_s=10.0, startup_timeout_s=STARTUP_S) as pool:
         out = list(pool.run(jobs))
         stats = dict(pool.stats)
     assert sorted(r for r in out if not isinstance(r, tuple)) == [0, 2, 4, 6, 7]  # every other job ran
@@ -29,6 +32,31 @@ def test_a_worker_that_dies_or_hangs_costs_its_job_and_is_replaced():
     assert stats["started"] >= 2 + 2
 
 
+@pytest.mark.slow
+def test_a_worker_that_hangs_at_start_up_is_replaced_and_the_run_goes_on(tmp_path):
+    # the first worker hangs for ever while it unpickles its job function (its first import of the worker
+    # code): it is killed at the limit and a new worker takes its job and the others
+    target = HangAtStartUp(str(tmp_path / "hung"), job_fn=toy_job)
+    jobs = [("ok", i) for i in range(4)]
+    with EpisodePool(1, target=target, on_lost=_lost, timeout_s=60.0) as pool:
+        out = list(pool.run(jobs))
+        stats = dict(pool.stats)
+    assert out == [0, 1, 2, 3]  # no job lost, none twice, in order
+    assert stats == {"started": 2, "lost": 0, "timeouts": 0, "startup_timeouts": 1}
+
+
+def test_workers_that_never_start_stop_the_run_in_one_line(tmp_path):
+    # every worker hangs at start-up: no healthy process needs to start in time, so the limit can be short
+    target = HangAtStartUp(str(tmp_path / "hung"), job_fn=toy_job, always=True)
+    pool = EpisodePool(2, target=target, on_lost=_lost, timeout_s=2.0, max_startup_failures=3)
+    with pool, pytest.raises(WorkersCannotStart) as exc:
+        list(pool.run([("ok", i) for i in range(4)]))
+    msg = str(exc.value)
+    assert "\n" not in msg and msg.startswith("3 worker processes in a row did not start within the 2 s limit")
+    assert "--episode-timeout-s" in msg and "--resume" in msg
+    assert pool.stats["startup_timeouts"] == 3 and pool.stats["lost"] == 0 and pool.pids() == []
+
+
 def test_an_exception_of_the_job_function_is_raised_in_the_caller():
     with EpisodePool(1, target=toy_job, on_lost=_lost) as pool, pytest.raises(RuntimeError, match="raised on 'x'"):
         list(pool.run([("ok", 1), ("raise", "x"), ("ok", 2)]))
@@ -40,3 +68,7 @@ def test_bad_arguments_are_refused():
         EpisodePool(0, target=toy_job, on_lost=_lost)
     with pytest.raises(ValueError, match="`timeout_s` must be > 0"):
         EpisodePool(1, target=toy_job, on_lost=_lost, timeout_s=0)
+    with pytest.raises(ValueError, match="`startup_timeout_s` must be > 0"):
+        EpisodePool(1, target=toy_job, on_lost=_lost, startup_timeout_s=-1)
+    with pytest.raises(ValueError, match="`max_startup_failures` must be >= 1"):
+        EpisodePool(1, target=toy_job, on_lost=_lost, max_startup_failures=0)
