@@ -2,7 +2,9 @@
 a policy is steered at), and the table of shipped checkpoints.
 
 A card (``card.json``, written by ``eve-train``) records ``weights_sha256``: ``{file name: hex digest}``
-of the weights it describes. :func:`eve_gym.policies.factory.load_policy` calls :func:`verify_weights`,
+of the weights it describes (an SB3 agent, saved without a card, records it in its ``config.json``,
+which holds its algorithm, spaces and training: :func:`card_path`).
+:func:`eve_gym.policies.factory.load_policy` calls :func:`verify_weights`,
 which refuses a checkpoint whose weights changed after its card was written (one line naming the
 file), unless ``accept_modified=True`` (``eve-eval --accept-modified-weights``, for local experiments;
 logged). A card without the field (written before it existed) loads with a logged warning; a folder
@@ -21,8 +23,8 @@ from pathlib import Path
 from eve_gym.policies.configuration import DEFAULT_GUIDANCE_SCALE, GUIDANCE_SCALE_BY_FAMILY
 from eve_gym.policies.factory import CHECKPOINT_DIR, available_checkpoints
 
-__all__ = ["WEIGHT_FILES", "checkpoint_table", "guidance_scale_of", "record_weights_sha256", "verify_weights",
-           "weights_sha256"]
+__all__ = ["WEIGHT_FILES", "card_path", "checkpoint_table", "guidance_scale_of", "record_weights_sha256",
+           "verify_weights", "weights_sha256"]
 
 logger = logging.getLogger(__name__)
 
@@ -49,8 +51,29 @@ def weights_sha256(folder: str | Path) -> dict[str, str]:
     return out
 
 
+def card_path(folder: str | Path) -> Path | None:
+    """The file that records ``folder``'s ``weights_sha256``: its ``card.json``, or, for an SB3 agent saved
+    without one (``eve_gym.policies.sb3``), its ``config.json``; None for a folder with neither.
+
+    Example:
+        >>> card_path(CHECKPOINT_DIR / "Pendulum-v1-sac").name, card_path(CHECKPOINT_DIR / "PickCube-v1-flow").name
+        ('config.json', 'card.json')
+    """
+    folder = Path(folder)
+    if (folder / "card.json").is_file():
+        return folder / "card.json"
+    config = folder / "config.json"
+    if config.is_file():
+        try:
+            if json.loads(config.read_text()).get("type") == "sb3":
+                return config
+        except (ValueError, AttributeError):
+            return None
+    return None
+
+
 def verify_weights(folder: str | Path, *, accept_modified: bool = False) -> None:
-    """Checks the weights in ``folder`` against the ``weights_sha256`` of its ``card.json``.
+    """Checks the weights in ``folder`` against the ``weights_sha256`` of its card (:func:`card_path`).
 
     Raises:
         eve_gym.policies.modeling.CheckpointError: a digest differs (one line naming the file), unless
@@ -59,22 +82,22 @@ def verify_weights(folder: str | Path, *, accept_modified: bool = False) -> None
     from eve_gym.policies.modeling import CheckpointError
 
     folder = Path(folder)
-    card_path = folder / "card.json"
-    if not card_path.is_file():
+    card = card_path(folder)
+    if card is None:
         return
     try:
-        want = json.loads(card_path.read_text()).get("weights_sha256")
+        want = json.loads(card.read_text()).get("weights_sha256")
     except (ValueError, AttributeError) as e:
-        raise CheckpointError(f"{card_path} does not parse: {e}") from None
+        raise CheckpointError(f"{card} does not parse: {e}") from None
     if want is None:
         logger.warning("%s records no weights_sha256 (an older card): the weights are not verified; add it with "
-                       "`python -m eve_gym.policies.cards --sha256 %s`", card_path, folder)
+                       "`python -m eve_gym.policies.cards --sha256 %s`", card, folder)
         return
     got = weights_sha256(folder)
     for name, digest in sorted(dict(want).items()):
         if got.get(name) == digest:
             continue
-        msg = (f"{folder / name} does not match its card.json: SHA-256 {got.get(name, 'missing')[:16]}..., the card "
+        msg = (f"{folder / name} does not match its {card.name}: SHA-256 {got.get(name, 'missing')[:16]}..., the card "
                f"records {str(digest)[:16]}... (the weights changed after the card was written); restore them, or "
                "pass --accept-modified-weights (load_policy(..., accept_modified_weights=True)) for a local experiment")
         if not accept_modified:
@@ -83,11 +106,15 @@ def verify_weights(folder: str | Path, *, accept_modified: bool = False) -> None
 
 
 def record_weights_sha256(folder: str | Path) -> dict[str, str]:
-    """Writes the digests of ``folder``'s weights into its ``card.json`` (kept as ``json.dumps(indent=2)``)."""
-    card_path = Path(folder) / "card.json"
-    card = json.loads(card_path.read_text())
+    """Writes the digests of ``folder``'s weights into its card (:func:`card_path`; ``json.dumps(indent=2)``,
+    its final newline kept)."""
+    path = card_path(folder)
+    if path is None:
+        raise FileNotFoundError(f"{folder} has no card.json (nor an SB3 config.json) to record weights_sha256 in")
+    text = path.read_text()
+    card = json.loads(text)
     card["weights_sha256"] = weights_sha256(folder)
-    card_path.write_text(json.dumps(card, indent=2))
+    path.write_text(json.dumps(card, indent=2) + ("\n" if text.endswith("\n") else ""))
     return card["weights_sha256"]
 
 

@@ -254,6 +254,7 @@ def save_sb3_checkpoint(model: BaseAlgorithm, folder, *, env_id: str, extra: dic
 
     Never pickles: SB3's own ``model.save`` writes a zip of pickles, which this project does not ship.
     Only the policy is saved (no replay buffer, no optimiser state): enough to act, not to resume training.
+    ``config.json`` records the weights' SHA-256 (``weights_sha256``), which loading verifies.
     """
     import json
     from pathlib import Path
@@ -268,9 +269,11 @@ def save_sb3_checkpoint(model: BaseAlgorithm, folder, *, env_id: str, extra: dic
     state = {k: v.detach().cpu().contiguous() for k, v in model.policy.state_dict().items()}
     save_file(state, str(out / "model.safetensors"))
     kwargs = {k: v for k, v in model.policy_kwargs.items() if k in ("net_arch", "log_std_init", "n_critics")}
+    from eve_gym.policies.cards import weights_sha256
+
     cfg = {"type": "sb3", "algorithm": algo, "env_id": env_id, "policy_kwargs": kwargs,
            "observation_space": _box_json(model.observation_space), "action_space": _box_json(model.action_space),
-           **(extra or {})}
+           **(extra or {}), "weights_sha256": weights_sha256(out)}  # checked by load_policy (policies.cards)
     (out / "config.json").write_text(json.dumps(cfg, indent=2) + "\n")
 
 

@@ -8,24 +8,49 @@ import shutil
 
 import pytest
 
-from eve_gym.policies.cards import verify_weights, weights_sha256
+from eve_gym.policies.cards import card_path, verify_weights, weights_sha256
 from eve_gym.policies.factory import CHECKPOINT_DIR, available_checkpoints, load_policy
 from eve_gym.policies.modeling import CheckpointError
 
-CARDS = [n for n in available_checkpoints() if (CHECKPOINT_DIR / n / "card.json").is_file()]
+SHIPPED = available_checkpoints()  # every shipped folder, the SB3 agent (no card.json, its config.json) too
 NAME = "PickCube-v1-diffusion"
 
 
-@pytest.mark.parametrize("name", CARDS)
+def test_every_shipped_checkpoint_has_a_card():
+    assert len(SHIPPED) >= 10 and "Pendulum-v1-sac" in SHIPPED
+    assert {n: card_path(CHECKPOINT_DIR / n) is not None for n in SHIPPED} == dict.fromkeys(SHIPPED, True)
+    assert card_path(CHECKPOINT_DIR / "Pendulum-v1-sac").name == "config.json"
+
+
+@pytest.mark.parametrize("name", SHIPPED)
 def test_every_shipped_card_records_the_sha256_of_its_weights(name):
-    card = json.loads((CHECKPOINT_DIR / name / "card.json").read_text())
+    card = json.loads(card_path(CHECKPOINT_DIR / name).read_text())
     assert card.get("weights_sha256") == weights_sha256(CHECKPOINT_DIR / name) != {}
     verify_weights(CHECKPOINT_DIR / name)
 
 
-def _tampered(tmp_path):
-    ck = tmp_path / "ck"
-    shutil.copytree(CHECKPOINT_DIR / NAME, ck)
+@pytest.mark.parametrize("name", SHIPPED)
+def test_every_shipped_checkpoint_with_changed_weights_is_refused_by_load_policy(name, tmp_path):
+    ck = _tampered(tmp_path, name)
+    with pytest.raises(CheckpointError, match="does not match its (card|config).json") as exc:
+        load_policy(str(ck))
+    assert str(ck / "model.safetensors") in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_a_saved_sb3_agent_records_the_sha256_of_its_weights(tmp_path):
+    from eve_gym.policies.sb3 import load_sb3_checkpoint, save_sb3_checkpoint
+
+    save_sb3_checkpoint(load_sb3_checkpoint(CHECKPOINT_DIR / "Pendulum-v1-sac"), tmp_path / "sb3", env_id="Pendulum-v1")
+    config = json.loads((tmp_path / "sb3" / "config.json").read_text())
+    assert config["weights_sha256"] == weights_sha256(tmp_path / "sb3") != {}
+    load_policy(str(tmp_path / "sb3"))
+    with pytest.raises(CheckpointError, match="model.safetensors does not match its config.json"):
+        load_policy(str(_tampered(tmp_path, str(tmp_path / "sb3"), "changed")))
+
+
+def _tampered(tmp_path, name=NAME, dest="ck"):
+    ck = tmp_path / dest
+    shutil.copytree(CHECKPOINT_DIR / name, ck)
     data = bytearray((ck / "model.safetensors").read_bytes())
     data[-1] ^= 0x01  # one bit of the last weight: the file still loads, its values changed
     (ck / "model.safetensors").write_bytes(bytes(data))
