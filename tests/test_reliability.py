@@ -426,3 +426,39 @@ def test_a_damaged_checkpoint_is_a_clear_error_naming_the_file(tmp_path, damage,
     line = _fails(["--tasks", "PickCube-v1", "--arms", "base", "--policy", str(ck), "--out", str(tmp_path / "o")],
                   capsys, monkeypatch)
     assert "--policy" in line and str(ck) in line
+
+
+def _reliability_test_refs() -> list[tuple[str, str | None]]:
+    """(test file, test name or None) for every test the README's reliability table names."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = readme.split("\n## Reliability\n", 1)[1].split("\n## ", 1)[0]
+    refs = []
+    for row in (line for line in section.splitlines() if line.startswith("| ") and "`" in line):
+        current = None
+        for token in re.findall(r"`([^`]+)`", row.rsplit(" | ", 1)[-1]):
+            if token.startswith("tests/"):
+                current, _, name = token.partition("::")
+                refs.append((current, name or None))
+            elif token.startswith("::") and current is not None:
+                refs.append((current, token[2:]))
+    return refs
+
+
+def test_every_test_the_reliability_table_names_exists():
+    refs = _reliability_test_refs()
+    assert len(refs) >= 25, refs
+    missing = [f"{f}::{n}" if n else f for f, n in refs
+               if not (ROOT / f).is_file() or (n and f"def {n}(" not in (ROOT / f).read_text(encoding="utf-8"))]
+    assert not missing, f"the README's reliability table names tests that do not exist: {missing}"
+
+
+def test_every_protection_check_edits_the_source_it_names_and_runs_real_tests():
+    """scripts/check_protections.py removes each protection by an exact edit: it must not go stale."""
+    mod = runpy.run_path(str(ROOT / "scripts" / "check_protections.py"))
+    mutations = mod["MUTATIONS"]
+    assert len({m.id for m in mutations}) == len(mutations) >= 25
+    for m in mutations:
+        assert (ROOT / m.file).read_text(encoding="utf-8").count(m.old) == 1, (m.id, m.file)
+        for t in m.tests:
+            path, _, name = t.partition("::")
+            assert (ROOT / path).is_file() and (not name or f"def {name}(" in (ROOT / path).read_text()), (m.id, t)
