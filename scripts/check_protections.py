@@ -181,7 +181,7 @@ MUTATIONS: tuple[Mutation, ...] = (
         "            ready, _ = ray.wait(refs, num_returns=len(refs), timeout=startup_s)\n",
         "            ready, _ = ray.wait(refs, num_returns=len(refs))\n",
         (
-            "tests/eval/test_worker_death.py::test_ray_an_actor_that_hangs_at_start_up_is_replaced_and_actors_that_never_start_stop_the_run",
+            "tests/eval/test_worker_death.py::test_ray_actors_that_hang_at_start_up_are_replaced_then_stop_the_run_in_one_line",
         ),
         cheap=False,
         timeout_s=600,

@@ -15,7 +15,7 @@ import pytest
 from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.presets import ARMS
 from eve_gym.eval.records import RunDirectory
-from eve_gym.testing.faults import FaultyEpisodes
+from eve_gym.testing.faults import FaultyEpisodes, HangAtStartUp
 
 pytestmark = [pytest.mark.sim, pytest.mark.slow, pytest.mark.timeout(1800)]
 
@@ -73,6 +73,34 @@ def test_ray_a_dead_or_hung_actor_is_an_error_record_and_the_run_goes_on(tmp_pat
     _check(out, RAY_LIMIT_S)
     recs = {r["episode_id"]: r for r in RunDirectory(out).read_records()}
     assert "Ray actor lost 3 times" in recs[1]["error"] and "Ray actor lost 3 times" in recs[2]["error"]
+
+
+def test_ray_actors_that_hang_at_start_up_are_replaced_then_stop_the_run_in_one_line(tmp_path):
+    ray = pytest.importorskip("ray")
+    from eve_gym.eval.evaluate import RunAborted, run_eval
+
+    # every actor hangs while it unpickles its job function: no healthy actor must start in time, so the limit
+    # can be short; each is killed and another started, until three in a row stop the run; nothing recorded
+    never = HangAtStartUp(str(tmp_path / "never"), always=True)
+    cfg = dataclasses.replace(CFG, out=str(tmp_path / "run"), episodes=3, episode_timeout_s=5.0)
+    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=128 * 1024**2, log_to_driver=False)
+    try:
+        with pytest.raises(RunAborted, match=r"^4 Ray actors in a row did not start within the 5 s limit") as exc:
+            run_eval(cfg, argv=["test"], progress=False, executor="ray", episode_fn=never)
+    finally:
+        ray.shutdown()
+    assert "\n" not in str(exc.value) and "--resume" in str(exc.value)
+    assert RunDirectory(tmp_path / "run").read_records() == []
+
+
+def test_workers_2_workers_that_never_start_stop_the_run_in_one_line(tmp_path, capsys):
+    from eve_gym.eval.evaluate import RunAborted, run_eval
+
+    never = HangAtStartUp(str(tmp_path / "never"), always=True)
+    cfg = dataclasses.replace(CFG, out=str(tmp_path / "run"), episodes=3, episode_timeout_s=5.0)
+    with pytest.raises(RunAborted, match=r"^3 worker processes in a row did not start within the 5 s limit") as e:
+        run_eval(cfg, argv=["test"], progress=False, episode_fn=never)
+    assert "\n" not in str(e.value) and RunDirectory(tmp_path / "run").read_records() == []
 
 
 def test_episode_timeout_flag_is_checked(tmp_path):
