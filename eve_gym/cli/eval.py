@@ -92,7 +92,9 @@ class EvalArgs:
     """Episode horizon in env steps (default: the task's own, ``TaskAdapter.horizon``)."""
     episode_timeout_s: float | None = None
     """Wall-clock limit of one episode in seconds: a worker still in it is killed and replaced, and the episode
-    is recorded as an error (episodes then run in worker processes, even with --workers 1). Default: none."""
+    is recorded as an error (episodes then run in worker processes, even with --workers 1). A worker's start-up
+    (imports, initializer) gets the same limit: one that hangs there is replaced and its episode run by the
+    next; three in a row stop the run. Default: none."""
     accept_modified_weights: bool = False
     """Load a checkpoint whose weights do not match the SHA-256 in its card.json (local experiments only)."""
     num_envs: int | None = None
