@@ -184,7 +184,7 @@ MUTATIONS: tuple[Mutation, ...] = (
             "tests/eval/test_worker_death.py::test_ray_actors_that_hang_at_start_up_are_replaced_then_stop_the_run_in_one_line",
         ),
         cheap=False,
-        timeout_s=600,
+        timeout_s=300,
     ),
     Mutation(
         "hostile_undecodable_unwrapped",
