@@ -91,7 +91,8 @@ def actor_count(*, workers: int, cluster_cpus: float, jobs: int) -> int:
 def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None], *,
                address: str | None = None, max_retries: int = 2,
                on_submit: Callable[[Any, Job, int], None] | None = None,
-               job_fn: Callable[[Job], dict[str, Any]] | None = None) -> dict[str, int]:
+               job_fn: Callable[[Job], dict[str, Any]] | None = None,
+               max_startup_failures: int = 3) -> dict[str, int]:
     """Runs ``jobs`` on Ray actors and calls ``record(rec)`` in this process for each finished episode.
 
     Args:
@@ -104,24 +105,34 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
         on_submit: called as ``on_submit(actor, job, attempt)`` after each submission (tests use
             it to kill an actor mid-episode).
         job_fn: the actors' job function (default ``eve_gym.eval.worker._job``; tests inject faults).
+        max_startup_failures: actors in a row that do not start within ``cfg.episode_timeout_s`` (their
+            imports or ``_init_worker`` hang; each is killed and replaced) before the run stops.
 
     An episode still running ``cfg.episode_timeout_s`` seconds after its submission to a live actor (set) is
-    recorded as an error, not retried (a hang is no lost node), and its actor is killed and replaced.
+    recorded as an error, not retried (a hang is no lost node), and its actor is killed and replaced. An
+    actor that is not up within the same limit (it hangs at start-up) is killed and replaced.
+
+    Raises:
+        WorkersCannotStart: ``max_startup_failures`` actors in a row hung at start-up.
 
     Returns:
         Counts: ``episodes`` recorded, ``retries`` made, ``lost`` (episodes recorded as errors
-        because their actors kept dying), ``timeouts`` (episodes past the limit), ``actors`` started.
+        because their actors kept dying), ``timeouts`` (episodes past the limit), ``actors`` started,
+        ``startup_timeouts`` (actors killed before they were up).
     """
     if max_retries < 0:
         raise ValueError(f"`max_retries` must be >= 0, got {max_retries}")
+    if max_startup_failures < 1:
+        raise ValueError(f"`max_startup_failures` must be >= 1, got {max_startup_failures}")
     try:
         import ray
         from ray.exceptions import RayActorError, RayTaskError
     except ImportError:
         raise SystemExit("eve-eval: --executor ray needs Ray: pip install 'eve_gym[ray]'") from None
+    from eve_gym.eval.pool import WorkersCannotStart
     from eve_gym.eval.records import make_record
 
-    stats = {"episodes": 0, "retries": 0, "lost": 0, "timeouts": 0, "actors": 0}
+    stats = {"episodes": 0, "retries": 0, "lost": 0, "timeouts": 0, "actors": 0, "startup_timeouts": 0}
     limit = getattr(cfg, "episode_timeout_s", None)
     if not jobs:
         return stats
@@ -136,15 +147,42 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
     n = actor_count(workers=cfg.workers, cluster_cpus=ray.cluster_resources().get("CPU", 1), jobs=len(jobs))
     logger.info("running %d episodes on %d Ray actors", len(jobs), n)
 
+    startup_s = limit  # an actor's start (imports, _init_worker) gets the episode's limit too
+    startup_streak = [0]  # actors in a row that did not start within it
+
     def new_actors(k: int) -> list:
         """``k`` new actors, once they are up (their imports and ``_init_worker`` done), so that an
-        episode's clock (``cfg.episode_timeout_s``) starts with the episode, not with the process."""
-        stats["actors"] += k
-        actors = [remote.remote(cfg, cfg.torch_threads, job_fn) for _ in range(k)]
-        try:
-            ray.get([a.pid.remote() for a in actors])
-        except RayActorError:  # one died at start: its first job will say so (and be retried)
-            pass
+        episode's clock (``cfg.episode_timeout_s``) starts with the episode, not with the process.
+
+        An actor not up within the limit hangs at start-up: it is killed and another started in its place;
+        after ``max_startup_failures`` such actors in a row the run stops (:class:`WorkersCannotStart`)."""
+        actors: list = []
+        while len(actors) < k:
+            fresh = [remote.remote(cfg, cfg.torch_threads, job_fn) for _ in range(k - len(actors))]
+            stats["actors"] += len(fresh)
+            refs = [a.pid.remote() for a in fresh]
+            ready, _ = ray.wait(refs, num_returns=len(refs), timeout=startup_s)
+            for actor, ref in zip(fresh, refs):
+                if ref in ready or startup_s is None:
+                    try:
+                        ray.get(ref)
+                    except RayActorError:  # it died at start: its first job will say so (and be retried)
+                        pass
+                    actors.append(actor)
+                    startup_streak[0] = 0
+                    continue
+                stats["startup_timeouts"] += 1
+                startup_streak[0] += 1
+                logger.warning("a Ray actor did not start within the %g s limit (--episode-timeout-s): its imports "
+                               "or initializer hang; killed, starting another", startup_s)
+                ray.kill(actor, no_restart=True)
+            if startup_streak[0] >= max_startup_failures:
+                for actor in actors:
+                    ray.kill(actor, no_restart=True)
+                raise WorkersCannotStart(
+                    f"{startup_streak[0]} Ray actors in a row did not start within the {startup_s:g} s limit "
+                    "(--episode-timeout-s): their imports or initializer hang; the records so far are kept, rerun "
+                    "with --resume once actors start")
         return actors
 
     def new_actor():
@@ -154,7 +192,7 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
     attempts: dict[Job, int] = {}
     running: dict[Any, tuple[Any, Job]] = {}  # object ref -> (actor, job)
     since: dict[Any, float] = {}  # object ref -> time.monotonic() at submission
-    idle = new_actors(n)
+    idle: list = []
 
     preparing: dict[Any, Any] = {}  # prepare() ref -> the run() ref it precedes on the same actor
 
@@ -187,6 +225,7 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
                                  "was killed")
 
     try:
+        idle.extend(new_actors(n))
         while pending or running:
             while pending and idle:
                 submit(idle.pop(), pending.pop())
