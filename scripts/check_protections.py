@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -341,17 +342,26 @@ def run(m: Mutation, scratch: Path, python: str) -> tuple[str, float]:
     env = {**os.environ, "PYTHONPATH": str(scratch)}
     cmd = [python, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", f"--timeout={m.timeout_s}", *m.tests]
     t0 = time.monotonic()
+    # a module's own timeout mark wins over --timeout: the whole run is bounded too (collection included), and
+    # stopped with its workers (its own process group)
+    proc = subprocess.Popen(
+        cmd, cwd=scratch, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
     try:
-        proc = subprocess.run(cmd, cwd=scratch, env=env, capture_output=True, text=True)
+        stdout, stderr = proc.communicate(timeout=m.timeout_s + 600)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        return f"fails (hangs: no result after {m.timeout_s + 600} s, stopped)", time.monotonic() - t0
     finally:
         target.write_text(original)
     wall = time.monotonic() - t0
-    tail = [line for line in proc.stdout.strip().splitlines() if line.strip()][-1:] or [""]
+    tail = [line for line in stdout.strip().splitlines() if line.strip()][-1:] or [""]
     if proc.returncode == 0:
         return f"NOT CAUGHT: tests pass without the protection ({tail[0]})", wall
     if proc.returncode in (4, 5):  # usage error / no tests collected: not a verdict
         return f"TEST NOT RUN (pytest exit {proc.returncode}: {tail[0]})", wall
-    why = "timeout" if "Timeout" in proc.stdout or "Timeout" in proc.stderr else "failed"
+    why = "timeout" if "Timeout" in stdout or "Timeout" in stderr else "failed"
     return f"fails ({why}: {tail[0]})", wall
 
 
