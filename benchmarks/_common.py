@@ -159,34 +159,32 @@ class LimitedVLMServer:
 def build_stack(*, verifiers: str = "ensemble", base_urls: list[str] | None = None, num_candidates: int = 40,
                 policy=None, task_name: str = "PickCube-v1", max_concurrency: int = 8, seed: int = 0,
                 sensor_size: int = 256):
-    """The steered stack of ``eve-eval`` (verify at every replan) on a real env, or the monitored base
-    arm (``verifiers="none"``); ``verifiers`` is "ensemble", "pivot", "primitive" or "none".
+    """The steered stack of ``eve-eval`` (verify at every replan: the ``always`` arm, with the VLM backend on
+    ``base_urls``) on a real env, built by :func:`eve_gym.build.build`, or the monitored base arm
+    (``verifiers="none"``); ``verifiers`` is "ensemble", "pivot", "primitive" or "none".
 
     Returns ``(env, policy, task)``.
     """
-    from eve_gym.policies.factory import default_checkpoint, load_policy
-    from eve_gym.stack import make_steered
-    from eve_gym.tasks.adapters import get_task, make_task_env
-    from eve_gym.verifiers.client import VLMClient
-    from eve_gym.verifiers.pivot import PivotVerifier
-    from eve_gym.verifiers.primitive import PrimitiveVerifier
+    import dataclasses
 
-    task, _ = get_task(task_name)
-    policy = policy or load_policy(default_checkpoint(task.env_id))
-    task, env = make_task_env(task_name, policy.metadata.control_mode, sensor_size=sensor_size)
+    from eve_gym.build import build_arm, configure
+    from eve_gym.eval.config import VerifierBackendConfig
+    from eve_gym.eval.presets import ARMS
+
     kinds = {"ensemble": ("pivot", "primitive"), "pivot": ("pivot",), "primitive": ("primitive",),
              "none": ()}[verifiers]
-    vs = []
-    for kind in kinds:
-        client = VLMClient(list(base_urls or []), "bench", timeout_s=120, max_concurrency=max_concurrency,
-                           image_size=448)
-        vs.append(PivotVerifier(client, num_paths=5, camera=task.camera, seed=seed) if kind == "pivot"
-                  else PrimitiveVerifier(client, camera=task.camera, seed=seed))
-    weights = {v.name: w for v, w in zip(vs, (0.3, 0.7) if len(vs) == 2 else (1.0,))}
-    env = make_steered(env, policy, verifiers=vs, task=task, num_candidates=num_candidates, threshold=0.0,
-                       mode="per_step", triggers=("always",), weights=weights, incorporation="guided",
-                       guidance_scale=2.0, guidance_steps=6, seed=seed)
-    return env, policy, task
+    weights = dict(zip(kinds, (0.3, 0.7) if len(kinds) == 2 else (1.0,)))
+    arm = dataclasses.replace(ARMS["always"], name=f"bench_{verifiers}", verifiers=kinds,
+                              **({"weights": weights} if weights else {}))
+    backend = VerifierBackendConfig(backend="vlm", **({"vlm_base_url": tuple(base_urls)} if base_urls else {}),
+                                    vlm_model="bench", vlm_timeout_s=120, vlm_max_concurrency=max_concurrency,
+                                    image_size=448, sensor_size=sensor_size)
+    # NOTE: configure + build_arm, not build: build's preflight would ask the server's /models, one more answer
+    # in the throughput windows
+    arm, cfg = configure(task_name, arm, None, backend, num_candidates=num_candidates, seed=seed, stac_threshold=0.0,
+                         guidance_scale=2.0, guidance_steps=6)
+    built = build_arm(task_name, arm, cfg, policy=policy)
+    return built.env, built.policy, built.task
 
 
 def _serve(n: int, latency_s: float, concurrency: int, urls, stop) -> None:

@@ -11,10 +11,13 @@ _pin_cpu_numerics()
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__", "make_steered", "nominal_chunk", "make_env", "load_policy"]
+__all__ = ["__version__", "make", "make_steered", "nominal_chunk", "make_env", "load_policy"]
 
 
 def __getattr__(name: str):
+    if name == "make":  # the steered env eve-eval runs for a task and an arm (eve_gym/build.py)
+        from eve_gym.build import make
+        return make
     if name == "make_steered":
         from eve_gym.stack import make_steered
         return make_steered

@@ -80,19 +80,13 @@ class AgreementProbe:
     VLMClient -> HTTP) and, on the same input, an oracle of the same kind; records both choices
     and abstains (so the run stays the oracle arm)."""
 
-    def __init__(self, kind: str, base_url: str, task, seed: int) -> None:
-        from eve_gym.testing.pixel_server import MODEL
-        from eve_gym.verifiers.client import VLMClient
-        from eve_gym.verifiers.oracle import OracleVerifier
-        from eve_gym.verifiers.pivot import PivotVerifier
-        from eve_gym.verifiers.primitive import PrimitiveVerifier
+    def __init__(self, kind: str, task, seed: int) -> None:
+        from eve_gym.verifiers.factory import make_verifier
 
         self.kind, self.name, self.uses_candidates = kind, f"pixel-{kind}", kind == "pivot"
-        client = VLMClient([base_url], MODEL, timeout_s=120.0)
-        self.client = client
-        self.inner = (PivotVerifier(client, camera=task.camera, seed=seed) if kind == "pivot"
-                      else PrimitiveVerifier(client, camera=task.camera, seed=seed))
-        self.oracle = OracleVerifier(kind, target_fn=task.oracle, camera=task.camera, seed=seed)
+        self.inner = make_verifier("pixel", kind, task=task, seed=seed, timeout_s=120.0)
+        self.client = self.inner.client
+        self.oracle = make_verifier("oracle", kind, task=task, seed=seed)
 
     async def averify(self, inp: VerifierInput) -> VerifierOutput:
         px = await self.inner.averify(inp)
@@ -139,29 +133,21 @@ def main(argv: list[str] | None = None) -> None:
     a = p.parse_args(argv)
     torch.set_num_threads(1)
 
-    from eve_gym.policies.factory import default_checkpoint, load_policy
-    from eve_gym.stack import make_steered
-    from eve_gym.tasks.adapters import get_task, make_task_env
-    from eve_gym.verifiers.audit import AuditLog
+    from eve_gym.build import build
+    from eve_gym.tasks.adapters import get_task
     from eve_gym.verifiers.legibility import legibility_by_arm
-    from eve_gym.verifiers.oracle import OracleVerifier
     from eve_gym.wrappers import nominal_chunk
 
-    task, _ = get_task(a.task)
-    policy = load_policy(default_checkpoint(task.env_id))
-    task, env = make_task_env(a.task, policy.metadata.control_mode, sensor_size=a.sensor_size)
-    verifiers = [OracleVerifier("pivot", target_fn=task.oracle, camera=task.camera, seed=a.seed),
-                 OracleVerifier("primitive", target_fn=task.oracle, camera=task.camera, seed=a.seed),
-                 *(LegibilityProbe(k, v) for v in ("framed", "sensor") for k in ("pivot", "primitive"))]
+    task, _ = get_task(a.task)  # the adapter the builder steers with (make_task_env returns this one)
+    probes = [LegibilityProbe(k, v) for v in ("framed", "sensor") for k in ("pivot", "primitive")]
     if a.pixel:
-        from eve_gym.testing.pixel_server import shared_server
-
-        verifiers += [AgreementProbe(k, shared_server().base_url, task, a.seed) for k in ("pivot", "primitive")]
-    weights = {"oracle-pivot": 0.3, "oracle-primitive": 0.7, **{v.name: 0.0 for v in verifiers[2:]}}
+        probes += [AgreementProbe(k, task, a.seed) for k in ("pivot", "primitive")]
     out = Path(a.out)
-    audit = AuditLog(out / "verifier_calls" / f"{a.task.replace('@', '_')}__always")
-    env = make_steered(env, policy, task=task, verifiers=verifiers, weights=weights, num_candidates=a.num_candidates,
-                       triggers=("always",), threshold=0.0, audit=audit, seed=a.seed)
+    # the oracle `always` arm as this script has always run it: make_steered's STAC settings (cumulative, every 4,
+    # threshold 0) and guidance over every denoising step; the probes beside it at weight 0
+    env = build(a.task, "always", verifiers="oracle", out_dir=str(out), extra_verifiers=probes, seed=a.seed,
+                num_candidates=a.num_candidates, sensor_size=a.sensor_size, guidance_steps=None, mode="cumulative",
+                every=4, stac_threshold=0.0).env
     for ep in range(a.episodes):
         _, info = env.reset(seed=a.seed + ep, options={"reconfigure": True})
         while True:

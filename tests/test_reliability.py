@@ -69,7 +69,7 @@ def test_weights_that_do_not_match_the_verifiers_are_refused():
 
 
 def test_arm_weights_are_a_mapping_by_verifier_kind_and_a_pair_is_converted():
-    from eve_gym.eval.runner import _verifiers
+    from eve_gym.build import arm_verifiers
     from eve_gym.tasks import TASKS
 
     arm = ArmConfig("m", verifiers=("pivot", "primitive"), weights={"pivot": 0.25, "primitive": 0.75})
@@ -77,19 +77,19 @@ def test_arm_weights_are_a_mapping_by_verifier_kind_and_a_pair_is_converted():
     assert ArmConfig("p", verifiers=("pivot", "primitive"), weights=(0.25, 0.75)).weights == arm.weights
     with pytest.raises(ValueError, match=r"`weights` .* has no entry for \['primitive'\]"):
         ArmConfig("q", verifiers=("pivot", "primitive"), weights={"pivot": 1.0})
-    _, weights = _verifiers(arm, EvalConfig(tasks=("PickCube-v1",), arms=(arm,)), TASKS["PickCube-v1"], 0)
+    _, weights = arm_verifiers(arm, EvalConfig(tasks=("PickCube-v1",), arms=(arm,)), TASKS["PickCube-v1"], 0)
     assert weights == {"oracle-pivot": 0.25, "oracle-primitive": 0.75}
 
 
 def test_the_primitive_nudge_length_reaches_both_primitive_verifiers():
+    from eve_gym.build import arm_verifiers
     from eve_gym.eval.config import VerifierBackendConfig
-    from eve_gym.eval.runner import _verifiers
     from eve_gym.tasks import TASKS
 
     arm = ArmConfig("m", verifiers=("primitive",), weights=(0.0, 1.0), primitive_magnitude_m=0.025)
     for backend in ("oracle", "vlm"):
         cfg = EvalConfig(tasks=("PickCube-v1",), arms=(arm,), verifier=VerifierBackendConfig(backend=backend))
-        (v,), _ = _verifiers(arm, cfg, TASKS["PickCube-v1"], 0)
+        (v,), _ = arm_verifiers(arm, cfg, TASKS["PickCube-v1"], 0)
         assert v.magnitude_m == 0.025, backend
     with pytest.raises(ValueError, match="`primitive_magnitude_m` must be > 0"):
         ArmConfig("m", verifiers=("primitive",), weights=(0.0, 1.0), primitive_magnitude_m=0.0)

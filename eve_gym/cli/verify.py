@@ -35,7 +35,8 @@ logger = logging.getLogger(__name__)
 class VerifyArgs:
     task: str = "PickCube-v1@qpos0.2"
     verifiers: tuple[str, ...] = ("oracle",)
-    """Any of: pivot, primitive (VLM), oracle-pivot, oracle-primitive, oracle (= both oracle ones)."""
+    """Any of: pivot, primitive (VLM), oracle-pivot, oracle-primitive, oracle (= both oracle ones), pixel-pivot,
+    pixel-primitive, pixel (= both, the image-only backend on loopback); built by eve_gym.verifiers.factory."""
     vlm_base_url: tuple[str, ...] = ("http://127.0.0.1:8000/v1",)
     vlm_model: str = "Qwen/Qwen2.5-VL-72B-Instruct"
     vlm_timeout_s: float = 60.0
@@ -50,45 +51,44 @@ class VerifyArgs:
 
 
 def _build_verifiers(args: VerifyArgs, task):
-    from eve_gym.verifiers.oracle import OracleVerifier
+    """The verifiers ``args.verifiers`` names, from the factory (eve_gym.verifiers.factory)."""
+    from eve_gym.verifiers.factory import make_verifier
 
-    names = []
-    for v in args.verifiers:
-        names += ["oracle-pivot", "oracle-primitive"] if v == "oracle" else [v]
+    return [make_verifier(backend, kind, task=task, num_paths=args.num_paths, seed=args.seed,
+                          base_urls=args.vlm_base_url, model=args.vlm_model, timeout_s=args.vlm_timeout_s)
+            for backend, kind in _verifier_names(args)]
+
+
+def _verifier_names(args: VerifyArgs) -> list[tuple[str, str]]:
+    """``[(backend, kind)]`` of ``args.verifiers``; an unknown name ends the command in one line."""
+    from eve_gym.verifiers.factory import parse_verifier_name
+
     out = []
-    for n in names:
-        if n.startswith("oracle-"):
-            out.append(OracleVerifier(n.split("-", 1)[1], target_fn=task.oracle, num_paths=args.num_paths,
-                                      camera=task.camera, seed=args.seed))
-        elif n in ("pivot", "primitive"):
-            from eve_gym.verifiers.client import VLMClient
-            from eve_gym.verifiers.pivot import PivotVerifier
-            from eve_gym.verifiers.primitive import PrimitiveVerifier
-
-            client = VLMClient(list(args.vlm_base_url), args.vlm_model, timeout_s=args.vlm_timeout_s)
-            out.append(PivotVerifier(client, num_paths=args.num_paths, camera=task.camera, seed=args.seed)
-                       if n == "pivot" else PrimitiveVerifier(client, camera=task.camera, seed=args.seed))
-        else:
-            raise SystemExit(f"eve-verify: unknown verifier {n!r}")
+    for v in args.verifiers:
+        try:
+            out += parse_verifier_name(v)
+        except ValueError as e:
+            raise SystemExit(f"eve-verify: {e}") from None
+    if ("rollout", "rollout") in out:
+        raise SystemExit("eve-verify: the rollout verifier executes candidates on the env: use eve-eval")
     return out
 
 
 def verify_once(args: VerifyArgs) -> list[dict]:
     import cv2
 
-    from eve_gym.policies.factory import default_checkpoint, load_policy
-    from eve_gym.stack import make_steered
-    from eve_gym.tasks.adapters import get_task, make_task_env
+    from eve_gym.build import build
+    from eve_gym.eval.config import ArmConfig
     from eve_gym.verifiers.base import aclose_clients
     from eve_gym.verifiers.inputs import make_context_fn
     from eve_gym.verifiers.pivot import render_pivot_image, select_diverse
     from eve_gym.wrappers import nominal_chunk
 
-    task, _ = get_task(args.task)
-    policy = load_policy(args.policy or default_checkpoint(task.env_id))
-    task, env = make_task_env(args.task, policy.metadata.control_mode, sensor_size=args.sensor_size)
-    env = make_steered(env, policy, task=task, num_candidates=args.num_candidates,
-                       triggers=("never",), track_events=False, seed=args.seed)
+    _verifier_names(args)  # NOTE: before the env: an unknown verifier name is one line, nothing built
+    # unsteered: the shipped policy runs as sampled for ``args.step`` replans (the base arm)
+    built = build(args.task, ArmConfig("verify", triggers=("never",)), args.policy, num_candidates=args.num_candidates,
+                  sensor_size=args.sensor_size, seed=args.seed)
+    env, policy, task = built.env, built.policy, built.task
     _, info = env.reset(seed=args.seed)
     for _ in range(args.step):
         _, _, term, trunc, info = env.step(nominal_chunk(info))

@@ -1,7 +1,6 @@
 """Runs the episodes of an evaluation: builds each arm's stack, steps it, turns info into records."""
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -12,46 +11,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from eve_gym.build import DEFAULT_THRESHOLDS, arm_guidance_scale, build_arm, load_threshold
 from eve_gym.eval.config import ArmConfig, EvalConfig
 from eve_gym.eval.records import make_record
 
-__all__ = ["ArmRuntime", "arm_guidance_scale", "resolve_guidance_scales", "run_batch", "run_episode",
-           "load_threshold"]
+__all__ = ["DEFAULT_THRESHOLDS", "ArmRuntime", "arm_guidance_scale", "resolve_guidance_scales", "run_batch",
+           "run_episode", "load_threshold"]
 
 logger = logging.getLogger(__name__)
-
-DEFAULT_THRESHOLDS = {"per_step": 0.1, "cumulative": 1.0}
-
-
-def load_threshold(policy, mode: str, override: float | None, num_candidates: int) -> tuple[float, str]:
-    """The STAC threshold and where it came from (calibration.json beside the checkpoint)."""
-    if override is not None:
-        return float(override), "command line"
-    folder = getattr(policy, "checkpoint_dir", None)
-    path = Path(folder) / "calibration.json" if folder else None
-    # a RemoteChunkPolicy carries the calibration.json its server sent in the metadata
-    cal = getattr(policy, "calibration", None)
-    if cal is None and path is not None and path.is_file():
-        cal = json.loads(path.read_text())
-    if cal is not None:
-        path = path if path is not None else f"{getattr(policy, 'url', 'policy')} metadata"
-        if int(cal.get("num_candidates", num_candidates)) != num_candidates:
-            logger.warning("calibration at K=%s used with K=%s: the MMD floor (~2/K) differs",
-                           cal.get("num_candidates"), num_candidates)
-        return float(cal["thresholds"][mode]), str(path)
-    logger.warning("no calibration.json for this policy: using the default %s threshold %s",
-                   mode, DEFAULT_THRESHOLDS[mode])
-    return DEFAULT_THRESHOLDS[mode], "default (uncalibrated)"
-
-
-def arm_guidance_scale(arm: ArmConfig, policy) -> tuple[float, str]:
-    """The guidance scale ``arm`` steers ``policy`` at, and where it came from: the arm's own (a preset's
-    ablation or ``--guidance-scale``), else the policy's (:func:`eve_gym.policies.cards.guidance_scale_of`)."""
-    if arm.guidance_scale is not None:
-        return float(arm.guidance_scale), "arm"
-    from eve_gym.policies.cards import guidance_scale_of
-
-    return guidance_scale_of(policy)
 
 
 def resolve_guidance_scales(cfg: EvalConfig) -> dict[str, dict[str, dict[str, Any]]]:
@@ -88,124 +55,20 @@ def resolve_guidance_scales(cfg: EvalConfig) -> dict[str, dict[str, dict[str, An
     return out
 
 
-def _verifiers(arm: ArmConfig, cfg: EvalConfig, task, seed: int, env=None, policy=None):
-    names, vs = [], []
-    if arm.verifiers == ("rollout",):  # the privileged simulator verifier, whatever the backend
-        from eve_gym.verifiers.rollout import RolloutVerifier
-
-        look = int(getattr(task, "rollout_lookahead", 0))  # gym tasks: continue with the policy's mean action
-        return [RolloutVerifier(env, num_paths=None if arm.num_paths >= cfg.num_candidates else arm.num_paths,
-                                lookahead=look, continuation=task.rollout_continuation(policy) if look else None)], \
-            {"rollout": 1.0}
-    if cfg.verifier.backend == "oracle":
-        from eve_gym.verifiers.oracle import OracleVerifier
-
-        for kind in arm.verifiers:
-            vs.append(OracleVerifier(kind, target_fn=task.oracle, num_paths=arm.num_paths, camera=task.camera,
-                                     error_rate=arm.oracle_error_rate, pivot_margin_m=arm.oracle_margin_m,
-                                     magnitude_m=arm.primitive_magnitude_m, seed=seed))
-            names.append(f"oracle-{kind}")
-    else:
-        from eve_gym.verifiers.client import VLMClient
-        from eve_gym.verifiers.pivot import PivotVerifier
-        from eve_gym.verifiers.primitive import PrimitiveVerifier
-
-        v = cfg.verifier
-        urls, model = list(v.vlm_base_url), v.vlm_model
-        if v.backend == "pixel":  # the image-only verifier on loopback, one per worker process
-            from eve_gym.testing.pixel_server import MODEL, shared_server
-
-            urls, model = [shared_server().base_url], MODEL
-        for kind in arm.verifiers:
-            client = VLMClient(urls, model, timeout_s=v.vlm_timeout_s,
-                               max_concurrency=v.vlm_max_concurrency, image_size=v.image_size)
-            vs.append(PivotVerifier(client, num_paths=arm.num_paths, camera=task.camera, seed=seed)
-                      if kind == "pivot" else PrimitiveVerifier(client, camera=task.camera,
-                                                                magnitude_m=arm.primitive_magnitude_m, seed=seed))
-            names.append(vs[-1].name)
-    weights = {n: arm.weights[k] for n, k in zip(names, arm.verifiers)}
-    return vs, weights
-
-
 class ArmRuntime:
-    """An env + policy + stack for one (task, arm), reused across episodes in a worker."""
+    """An env + policy + stack for one (task, arm), reused across episodes in a worker (built by
+    :func:`eve_gym.build.build_arm`, the one place that assembles a stack)."""
 
     def __init__(self, task_name: str, arm: ArmConfig, cfg: EvalConfig, out_dir: str | None) -> None:
-        from eve_gym.eval.calibrate import arm_trigger_options
-        from eve_gym.policies.factory import default_checkpoint, load_policy
-        from eve_gym.stack import make_steered
-        from eve_gym.tasks.adapters import get_task
-
-        task, _ = get_task(task_name)
-        self.policy = load_policy(cfg.policy or default_checkpoint(task.env_id),
-                                  accept_modified_weights=getattr(cfg, "accept_modified_weights", False))
-        if cfg.sampling:
-            from eve_gym.policies.modeling import parse_sampling
-
-            self.policy.set_sampling(**parse_sampling(cfg.sampling))
-        meta = self.policy.metadata
-        if meta.env_id != task.env_id:
-            logger.warning("policy trained on %s evaluated on %s", meta.env_id, task.env_id)
-        horizon = getattr(cfg, "max_episode_steps", None)
-        self.num_envs = int(getattr(cfg, "num_envs", 1))
-        self.task, env = _task_env(task_name, meta.control_mode, self.num_envs, getattr(cfg, "sim_backend", "cpu"),
-                                   sensor_size=cfg.verifier.sensor_size,
-                                   **({"max_episode_steps": horizon} if horizon else {}))
-        self.device = _place_policy(self.policy, getattr(cfg, "device", "cpu"))
-        self.threshold, self.threshold_source = load_threshold(self.policy, arm.mode, cfg.stac_threshold,
-                                                               cfg.num_candidates)
-        self.guidance_scale, self.guidance_source = arm_guidance_scale(arm, self.policy)
-        vs, weights = _verifiers(arm, cfg, self.task, cfg.seed, env=env, policy=self.policy)
-        audit = None
-        if vs and cfg.audit and out_dir:
-            from eve_gym.verifiers.audit import AuditLog
-
-            audit = AuditLog(Path(out_dir) / "verifier_calls" / f"{task_name.replace('@', '_')}__{arm.name}")
-        self.env = make_steered(env, self.policy, verifiers=vs, task=self.task, num_candidates=cfg.num_candidates,
-                                threshold=self.threshold * arm.threshold_scale, mode=arm.mode, triggers=arm.triggers,
-                                every=arm.every, weights=weights, incorporation=arm.incorporation,
-                                trigger_options=arm_trigger_options(arm, self.policy, cfg.num_candidates),
-                                guidance_scale=self.guidance_scale, guidance_steps=arm.guidance_steps,
-                                hold=arm.hold, audit=audit, seed=cfg.seed)
-        self.arm, self.task_name, self.cfg, self.audit = arm, task_name, cfg, audit
+        built = build_arm(task_name, arm, cfg, out_dir=out_dir)
+        self.policy, self.task, self.env, self.num_envs, self.device = (built.policy, built.task, built.env,
+                                                                        built.num_envs, built.device)
+        self.threshold, self.threshold_source = built.threshold, built.threshold_source
+        self.guidance_scale, self.guidance_source = built.guidance_scale, built.guidance_source
+        self.arm, self.task_name, self.cfg, self.audit = arm, task_name, cfg, built.audit
 
     def close(self) -> None:
         self.env.close()
-
-
-def _task_env(task_name: str, control_mode: str, num_envs: int, sim_backend: str, **kwargs):
-    """``(task, env)``: one task env, B of them as one :class:`~eve_gym.vector.CPUVectorEnv` (each with
-    its own shift wrappers, so every row draws its shift from its own episode seed), or the GPU env."""
-    from eve_gym.tasks.adapters import make_task_env
-
-    if sim_backend == "gpu":
-        from eve_gym.vector import ToCPU
-
-        task, env = make_task_env(task_name, control_mode, num_envs=num_envs, sim_backend="gpu", **kwargs)
-        return task, ToCPU(env)
-    if num_envs == 1:
-        return make_task_env(task_name, control_mode, **kwargs)
-    from eve_gym.vector import CPUVectorEnv
-
-    tasks = []
-
-    def one():
-        task, env = make_task_env(task_name, control_mode, **kwargs)
-        tasks.append(task)
-        return env
-
-    env = CPUVectorEnv.build(one, num_envs)
-    return tasks[0], env
-
-
-def _place_policy(policy, device: str) -> str:
-    """Moves a torch policy to ``device`` ("cpu", "cuda", "auto"); returns the device it runs on."""
-    from eve_gym.sim import resolve_device
-
-    dev = resolve_device(device)
-    if dev != "cpu" and callable(getattr(policy, "to", None)):
-        policy.to(dev)
-    return dev
 
 
 def _f(x, b: int = 0) -> float:

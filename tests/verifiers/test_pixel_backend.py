@@ -1,4 +1,4 @@
-"""Tests for the image-only `pixel` verifier server (eve_gym.testing.pixel_server), over real loopback HTTP."""
+"""Tests for the image-only `pixel` verifier server (eve_gym.verifiers.pixel_backend), over real loopback HTTP."""
 
 from __future__ import annotations
 
@@ -8,7 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
-from eve_gym.testing.pixel_server import (
+from eve_gym.verifiers.audit import AuditLog
+from eve_gym.verifiers.base import VerifierInput, verify
+from eve_gym.verifiers.client import VLMClient, encode_image
+from eve_gym.verifiers.pivot import PALETTE, PivotVerifier, draw_paths, marker_radius, path_colours, pivot_schema
+from eve_gym.verifiers.pixel_backend import (
     PixelPolicy,
     PixelVerifierServer,
     blob_centre,
@@ -16,10 +20,6 @@ from eve_gym.testing.pixel_server import (
     decode_request,
     find_disc,
 )
-from eve_gym.verifiers.audit import AuditLog
-from eve_gym.verifiers.base import VerifierInput, verify
-from eve_gym.verifiers.client import VLMClient, encode_image
-from eve_gym.verifiers.pivot import PALETTE, PivotVerifier, draw_paths, marker_radius, path_colours, pivot_schema
 from eve_gym.verifiers.primitive import PrimitiveVerifier, primitive_schema
 
 SIZE = 256
@@ -175,8 +175,8 @@ def test_pixel_server_answers_primitive_prompts(make_input) -> None:
 
 def test_gripper_dot_is_found_after_the_client_resizes() -> None:
     """The start dot's white rim blurs when the client resizes 512 px to 448 px; it must still be found."""
-    from eve_gym.testing.pixel_server import find_start
     from eve_gym.verifiers.client import resize_for_vlm
+    from eve_gym.verifiers.pixel_backend import find_start
 
     img = np.full((512, 512, 3), (150, 100, 60), np.uint8)
     drawn = draw_paths(img, _fan((300, 250), [(100, 100), (420, 120), (250, 450)]), path_colours(3))

@@ -22,8 +22,9 @@ How it answers (`PixelPolicy`):
    the target, if it brings the gripper at least `min_gain_px` closer; else "none". Mobile-style
    prompts get all-null commands (abstain).
 
-`PixelVerifierServer` runs it on loopback (the scaffolding of `ScriptedVLMServer`);
-``python -m eve_gym.testing.pixel_server --port 0`` serves it until interrupted and prints its URL;
+`PixelVerifierServer` runs it on loopback (`eve_gym.verifiers.loopback`, the scaffolding the scripted test server
+shares);
+``python -m eve_gym.verifiers.pixel_backend --port 0`` serves it until interrupted and prints its URL;
 ``eve-eval --verifiers pixel`` starts one per worker and points the VLM backend at it.
 
 Example:
@@ -54,7 +55,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from eve_gym.testing.vlm_server import ScriptedVLMServer
+from eve_gym.verifiers.loopback import LoopbackChatServer
 from eve_gym.verifiers.pivot import GOAL_RGB, PALETTE, marker_radius
 from eve_gym.verifiers.primitive import PRIMITIVE_MARKS, PRIMITIVES
 
@@ -347,7 +348,7 @@ class PixelPolicy:
                            primitive=True)
 
 
-class PixelVerifierServer(ScriptedVLMServer):
+class PixelVerifierServer(LoopbackChatServer):
     """Loopback OpenAI-compatible server whose every reply is `PixelPolicy.answer(request)`.
 
     Example:
@@ -357,34 +358,23 @@ class PixelVerifierServer(ScriptedVLMServer):
 
     Change logs:
         0.1.0: first version.
+        0.2.0: on eve_gym.verifiers.loopback (was a ScriptedVLMServer of eve_gym.testing); same replies.
     """
 
-    def __init__(self, policy: PixelPolicy | None = None, *, port: int = 0, **kwargs: Any) -> None:
-        self.policy = policy or PixelPolicy()
-        self.port = port
-        super().__init__(replies=self._answer, model=kwargs.pop("model", MODEL), **kwargs)
+    thread_name = "PixelVerifierServer"
 
-    def _answer(self, request: dict[str, Any]) -> str:
+    def __init__(self, policy: PixelPolicy | None = None, *, port: int = 0, model: str = MODEL,
+                 api_key: str | None = None) -> None:
+        super().__init__(model=model, api_key=api_key, port=port)
+        self.policy = policy or PixelPolicy()
+
+    def answer(self, request: dict[str, Any]) -> tuple[int, str, str]:
         try:
-            return self.policy.answer(request)
+            return 200, self.policy.answer(request), "callable"
         except Exception as e:  # noqa: BLE001 - a bad image must come back as an answer the client can log
             logger.exception("pixel verifier failed on a request")
-            return json.dumps({"reasoning": f"pixel: error {type(e).__name__}: {e}", "chosen_trajectory": "none"})
-
-    def start(self) -> PixelVerifierServer:
-        if self.port:
-            from eve_gym.testing import vlm_server
-
-            handler = type("_Handler", (vlm_server._Handler,), {"owner": self})
-            import threading
-
-            self._httpd = vlm_server._HTTPServer(("127.0.0.1", self.port), handler)
-            self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05},
-                                            name="PixelVerifierServer", daemon=True)
-            self._thread.start()
-            return self
-        super().start()
-        return self
+            return 200, json.dumps({"reasoning": f"pixel: error {type(e).__name__}: {e}",
+                                    "chosen_trajectory": "none"}), "callable"
 
     def record(self, entry: dict[str, Any]) -> None:
         """Keeps no request bodies (images): a long run would hold every image in memory."""
@@ -404,8 +394,8 @@ def shared_server() -> PixelVerifierServer:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m eve_gym.testing.pixel_server [--port N]``: serve until interrupted."""
-    p = argparse.ArgumentParser(prog="python -m eve_gym.testing.pixel_server", description=__doc__.split("\n")[0])
+    """``python -m eve_gym.verifiers.pixel_backend [--port N]``: serve until interrupted."""
+    p = argparse.ArgumentParser(prog="python -m eve_gym.verifiers.pixel_backend", description=__doc__.split("\n")[0])
     p.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (0 = a free one)")
     args = p.parse_args(argv)
     with PixelVerifierServer(port=args.port) as server:
