@@ -156,3 +156,10 @@ def test_eve_verify_refuses_an_unknown_verifier_in_one_line_before_any_env(no_en
 
     with pytest.raises(SystemExit, match=r"^eve-verify: unknown verifier 'pivott'; known: .*$"):
         verify_once(VerifyArgs(verifiers=("oracle", "pivott"), out=str(tmp_path)))
+
+
+def test_eve_verify_refuses_an_unknown_task_in_one_line_before_any_env(no_env, tmp_path):
+    from eve_gym.cli import verify
+
+    with pytest.raises(SystemExit, match=r"^eve-verify: error: --tasks: unknown task 'NoSuchTask-v1'[^\n]*$"):
+        verify.main(["--task", "NoSuchTask-v1", "--out", str(tmp_path)])

@@ -131,8 +131,14 @@ def main(argv: list[str] | None = None) -> None:
 
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(1)
+    from eve_gym.eval.preflight import ConfigError
+
     args = tyro.cli(VerifyArgs, args=argv, description=__doc__)
-    for m in verify_once(args):
+    try:
+        messages = verify_once(args)
+    except ConfigError as e:  # the builder's one line: an unknown task, a policy that cannot run it, ...
+        raise SystemExit(f"eve-verify: error: {e}") from None
+    for m in messages:
         print(f"{m['verifier']:18} -> {m['choice_label']:14} ({m['parse_status']}, {m['latency_s']:.2f} s)"
               f"{'  error: ' + m['error'] if m['error'] else ''}")
     print(f"wrote {Path(args.out).resolve()}")
