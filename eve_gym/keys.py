@@ -13,7 +13,7 @@ seconds of each stage's last call.
 | ``chunk`` | ChunkExecution | ``steps`` (B,) long env steps run by the last chunk; ``replan`` (B,) long replans this episode; ``obs_history`` (B,O,D) float the policy's observation history (oldest first); ``idle`` (B,) bool rows that ended before this chunk and wait for their reset (B > 1) |
 | ``episode`` | EpisodeOutcome | ``success_once``, ``success_at_end``, ``done`` (B,) bool; ``return`` (B,) float; ``episode_len`` (B,) long; ``failure_mode`` (B,) long (codes of ``ops.failure_modes``), ``_failure_mode`` (B,) bool; ``cumulative_force`` (B,) float; ``labels``/``events``: lists of B python values (set at episode end only) |
 | ``candidates`` | CandidateSampling | ``chunks`` (B,K,H,A) float; ``nominal`` (B,) long; ``num_nonfinite`` (B,) long non-finite candidates replaced this episode |
-| ``stac`` | STACMonitor | ``score`` (B,) float; ``_score`` (B,) bool; ``cumulative`` (B,) float; ``triggered`` (B,) bool; ``num_triggers`` (B,) long; ``max_score`` (B,) float; ``dispersion`` (B,) float (within-replan spread of the K candidates) |
+| ``stac`` | STACMonitor | ``score`` (B,) float; ``_score`` (B,) bool; ``cumulative`` (B,) float; ``triggered`` (B,) bool; ``num_triggers`` (B,) long; ``max_score`` (B,) float; ``dispersion`` (B,) float (within-replan spread of the K candidates); ``ace`` (B,) float (FIPER's action-chunk entropy, nats); ``novelty`` (B,) float (FIPER's RND observation novelty, NaN without an RND pair) |
 | ``verifiers`` | VerifierEnsemble | ``choice`` (B,J) long (-1 abstain); ``reference`` (B,H,A) float; ``mask`` (B,H,A) bool; ``_reference`` (B,) bool; ``fallback`` (B,) bool; ``num_calls``, ``num_abstentions``, ``num_fallbacks`` (B,) long |
 | ``incorporation`` | GuidedIncorporation | ``applied`` (B,) bool; ``ref_distance``, ``nominal_distance``, ``max_abs`` (B,) float; ``diverged`` (B,) bool; ``held`` (B,) bool (a held reference was applied); ``num_interventions``, ``num_held``, ``num_diverged``, ``num_nonfinite`` (B,) long |
 | ``timing`` | every wrapper | ``env_s``, ``sample_s``, ``stac_s``, ``verify_s``, ``incorporate_s``: float |
@@ -40,7 +40,7 @@ CONTRACT: dict[str, tuple[str, frozenset[str]]] = {
                                            "events"})),
     CANDIDATES: ("CandidateSampling", frozenset({"chunks", "nominal", "num_nonfinite"})),
     STAC: ("STACMonitor", frozenset({"score", "_score", "cumulative", "triggered", "num_triggers",
-                                     "max_score", "dispersion"})),
+                                     "max_score", "dispersion", "ace", "novelty"})),
     VERIFIERS: ("VerifierEnsemble", frozenset({"choice", "reference", "mask", "_reference", "fallback",
                                                "num_calls", "num_abstentions", "num_fallbacks"})),
     INCORPORATION: ("GuidedIncorporation", frozenset({"applied", "ref_distance", "nominal_distance",

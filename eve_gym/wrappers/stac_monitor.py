@@ -1,13 +1,15 @@
 """STAC-style intervention trigger: MMD between consecutive candidate sets on their overlap."""
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 
 import gymnasium as gym
 import torch
 
-from eve_gym.keys import CANDIDATES, STAC, claim
+from eve_gym.keys import CANDIDATES, CHUNK, STAC, claim
+from eve_gym.ops.fiper import action_chunk_entropy, fiper_alarm, rnd_score
 from eve_gym.ops.mmd import stac_score
 from eve_gym.ops.triggers import (
     any_of,
@@ -27,7 +29,7 @@ from eve_gym.wrappers._util import per_row, reset_index, seed_rows, set_timing
 __all__ = ["STACMonitor"]
 
 TRIGGERS = ("stac", "progress", "fixed_rate", "always", "never", "random", "first_n", "budget", "dispersion",
-            "event")
+            "event", "fiper")
 BUDGET_SCORES = ("stac", "dispersion")
 #: the random trigger's stream name (eve_gym.seeding): not the candidate sampler's stream
 RANDOM_STREAM = "random-trigger"
@@ -58,24 +60,35 @@ class STACMonitor(gym.Wrapper):
     ``"dispersion"`` (FIPER-style spread of the K candidates within this replan >=
     ``dispersion_threshold``; no wait for the next replan). "random", "first_n", "always" and
     "dispersion" can fire at the reset's chunk (replan 0); "stac", "fixed_rate" and "budget" with
-    the STAC score cannot. Scores are computed whatever the triggers, so the unsteered arm still
+    the STAC score cannot. ``"fiper"`` (Römer et al. 2025, :mod:`eve_gym.ops.fiper`) fires when both FIPER
+    scores, each averaged over the episode's last ``fiper_window`` replans, are at or above their calibrated
+    thresholds ``fiper_thresholds = (ace, novelty)`` (:func:`eve_gym.ops.fiper.fiper_alarm`; ``eve-calibrate
+    --fiper``); it can fire at replan 0. Scores are computed whatever the triggers, so the unsteered arm still
     records them for AUROC. Thresholds calibrated at one K do not transfer to another K (the MMD
     floor is ~2/K; the dispersion estimate is unbiased but noisier at small K).
 
     The dispersion score is :func:`eve_gym.ops.triggers.chunk_dispersion` (trace of the candidates'
     covariance) over the rows about to be executed, ``[action_offset, action_offset +
-    n_action_steps)``, and the same ``action_dims`` as STAC.
+    n_action_steps)``, and the same ``action_dims`` as STAC. The action-chunk entropy ``ace``
+    (:func:`eve_gym.ops.fiper.action_chunk_entropy`, Kozachenko-Leonenko, nats) is computed on the same
+    rows and dims at every replan. The observation novelty ``novelty`` (:func:`eve_gym.ops.fiper.rnd_score`)
+    is computed only when ``rnd = (target, predictor)`` and ``embed_fn`` (the policy's observation
+    embedding, ``(B, O, D) obs_history -> (B, E)``) are given, on ``info["eve"]["chunk"]["obs_history"]``,
+    the history this replan's candidates were sampled from; NaN otherwise.
 
     A reset scores nothing (no env step separates its candidates from the previous ones). A partial
     reset (``options["env_idx"]``) changes only the reset rows: the other envs keep their sums,
-    counters and progress window, and are not triggered again by it (their last trigger stands).
+    counters, progress window and FIPER histories, and are not triggered again by it (their last trigger
+    stands).
 
     Reads:
-        info["eve"]["candidates"]["chunks"] (B, K, H, A).
+        info["eve"]["candidates"]["chunks"] (B, K, H, A); info["eve"]["chunk"]["obs_history"] (B, O, D) when
+        ``embed_fn`` is given.
     Writes:
         info["eve"]["stac"]: ``score`` (B,) float (NaN on the first replan), ``_score`` (B,) bool,
         ``cumulative`` (B,) float, ``max_score`` (B,) float, ``triggered`` (B,) bool,
-        ``num_triggers`` (B,) long, ``dispersion`` (B,) float (NaN where K < 2).
+        ``num_triggers`` (B,) long, ``dispersion`` (B,) float (NaN where K < 2), ``ace`` (B,) float
+        (NaN where K < 2), ``novelty`` (B,) float (NaN without ``rnd`` and ``embed_fn``).
         info["eve"]["timing"]["stac_s"].
     Spaces:
         unchanged.
@@ -97,6 +110,7 @@ class STACMonitor(gym.Wrapper):
         v0.2.0: "random", "first_n", "budget" and "dispersion" triggers; ``dispersion`` score in info.
         v0.3.0: "event" trigger (before the task's key event) and ``min_gap`` (refractory period).
         v0.4.0: one random-trigger generator per env row, seeded from the row's episode seed.
+        v0.5.0: "fiper" trigger; ``ace`` and ``novelty`` scores in info.
     """
 
     def __init__(self, env: gym.Env, *, threshold: float, n_action_steps: int,
@@ -106,7 +120,10 @@ class STACMonitor(gym.Wrapper):
                  progress_min_delta: float = 0.005, random_p: float = 0.5, first_n: int = 6,
                  budget: int = 6, budget_quantile: float = 0.75, budget_score: str = "stac",
                  dispersion_threshold: float | None = None, action_offset: int | None = None,
-                 event_fn: Callable | None = None, min_gap: int = 0, seed: int = 0) -> None:
+                 event_fn: Callable | None = None, min_gap: int = 0, seed: int = 0,
+                 fiper_thresholds: Sequence[float] | None = None, fiper_window: int = 3,
+                 rnd: tuple[torch.nn.Module, torch.nn.Module] | None = None,
+                 embed_fn: Callable[[torch.Tensor], torch.Tensor] | None = None) -> None:
         if threshold < 0:
             raise ValueError(f"`threshold` must be >= 0, got {threshold}")
         if mode not in ("cumulative", "per_step"):
@@ -135,11 +152,19 @@ class STACMonitor(gym.Wrapper):
         if "dispersion" in triggers and (dispersion_threshold is None or not dispersion_threshold >= 0):
             raise ValueError("the 'dispersion' trigger needs `dispersion_threshold` >= 0 (calibrate it with "
                              f"eve-calibrate), got {dispersion_threshold!r}")
+        if (rnd is None) != (embed_fn is None):
+            raise ValueError("`rnd` (target, predictor) and `embed_fn` (the policy's observation embedding) go "
+                             "together: give both or neither")
+        if isinstance(fiper_window, bool) or not isinstance(fiper_window, int) or fiper_window < 1:
+            raise ValueError(f"`fiper_window` must be an int >= 1, got {fiper_window!r}")
+        if "fiper" in triggers:
+            _check_fiper(fiper_thresholds, rnd)
         if not env.has_wrapper_attr("num_candidates"):
             raise TypeError("STACMonitor must wrap a stack that contains CandidateSampling")
-        if "dispersion" in triggers and int(env.get_wrapper_attr("num_candidates")) < 2:
-            raise ValueError("the 'dispersion' trigger needs `num_candidates` >= 2, got "
-                             f"{env.get_wrapper_attr('num_candidates')}")
+        for name in ("dispersion", "fiper"):
+            if name in triggers and int(env.get_wrapper_attr("num_candidates")) < 2:
+                raise ValueError(f"the {name!r} trigger needs `num_candidates` >= 2, got "
+                                 f"{env.get_wrapper_attr('num_candidates')}")
         super().__init__(env)
         self.threshold, self.n_action_steps, self.mode = float(threshold), n_action_steps, mode
         self.gamma, self.action_dims, self.triggers = gamma, action_dims, tuple(triggers)
@@ -148,6 +173,8 @@ class STACMonitor(gym.Wrapper):
         self.random_p, self.first_n, self.budget = float(random_p), first_n, budget
         self.budget_quantile, self.budget_score = float(budget_quantile), budget_score
         self.dispersion_threshold = None if dispersion_threshold is None else float(dispersion_threshold)
+        self.fiper_thresholds = None if fiper_thresholds is None else tuple(float(t) for t in fiper_thresholds)
+        self.fiper_window, self.rnd, self.embed_fn = fiper_window, rnd, embed_fn
         if action_offset is None:
             action_offset = int(env.get_wrapper_attr("action_offset")) if env.has_wrapper_attr("action_offset") else 0
         self.action_offset = action_offset
@@ -162,6 +189,8 @@ class STACMonitor(gym.Wrapper):
         self.progress: list[torch.Tensor] = []
         self.budget_used = torch.zeros(b, dtype=torch.long)
         self.budget_history: list[torch.Tensor] = []
+        self.ace_history: list[torch.Tensor] = []
+        self.novelty_history: list[torch.Tensor] = []
         self.last_fired = torch.full((b,), -(10**9), dtype=torch.long)
 
     @staticmethod
@@ -189,6 +218,8 @@ class STACMonitor(gym.Wrapper):
         full = len(idx) == self.num_envs
         self.progress = [] if full else self._blank_rows(self.progress, idx)
         self.budget_history = [] if full else self._blank_rows(self.budget_history, idx)
+        self.ace_history = [] if full else self._blank_rows(self.ace_history, idx)
+        self.novelty_history = [] if full else self._blank_rows(self.novelty_history, idx)
         self._update(info, first=True, reset_idx=idx)
         return obs, info
 
@@ -200,6 +231,19 @@ class STACMonitor(gym.Wrapper):
         hist = torch.stack(history, 1)
         hist[idx] = float("nan")
         return list(hist.unbind(1))
+
+    @staticmethod
+    def _push(history: list[torch.Tensor], s: torch.Tensor, active: torch.Tensor, first: bool) -> torch.Tensor:
+        """Appends this replan's scores ``s`` (B,) to ``history`` (NaN for inactive rows); returns it as (B, T).
+
+        At a partial reset the reset rows' first score replaces their blanked last entry (no new replan for
+        the other rows)."""
+        s = torch.where(active, s, torch.full_like(s, float("nan")))
+        if first and history and not bool(active.all()):
+            history[-1] = torch.where(active, s, history[-1])
+        else:
+            history.append(s)
+        return torch.stack(history, 1)
 
     def step(self, action):
         obs, reward, term, trunc, info = self.env.step(action)
@@ -232,6 +276,7 @@ class STACMonitor(gym.Wrapper):
         dims = list(self.action_dims) if self.action_dims is not None else None
         rows = slice(self.action_offset, self.action_offset + self.n_action_steps)
         dispersion = chunk_dispersion(curr.float(), rows=rows, action_dims=dims).reshape(b)
+        ace, novelty = self._fiper_scores(info, curr, rows, dims)
         masks = []
         if "stac" in self.triggers:
             m = (cumulative_trigger(self.cumulative, self.threshold) if self.mode == "cumulative"
@@ -269,15 +314,15 @@ class STACMonitor(gym.Wrapper):
         budget_mask = None
         if "budget" in self.triggers:
             s = score if self.budget_score == "stac" else dispersion
+            hist = self._push(self.budget_history, s, active, first)
             s = torch.where(active, s, torch.full_like(s, float("nan")))
-            if first and self.budget_history and not bool(active.all()):
-                # partial reset: the reset rows' first score replaces their blanked last entry
-                self.budget_history[-1] = torch.where(active, s, self.budget_history[-1])
-            else:
-                self.budget_history.append(s)
-            budget_mask = budget_trigger(s, torch.stack(self.budget_history, 1), self.budget_used, self.budget,
-                                         self.budget_quantile) & active
+            budget_mask = budget_trigger(s, hist, self.budget_used, self.budget, self.budget_quantile) & active
             masks.append(budget_mask)
+        if "fiper" in self.triggers:
+            ace_hist = self._push(self.ace_history, ace, active, first)
+            nov_hist = self._push(self.novelty_history, novelty, active, first)
+            thr_ace, thr_nov = self.fiper_thresholds
+            masks.append(fiper_alarm(ace_hist, nov_hist, thr_ace, thr_nov, self.fiper_window) & active)
         triggered = refractory(any_of(*masks) & active, self.replan, self.last_fired, self.min_gap)
         self.last_fired = torch.where(triggered, self.replan, self.last_fired)
         if budget_mask is not None:
@@ -285,6 +330,27 @@ class STACMonitor(gym.Wrapper):
         self.num_triggers += triggered.long()
         claim(info, STAC, {"score": score, "_score": valid, "cumulative": self.cumulative.clone(),
                            "max_score": self.max_score.clone(), "triggered": triggered,
-                           "num_triggers": self.num_triggers.clone(), "dispersion": dispersion},
+                           "num_triggers": self.num_triggers.clone(), "dispersion": dispersion, "ace": ace,
+                           "novelty": novelty},
               writer="STACMonitor")
         set_timing(info, "stac_s", time.perf_counter() - t0)
+
+    def _fiper_scores(self, info: dict, curr: torch.Tensor, rows: slice, dims) -> tuple[torch.Tensor, torch.Tensor]:
+        """(ace, novelty), each (B,) float: FIPER's two scores of this replan (NaN where not defined)."""
+        b, k = curr.shape[:2]
+        nan = torch.full((b,), float("nan"))
+        ace = action_chunk_entropy(curr.float(), rows=rows, action_dims=dims).reshape(b) if k >= 2 else nan
+        if self.rnd is None:
+            return ace, nan.clone()
+        with torch.no_grad():
+            emb = torch.as_tensor(self.embed_fn(info["eve"][CHUNK]["obs_history"])).float().cpu()
+        return ace, rnd_score(*self.rnd, emb.reshape(b, -1)).float().reshape(b)
+
+
+def _check_fiper(thresholds, rnd) -> None:
+    """The "fiper" trigger's arguments: two thresholds (not NaN) and an RND pair with its embedding."""
+    fix = "calibrate them with `eve-calibrate --task <task> --fiper --write-checkpoint`"
+    if thresholds is None or len(thresholds) != 2 or any(math.isnan(float(t)) for t in thresholds):
+        raise ValueError(f"the 'fiper' trigger needs `fiper_thresholds` = (ace, novelty) ({fix}), got {thresholds!r}")
+    if rnd is None:
+        raise ValueError(f"the 'fiper' trigger needs `rnd` = (target, predictor) and `embed_fn` ({fix})")

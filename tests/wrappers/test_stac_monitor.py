@@ -353,3 +353,111 @@ def test_stac_monitor_event_trigger_needs_an_event_fn_and_min_gap_an_int():
         make(triggers=("event",))
     with pytest.raises(ValueError, match="`min_gap` must be an int >= 0, got -1"):
         make(min_gap=-1)
+
+
+# ---------------------------------------------------------------- the "fiper" trigger (issue 37)
+class SpreadPolicy(ScriptedPolicy):
+    """ScriptedPolicy whose spread per env row is set by the test (a row's candidates spread wider = higher ACE)."""
+
+    def __init__(self, spreads, **kw) -> None:
+        super().__init__(**kw)
+        self.spreads = torch.as_tensor(spreads, dtype=torch.float32)
+
+    def sample(self, obs_history, num_samples, *, generator=None, noise=None):
+        b, m = obs_history.shape[0], self.metadata
+        if noise is None:
+            noise = torch.randn((b, num_samples, m.chunk_size, m.action_dim), generator=generator)
+        return self._mean(obs_history)[:, None, None, :] + self.spreads[:b, None, None, None] * noise
+
+
+def make_fiper(spreads, **kw) -> STACMonitor:
+    """A B = len(spreads) stack whose rows' candidates spread ``spreads`` (one batched policy call for all rows)."""
+    policy = SpreadPolicy(spreads, chunk_size=H, n_action_steps=N_ACT)
+    env = ChunkExecution(FakeChunkEnv(num_envs=len(spreads)), chunk_size=H, n_action_steps=N_ACT)
+    env = CandidateSampling(env, policy, num_candidates=K, batched_rows=True)
+    return STACMonitor(env, threshold=0.5, n_action_steps=N_ACT, **kw)
+
+
+def _rnd():
+    from eve_gym.ops.fiper import rnd_networks
+
+    return rnd_networks(2, seed=0)  # FakeChunkEnv: (B, O = 1, 2) observations, embedded as (B, 2)
+
+
+def _embed(scale):
+    """An embedding that multiplies row i's newest observation by ``scale[i]`` (far from the origin = novel)."""
+    s = torch.as_tensor(scale, dtype=torch.float32)
+    return lambda hist: hist[:, -1] * s[: hist.shape[0], None]
+
+
+def test_stac_monitor_fiper_alarm_is_the_pure_rule_on_the_episode_histories():
+    from eve_gym.ops.fiper import fiper_alarm, rnd_score
+
+    target, predictor = _rnd()
+    embed = _embed([1.0, 1.0])
+    env = make_fiper([0.01, 0.5], triggers=("never",), rnd=(target, predictor), embed_fn=embed)
+    infos = rollout(env, 6)
+    ace = torch.stack([stac(i)["ace"] for i in infos], 1)
+    nov = torch.stack([stac(i)["novelty"] for i in infos], 1)
+    assert torch.isfinite(ace).all() and torch.isfinite(nov).all()
+    assert bool((ace[1] > ace[0] + 5).all())  # 50x the spread: d log 50 nats more (d = 4)
+    torch.testing.assert_close(nov[:, 0], rnd_score(target, predictor, embed(infos[0]["eve"]["chunk"]["obs_history"])))
+    # thresholds between the observed values: the trigger fires exactly where the pure rule does
+    thr = (float(ace.median()), float(nov.median()))
+    env = make_fiper([0.01, 0.5], triggers=("fiper",), rnd=(target, predictor), embed_fn=embed,
+                     fiper_thresholds=thr, fiper_window=2)
+    infos = rollout(env, 6)
+    fired = torch.stack([stac(i)["triggered"] for i in infos], 1)
+    for t in range(len(infos)):
+        assert fired[:, t].tolist() == fiper_alarm(ace[:, : t + 1], nov[:, : t + 1], *thr, window=2).tolist(), t
+    assert fired[1].any() and not fired[0].any()  # only the wide row passes the entropy threshold
+
+
+def test_stac_monitor_fiper_needs_both_scores_and_keeps_rows_independent():
+    target, predictor = _rnd()
+    # row 0: narrow candidates, novel observations; row 1: wide candidates, familiar ones
+    kw = {"rnd": (target, predictor), "embed_fn": _embed([1000.0, 0.0])}
+    infos = rollout(make_fiper([0.01, 0.5], triggers=("never",), **kw), 3)
+    ace = torch.stack([stac(i)["ace"] for i in infos], 1)
+    nov = torch.stack([stac(i)["novelty"] for i in infos], 1)
+    mid_ace, mid_nov = float((ace[0].max() + ace[1].min()) / 2), float((nov[1].max() + nov[0].min()) / 2)
+    assert ace[1].min() > ace[0].max() and nov[0].min() > nov[1].max()
+    cases = {(mid_ace, mid_nov): [False, False],  # each row passes one score only
+             (float(ace.min()) - 1, mid_nov): [True, False],  # entropy passes everywhere: novelty decides
+             (mid_ace, -1.0): [False, True]}  # novelty passes everywhere: entropy decides
+    for thr, expected in cases.items():
+        infos = rollout(make_fiper([0.01, 0.5], triggers=("fiper",), fiper_thresholds=thr, **kw), 3)
+        assert all(stac(i)["triggered"].tolist() == expected for i in infos), (thr, expected)
+
+
+def test_stac_monitor_fiper_partial_reset_blanks_only_the_reset_rows():
+    target, predictor = _rnd()
+    env = make_fiper([0.5, 0.5], triggers=("fiper",), rnd=(target, predictor), embed_fn=_embed([1.0, 1.0]),
+               fiper_thresholds=(-1e9, -1.0), fiper_window=3)
+    rollout(env, 3)
+    before = torch.stack(env.ace_history, 1).clone()
+    assert before.shape == (2, 4) and torch.isfinite(before).all()
+    _, info = env.reset(options={"env_idx": [1]})
+    after = torch.stack(env.ace_history, 1)
+    assert after.shape == (2, 4)  # no new replan for row 0
+    torch.testing.assert_close(after[0], before[0])
+    assert torch.isnan(after[1, :3]).all() and after[1, 3] == stac(info)["ace"][1]
+    assert torch.isnan(torch.stack(env.novelty_history, 1)[1, :3]).all()
+    assert stac(info)["triggered"].tolist() == [False, True]  # row 0 was decided at its last step
+    _, _, _, _, info = env.step(nominal_chunk(info))
+    assert stac(info)["triggered"].tolist() == [True, True]
+
+
+def test_stac_monitor_fiper_without_its_calibration_fails_at_build_time():
+    target, predictor = _rnd()
+    with pytest.raises(ValueError, match="'fiper' trigger needs `fiper_thresholds`.*eve-calibrate .*--fiper"):
+        make(triggers=("fiper",), rnd=(target, predictor), embed_fn=_embed([1.0]))
+    with pytest.raises(ValueError, match="'fiper' trigger needs `rnd`"):
+        make(triggers=("fiper",), fiper_thresholds=(1.0, 1.0))
+    with pytest.raises(ValueError, match="give both or neither"):
+        make(rnd=(target, predictor))
+    with pytest.raises(ValueError, match="'fiper' trigger needs `num_candidates` >= 2"):
+        make(k=1, triggers=("fiper",), fiper_thresholds=(1.0, 1.0), rnd=(target, predictor),
+             embed_fn=_embed([1.0]))
+    infos = rollout(make(), 1)  # no RND pair: ACE still scored, novelty NaN
+    assert torch.isfinite(stac(infos[-1])["ace"]).all() and torch.isnan(stac(infos[-1])["novelty"]).all()
