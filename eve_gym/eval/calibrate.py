@@ -18,6 +18,21 @@
 
 Writes ``<out>/calibration.json`` (strict JSON: a non-finite value is ``null``) and, with
 ``--write-checkpoint``, ``calibration.json`` beside the checkpoint, which ``eve-eval`` reads.
+
+3. FIPER (``--fiper``; Römer et al. 2025, :mod:`eve_gym.ops.fiper`): the calibration rollouts also record,
+   per replan, the action-chunk entropy (``info["eve"]["stac"]["ace"]``) and the policy's observation
+   embedding (``encode_obs`` of ``info["eve"]["chunk"]["obs_history"]``). **Deviation from FIPER**: FIPER fits
+   the RND predictor on the policy's training observations, which the shipped checkpoints do not ship; here
+   the successful calibration episodes are split in two halves (seeded by ``fiper_seed``): the predictor is
+   fitted on every replan's embedding of one half, and the two split-conformal thresholds (ACE, RND novelty;
+   :func:`eve_gym.eval.trigger_calibration.fiper_thresholds`, ``alpha = conformal_alpha``, each over the
+   episode's largest ``fiper_window``-replan mean) are set on the other half, which the predictor never saw.
+   Writes ``<out>/fiper.json`` (thresholds, window, alpha, seeds, the RND's sizes and ``in_dim``, the split,
+   the held-out "fiper" rows) and ``<out>/fiper_rnd.safetensors`` (the predictor; the target is rebuilt from
+   its seed), and with ``--write-checkpoint`` these two files beside the checkpoint, never
+   ``calibration.json`` (its STAC thresholds are held by committed results). The held-out report gains the
+   rows "fiper" (both scores), "fiper_ace" and "fiper_novelty" (each score alone, with the AUROC of the
+   episode's largest windowed score).
 """
 from __future__ import annotations
 
@@ -25,13 +40,21 @@ import dataclasses
 import json
 import logging
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-__all__ = ["CalibrateConfig", "arm_trigger_options", "calibrate", "load_calibration", "rollout_scores"]
+__all__ = ["CalibrateConfig", "arm_trigger_options", "calibrate", "fiper_scores", "fiper_trigger_options", "fit_fiper",
+           "load_calibration", "load_fiper", "observation_embedding", "rollout_scores"]
+
+#: FIPER's calibration beside the checkpoint (``eve-calibrate --fiper --write-checkpoint``), apart from
+#: calibration.json
+FIPER_FILE, FIPER_RND_FILE = "fiper.json", "fiper_rnd.safetensors"
+#: the held-out report's FIPER rows: both scores (the trigger), and each score alone
+FIPER_ROWS = ("fiper", "fiper_ace", "fiper_novelty")
 
 logger = logging.getLogger(__name__)
 
@@ -68,6 +91,15 @@ class CalibrateConfig:
     out: str = "outputs/calibration"
     write_checkpoint: bool = False
     torch_threads: int = 1
+    fiper: bool = False
+    """Calibrate FIPER's trigger (module docstring, 3.): writes fiper.json and fiper_rnd.safetensors; with
+    --write-checkpoint these two beside the checkpoint instead of calibration.json."""
+    fiper_window: int = 3
+    """FIPER: replans each score is averaged over before it meets its threshold."""
+    fiper_seed: int = 0
+    """FIPER: seed of the RND networks, of the predictor's fit and of the split into halves."""
+    fiper_fit_steps: int = 500
+    """FIPER: Adam steps fitting the RND predictor."""
 
 
 def load_calibration(policy) -> tuple[dict | None, str]:
@@ -107,14 +139,100 @@ def arm_trigger_options(arm, policy, num_candidates: int) -> dict:
         if int(cal.get("num_candidates", num_candidates)) != num_candidates:
             logger.warning("dispersion calibrated at K=%s used with K=%s", cal.get("num_candidates"), num_candidates)
         opts["dispersion_threshold"] = float(thr) * arm.dispersion_scale
+    if "fiper" in arm.triggers:
+        try:
+            opts.update(fiper_trigger_options(policy, num_candidates))
+        except ValueError as e:
+            raise ValueError(f"arm {arm.name!r}: {e}") from None
     return opts
 
 
-def rollout_scores(task_name: str, policy, *, episodes: int, seed: int, num_candidates: int) -> list[dict]:
-    """Unsteered rollouts; per episode: success, per-replan STAC scores, dispersion and task progress.
+def observation_embedding(policy) -> Callable[[torch.Tensor], torch.Tensor]:
+    """FIPER's embedding: ``(B, O, D) obs_history -> (B, E)`` CPU float, the policy's own ``encode_obs``.
+
+    Raises:
+        ValueError: for a policy without one (a remote or SB3 policy), in one line.
+    """
+    encode = getattr(policy, "encode_obs", None)
+    if not callable(encode):
+        raise ValueError(f"the 'fiper' trigger needs the policy's observation embedding (`encode_obs`), which "
+                         f"{type(policy).__name__} has not (a remote or SB3 policy cannot use FIPER)")
+    ref = getattr(policy, "obs_keep", None)
+
+    def embed(obs_history: torch.Tensor) -> torch.Tensor:
+        x = torch.as_tensor(obs_history)
+        x = x.to(ref.device) if isinstance(ref, torch.Tensor) else x  # --device: the policy's device, and back
+        with torch.no_grad():
+            return encode(x).float().cpu()
+
+    return embed
+
+
+def load_fiper(policy) -> tuple[dict, torch.nn.Module, torch.nn.Module]:
+    """FIPER's calibration beside ``policy``'s checkpoint: (fiper.json, RND target, fitted RND predictor).
+
+    Raises:
+        ValueError: one line naming the file and the command that makes it, when a file is missing or a
+            threshold is not finite (too few calibration episodes for alpha).
+    """
+    from safetensors.torch import load_file
+
+    from eve_gym.ops.fiper import rnd_networks
+
+    fix = "run `eve-calibrate --task <task> --fiper --write-checkpoint`"
+    folder = getattr(policy, "checkpoint_dir", None)
+    path = Path(folder) / FIPER_FILE if folder else None
+    if path is None or not path.is_file():
+        where = str(path) if path is not None else f"{type(policy).__name__} has no checkpoint folder"
+        raise ValueError(f"the 'fiper' trigger needs {FIPER_FILE} beside the checkpoint ({where}); {fix}")
+    fip = json.loads(path.read_text())
+    thr = fip.get("thresholds") or {}
+    bad = [k for k in ("ace", "novelty") if thr.get(k) is None or not np.isfinite(float(thr[k]))]
+    if bad:
+        raise ValueError(f"{path} has no finite threshold for {bad} (too few successful calibration episodes "
+                         f"for alpha = {fip.get('alpha')}); {fix} with more --calib-episodes")
+    weights = path.with_name(FIPER_RND_FILE)
+    if not weights.is_file():
+        raise ValueError(f"the 'fiper' trigger needs {FIPER_RND_FILE} beside {path}; {fix}")
+    r = fip["rnd"]
+    target, predictor = rnd_networks(int(r["in_dim"]), hidden=int(r["hidden"]), out_dim=int(r["out_dim"]),
+                                     seed=int(r["seed"]))
+    predictor.load_state_dict(load_file(str(weights)))
+    predictor.requires_grad_(False)
+    return fip, target, predictor
+
+
+def fiper_trigger_options(policy, num_candidates: int) -> dict:
+    """STACMonitor keyword arguments of the "fiper" trigger for ``policy``: its calibrated thresholds and
+    window, the RND pair and the embedding (pass them as ``make_steered(..., trigger_options=...)``).
+
+    Raises:
+        ValueError: one line, for a policy without an observation embedding, a missing or incomplete
+            fiper.json, or an embedding whose size is not the one the RND was fitted on.
+    """
+    embed = observation_embedding(policy)
+    fip, target, predictor = load_fiper(policy)
+    cfg = getattr(policy, "config", None)
+    if cfg is not None and hasattr(cfg, "n_obs_steps") and hasattr(cfg, "obs_dim_raw"):
+        dim = int(embed(torch.zeros(1, int(cfg.n_obs_steps), int(cfg.obs_dim_raw))).shape[-1])
+        if dim != int(fip["rnd"]["in_dim"]):
+            raise ValueError(f"{FIPER_FILE} was fitted on {fip['rnd']['in_dim']}-dim embeddings, this policy's are "
+                             f"{dim}-dim; run `eve-calibrate --task <task> --fiper --write-checkpoint` for it")
+    if int(fip.get("num_candidates", num_candidates)) != num_candidates:
+        logger.warning("FIPER calibrated at K=%s used with K=%s", fip.get("num_candidates"), num_candidates)
+    thr = fip["thresholds"]
+    return {"fiper_thresholds": (float(thr["ace"]), float(thr["novelty"])), "fiper_window": int(fip["window"]),
+            "rnd": (target, predictor), "embed_fn": embed}
+
+
+def rollout_scores(task_name: str, policy, *, episodes: int, seed: int, num_candidates: int,
+                   embed: Callable[[torch.Tensor], torch.Tensor] | None = None) -> list[dict]:
+    """Unsteered rollouts; per episode: success, per-replan STAC scores, dispersion, ACE and task progress.
 
     ``scores[t]`` is the STAC score of replan ``t + 1`` (the reset's chunk, replan 0, has none);
-    ``dispersion[t]`` and ``progress[t]`` belong to replan ``t`` (``dispersion[0]`` at the reset).
+    ``dispersion[t]``, ``ace[t]`` and ``progress[t]`` belong to replan ``t`` (``dispersion[0]`` at the reset).
+    With ``embed`` (:func:`observation_embedding`), ``embeddings`` (T, E) holds each replan's observation
+    embedding, of the history its candidates were sampled from (what STACMonitor scores the novelty of).
     """
     from eve_gym.stack import make_steered
     from eve_gym.tasks.adapters import make_task_env
@@ -129,16 +247,23 @@ def rollout_scores(task_name: str, policy, *, episodes: int, seed: int, num_cand
     for i in tqdm(range(episodes), desc=f"rollouts {task_name}", leave=False):
         _, info = env.reset(seed=seed + i, options={"reconfigure": True})
         scores, progress = [], [float(task.progress(env.unwrapped)[0])]
-        dispersion = [float(info["eve"]["stac"]["dispersion"][0])]
+        dispersion, ace = [float(info["eve"]["stac"]["dispersion"][0])], [float(info["eve"]["stac"]["ace"][0])]
+        emb = [embed(info["eve"]["chunk"]["obs_history"])[0]] if embed is not None else None
         while True:
             _, _, term, trunc, info = env.step(nominal_chunk(info))
             scores.append(float(info["eve"]["stac"]["score"][0]))
             dispersion.append(float(info["eve"]["stac"]["dispersion"][0]))
+            ace.append(float(info["eve"]["stac"]["ace"][0]))
+            if emb is not None:
+                emb.append(embed(info["eve"]["chunk"]["obs_history"])[0])
             progress.append(float(task.progress(env.unwrapped)[0]))
             if bool(term.any() or trunc.any()):
                 break
-        out.append({"seed": seed + i, "success": bool(info["eve"]["episode"]["success_once"][0]),
-                    "scores": scores, "dispersion": dispersion, "progress": progress})
+        ep = {"seed": seed + i, "success": bool(info["eve"]["episode"]["success_once"][0]),
+              "scores": scores, "dispersion": dispersion, "ace": ace, "progress": progress}
+        if emb is not None:
+            ep["embeddings"] = torch.stack(emb)
+        out.append(ep)
     env.close()
     return out
 
@@ -208,7 +333,22 @@ def _alarms(ep: dict, trigger: str, cfg: CalibrateConfig, thr: dict, *, rng: np.
         return np.array(out)
     if trigger == "always":
         return np.ones(n, bool)
+    if trigger in FIPER_ROWS:
+        return _fiper_alarms(ep, trigger, thr.get("fiper"), n)
     raise ValueError(f"unknown trigger {trigger!r}; known: {BASE_TRIGGERS}")
+
+
+def _fiper_alarms(ep: dict, trigger: str, fiper: dict | None, n: int) -> np.ndarray:
+    """FIPER's per-replan alarms on a recorded episode (:func:`fiper_scores` added its windowed scores):
+    "fiper" both windowed scores at or above their thresholds (:func:`eve_gym.ops.fiper.fiper_alarm`),
+    "fiper_ace" / "fiper_novelty" one of them; a missing threshold never alarms."""
+    thr = (fiper or {}).get("thresholds") or {}
+    if "ace_windowed" not in ep or any(thr.get(k) is None for k in ("ace", "novelty")):
+        return np.zeros(n, bool)
+    with np.errstate(invalid="ignore"):
+        a = np.nan_to_num(np.asarray(ep["ace_windowed"], float), nan=-np.inf) >= float(thr["ace"])
+        r = np.nan_to_num(np.asarray(ep["novelty_windowed"], float), nan=-np.inf) >= float(thr["novelty"])
+    return {"fiper": a & r, "fiper_ace": a, "fiper_novelty": r}[trigger]
 
 
 def _statistic(ep: dict, trigger: str, replans: int | None = None) -> float:
@@ -227,7 +367,10 @@ def _statistic(ep: dict, trigger: str, replans: int | None = None) -> float:
     if trigger == "progress":
         p = np.asarray(ep["progress"], float)[:replans]
         return float(-(p.max() - p[0]))  # less progress = more suspicious
-    return float("nan")
+    if trigger in ("fiper_ace", "fiper_novelty") and f"{trigger[6:]}_windowed" in ep:
+        w = np.asarray(ep[f"{trigger[6:]}_windowed"], float)[:replans]
+        return float(np.nanmax(w)) if np.isfinite(w).any() else float("nan")
+    return float("nan")  # "fiper" too: two scores, no one statistic
 
 
 def _auroc(stat: np.ndarray, failed: np.ndarray) -> float:
@@ -239,7 +382,8 @@ def _auroc(stat: np.ndarray, failed: np.ndarray) -> float:
 
 
 def trigger_report(episodes: list[dict], cfg: CalibrateConfig, thr: dict,
-                   thresholds_conformal: dict | None = None, thresholds_by_rate: dict | None = None) -> dict:
+                   thresholds_conformal: dict | None = None, thresholds_by_rate: dict | None = None,
+                   fiper: dict | None = None) -> dict:
     """Episode-level detection quality of every trigger on recorded rollouts (failure = positive).
 
     Per trigger: ``tpr``, ``tnr``, ``accuracy``, ``alarms_per_episode`` (= calls per verifier),
@@ -248,6 +392,8 @@ def trigger_report(episodes: list[dict], cfg: CalibrateConfig, thr: dict,
     ``auroc_early``, the same statistic over the first ``cfg.early_replans`` replans only (how well
     it separates while the outcome can still be changed). Rows "<trigger>_conformal" and
     "<trigger>@<rate>" repeat the threshold triggers with the conformal and the target-rate thresholds.
+    With ``fiper`` (:func:`fit_fiper`'s dict; the episodes scored by :func:`fiper_scores`), the rows of
+    :data:`FIPER_ROWS` follow.
     """
     from eve_gym.eval.trigger_calibration import detection_metrics
 
@@ -259,6 +405,8 @@ def trigger_report(episodes: list[dict], cfg: CalibrateConfig, thr: dict,
             rows.append((f"{t}_conformal", t, thresholds_conformal))
         for rate, tr in (thresholds_by_rate or {}).items():
             rows.append((f"{t}@{rate}", t, tr))
+    if fiper is not None:
+        rows += [(t, t, {"fiper": fiper}) for t in FIPER_ROWS]
     for name, trig, th in rows:
         # the random schedule is seeded per episode, as STACMonitor's is
         alarms = [_alarms(e, trig, cfg, th, rng=np.random.default_rng([int(e.get("seed", 0)), 13]))
@@ -318,6 +466,76 @@ def thresholds_from(stats: dict, cfg: CalibrateConfig) -> tuple[dict, dict, dict
     return raw, conf, by_rate
 
 
+def fiper_scores(ep: dict, target: torch.nn.Module, predictor: torch.nn.Module, window: int) -> dict:
+    """Adds to a recorded episode (with ``embeddings``) its per-replan RND ``novelty`` and the windowed means
+    ``ace_windowed`` / ``novelty_windowed`` the alarm compares (:func:`eve_gym.ops.fiper.windowed_mean`)."""
+    from eve_gym.ops.fiper import rnd_score, windowed_mean
+
+    ep["novelty"] = rnd_score(target, predictor, ep["embeddings"]).tolist()
+    for key in ("ace", "novelty"):
+        h = torch.as_tensor([float(v) for v in ep[key]], dtype=torch.float32)[None]
+        ep[f"{key}_windowed"] = [float(windowed_mean(h[:, : t + 1], window)[0]) for t in range(h.shape[1])]
+    return ep
+
+
+def fit_fiper(episodes: list[dict], cfg: CalibrateConfig) -> tuple[dict, torch.nn.Module, torch.nn.Module]:
+    """FIPER's calibration on successful nominal episodes (recorded with embeddings): fit, then thresholds.
+
+    The episodes are split in two by a permutation seeded with ``cfg.fiper_seed``: the RND predictor is fitted
+    on every replan's embedding of the first ``n // 2`` (our stand-in for FIPER's training observations,
+    which the checkpoints do not ship), and :func:`eve_gym.eval.trigger_calibration.fiper_thresholds` sets
+    the two split-conformal thresholds on the other ``n - n // 2`` (``alpha = cfg.conformal_alpha``), whose
+    novelty the predictor has not been fitted on.
+
+    Returns:
+        (the fiper.json dict, the RND target, the fitted predictor). A threshold that n is too small for is
+        ``inf`` (written as null).
+
+    Raises:
+        ValueError: with fewer than 2 episodes.
+    """
+    from eve_gym.eval.trigger_calibration import fiper_thresholds
+    from eve_gym.ops.fiper import fit_rnd, rnd_networks
+
+    n = len(episodes)
+    if n < 2:
+        raise ValueError(f"FIPER needs >= 2 successful calibration episodes (one half fits the RND predictor, the "
+                         f"other sets the thresholds), got {n}: raise --calib-episodes")
+    order = np.random.default_rng(cfg.fiper_seed).permutation(n)
+    fit, held = [episodes[i] for i in sorted(order[: n // 2])], [episodes[i] for i in sorted(order[n // 2:])]
+    emb = torch.cat([e["embeddings"] for e in fit])
+    hidden, out_dim, lr = 64, 32, 1e-3
+    target, predictor = rnd_networks(emb.shape[1], hidden=hidden, out_dim=out_dim, seed=cfg.fiper_seed)
+    losses = fit_rnd(target, predictor, emb, steps=cfg.fiper_fit_steps, lr=lr, seed=cfg.fiper_seed)
+    predictor.requires_grad_(False)
+    for e in held:
+        fiper_scores(e, target, predictor, cfg.fiper_window)
+    thr = fiper_thresholds([e["ace"] for e in held], [e["novelty"] for e in held], window=cfg.fiper_window,
+                           alpha=cfg.conformal_alpha)
+    out = {"thresholds": {"ace": thr["ace"], "novelty": thr["rnd"]}, "window": cfg.fiper_window,
+           "alpha": cfg.conformal_alpha, "num_candidates": cfg.num_candidates,
+           "rnd": {"seed": cfg.fiper_seed, "in_dim": int(emb.shape[1]), "hidden": hidden, "out_dim": out_dim,
+                   "fit_steps": cfg.fiper_fit_steps, "lr": lr, "fit_replans": int(emb.shape[0]),
+                   "final_loss": losses[-1]},
+           "split": {"seed": cfg.fiper_seed, "fit_episode_seeds": [int(e["seed"]) for e in fit],
+                     "threshold_episode_seeds": [int(e["seed"]) for e in held]},
+           "scores": "ace: Kozachenko-Leonenko entropy (nats) of the K candidates on the executed rows, gripper "
+                     "excluded; novelty: RND error on the policy's encode_obs embedding; each averaged over the "
+                     "last `window` replans; threshold: split conformal over the threshold half's episode maxima",
+           "deviation": "FIPER fits the RND on the policy's training observations; here on one half of the "
+                        "successful nominal calibration episodes (the checkpoints do not ship their data)"}
+    return out, target, predictor
+
+
+def _write_fiper(folder: Path, fiper: dict, predictor: torch.nn.Module) -> None:
+    from safetensors.torch import save_file
+
+    from eve_gym.eval.records import _dumps
+
+    (folder / FIPER_FILE).write_text(_dumps(fiper, indent=2))
+    save_file({k: v.detach().contiguous() for k, v in predictor.state_dict().items()}, str(folder / FIPER_RND_FILE))
+
+
 def calibrate(cfg: CalibrateConfig) -> dict:
     from eve_gym.eval.records import _dumps
     from eve_gym.policies.factory import default_checkpoint, load_policy
@@ -326,8 +544,9 @@ def calibrate(cfg: CalibrateConfig) -> dict:
     torch.set_num_threads(cfg.torch_threads)
     task, _ = get_task(cfg.task)
     policy = load_policy(cfg.policy or default_checkpoint(task.env_id))
+    embed = observation_embedding(policy) if cfg.fiper else None  # a policy without one fails before any rollout
     calib = rollout_scores(cfg.task, policy, episodes=cfg.calib_episodes, seed=cfg.calib_seed,
-                           num_candidates=cfg.num_candidates)
+                           num_candidates=cfg.num_candidates, embed=embed)
     ok = [e for e in calib if e["success"]]
     if not ok:
         raise RuntimeError(f"no successful calibration episode out of {len(calib)}: cannot calibrate")
@@ -346,16 +565,33 @@ def calibrate(cfg: CalibrateConfig) -> dict:
                               "dispersion_median": float(np.nanmedian(np.concatenate([_dispersion(e) for e in ok])))},
               "config": dataclasses.asdict(cfg), "command": "eve-calibrate " + " ".join(sys.argv[1:]),
               "held_out": {}}
+    fiper = predictor = None
+    if cfg.fiper:
+        fiper, target, predictor = fit_fiper(ok, cfg)
+        fiper.update({"task": cfg.task, "policy": result["policy"], "command": result["command"],
+                      "calibration": {"episodes": len(calib), "successes": len(ok), "seed": cfg.calib_seed},
+                      "held_out": {}})
+        result["fiper"] = fiper
     for name in cfg.eval_tasks:
         eps = rollout_scores(name, policy, episodes=cfg.eval_episodes, seed=cfg.eval_seed,
-                             num_candidates=cfg.num_candidates)
-        result["held_out"][name] = trigger_report(eps, cfg, thr, conf, by_rate)
+                             num_candidates=cfg.num_candidates, embed=embed)
+        if fiper is not None:
+            for e in eps:
+                fiper_scores(e, target, predictor, cfg.fiper_window)
+        result["held_out"][name] = trigger_report(eps, cfg, thr, conf, by_rate, fiper=fiper)
+        if fiper is not None:
+            fiper["held_out"][name] = {t: result["held_out"][name][t] for t in FIPER_ROWS}
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     text = _dumps(result, indent=2)
     (out / "calibration.json").write_text(text)
+    if fiper is not None:
+        _write_fiper(out, fiper, predictor)
     if cfg.write_checkpoint and getattr(policy, "checkpoint_dir", None):
-        (Path(policy.checkpoint_dir) / "calibration.json").write_text(text)
+        if fiper is not None:  # FIPER's files only: calibration.json's STAC thresholds stay as they are
+            _write_fiper(Path(policy.checkpoint_dir), fiper, predictor)
+        else:
+            (Path(policy.checkpoint_dir) / "calibration.json").write_text(text)
     return result
 
 
@@ -373,6 +609,12 @@ def format_report(result: dict) -> str:
                      + ", ".join(f"{k} {_num(v):.4f}" for k, v in result["thresholds_conformal"].items()))
     for rate, tr in (result.get("thresholds_by_rate") or {}).items():
         lines.append(f"alarm rate {rate}: " + ", ".join(f"{k} {_num(v):.4f}" for k, v in tr.items()))
+    fip = result.get("fiper")
+    if fip is not None:
+        lines.append(f"fiper (alpha={fip['alpha']}, window={fip['window']}, thresholds on "
+                     f"{len(fip['split']['threshold_episode_seeds'])} episodes, RND fitted on "
+                     f"{len(fip['split']['fit_episode_seeds'])}): "
+                     + ", ".join(f"{k} {_num(v):.4f}" for k, v in fip["thresholds"].items()))
     for name, rep in result["held_out"].items():
         lines.append(f"\n{name}: {rep['episodes']} episodes, {rep['failures']} failures")
         early = rep.get("early_replans")

@@ -137,6 +137,22 @@ for _k in EVERY_K[1:]:
     ARMS[f"random_every{_k}_hold"] = dataclasses.replace(ENSEMBLE, name=f"random_every{_k}_hold", **_rnd)
     ARMS[f"random_every{_k}_pivot_hold"] = dataclasses.replace(PIVOT, name=f"random_every{_k}_pivot_hold", **_rnd)
 
+# FIPER's trigger (issue 37; Römer et al. 2025): ask when both FIPER scores, windowed, pass their conformal
+# thresholds (fiper.json beside the checkpoint: `eve-calibrate --task <task> --fiper --write-checkpoint`), with the
+# schedule's gap and hold: `fiper` both verifiers (the `ensemble` arm's min_gap 1 / hold 1), `fiper_pivot_hold`
+# Pivot alone (as `always_pivot_hold`). Their same-kind random controls at matched calls are random{p}_hold and
+# random{p}_pivot_hold (Bernoulli(p) asks, the same verifiers, weights and hold, no gap), with p the fiper run's
+# verifier calls per replan; a FIPER alarm is rarer than the RANDOM_P grid, so every p on a 0.05 grid is an arm.
+ARMS["fiper"] = dataclasses.replace(ENSEMBLE, name="fiper", triggers=("fiper",))
+ARMS["fiper_pivot_hold"] = dataclasses.replace(PIVOT, name="fiper_pivot_hold", triggers=("fiper",), min_gap=1, hold=1)
+MATCHED_P = tuple(round(0.05 * i, 2) for i in range(1, 20))
+for _p in MATCHED_P:
+    if f"random{_p:g}_hold" not in ARMS:
+        ARMS[f"random{_p:g}_hold"] = dataclasses.replace(ALG1, name=f"random{_p:g}_hold", triggers=("random",),
+                                                         random_p=_p, hold=1)
+        ARMS[f"random{_p:g}_pivot_hold"] = dataclasses.replace(PIVOT, name=f"random{_p:g}_pivot_hold",
+                                                               triggers=("random",), random_p=_p, hold=1)
+
 SHIFTED = ("PickCube-v1@qpos0.1", "PushCube-v1@qpos0.1")
 
 PRESETS: dict[str, EvalConfig] = {

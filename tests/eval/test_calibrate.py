@@ -95,3 +95,103 @@ def test_calibrate_writes_the_dispersion_threshold_on_a_tiny_real_run(tmp_path):
     assert "thresholds_conformal" in saved  # null entries: 2 episodes are too few for alpha = 0.05
     rep = res["held_out"]["PickCube-v1@qpos0.2"]
     assert {"dispersion", "first_n", "random", "budget", "dispersion@0.25"} <= set(rep)
+
+
+# ---------------------------------------------------------------- FIPER (issue 37)
+def fiper_episode(seed: int, success: bool, ace, embeddings) -> dict:
+    """A recorded rollout with FIPER's per-replan ACE and observation embeddings (replans 0..n)."""
+    import torch
+
+    n = len(ace) - 1
+    return {**episode(seed, success, [0.0] * n, [0.1] * (n + 1)), "ace": list(ace),
+            "embeddings": torch.as_tensor(np.asarray(embeddings), dtype=torch.float32)}
+
+
+def test_fit_fiper_fits_on_one_half_and_sets_the_conformal_thresholds_on_the_other():
+    import torch
+
+    from eve_gym.eval.calibrate import fit_fiper
+    from eve_gym.eval.trigger_calibration import fiper_thresholds
+    from eve_gym.ops.fiper import rnd_score
+
+    rng = np.random.default_rng(0)
+    eps = [fiper_episode(100 + i, True, rng.normal(0, 1, 6), rng.normal(0, 1, (6, 4))) for i in range(12)]
+    cfg = CalibrateConfig(conformal_alpha=0.2, fiper_window=2, fiper_seed=3, fiper_fit_steps=150, num_candidates=8)
+    fip, target, predictor = fit_fiper(eps, cfg)
+    fit, held = fip["split"]["fit_episode_seeds"], fip["split"]["threshold_episode_seeds"]
+    assert len(fit) == len(held) == 6 and sorted(fit + held) == list(range(100, 112))
+    assert fip["rnd"]["in_dim"] == 4 and fip["rnd"]["fit_replans"] == 36 and fip["window"] == 2
+    again, _, _ = fit_fiper(eps, cfg)
+    assert again["thresholds"] == fip["thresholds"]  # seeded: the same split, fit and thresholds
+    by_seed = {e["seed"]: e for e in eps}
+    nov = [rnd_score(target, predictor, by_seed[s]["embeddings"]).tolist() for s in held]
+    expected = fiper_thresholds([by_seed[s]["ace"] for s in held], nov, window=2, alpha=0.2)
+    assert fip["thresholds"] == pytest.approx({"ace": expected["ace"], "novelty": expected["rnd"]})
+    # the fitted predictor: familiar embeddings score lower than far ones
+    far = torch.full((5, 4), 8.0)
+    assert rnd_score(target, predictor, far).min() > rnd_score(target, predictor, by_seed[fit[0]]["embeddings"]).max()
+    with pytest.raises(ValueError, match="FIPER needs >= 2 successful calibration episodes"):
+        fit_fiper(eps[:1], cfg)
+
+
+def test_trigger_report_fiper_rows_alarm_when_both_windowed_scores_pass():
+    import torch
+
+    from eve_gym.eval.calibrate import fiper_scores
+    from eve_gym.ops.fiper import rnd_networks
+
+    target, predictor = rnd_networks(2, seed=0)
+    near, far = np.zeros((4, 2)), np.full((4, 2), 50.0)
+    eps = [fiper_episode(0, True, [0.0, 0.0, 0.0, 0.0], near),  # neither score high
+           fiper_episode(1, False, [0.0, 5.0, 5.0, 5.0], near),  # entropy only
+           fiper_episode(2, False, [0.0, 0.0, 0.0, 0.0], far),  # novelty only
+           fiper_episode(3, False, [0.0, 5.0, 5.0, 5.0], far)]  # both: the only FIPER alarm
+    for e in eps:
+        fiper_scores(e, target, predictor, window=2)
+    assert eps[1]["ace_windowed"] == [0.0, 2.5, 5.0, 5.0]
+    novelty = float(torch.as_tensor(eps[2]["novelty"]).min())
+    fiper = {"thresholds": {"ace": 2.0, "novelty": novelty / 2}, "window": 2}
+    rep = trigger_report(eps, CalibrateConfig(), {}, fiper=fiper)
+    assert rep["fiper"]["tpr"] == pytest.approx(1 / 3) and rep["fiper"]["tnr"] == 1.0
+    assert rep["fiper"]["mean_first_alarm_replan"] == 1.0  # the window mean 2.5 passes at replan 1
+    assert rep["fiper_ace"]["tpr"] == pytest.approx(2 / 3) and rep["fiper_novelty"]["tpr"] == pytest.approx(2 / 3)
+    assert np.isnan(rep["fiper"]["auroc"]) and 0.0 <= rep["fiper_ace"]["auroc"] <= 1.0
+    assert "fiper" not in trigger_report(eps, CalibrateConfig(), {})  # no FIPER calibration: no rows
+    assert "fiper_novelty" in format_report({"quantile": 0.95, "num_candidates": 40, "thresholds": {},
+                                             "held_out": {"t": rep}})
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_calibrate_fiper_writes_its_own_files_beside_the_checkpoint_on_a_tiny_real_run(tmp_path):
+    import shutil
+
+    from eve_gym.eval.calibrate import arm_trigger_options, calibrate
+    from eve_gym.eval.presets import ARMS
+    from eve_gym.policies.factory import default_checkpoint, load_policy
+
+    ckpt = shutil.copytree(load_policy(default_checkpoint("PickCube-v1")).checkpoint_dir,
+                           tmp_path / "PickCube-v1-diffusion")
+    policy = load_policy(str(ckpt))
+    with pytest.raises(ValueError, match="arm 'fiper': the 'fiper' trigger needs fiper.json beside the checkpoint"):
+        arm_trigger_options(ARMS["fiper"], policy, 4)
+    stac_calibration = (ckpt / "calibration.json").read_bytes()
+    res = calibrate(CalibrateConfig(policy=str(ckpt), calib_episodes=3, eval_tasks=("PickCube-v1@qpos0.2",),
+                                    eval_episodes=1, num_candidates=4, out=str(tmp_path / "out"), fiper=True,
+                                    conformal_alpha=0.5, fiper_fit_steps=50, target_rates=(), write_checkpoint=True))
+    assert (ckpt / "calibration.json").read_bytes() == stac_calibration  # never rewritten by --fiper
+    saved = json.loads((ckpt / "fiper.json").read_text())
+    assert saved == json.loads((tmp_path / "out" / "fiper.json").read_text())
+    assert (ckpt / "fiper_rnd.safetensors").is_file()
+    assert saved["rnd"]["in_dim"] == policy.encode_obs(torch_zeros(policy)).shape[-1]
+    assert saved["window"] == 3 and saved["alpha"] == 0.5 and saved["policy"] == "PickCube-v1-diffusion"
+    assert set(res["held_out"]["PickCube-v1@qpos0.2"]) >= {"fiper", "fiper_ace", "fiper_novelty", "dispersion"}
+    opts = arm_trigger_options(ARMS["fiper"], policy, 4)
+    assert opts["fiper_thresholds"] == (saved["thresholds"]["ace"], saved["thresholds"]["novelty"])
+    assert opts["fiper_window"] == 3 and opts["embed_fn"](torch_zeros(policy)).shape == (1, saved["rnd"]["in_dim"])
+
+
+def torch_zeros(policy):
+    import torch
+
+    return torch.zeros(1, policy.config.n_obs_steps, policy.config.obs_dim_raw)

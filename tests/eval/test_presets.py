@@ -166,3 +166,52 @@ def test_lower_rate_schedules_and_their_random_twins():
             assert {f: v for f, v in vars(twin).items() if f not in same} == {
                 f: v for f, v in vars(ARMS[random2]).items() if f not in same}, twin.name
         assert (ARMS[regular2].min_gap, ARMS[regular2].hold, ARMS[random2].random_p) == (1, 1, 0.5)  # k = 2
+
+
+def test_fiper_arms_are_the_schedules_with_the_fiper_trigger_and_have_matched_random_controls():
+    from eve_gym.eval.presets import MATCHED_P
+
+    same = lambda a, b, *fields: {k: v for k, v in vars(a).items() if k not in fields} == {  # noqa: E731
+        k: v for k, v in vars(b).items() if k not in fields}
+    assert ARMS["fiper"].triggers == ARMS["fiper_pivot_hold"].triggers == ("fiper",)
+    assert same(ARMS["fiper"], ARMS["ensemble"], "name", "triggers")  # both verifiers, min_gap 1, hold 1
+    assert same(ARMS["fiper_pivot_hold"], ARMS["always_pivot_hold"], "name", "triggers")
+    for p in MATCHED_P:  # the same-kind random control at any matched rate on a 0.05 grid
+        for who, regular in (("", "fiper"), ("_pivot", "fiper_pivot_hold")):
+            control = ARMS[f"random{p:g}{who}_hold"]
+            assert control.triggers == ("random",) and control.random_p == p and control.hold == 1
+            assert same(control, ARMS[regular], "name", "triggers", "random_p", "min_gap"), control.name
+
+
+class _EmbeddingPolicy(_Policy):
+    def encode_obs(self, obs_history):
+        return obs_history.flatten(1)
+
+
+def test_arm_trigger_options_without_a_fiper_calibration_names_the_command(tmp_path):
+    from eve_gym.eval.calibrate import arm_trigger_options
+
+    with pytest.raises(ValueError, match=r"arm 'fiper': the 'fiper' trigger needs fiper.json beside the checkpoint "
+                                         r".*`eve-calibrate --task <task> --fiper --write-checkpoint`"):
+        arm_trigger_options(ARMS["fiper"], _EmbeddingPolicy(tmp_path), 40)
+    with pytest.raises(ValueError, match=r"arm 'fiper_pivot_hold': the 'fiper' trigger needs the policy's "
+                                         r"observation embedding \(`encode_obs`\), which _Policy has not"):
+        arm_trigger_options(ARMS["fiper_pivot_hold"], _Policy(tmp_path), 40)
+    (tmp_path / "fiper.json").write_text('{"thresholds": {"ace": null, "novelty": 0.1}, "alpha": 0.05}')
+    with pytest.raises(ValueError, match=r"no finite threshold for \['ace'\].*more --calib-episodes"):
+        arm_trigger_options(ARMS["fiper"], _EmbeddingPolicy(tmp_path), 40)
+    assert "fiper_thresholds" not in arm_trigger_options(ARMS["ensemble"], _Policy(tmp_path), 40)
+
+
+def test_preflight_refuses_a_fiper_arm_before_any_episode(tmp_path):
+    import shutil
+
+    from eve_gym.eval.config import EvalConfig
+    from eve_gym.eval.preflight import ConfigError, check_policies
+    from eve_gym.policies.factory import default_checkpoint, load_policy
+
+    ckpt = shutil.copytree(load_policy(default_checkpoint("PickCube-v1")).checkpoint_dir,
+                           tmp_path / "PickCube-v1-diffusion")
+    cfg = EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(ARMS["base"], ARMS["fiper"]), policy=str(ckpt))
+    with pytest.raises(ConfigError, match="--arms fiper: .*needs fiper.json.*--fiper --write-checkpoint"):
+        check_policies(cfg)
