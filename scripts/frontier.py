@@ -42,16 +42,18 @@ FAMILIES = (("base", r"^base$"), ("every replan", r"^always$"), ("random (blind)
             ("reference hold", r"^(always|event).*_hold$"), ("event (before the grasp)", r"^event"),
             ("one verifier, every replan", r"^always_(pivot|primitive)$"),
             ("fixed rate (blind)", r"^fixed_rate"), ("first n (blind)", r"^first\d"),
-            ("budget", r"^budget"), ("dispersion", r"^dispersion"), ("STAC cumulative", r"^cumulative"),
-            ("STAC per-step", r"^(alg1|thr)"), ("progress", r"^progress"), ("other", r".*"))
+            ("budget", r"^budget"), ("dispersion", r"^dispersion"), ("FIPER", r"^fiper"),
+            ("STAC cumulative", r"^cumulative"), ("STAC per-step", r"^(alg1|thr)"), ("progress", r"^progress"),
+            ("other", r".*"))
 BLIND = ("random (blind)", "fixed rate (blind)", "first n (blind)")
 #: an arm name is <trigger><kind>: the kind (verifiers, hold: "_pivot_hold") pairs an arm with the random arms
 #: of the same kind, the control that differs from it only in *when* it asks
-TRIGGER_PREFIX = re.compile(r"^(always|event|random[\d.]+|first\d+|fixed_rate\d*|budget\d+|dispersion[\d.]*|"
+TRIGGER_PREFIX = re.compile(r"^(always|event|fiper|random[\d.]+|first\d+|fixed_rate\d*|budget\d+|dispersion[\d.]*|"
                             r"cumulative(?:_thr[\d.]+)?|thr[\d.]+|alg1)")
 #: arms named for what they are, not how they ask: the name of the same arm in the trigger-prefix scheme
-#: (``ensemble`` is ``always_hold`` since 2026-12-16; records from before show it as ``alg1`` with --label)
-ALIASES = {"ensemble": "always_hold"}
+#: (``ensemble`` is ``always_hold`` since 2026-12-16; records from before show it as ``alg1`` with --label;
+#: ``fiper`` is the ensemble's kind asked by the FIPER trigger)
+ALIASES = {"ensemble": "always_hold", "fiper": "fiper_hold"}
 
 
 def kind(arm: str) -> str | None:
@@ -185,7 +187,7 @@ def markdown(table: dict[str, list[dict]], command: str) -> str:
 def _colours() -> dict[str, str]:
     names = [n for n, _ in FAMILIES]
     palette = ["#000000", "#d62728", "#7f7f7f", "#e31a1c", "#6a3d9a", "#fb9a99", "#bcbd22", "#17becf",
-               "#9467bd", "#2ca02c", "#1f77b4", "#ff7f0e", "#8c564b", "#e377c2"]
+               "#9467bd", "#2ca02c", "#33a02c", "#1f77b4", "#ff7f0e", "#8c564b", "#e377c2"]
     return dict(zip(names, palette))
 
 

@@ -157,9 +157,9 @@ def observation_embedding(policy) -> Callable[[torch.Tensor], torch.Tensor]:
     if not callable(encode):
         raise ValueError(f"the 'fiper' trigger needs the policy's observation embedding (`encode_obs`), which "
                          f"{type(policy).__name__} has not (a remote or SB3 policy cannot use FIPER)")
-    ref = getattr(policy, "obs_keep", None)
 
     def embed(obs_history: torch.Tensor) -> torch.Tensor:
+        ref = getattr(policy, "obs_keep", None)  # read per call: the policy may be moved after this is built
         x = torch.as_tensor(obs_history)
         x = x.to(ref.device) if isinstance(ref, torch.Tensor) else x  # --device: the policy's device, and back
         with torch.no_grad():

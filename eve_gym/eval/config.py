@@ -45,7 +45,8 @@ class ArmConfig:
             (the default) = the policy's own scale, its card's ``guidance_scale`` or its family's
             (:func:`eve_gym.policies.cards.guidance_scale_of`: 2 for diffusion, 7.5 for flow matching).
         triggers: detectors composed with any-of: "stac", "progress", "fixed_rate", "always", "never",
-            "random", "first_n", "budget", "dispersion", "event" (see eve_gym.wrappers.STACMonitor).
+            "random", "first_n", "budget", "dispersion", "event", "fiper" (see eve_gym.wrappers.STACMonitor; "fiper"
+            reads fiper.json beside the checkpoint, ``eve-calibrate --fiper``).
         mode: STAC threshold on the "cumulative" score or the "per_step" score.
         every: replans between fixed-rate triggers.
         num_paths: candidates drawn for the Pivot verifier (3, 5 or 7; the oracle may score all K,

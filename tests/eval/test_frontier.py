@@ -80,6 +80,9 @@ def test_frontier_pairs_an_arm_with_the_random_arm_of_its_own_kind(frontier, tmp
     assert held["kind_random"] == "random0.5_pivot_hold" and held["vs_kind_random"]["rescued"] == 4
     assert rows["always"]["kind_random"] == "random0.2"  # the ensemble arms are paired with the ensemble random arm
     assert frontier.kind("random0.5_pivot_hold") == "_pivot_hold" and frontier.kind("base") is None
+    # FIPER's arms (issue 37) pair with the random arms of their kind: random{p}_hold, random{p}_pivot_hold
+    assert frontier.kind("fiper") == "_hold" and frontier.kind("fiper_pivot_hold") == "_pivot_hold"
+    assert frontier.family("fiper") == frontier.family("fiper_pivot_hold") == "FIPER"
 
 
 def test_labels_rename_an_arm_in_the_named_folder_only(frontier, tmp_path):
