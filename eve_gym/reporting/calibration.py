@@ -24,6 +24,14 @@ def format_report(result: dict) -> str:
         )
     for rate, tr in (result.get("thresholds_by_rate") or {}).items():
         lines.append(f"alarm rate {rate}: " + ", ".join(f"{k} {_num(v):.4f}" for k, v in tr.items()))
+    fip = result.get("fiper")
+    if fip is not None:
+        lines.append(
+            f"fiper (alpha={fip['alpha']}, window={fip['window']}, thresholds on "
+            f"{len(fip['split']['threshold_episode_seeds'])} episodes, RND fitted on "
+            f"{len(fip['split']['fit_episode_seeds'])}): "
+            + ", ".join(f"{k} {_num(v):.4f}" for k, v in fip["thresholds"].items())
+        )
     for name, rep in result["held_out"].items():
         lines.append(f"\n{name}: {rep['episodes']} episodes, {rep['failures']} failures")
         early = rep.get("early_replans")
