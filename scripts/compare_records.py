@@ -9,14 +9,15 @@ command rerun under the pinned numerics on another machine.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
+
+from eve_gym.eval.records import read_records
 
 FIELDS = ("success_once", "failure_label", "events", "length", "triggers", "verifier_calls", "return", "stac_max")
 
 
 def _records(folder: Path, arms: set[str] | None) -> dict[tuple, dict]:
-    recs = (json.loads(line) for line in (folder / "episodes.jsonl").open())
+    recs = read_records(folder)  # episodes.jsonl or the committed episodes.jsonl.gz
     return {(r["task"], r["arm"], r["seed"]): r for r in recs if arms is None or r["arm"] in arms}
 
 

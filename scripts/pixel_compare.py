@@ -18,12 +18,12 @@ from pathlib import Path
 from scipy.stats import binomtest
 
 from eve_gym.eval.metrics import wilson_interval
+from eve_gym.eval.records import read_records
 
 
 def _records(folder: str, arm: str) -> dict[int, bool]:
     out = {}
-    for line in Path(folder, "episodes.jsonl").read_text().splitlines():
-        r = json.loads(line)
+    for r in read_records(folder):  # episodes.jsonl or the committed episodes.jsonl.gz
         if r.get("arm") == arm and not r.get("error"):
             out[int(r["episode_id"])] = bool(r["success_once"])
     return out

@@ -20,7 +20,7 @@ import torch
 
 from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.presets import ARMS
-from eve_gym.eval.records import RunDirectory
+from eve_gym.eval.records import RunDirectory, read_records
 
 pytestmark = pytest.mark.sim
 
@@ -116,8 +116,7 @@ def test_episode_outcome_labels_on_a_real_env_reproduce_the_committed_records(tm
     replay folder's (docs/results/replay, made under eve_gym/numerics.py's pin): the nominal sweep in
     docs/results/shifts_PickCube-v1 predates the pin, and its seed 1001 (cant_grasp there) is one of the episodes
     whose outcome depends on the CPU's kernels (docs/claims.md)."""
-    replay = ROOT / "docs/results/replay/PickCube-v1_diffusion/episodes.jsonl"
-    committed = [json.loads(line) for line in replay.open()]
+    committed = read_records(ROOT / "docs/results/replay/PickCube-v1_diffusion")
     want = {r["episode_id"]: r for r in committed if r["task"] == "PickCube-v1" and r["arm"] == "base"}
     assert [want[i]["failure_label"] for i in (0, 1)] == ["straightforward_success", "too_slow_failure"]
     cfg = EvalConfig(tasks=("PickCube-v1",), arms=(ARMS["base"],), episodes=2, num_candidates=8, workers=1,
@@ -140,7 +139,7 @@ def test_fetch_outcome_labels_of_the_trained_policies_reproduce_the_committed_re
                                                                                       labels):
     """MS-HAB labels from real rollouts of the shipped joint-space Fetch policies (base arm, K = 40): two committed
     episodes per subtask, one failure and one success, replay to the same label, length and events."""
-    committed = [json.loads(line) for line in (ROOT / "docs/results" / folder / "episodes.jsonl").open()]
+    committed = read_records(ROOT / "docs/results" / folder)
     want = {r["seed"]: r for r in committed if r["arm"] == "base"}
     assert [want[s]["failure_label"] for s in (seed, seed + 1)] == labels
     cfg = EvalConfig(tasks=(task,), arms=(ARMS["base"],), episodes=2, seed=seed, num_candidates=40, workers=1,

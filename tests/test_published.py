@@ -1,6 +1,6 @@
 """Published numbers agree with the committed records they are generated from.
 
-Chain: ``docs/results/<run>/episodes.jsonl`` (one record per episode) -> ``summary.json``
+Chain: ``docs/results/<run>/episodes.jsonl.gz`` (one record per episode, gzip-compressed) -> ``summary.json``
 (:func:`eve_gym.eval.report.summarize`) -> the tables of README.md and docs/results.md
 (``scripts/tables.py``, ``scripts/results_doc.py``); ``eve_gym/checkpoints/*/card.json`` -> the card's
 README.md and the checkpoint table (``python -m eve_gym.policies.cards``). Each link is regenerated
@@ -9,6 +9,7 @@ collapsed: a wider column is not a different number.
 """
 from __future__ import annotations
 
+import gzip
 import json
 import math
 import re
@@ -19,14 +20,14 @@ from pathlib import Path
 import pytest
 
 from eve_gym.eval.metrics import wilson_interval
-from eve_gym.eval.records import RunDirectory
+from eve_gym.eval.records import RunDirectory, read_records
 from eve_gym.eval.report import summarize
 from eve_gym.policies.cards import checkpoint_table
 from eve_gym.policies.factory import CHECKPOINT_DIR, available_checkpoints
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "docs" / "results"
-RUNS = sorted(p.parent.name for p in RESULTS.glob("*/episodes.jsonl"))
+RUNS = sorted({p.parent.name for p in [*RESULTS.glob("*/episodes.jsonl"), *RESULTS.glob("*/episodes.jsonl.gz")]})
 README = (ROOT / "README.md").read_text(encoding="utf-8")
 CARDS = [n for n in available_checkpoints() if (CHECKPOINT_DIR / n / "card.json").is_file()]
 RESULTS_MD = (ROOT / "docs" / "results.md").read_text(encoding="utf-8")
@@ -56,6 +57,20 @@ def _diff(got: dict, want: dict, where: str) -> list[str]:
 
 def test_published_runs_are_committed():
     assert len(RUNS) >= 7, RUNS  # steering x2, ablations, ceilings, shifts x3
+
+
+def test_committed_records_are_compressed_reproducibly():
+    """docs/results keeps its records as episodes.jsonl.gz (scripts/publish_run.sh): the tracked tree must fit a
+    64 MiB device machine (docs/scaling.md); gzip header mtime 0 and no file name, so the same records give the
+    same bytes; every line a whole record."""
+    plain = sorted(str(p.relative_to(RESULTS)) for p in RESULTS.rglob("episodes.jsonl"))
+    assert plain == [], f"publish these compressed (scripts/publish_run.sh): {plain}"
+    files = sorted(RESULTS.rglob("episodes.jsonl.gz"))
+    assert len(files) >= len(RUNS)
+    for f in files:
+        raw = f.read_bytes()
+        assert raw[:3] == b"\x1f\x8b\x08" and raw[4:8] == b"\0\0\0\0" and not raw[3] & 0x08, f
+        assert len(read_records(f)) == gzip.decompress(raw).count(b"\n"), f
 
 
 @pytest.mark.parametrize("run", RUNS)

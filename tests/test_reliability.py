@@ -14,6 +14,7 @@ import pytest
 from eve_gym.cli import eval as cli
 from eve_gym.eval.config import ArmConfig, EvalConfig
 from eve_gym.eval.preflight import ConfigError, preflight
+from eve_gym.eval.records import read_text
 from eve_gym.testing import ScriptedVLMServer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -344,8 +345,9 @@ def test_shipped_json_files_are_strict_and_hold_no_absolute_paths():
         text = f.read_text(encoding="utf-8")
         _strict_load(text)
         assert not _ABSOLUTE.search(text), f"{f.relative_to(ROOT)} records {_ABSOLUTE.search(text).group(1)}"
-    for f in sorted((ROOT / "docs" / "results").rglob("*.jsonl")):
-        for line in f.read_text(encoding="utf-8").splitlines():
+    results = ROOT / "docs" / "results"
+    for f in sorted([*results.rglob("*.jsonl"), *results.rglob("*.jsonl.gz")]):  # records, committed compressed
+        for line in read_text(f).splitlines():
             _strict_load(line)
 
 

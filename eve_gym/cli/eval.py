@@ -9,7 +9,7 @@ Examples::
     eve-eval --preset table1 --sim-backend gpu --num-envs 64 --device cuda                 # on a CUDA machine
     eve-eval --preset table1 --verifiers vlm --vlm-base-url http://127.0.0.1:8000/v1 --image-size 504 --sensor-size 512
     eve-eval --preset table1 --shard-id 0 --num-shards 2 --out outputs/s0   # on two machines, then:
-    eve-eval merge outputs/s0 outputs/s1 --out outputs/merged
+    eve-eval merge outputs/s0 outputs/s1 --out outputs/merged   # --compress: episodes.jsonl.gz, to commit
     eve-eval report outputs/merged   # (re)write report.html of a folder, finished or still running
 
 Bad input (unknown task, shift or arm, counts < 1, a policy that does not load, a calibration made
@@ -191,11 +191,13 @@ def _merge(argv: list[str]) -> None:
     p = argparse.ArgumentParser(prog="eve-eval merge", description="join shard outputs, de-duplicated")
     p.add_argument("inputs", nargs="+")
     p.add_argument("--out", required=True)
+    p.add_argument("--compress", action="store_true",
+                   help="write episodes.jsonl.gz (gzip, reproducible bytes) instead of episodes.jsonl (to commit)")
     a = p.parse_args(argv)
     from eve_gym.eval.records import RunLocked
 
     try:
-        stats = merge_runs(a.inputs, a.out)
+        stats = merge_runs(a.inputs, a.out, compress=a.compress)
     except RunLocked as e:
         _fail(f"--out: {e}", 2)
     print(f"merged {stats}")

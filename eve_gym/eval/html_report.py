@@ -60,7 +60,7 @@ from pathlib import Path
 from typing import Any
 
 from eve_gym.eval.outcomes import is_success, label_is_success, outcome_label
-from eve_gym.eval.records import EpisodeRecord, RunDirectory, record_key, shard_episodes
+from eve_gym.eval.records import EpisodeRecord, RunDirectory, has_records, record_key, shard_episodes
 from eve_gym.eval.report import _safe_name, summarize
 from eve_gym.eval.sankey import sankey_counts
 
@@ -565,7 +565,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if a.page_size < 1:
         p.error(f"--page-size must be >= 1, got {a.page_size}")
     for d in a.dirs:
-        if not Path(d, "episodes.jsonl").is_file() and not Path(d, "manifest.json").is_file():
+        if not has_records(d) and not Path(d, "manifest.json").is_file():
             p.error(f"{d!r} is not an evaluation folder (no manifest.json or episodes.jsonl)")
     for d in a.dirs:
         print(f"report: {write_html_report(d, base_arm=a.base_arm, page_size=a.page_size).resolve()}")

@@ -37,8 +37,8 @@ __all__ = ["ConfigError", "RESULT_FILES", "check_output", "check_policy_inputs",
 logger = logging.getLogger(__name__)
 
 #: files and folders of a run directory that hold results (``--overwrite`` removes exactly these)
-RESULT_FILES = ("manifest.json", "episodes.jsonl", "summary.json", "summary.txt", "sankey", "videos",
-                "verifier_calls")
+RESULT_FILES = ("manifest.json", "episodes.jsonl", "episodes.jsonl.gz", "summary.json", "summary.txt", "sankey",
+                "videos", "verifier_calls")
 
 
 class ConfigError(ValueError):

@@ -7,6 +7,12 @@ A run directory (``--out``) holds, in the order they are written:
 * ``episodes.jsonl``: one :class:`EpisodeRecord` per line, appended, flushed and ``fsync``-ed as
   each episode finishes, so a crash loses at most the episode being written. A truncated last
   line (a crash mid-write) is skipped with a warning when read, and cut off before the next append.
+* ``episodes.jsonl.gz`` (instead of, or besides, ``episodes.jsonl``): the same lines gzip-compressed
+  (header mtime 0, so the same records give the same bytes), written whole and atomically by
+  ``eve-eval merge --compress`` and ``scripts/publish_run.sh`` (the committed folders under
+  ``docs/results/``); ``eve-eval`` itself only appends to the plain file. Every reader goes through
+  :func:`read_records` / :meth:`RunDirectory.read_records`, which read the compressed records first,
+  then the plain ones (a compressed folder resumed with ``--resume`` appends to a new plain file).
 * ``summary.json``: the aggregates of :func:`eve_gym.eval.report.summarize`, written atomically.
 * ``.lock``: the writer's lock (:class:`RunLock`, ``fcntl.flock``) and its pid; one process writes a
   folder at a time, and the kernel drops the lock of a process that dies, so a killed run's lock is
@@ -75,6 +81,7 @@ from __future__ import annotations
 import dataclasses
 import errno
 import fcntl
+import gzip
 import json
 import logging
 import os
@@ -83,6 +90,7 @@ import shlex
 import socket
 import subprocess
 import tempfile
+import zlib
 from collections.abc import Iterable, Sequence
 from datetime import datetime, timezone
 from importlib import metadata
@@ -96,6 +104,7 @@ from eve_gym.numerics import numerics_report
 
 __all__ = [
     "COST_FIELDS",
+    "EPISODES_GZ_NAME",
     "EPISODES_NAME",
     "LATENCY_FIELDS",
     "LOCK_NAME",
@@ -112,8 +121,14 @@ __all__ = [
     "is_disk_full",
     "write_file_atomic",
     "build_manifest",
+    "compress_records",
+    "episodes_files",
+    "gzip_bytes",
+    "has_records",
     "make_record",
     "merge_runs",
+    "read_records",
+    "read_text",
     "record_key",
     "shard_episodes",
     "validate_record",
@@ -123,6 +138,7 @@ logger = logging.getLogger(__name__)
 
 MANIFEST_NAME = "manifest.json"
 EPISODES_NAME = "episodes.jsonl"
+EPISODES_GZ_NAME = EPISODES_NAME + ".gz"
 SUMMARY_NAME = "summary.json"
 LOCK_NAME = ".lock"
 
@@ -631,15 +647,21 @@ class RunDirectory:
         self._tail_checked = True
         return dropped
 
-    def read_records(self) -> list[EpisodeRecord]:
-        """All records of ``episodes.jsonl`` in file order; [] if there is none.
+    @property
+    def compressed_path(self) -> Path:
+        return self.out_dir / EPISODES_GZ_NAME
 
-        A last line that does not parse (a crash mid-write) is skipped with a logged warning.
+    def read_records(self) -> list[EpisodeRecord]:
+        """All records of the folder: ``episodes.jsonl.gz``'s, then ``episodes.jsonl``'s, in file order; [] if none.
+
+        A last line of ``episodes.jsonl`` that does not parse (a crash mid-write) is skipped with a
+        logged warning; the compressed file is written whole, so every line of it must parse.
 
         Raises:
-            ValueError: if a line other than the last does not parse, or a record breaks the schema.
+            ValueError: if a line other than the last does not parse, a record breaks the schema, or
+                ``episodes.jsonl.gz`` is cut or not gzip.
         """
-        return _read_jsonl(self.episodes_path)
+        return read_records(self.out_dir)
 
     def done_keys(self) -> set[tuple[str, str, int]]:
         """Keys ``(arm, task, episode_id)`` already recorded, for ``--resume``.
@@ -654,10 +676,100 @@ class RunDirectory:
         return self.summary_path
 
 
+def episodes_files(folder: str | os.PathLike[str]) -> list[Path]:
+    """The record files a run folder holds, in reading order: ``episodes.jsonl.gz``, then ``episodes.jsonl``.
+
+    Example:
+        >>> import tempfile
+        >>> run = RunDirectory(tempfile.mkdtemp())
+        >>> _ = run.write_manifest({}); run.append(make_record(arm="base", task="T", episode_id=0, seed=0))
+        >>> [p.name for p in episodes_files(run.out_dir)]
+        ['episodes.jsonl']
+        >>> [p.name for p in episodes_files(compress_records(run.out_dir).parent)], len(run.read_records())
+        (['episodes.jsonl.gz'], 1)
+    """
+    folder = Path(folder)
+    return [p for p in (folder / EPISODES_GZ_NAME, folder / EPISODES_NAME) if p.is_file()]
+
+
+def has_records(folder: str | os.PathLike[str]) -> bool:
+    """Whether ``folder`` holds a record file (``episodes.jsonl`` or ``episodes.jsonl.gz``)."""
+    return bool(episodes_files(folder))
+
+
+def read_records(source: str | os.PathLike[str]) -> list[EpisodeRecord]:
+    """The records of a run folder (both forms, :meth:`RunDirectory.read_records`) or of one record file.
+
+    The one reader of records: ``source`` is a folder, an ``episodes.jsonl`` or an ``episodes.jsonl.gz``
+    (any ``*.jsonl[.gz]`` of records); a missing folder or file gives []. Unlike ``RunDirectory``, it
+    creates no folder.
+    """
+    source = Path(source)
+    if source.is_dir():
+        return [r for path in episodes_files(source) for r in _read_jsonl(path)]
+    return _read_jsonl(source)
+
+
+def read_text(path: str | os.PathLike[str]) -> str:
+    """The UTF-8 text of ``path``, decompressed when its name ends in ``.gz``.
+
+    Raises:
+        ValueError: a ``.gz`` file that is cut or not gzip (one line naming it).
+        OSError: the file cannot be read.
+    """
+    path = Path(path)
+    data = path.read_bytes()
+    if path.suffix == ".gz":
+        try:
+            data = gzip.decompress(data)
+        except (OSError, EOFError, zlib.error) as exc:
+            raise ValueError(f"{path}: not a whole gzip file ({exc})") from None
+    return data.decode("utf-8")
+
+
+def gzip_bytes(data: bytes) -> bytes:
+    """``data`` gzip-compressed (level 9) with header mtime 0 and no file name: the same data, the same bytes.
+
+    Example:
+        >>> gzip.decompress(gzip_bytes(b"a\\n")) == b"a\\n", gzip_bytes(b"a\\n") == gzip_bytes(b"a\\n")
+        (True, True)
+    """
+    return gzip.compress(data, compresslevel=9, mtime=0)
+
+
+def compress_records(folder: str | os.PathLike[str]) -> Path:
+    """Folds a run folder's records into ``episodes.jsonl.gz`` and removes its ``episodes.jsonl``; returns the path.
+
+    The compressed file holds the folder's record lines byte for byte (those of an existing
+    ``episodes.jsonl.gz`` first, then ``episodes.jsonl``'s), written atomically before the plain file
+    is removed, so decompressing it gives back exactly the lines read.
+
+    Raises:
+        ValueError: the folder holds no records, or a record file does not read whole (a half-written
+            last line: ``--resume`` the run first; a broken record).
+    """
+    folder = Path(folder)
+    files = episodes_files(folder)
+    if not files:
+        raise ValueError(f"{folder}: no {EPISODES_NAME} to compress")
+    texts = [read_text(p) for p in files]
+    for path, text in zip(files, texts):
+        _parse_lines(text, path, whole=True)  # NOTE: no half-written last line may go into a compressed file
+    gz = folder / EPISODES_GZ_NAME
+    write_file_atomic(gz, gzip_bytes("".join(texts).encode("utf-8")))
+    (folder / EPISODES_NAME).unlink(missing_ok=True)
+    return gz
+
+
 def _read_jsonl(path: Path) -> list[EpisodeRecord]:
     if not path.exists():
         return []
-    lines = path.read_text(encoding="utf-8").split("\n")
+    # NOTE: a compressed file is written whole (atomically), so a bad line in it is an error, never a cut write
+    return _parse_lines(read_text(path), path, whole=path.suffix == ".gz")
+
+
+def _parse_lines(text: str, path: Path, *, whole: bool) -> list[EpisodeRecord]:
+    lines = text.split("\n")
     # A complete file ends with "\n", so the last element is "" unless the last line is partial.
     records: list[EpisodeRecord] = []
     last = max((i for i, line in enumerate(lines) if line.strip()), default=-1)
@@ -665,6 +777,8 @@ def _read_jsonl(path: Path) -> list[EpisodeRecord]:
         if not line.strip():
             continue
         if i == len(lines) - 1:
+            if whole:
+                raise ValueError(f"{path}: line {i + 1} has no newline (a cut write)")
             # NOTE: no newline after it: the write was cut, even if the cut text happens to parse;
             # it is dropped before the next append, so it must not count as recorded.
             logger.warning("%s: skipping a half-written last line %d (no newline)", path, i + 1)
@@ -672,7 +786,7 @@ def _read_jsonl(path: Path) -> list[EpisodeRecord]:
         try:
             record = json.loads(line)
         except json.JSONDecodeError as exc:
-            if i == last:
+            if i == last and not whole:
                 logger.warning("%s: skipping a truncated last line %d (%s)", path, i + 1, exc)
                 continue
             raise ValueError(f"{path}: line {i + 1} is not valid JSON ({exc})") from exc
@@ -815,23 +929,27 @@ def _same_outcome(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return _dumps(strip(a), sort_keys=True) == _dumps(strip(b), sort_keys=True)
 
 
-def merge_runs(in_dirs: Sequence[str | os.PathLike[str]], out_dir: str | os.PathLike[str]) -> dict[str, int]:
+def merge_runs(
+    in_dirs: Sequence[str | os.PathLike[str]], out_dir: str | os.PathLike[str], *, compress: bool = False
+) -> dict[str, int]:
     """Merges the episodes of several run directories (shards, resumed runs) into ``out_dir``.
 
     Steps:
 
-    1. Read every ``episodes.jsonl`` in the order of ``in_dirs``.
+    1. Read every folder's records (``episodes.jsonl.gz``, then ``episodes.jsonl``) in the order of ``in_dirs``.
     2. Keep the first record of each key ``(arm, task, episode_id)``; a later one is a duplicate,
        and a duplicate that disagrees on any field but the timings (``latency``, ``wall_s``) is
        also a conflict (logged; the first record is kept).
     3. Write ``out_dir/manifest.json`` first: ``merged_from`` (one entry per input: ``path``,
        ``records`` read, and its ``manifest`` or null), ``merge_stats``, ``eve_gym_version``,
-       ``created`` (UTC ISO 8601); then ``out_dir/episodes.jsonl`` sorted by
-       ``(task, arm, episode_id)``, atomically.
+       ``created`` (UTC ISO 8601); then ``out_dir/episodes.jsonl`` (``episodes.jsonl.gz`` with
+       ``compress``) sorted by ``(task, arm, episode_id)``, atomically; the record file of the other
+       form is then removed from ``out_dir`` (its records, if ``out_dir`` was an input, are merged).
 
     Args:
-        in_dirs: run directories; one without ``episodes.jsonl`` contributes nothing.
+        in_dirs: run directories; one without records contributes nothing.
         out_dir: where the merged run goes; may be one of ``in_dirs``.
+        compress: write ``episodes.jsonl.gz`` (:func:`gzip_bytes`) instead of the plain file.
 
     Returns:
         ``{"records": unique records written, "duplicates": d, "conflicts": c}``.
@@ -844,10 +962,12 @@ def merge_runs(in_dirs: Sequence[str | os.PathLike[str]], out_dir: str | os.Path
         raise ValueError("`in_dirs` must name at least one run directory, got []")
     out = RunDirectory(out_dir)
     with RunLock(out_dir):
-        return _merge_into(in_dirs, out)
+        return _merge_into(in_dirs, out, compress=compress)
 
 
-def _merge_into(in_dirs: Sequence[str | os.PathLike[str]], out: RunDirectory) -> dict[str, int]:
+def _merge_into(
+    in_dirs: Sequence[str | os.PathLike[str]], out: RunDirectory, *, compress: bool = False
+) -> dict[str, int]:
     out_dir = out.out_dir
     merged: dict[tuple[str, str, int], EpisodeRecord] = {}
     sources = []
@@ -881,5 +1001,11 @@ def _merge_into(in_dirs: Sequence[str | os.PathLike[str]], out: RunDirectory) ->
         }
     )
     ordered = sorted(merged.values(), key=lambda r: (r["task"], r["arm"], int(r["episode_id"])))
-    _atomic_write_text(out.episodes_path, "".join(_dumps(r) + "\n" for r in ordered))
+    text = "".join(_dumps(r) + "\n" for r in ordered)
+    if compress:
+        write_file_atomic(out.compressed_path, gzip_bytes(text.encode("utf-8")))
+        out.episodes_path.unlink(missing_ok=True)
+    else:
+        _atomic_write_text(out.episodes_path, text)
+        out.compressed_path.unlink(missing_ok=True)
     return stats

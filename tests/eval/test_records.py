@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 import json
 import logging
 import math
@@ -13,6 +14,7 @@ import pytest
 
 import eve_gym
 from eve_gym.eval.records import (
+    EPISODES_GZ_NAME,
     EPISODES_NAME,
     LATENCY_FIELDS,
     LOCK_NAME,
@@ -20,8 +22,12 @@ from eve_gym.eval.records import (
     RECORD_FIELDS,
     RunDirectory,
     build_manifest,
+    compress_records,
+    episodes_files,
+    gzip_bytes,
     make_record,
     merge_runs,
+    read_records,
     record_key,
     shard_episodes,
     validate_record,
@@ -329,3 +335,78 @@ def test_merge_deduplicates_and_counts_conflicts(tmp_path):
 def test_merge_requires_inputs(tmp_path):
     with pytest.raises(ValueError, match="`in_dirs`"):
         merge_runs([], tmp_path)
+
+
+# ------------------------------------------------------------------ compressed records (episodes.jsonl.gz)
+def test_compress_records_keeps_the_lines_byte_for_byte_and_every_reader_takes_both_forms(tmp_path):
+    records = synthetic_records(3)
+    run = _write_run(tmp_path / "run", records)
+    plain = run.episodes_path.read_bytes()
+    want = run.read_records()
+    gz = compress_records(run.out_dir)
+    assert gz.name == EPISODES_GZ_NAME and not run.episodes_path.exists()
+    assert gzip.decompress(gz.read_bytes()) == plain  # the same lines, byte for byte
+    raw = gz.read_bytes()
+    assert raw[4:8] == b"\0\0\0\0" and not raw[3] & 0x08  # header mtime 0, no file name: reproducible bytes
+    assert gzip_bytes(plain) == raw
+    got = RunDirectory(run.out_dir).read_records()
+    assert json.dumps(got, allow_nan=True) == json.dumps(want, allow_nan=True)
+    assert json.dumps(read_records(gz), allow_nan=True) == json.dumps(want, allow_nan=True)  # a file, too
+    assert RunDirectory(run.out_dir).done_keys() == {record_key(r) for r in records}
+
+
+def test_a_compressed_folder_resumes_into_a_plain_file_and_compresses_again(tmp_path):
+    records = synthetic_records(4)
+    first, rest = records[:5], records[5:]
+    run = _write_run(tmp_path / "run", first)
+    compress_records(run.out_dir)
+    resumed = RunDirectory(run.out_dir)  # what --resume does: repair, skip the done keys, append the rest
+    resumed.repair()
+    assert resumed.done_keys() == {record_key(r) for r in first}
+    for r in rest:
+        resumed.append(r)
+    assert [p.name for p in episodes_files(run.out_dir)] == [EPISODES_GZ_NAME, EPISODES_NAME]
+    assert [record_key(r) for r in resumed.read_records()] == [record_key(r) for r in records]
+    compress_records(run.out_dir)  # both forms folded into one compressed file, in reading order
+    assert [p.name for p in episodes_files(run.out_dir)] == [EPISODES_GZ_NAME]
+    assert [record_key(r) for r in read_records(run.out_dir)] == [record_key(r) for r in records]
+
+
+def test_merge_reads_compressed_shards_and_writes_either_form(tmp_path):
+    records = synthetic_records(5)
+    shards = []
+    for s in range(2):
+        ids = set(shard_episodes(5, s, 2))
+        shards.append(_write_run(tmp_path / f"shard{s}", [r for r in records if r["episode_id"] in ids]))
+    compress_records(shards[0].out_dir)  # one shard compressed, one plain
+    expected = sorted(records, key=lambda r: (r["task"], r["arm"], r["episode_id"]))
+    stats = merge_runs([sh.out_dir for sh in shards], tmp_path / "merged", compress=True)
+    assert stats == {"records": len(records), "duplicates": 0, "conflicts": 0}
+    out = tmp_path / "merged"
+    assert [p.name for p in episodes_files(out)] == [EPISODES_GZ_NAME]
+    assert json.dumps(read_records(out), allow_nan=True) == json.dumps(expected, allow_nan=True)
+    merge_runs([out], out)  # in place, back to the plain form: the compressed file goes
+    assert [p.name for p in episodes_files(out)] == [EPISODES_NAME]
+    assert json.dumps(read_records(out), allow_nan=True) == json.dumps(expected, allow_nan=True)
+
+
+def test_a_cut_compressed_file_is_one_error_naming_it(tmp_path):
+    run = _write_run(tmp_path / "run", synthetic_records(2))
+    gz = compress_records(run.out_dir)
+    gz.write_bytes(gz.read_bytes()[:-20])
+    with pytest.raises(ValueError, match=r"episodes\.jsonl\.gz: not a whole gzip file"):
+        run.read_records()
+    gz.write_bytes(gzip_bytes(b'{"arm": "base"}'))  # no newline: a compressed file is written whole, never cut
+    with pytest.raises(ValueError, match="no newline"):
+        run.read_records()
+
+
+def test_compress_refuses_a_half_written_last_line(tmp_path):
+    run = _write_run(tmp_path / "run", synthetic_records(2))
+    with open(run.episodes_path, "a") as f:
+        f.write('{"arm": "base", "ta')
+    with pytest.raises(ValueError, match="no newline"):
+        compress_records(run.out_dir)
+    assert run.episodes_path.exists() and not run.compressed_path.exists()
+    with pytest.raises(ValueError, match="no episodes.jsonl"):
+        compress_records(tmp_path / "empty")
