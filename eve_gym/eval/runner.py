@@ -292,14 +292,15 @@ def run_batch(rt: ArmRuntime, queue: list[int], *, videos: dict[int, str] | None
     chunk the others execute is done, so each record is the one the episode gives alone. The batch
     timings of a replan are split equally among the rows running in it.
 
-    Returns the records (``emit(rec)`` instead, if given, as each episode ends). Never raises: an env
+    Returns the records (``emit(rec, b)`` instead, if given, as each episode ends: its record and the env
+    row ``b`` it ran in, before the row is reset, so per-row counters can be read into it). Never raises: an env
     or verifier failure gives an error record for each episode running, sets ``rt.broken`` and stops
     (the episodes left in ``queue`` are the caller's to run on a rebuilt runtime).
     """
     from eve_gym.wrappers import nominal_chunk
 
     out: list[dict] = []
-    give = out.append if emit is None else emit
+    give = (lambda rec, _row: out.append(rec)) if emit is None else emit
     videos = videos or {}
     b_n = rt.num_envs
     rows: list[int | None] = [None] * b_n
@@ -326,7 +327,7 @@ def run_batch(rt: ArmRuntime, queue: list[int], *, videos: dict[int, str] | None
             else:
                 frames.pop(ep)
         try:
-            give(rec)
+            give(rec, b)
         except Exception as e:  # the caller's (e.g. RunAborted): not an env failure, passed on as is
             raise _EmitFailed() from e
 

@@ -32,17 +32,27 @@ def _init_worker(cfg, threads: int) -> None:
 
 
 class _FaultCounter:
-    """Stands in for the verifier ensemble's audit log: counts each abstention by kind, then forwards."""
+    """Stands in for the verifier ensemble's audit log: counts each abstention by kind and env row, then forwards.
+
+    ``by_row[b]`` counts the faults of env row ``b`` (the call's ``meta["env_idx"]``), so that with
+    ``--num-envs B`` each episode's record carries its own row's faults; ``counts`` is their total.
+    """
 
     def __init__(self, inner) -> None:
-        self.inner, self.counts = inner, collections.Counter()
+        self.inner = inner
+        self.by_row: dict[int, collections.Counter] = collections.defaultdict(collections.Counter)
+
+    @property
+    def counts(self) -> collections.Counter:
+        """Every row's faults, summed (kind -> n)."""
+        return sum(self.by_row.values(), collections.Counter())
 
     def record(self, output, meta=None):
         from eve_gym.verifiers.client import fault_kind
 
         kind = fault_kind(output)
         if kind is not None:
-            self.counts[kind] += 1
+            self.by_row[int((meta or {}).get("env_idx", 0))][kind] += 1
         return self.inner.record(output, meta) if self.inner is not None else None
 
 
@@ -55,29 +65,33 @@ def _instrument(rt) -> None:
         ens.audit = _FaultCounter(ens.audit)
 
 
-def _episode_faults(rt) -> dict[str, int]:
-    """This episode's counted faults (verifier abstentions by kind, non-finite policy chunks); resets them."""
+def _episode_faults(rt, row: int | None = None) -> dict[str, int]:
+    """The counted faults (verifier abstentions by kind, non-finite policy chunks) of env row ``row``'s episode
+    (every row's when None); the verifier counts read are reset (the non-finite counts are the wrappers'
+    per-row episode counters, reset with the row)."""
     from eve_gym.wrappers import CandidateSampling, GuidedIncorporation, VerifierEnsemble
 
-    faults: dict[str, int] = {}
+    faults: collections.Counter = collections.Counter()
     ens = find_wrapper(rt.env, VerifierEnsemble)
     if ens is not None and isinstance(ens.audit, _FaultCounter):
-        faults.update(ens.audit.counts)
-        ens.audit.counts.clear()
+        by_row = ens.audit.by_row
+        for b in list(by_row) if row is None else [row]:
+            faults.update(by_row.pop(b, {}))
     for wrapper, attr in ((CandidateSampling, "num_nonfinite_candidates"),
                           (GuidedIncorporation, "num_nonfinite_guided")):
         w = find_wrapper(rt.env, wrapper)
-        n = int(getattr(w, attr).sum()) if w is not None and hasattr(w, attr) else 0
+        counts = getattr(w, attr) if w is not None and hasattr(w, attr) else None
+        n = 0 if counts is None else int(counts.sum() if row is None else counts.reshape(-1)[row])
         if n:
             faults[attr[4:]] = n
-    return {k: int(v) for k, v in sorted(faults.items())}
+    return {k: int(v) for k, v in sorted(faults.items()) if v}
 
 
-def _attach_faults(rt, rec: dict) -> dict:
-    """Moves the faults counted since the last call into ``rec`` (not into an error record); counting never
-    costs an episode."""
+def _attach_faults(rt, rec: dict, row: int | None = None) -> dict:
+    """Moves the faults counted since the last call (env row ``row``'s, at ``--num-envs`` > 1) into ``rec`` (not
+    into an error record); counting never costs an episode."""
     try:
-        faults = _episode_faults(rt)
+        faults = _episode_faults(rt, row)
     except Exception:  # noqa: BLE001 - counting must never cost an episode
         logger.exception("could not read the fault counters")
         faults = {}
@@ -135,10 +149,8 @@ def _group_job(job, emit=None) -> list[dict]:
     give = out.append if emit is None else emit
 
     def with_faults(rt):
-        # NOTE: at B > 1 the counters are shared by the rows: a record carries the faults counted
-        # since the previous record ended (exact at B = 1)
-        def one(rec):
-            give(_attach_faults(rt, rec))
+        def one(rec, row):  # the faults of the env row the episode ran in, read before the row is reset
+            give(_attach_faults(rt, rec, row))
         return one
 
     while queue:  # run_batch consumes the queue; after a failure the rest runs on a rebuilt runtime
