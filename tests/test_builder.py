@@ -1,4 +1,4 @@
-"""eve_gym.make (eve_gym/eval/build.py) builds the stack that eve-eval runs, for every preset arm; bad input is one line.
+"""eve_gym.make (eve_gym/eval/build.py) builds the stack that eve-eval runs, for every preset arm; bad input: one line.
 
 The comparison is structural (eve_gym.eval.build.describe: the wrappers outermost first with their settings, the
 verifiers with their classes, options and clients, the policy's checkpoint, the env's control mode and horizon),
@@ -10,8 +10,8 @@ from __future__ import annotations
 import pytest
 
 import eve_gym
-from eve_gym.eval.build import build, describe
 from eve_gym.cli import eval as cli
+from eve_gym.eval.build import build, describe
 from eve_gym.eval.preflight import ConfigError
 from eve_gym.eval.presets import ARMS
 from eve_gym.eval.runner import ArmRuntime

@@ -19,6 +19,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from eve_gym.eval.records import has_records
 from eve_gym.reporting import (
     diagnose_phases,
     frontier,
@@ -143,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.page_size < 1:
         ap.error(f"--page-size must be >= 1, got {a.page_size}")
     for d in a.dirs:
-        if not Path(d, "episodes.jsonl").is_file() and not Path(d, "manifest.json").is_file():
+        if not has_records(d) and not Path(d, "manifest.json").is_file():
             ap.error(f"{d!r} is not an evaluation folder (no manifest.json or episodes.jsonl)")
     for d in a.dirs:
         print(f"report: {html_report.write_html_report(d, base_arm=a.base_arm, page_size=a.page_size).resolve()}")

@@ -1,7 +1,7 @@
 """The published headline tables, generated from the committed run records and held in the documents.
 
 ``docs/results/tables.json`` (the spec) says which run folder and arm fills which cell of each table; this module
-summarizes each folder's ``episodes.jsonl`` afresh (:func:`eve_gym.reporting.report.summarize`, the rule that
+summarizes each folder's records afresh (:func:`eve_gym.reporting.report.summarize`, the rule that
 wrote its ``summary.json``) and renders the tables. A document carries a generated table between markers::
 
     <!-- eve-report:where-steering-pays -->
@@ -45,7 +45,7 @@ from collections.abc import Callable, Iterable
 from functools import cache
 from pathlib import Path
 
-from eve_gym.eval.records import RunDirectory
+from eve_gym.eval.records import RunDirectory, has_records
 from eve_gym.policies.cards import checkpoint_table
 from eve_gym.reporting import default_rule, frontier, tables
 from eve_gym.reporting.report import summarize
@@ -89,7 +89,7 @@ class Records:
 
     @cache  # noqa: B019 - one Records per command; the folders are read once each
     def summary(self, folder: Path) -> dict | None:
-        if not (folder / "episodes.jsonl").is_file():
+        if not has_records(folder):
             return None
         committed = folder / "summary.json"
         base_arm = json.loads(committed.read_text()).get("base_arm", "base") if committed.is_file() else "base"
@@ -98,7 +98,7 @@ class Records:
     def for_tables(self, folder: Path) -> dict:
         got = self.summary(Path(folder))
         if got is None:
-            raise SpecError(f"{folder}: no episodes.jsonl (a table of eve_gym.reporting.tables names it)")
+            raise SpecError(f"{folder}: no records (a table of eve_gym.reporting.tables names it)")
         return got
 
     def row(self, folder: str | Path, arm: str, task: str | None) -> tuple[dict, str]:

@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+from eve_gym.eval.records import has_records
 from eve_gym.reporting import headline
 from eve_gym.reporting.calibration import format_report
 from eve_gym.reporting.report import summary_text
@@ -126,7 +127,7 @@ def render(results: Path = RESULTS, spec_path: Path | None = None) -> str:
                     parts += [f"![{section['heading']}]({section['image']})", ""]
             continue
         folder = res / section["folder"]
-        if (folder / "episodes.jsonl").is_file():
+        if has_records(folder):
             parts += [f"## {section['heading']}", ""] if section.get("heading") else []
             parts.append(run_section(folder, section["title"], note, records.summary(folder)))
     return "\n".join(parts) + "\n"

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from eve_gym.cli.report import main as report_main
+from eve_gym.eval.records import gzip_bytes, read_text
 from eve_gym.reporting import headline
 from eve_gym.reporting.headline import NotRun, Records, SpecError, format_p, render_template
 
@@ -50,8 +51,8 @@ def test_headline_tables_agree_with_the_committed_records(capsys):
 
 def test_check_fails_when_a_record_changes(capsys, tmp_path):
     results = _results_copy(tmp_path, FOLDER)
-    path = results / FOLDER / "episodes.jsonl"
-    lines = path.read_text().splitlines()
+    gz = results / FOLDER / "episodes.jsonl.gz"
+    lines = read_text(gz).splitlines()  # the committed records, compressed
     for i, line in enumerate(lines):  # the first successful always_pivot_hold episode now fails
         rec = json.loads(line)
         if rec["arm"] == ARM and rec["task"] == TASK and rec["success_once"]:
@@ -60,7 +61,7 @@ def test_check_fails_when_a_record_changes(capsys, tmp_path):
             break
     else:
         pytest.fail(f"no successful {ARM} episode in {FOLDER}")
-    path.write_text("\n".join(lines) + "\n")
+    gz.write_bytes(gzip_bytes(("\n".join(lines) + "\n").encode()))
     code, diff = _check(capsys, results=results)
     assert code == 1
     assert "-| PickCube-v1@qpos0.1, diffusion | 51/100 |" in diff
