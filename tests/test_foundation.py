@@ -45,7 +45,7 @@ def test_library_logs_through_named_loggers():
 
 
 def test_library_warning_reaches_the_module_logger(caplog):
-    from eve_gym.eval.runner import load_threshold
+    from eve_gym.eval.build import load_threshold
 
     class NoCheckpoint:
         checkpoint_dir = None
@@ -53,7 +53,7 @@ def test_library_warning_reaches_the_module_logger(caplog):
     with caplog.at_level(logging.WARNING, logger="eve_gym"):
         value, source = load_threshold(NoCheckpoint(), "per_step", None, 8)
     assert source == "default (uncalibrated)"
-    assert [r.name for r in caplog.records] == ["eve_gym.eval.runner"]
+    assert [r.name for r in caplog.records] == ["eve_gym.eval.build"]
 
 
 @pytest.mark.sim

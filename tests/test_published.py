@@ -33,6 +33,8 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "docs" / "results"
 RUNS = sorted({p.parent.name for p in [*RESULTS.glob("*/episodes.jsonl"), *RESULTS.glob("*/episodes.jsonl.gz")]})
 README = (ROOT / "README.md").read_text(encoding="utf-8")
+#: the README's results page (Table 1, the shift grid, the ablations, the checkpoint table)
+FINDINGS = (ROOT / "docs" / "findings.md").read_text(encoding="utf-8")
 CARDS = [n for n in available_checkpoints() if (CHECKPOINT_DIR / n / "card.json").is_file()]
 RESULTS_MD = (ROOT / "docs" / "results.md").read_text(encoding="utf-8")
 
@@ -109,10 +111,10 @@ def _readme_table_commands(text: str) -> list[tuple[list[str], str]]:
     return out
 
 
-def test_readme_table_commands_are_the_spec_and_print_its_tables(capsys):
-    """The `eve-report tables` line above each README table is the spec's, and prints (from summary.json) the
+def test_findings_table_commands_are_the_spec_and_print_its_tables(capsys):
+    """The `eve-report tables` line above each table of docs/findings.md is the spec's, and prints (from summary.json) the
     table that eve-report headline generates from the records."""
-    commands = _readme_table_commands(README)
+    commands = _readme_table_commands(FINDINGS)
     assert len(commands) == 3  # Table 1, the shift x task grid, the ablations
     spec = load_spec(RESULTS / "tables.json")
     for argv, name in commands:
@@ -122,10 +124,10 @@ def test_readme_table_commands_are_the_spec_and_print_its_tables(capsys):
         assert _norm(printed) == _norm(render_table(name, spec, Records(RESULTS))), " ".join(argv)
 
 
-def test_checkpoint_table_in_readme_and_results_is_the_cards():
+def test_checkpoint_table_in_findings_and_results_is_the_cards():
     table = _norm(checkpoint_table())
     assert table.count("\n") == 1 + len(CARDS) and len(CARDS) >= 5
-    assert table in _norm(README)
+    assert table in _norm(FINDINGS)
     assert table in _norm(RESULTS_MD)
 
 

@@ -431,9 +431,8 @@ def test_a_damaged_checkpoint_is_a_clear_error_naming_the_file(tmp_path, damage,
 
 
 def _reliability_test_refs() -> list[tuple[str, str | None]]:
-    """(test file, test name or None) for every test the README's reliability table names."""
-    readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    section = readme.split("\n## Reliability\n", 1)[1].split("\n## ", 1)[0]
+    """(test file, test name or None) for every test the reliability table (docs/reliability.md) names."""
+    section = (ROOT / "docs" / "reliability.md").read_text(encoding="utf-8")
     refs = []
     for row in (line for line in section.splitlines() if line.startswith("| ") and "`" in line):
         current = None
@@ -451,7 +450,7 @@ def test_every_test_the_reliability_table_names_exists():
     assert len(refs) >= 25, refs
     missing = [f"{f}::{n}" if n else f for f, n in refs
                if not (ROOT / f).is_file() or (n and f"def {n}(" not in (ROOT / f).read_text(encoding="utf-8"))]
-    assert not missing, f"the README's reliability table names tests that do not exist: {missing}"
+    assert not missing, f"docs/reliability.md names tests that do not exist: {missing}"
 
 
 def test_every_protection_check_edits_the_source_it_names_and_runs_real_tests():
@@ -464,3 +463,23 @@ def test_every_protection_check_edits_the_source_it_names_and_runs_real_tests():
         for t in m.tests:
             path, _, name = t.partition("::")
             assert (ROOT / path).is_file() and (not name or f"def {name}(" in (ROOT / path).read_text()), (m.id, t)
+
+
+# ------------------------------------------------------------------ every relative link in the docs resolves
+_LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def test_every_relative_link_of_the_readme_and_docs_resolves():
+    """README.md, docs/*.md and benchmarks/README.md: each relative link names a file or folder that exists
+    (the README is the short product page; what left it lives in docs/, linked from it)."""
+    docs = [ROOT / "README.md", ROOT / "benchmarks" / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    broken, n = [], 0
+    for doc in docs:
+        for target in _LINK.findall(doc.read_text(encoding="utf-8")):
+            if target.startswith(("http://", "https://", "mailto:", "#")):
+                continue
+            n += 1
+            path = target.split("#", 1)[0]
+            if not (doc.parent / path).exists():
+                broken.append(f"{doc.relative_to(ROOT)} -> {target}")
+    assert n > 50 and not broken, broken

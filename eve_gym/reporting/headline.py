@@ -54,7 +54,7 @@ from eve_gym.reporting.report import summarize
 RESULTS = Path("docs") / "results"
 SPEC = RESULTS / "tables.json"
 #: the documents whose markers ``eve-report headline`` fills
-DOCUMENTS = (Path("README.md"), Path("docs") / "results.md")
+DOCUMENTS = (Path("README.md"), Path("docs") / "findings.md", Path("docs") / "results.md")
 NOT_RUN = "not run"
 MARKER = re.compile(r"^([ \t]*)<!-- eve-report:([\w.-]+) -->\n(.*?)^[ \t]*<!-- /eve-report -->$", re.S | re.M)
 PLACEHOLDER = re.compile(r"\{\{\s*(.*?)\s*\}\}")

@@ -17,7 +17,7 @@ from eve_gym.reporting.headline import NotRun, Records, SpecError, format_p, ren
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "docs" / "results"
 SPEC = RESULTS / "tables.json"
-DOCS = [ROOT / "README.md", ROOT / "docs" / "results.md"]
+DOCS = [ROOT / "README.md", ROOT / "docs" / "findings.md", ROOT / "docs" / "results.md"]
 #: the run folder perturbed below and a README cell it fills ("Where steering pays", PickCube diffusion)
 FOLDER, ARM, TASK = "hold_PickCube-v1_qpos0.1", "always_pivot_hold", "PickCube-v1@qpos0.1"
 
@@ -28,14 +28,14 @@ def _check(capsys, results=RESULTS, docs=DOCS, spec=SPEC) -> tuple[int, str]:
 
 
 def _results_copy(tmp_path: Path, perturbed: str) -> Path:
-    """docs/results as links to the committed folders, but ``perturbed``, copied (episodes.jsonl, summary.json)."""
+    """docs/results as links to the committed folders, but ``perturbed``, copied (episodes.jsonl.gz, summary.json)."""
     out = tmp_path / "results"
     out.mkdir()
     for entry in RESULTS.iterdir():
         if entry.name != perturbed:
             (out / entry.name).symlink_to(entry)
     (out / perturbed).mkdir()
-    for name in ("episodes.jsonl", "summary.json"):
+    for name in ("episodes.jsonl.gz", "summary.json"):
         shutil.copy(RESULTS / perturbed / name, out / perturbed / name)
     return out
 
