@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from eve_gym.eval.config import ArmConfig, EvalConfig, VerifierBackendConfig
+from eve_gym.eval.presets import DEFAULT_ARM
 from eve_gym.verifiers.factory import make_verifiers
 
 __all__ = [
@@ -279,7 +280,7 @@ def _place_policy(policy, device: str) -> str:
 
 def configure(
     task: str,
-    arm: str | ArmConfig = "ensemble",
+    arm: str | ArmConfig = DEFAULT_ARM,
     policy: str | None = None,
     verifiers: str | VerifierBackendConfig = "oracle",
     **overrides,
@@ -346,7 +347,7 @@ def configure(
 
 def build(
     task: str,
-    arm: str | ArmConfig = "ensemble",
+    arm: str | ArmConfig = DEFAULT_ARM,
     policy=None,
     verifiers: str | VerifierBackendConfig = "oracle",
     *,
@@ -373,7 +374,7 @@ def build(
 
 def make(
     task: str,
-    arm: str | ArmConfig = "ensemble",
+    arm: str | ArmConfig = DEFAULT_ARM,
     policy=None,
     verifiers: str | VerifierBackendConfig = "oracle",
     **overrides,
@@ -381,7 +382,8 @@ def make(
     """The steered env that ``eve-eval --tasks TASK --arms ARM --verifiers VERIFIERS`` runs.
 
     ``task``: a task id with optional shifts (``"PickCube-v1@qpos0.1"``); ``arm``: a preset arm's name
-    (:data:`eve_gym.eval.presets.ARMS`: ``"ensemble"``, the default schedule; ``"alg1"``, the paper's Algorithm 1;
+    (:data:`eve_gym.eval.presets.ARMS`: ``"always_pivot_hold"``, the default, :data:`~eve_gym.eval.presets.DEFAULT_ARM`;
+    ``"ensemble"``, both verifiers on its schedule; ``"alg1"``, the paper's Algorithm 1;
     ``"base"``, unsteered) or an ArmConfig; ``policy``: None (the task's shipped checkpoint), a checkpoint name or
     folder, a ``ws://`` url or a loaded ChunkPolicy; ``verifiers``: ``"oracle"``, ``"vlm"``, ``"pixel"`` or
     ``"rollout"`` (:mod:`eve_gym.verifiers.factory`) or a VerifierBackendConfig. The control mode comes from the

@@ -5,7 +5,7 @@ import dataclasses
 
 from eve_gym.eval.config import ArmConfig, EvalConfig
 
-__all__ = ["PRESETS", "get_preset", "ARMS"]
+__all__ = ["ARMS", "DEFAULT_ARM", "PRESETS", "get_preset"]
 
 BASE = ArmConfig("base", triggers=("never",))
 PIVOT = ArmConfig("pivot", verifiers=("pivot",), weights=(1.0, 0.0))
@@ -153,13 +153,21 @@ for _p in MATCHED_P:
         ARMS[f"random{_p:g}_pivot_hold"] = dataclasses.replace(PIVOT, name=f"random{_p:g}_pivot_hold",
                                                                triggers=("random",), random_p=_p, hold=1)
 
+#: the default arm: what ``eve_gym.make`` and ``make demo`` steer with when no arm is named. Chosen by the rule
+#: written before its runs (docs/results.md, "Choosing the default arm"; computed by
+#: ``eve_gym.reporting.default_rule`` over every row of "Where steering pays"): the arm whose smallest paired gain
+#: over the 13 rows is largest. ``always_pivot_hold`` (Pivot alone every other replan, its answer held one replan)
+#: scores +0.00 (its worst rows are the two Fetch ones) at 6.4 calls per episode; ``ensemble`` (both verifiers on
+#: the same schedule) -0.60 at 14.0, the oracle Primitive's nudges costing the pixel policies up to 60 points. No
+#: family beats the overall choice by more than 0.05 on its own rows, so there is one default.
+DEFAULT_ARM = "always_pivot_hold"
+
 SHIFTED = ("PickCube-v1@qpos0.1", "PushCube-v1@qpos0.1")
 
 PRESETS: dict[str, EvalConfig] = {
-    # make demo: a few minutes on 2 cores. Base, the default (`ensemble`: the schedule the frontier recommends,
-    # both verifiers every other replan, the answer held between; docs/results.md "When to ask") and the oracle
-    # ensemble at every replan
-    "demo": EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(BASE, ENSEMBLE, ARMS["always"]),
+    # make demo: a few minutes on 2 cores. Base, the default arm (DEFAULT_ARM: Pivot every other replan, the answer
+    # held between) and the oracle ensemble at every replan
+    "demo": EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(BASE, ARMS[DEFAULT_ARM], ARMS["always"]),
                        episodes=16, workers=2, videos=1),
     # Table-1-style comparison: each verifier with the calibrated STAC trigger, and verifying at every replan
     "table1": EvalConfig(tasks=SHIFTED, arms=(BASE, PIVOT, PRIMITIVE, ALG1, ARMS["always_pivot"],
