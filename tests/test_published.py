@@ -112,8 +112,8 @@ def _readme_table_commands(text: str) -> list[tuple[list[str], str]]:
 
 
 def test_findings_table_commands_are_the_spec_and_print_its_tables(capsys):
-    """The `eve-report tables` line above each table of docs/findings.md is the spec's, and prints (from summary.json) the
-    table that eve-report headline generates from the records."""
+    """The `eve-report tables` line above each table of docs/findings.md is the spec's, and prints (from
+    summary.json) the table that eve-report headline generates from the records."""
     commands = _readme_table_commands(FINDINGS)
     assert len(commands) == 3  # Table 1, the shift x task grid, the ablations
     spec = load_spec(RESULTS / "tables.json")
