@@ -68,7 +68,7 @@ def test_make_builds_what_eve_eval_runs_for_every_preset_arm(one_env_per_task):
         task = ROLLOUT_TASK if arm.verifiers == ("rollout",) else TASK
         try:
             theirs, their_env = _eve_eval_stack(task, name, calls)
-        except ValueError as e:  # an arm this policy cannot run (no calibrated dispersion threshold shipped)
+        except ValueError as e:  # an arm this policy cannot run (no dispersion threshold, no fiper.json shipped)
             with pytest.raises(ConfigError) as refused:
                 _make_stack(task, name, calls)
             assert str(e) in str(refused.value) and "\n" not in str(refused.value), name
@@ -102,7 +102,7 @@ def test_make_builds_what_eve_eval_runs_for_every_preset_arm(one_env_per_task):
             assert ours["policy"].endswith("PickCube-v1-diffusion"), name
         trig = dict(ours["wrappers"])["STACMonitor"]
         assert tuple(trig["triggers"]) == arm.triggers and trig["mode"] == arm.mode, name
-    assert refusals == [n for n, a in ARMS.items() if "dispersion" in a.triggers]
+    assert refusals == [n for n, a in ARMS.items() if {"dispersion", "fiper"} & set(a.triggers)]
 
 
 @pytest.mark.sim
