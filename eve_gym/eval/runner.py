@@ -11,12 +11,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from eve_gym.eval.build import DEFAULT_THRESHOLDS, arm_guidance_scale, build_arm, load_threshold
+from eve_gym.eval.build import arm_guidance_scale, build_arm
 from eve_gym.eval.config import ArmConfig, EvalConfig
 from eve_gym.eval.records import make_record
 
-__all__ = ["DEFAULT_THRESHOLDS", "ArmRuntime", "arm_guidance_scale", "resolve_guidance_scales", "run_batch",
-           "run_episode", "load_threshold"]
+__all__ = ["ArmRuntime", "resolve_guidance_scales", "run_batch", "run_episode"]
 
 logger = logging.getLogger(__name__)
 

@@ -6,9 +6,9 @@ import dataclasses
 
 import pytest
 
+from eve_gym.eval.build import arm_guidance_scale
 from eve_gym.eval.config import ArmConfig, EvalConfig
 from eve_gym.eval.presets import ARMS
-from eve_gym.eval.runner import arm_guidance_scale
 
 
 class _Flow:
