@@ -24,9 +24,11 @@ gpu-check:
 demo: setup
 	$(PY) -m eve_gym.cli.eval --preset demo
 
-## The whole test suite (sim, vlm and slow markers included), on every core (pytest-xdist).
+## The whole test suite (sim, vlm and slow markers included), on every core (pytest-xdist). --dist loadgroup: the
+## tests marked with one `xdist_group` (those that share a module's expensive run, and the Ray tests: one local
+## cluster at a time) go to one worker; the rest are spread as with --dist load.
 test: setup
-	$(PY) -m pytest -n $(TEST_WORKERS) $(PYTEST_ARGS)
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadgroup $(PYTEST_ARGS)
 
 ## The fast subset: no simulator (doctests that build envs are marked sim in conftest.py), no slow tests.
 test-fast: setup

@@ -16,6 +16,29 @@ pytestmark = [pytest.mark.sim, pytest.mark.slow]
 
 ARGS = ["--preset", "smoke", "--arms", "base", "--episodes", "2", "--num-candidates", "4"]
 _TIMINGS = {"latency", "wall_s"}
+#: the four eve-eval processes share one budget inside the per-test cap (setup.cfg's `timeout = 600`), so that a
+#: hung one fails here with its stderr, not in pytest-timeout; ~1 min in all on a loaded 2-core machine
+BUDGET_S = 510.0
+
+
+class _Budget:
+    """Seconds left of one deadline for the whole test: each wait gets what the ones before it left."""
+
+    def __init__(self, seconds: float) -> None:
+        self.deadline = time.monotonic() + seconds
+
+    def left(self) -> float:
+        return max(0.0, self.deadline - time.monotonic())
+
+    def finish(self, proc: subprocess.Popen) -> tuple[int, str]:
+        """``proc``'s exit code and stderr; killed (and the test failed with its stderr) past the deadline."""
+        try:
+            _, err = proc.communicate(timeout=self.left())
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, err = proc.communicate()
+            pytest.fail(f"eve-eval ran past the test's {BUDGET_S:g} s budget: {err[-2000:]}")
+        return proc.returncode, err
 
 
 def _cli(out: Path, *extra: str) -> subprocess.Popen:
@@ -35,22 +58,22 @@ def _measured(out: Path) -> dict:
             for t, arms in s["per_task"].items()}
 
 
-@pytest.mark.timeout(2500)  # above its subprocesses' own timeouts (900 + 600 + 900 s)
 def test_kill_9_then_resume_equals_an_uninterrupted_run(tmp_path):
     ref, run = tmp_path / "ref", tmp_path / "run"
-    proc = _cli(ref)
-    _, err = proc.communicate(timeout=900)
-    assert proc.returncode == 0, err[-2000:]
+    budget = _Budget(BUDGET_S)
+    code, err = budget.finish(_cli(ref))
+    assert code == 0, err[-2000:]
 
     proc = _cli(run)
     episodes = run / "episodes.jsonl"
-    deadline = time.monotonic() + 900
     while not (episodes.exists() and episodes.read_text().count("\n") >= 1):
         assert proc.poll() is None, proc.communicate()[1][-2000:]
-        assert time.monotonic() < deadline
+        if budget.left() == 0:
+            proc.kill()
+            pytest.fail(f"no record within the test's {BUDGET_S:g} s budget: {proc.communicate()[1][-2000:]}")
         time.sleep(0.2)
     os.kill(proc.pid, signal.SIGKILL)
-    proc.wait(timeout=60)
+    proc.wait(timeout=30)  # reaped at once after SIGKILL; with the budget, 540 s of the 600 s cap
     assert proc.returncode == -signal.SIGKILL
     killed = _records(run)
     assert 1 <= len(killed) < 2 or (len(killed) == 2 and pytest.skip("the run finished before the kill"))
@@ -58,13 +81,11 @@ def test_kill_9_then_resume_equals_an_uninterrupted_run(tmp_path):
     with open(episodes, "a") as f:
         f.write('{"arm": "base", "task": "PickCube-v1@qpos0.2", "episode_id": 1, "se')
 
-    refused = _cli(run)
-    _, err = refused.communicate(timeout=600)
-    assert refused.returncode == 2 and "already holds results" in err
+    code, err = budget.finish(_cli(run))
+    assert code == 2 and "already holds results" in err
 
-    proc = _cli(run, "--resume")
-    _, err = proc.communicate(timeout=900)
-    assert proc.returncode == 0, err[-2000:]
+    code, err = budget.finish(_cli(run, "--resume"))
+    assert code == 0, err[-2000:]
     assert "repaired a half-written last line" in err
     got = _records(run)
     keys = [(r["arm"], r["task"], r["episode_id"]) for r in got]

@@ -113,9 +113,19 @@ def test_eve_eval_stops_with_one_line_and_exit_2_before_any_env_is_built(tmp_pat
 
 @pytest.mark.sim
 @pytest.mark.slow
-@pytest.mark.parametrize("task, horizon", [("PickCube-v1@qpos0.1", 64), ("StackCube-v1", 40)])
-def test_num_envs_4_gives_the_records_of_single_env_runs(tmp_path, monkeypatch, task, horizon):
-    """base, ensemble, always and always_err0.5 at B = 1 and at B = 4: the same record, episode by episode.
+@pytest.mark.parametrize(
+    "task, horizon, arms",
+    [
+        pytest.param("PickCube-v1@qpos0.1", 64, ("base", "ensemble", "always", "always_err0.5"),
+                     id="PickCube-v1@qpos0.1-64"),
+        # the second task checks the batched env (two cubes, its own reset) with the two verifying arms only:
+        # base and ensemble at B = 4 are held on PickCube, and the steered records depend on the env's states too
+        pytest.param("StackCube-v1", 40, ("always", "always_err0.5"), id="StackCube-v1-40"),
+    ],
+)
+def test_num_envs_4_gives_the_records_of_single_env_runs(tmp_path, monkeypatch, task, horizon, arms):
+    """The arms at B = 1 and at B = 4: the same record, episode by episode (PickCube: base, ensemble, always and
+    always_err0.5; StackCube: always and always_err0.5).
 
     5 episodes, so one row is reset alone with the fifth episode's seed while the other rows go on;
     on PickCube the steered arms' episodes end at different steps within the batch. Cheap settings
@@ -128,7 +138,7 @@ def test_num_envs_4_gives_the_records_of_single_env_runs(tmp_path, monkeypatch, 
     monkeypatch.setenv("EVE_VERIFIER_VIEW", "sensor")
     cfg = EvalConfig(
         tasks=(task,),
-        arms=tuple(ARMS[a] for a in ("base", "ensemble", "always", "always_err0.5")),
+        arms=tuple(ARMS[a] for a in arms),
         episodes=5,
         num_candidates=4,
         max_episode_steps=horizon,
@@ -139,7 +149,7 @@ def test_num_envs_4_gives_the_records_of_single_env_runs(tmp_path, monkeypatch, 
     run_eval(cfg, argv=["test"], progress=False)
     run_eval(dataclasses.replace(cfg, num_envs=4, out=str(tmp_path / "b4")), argv=["test"], progress=False)
     one, four = _records(tmp_path / "b1"), _records(tmp_path / "b4")
-    assert set(one) == set(four) and len(one) == 4 * 5
+    assert set(one) == set(four) and len(one) == len(arms) * 5
     _same_records(four, one)
     assert any(r["verifier_calls"] for r in one.values())  # the steered arms asked
     assert any(r["interventions"] for r in one.values())
@@ -173,6 +183,11 @@ def _frames(path) -> np.ndarray:
     return np.array(frames)
 
 
+#: the three tests that share the module's B = 1 reference run on one xdist worker (`make test` uses
+#: --dist loadgroup), so that the reference runs once per suite, not once per worker
+B1_GROUP = pytest.mark.xdist_group("num_envs_b1")
+
+
 @pytest.fixture(scope="module")
 def single_env_run(tmp_path_factory):
     """The B = 1 reference: base and always, with the videos of episodes 0 and 1."""
@@ -185,6 +200,7 @@ def single_env_run(tmp_path_factory):
     return out, recs
 
 
+@B1_GROUP
 @pytest.mark.sim
 @pytest.mark.slow
 def test_num_envs_2_with_videos_and_resume_gives_the_records_of_the_single_env_run(tmp_path, monkeypatch,
@@ -211,6 +227,7 @@ def test_num_envs_2_with_videos_and_resume_gives_the_records_of_the_single_env_r
     _same_records(resumed, ref)
 
 
+@B1_GROUP
 @pytest.mark.sim
 @pytest.mark.slow
 def test_num_envs_2_shards_merged_give_the_records_of_the_single_env_run(tmp_path, monkeypatch, single_env_run):
@@ -228,6 +245,7 @@ def test_num_envs_2_shards_merged_give_the_records_of_the_single_env_run(tmp_pat
     _same_records(merged, ref)
 
 
+@B1_GROUP
 @pytest.mark.sim
 @pytest.mark.slow
 def test_num_envs_2_in_two_worker_processes_gives_the_records_of_the_single_env_run(tmp_path, monkeypatch,

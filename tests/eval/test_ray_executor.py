@@ -16,12 +16,16 @@ if os.environ.get("CI") == "true":  # NOTE: CI installs the ray extra: a missing
 else:
     ray = pytest.importorskip("ray", reason="LOUD SKIP: the ray extra is not installed (pip install -e .[ray])")
 
-# ~1 min on a quiet 2-core machine; the timeout leaves room for a loaded one (each actor builds its envs)
-pytestmark = [pytest.mark.sim, pytest.mark.slow, pytest.mark.timeout(1800)]
+# one Ray cluster and one local reference run (module fixtures) for both tests: one xdist worker runs them, with
+# test_worker_death's Ray tests (`make test` uses --dist loadgroup), so that one local Ray cluster runs at a time;
+# the per-test cap is setup.cfg's `timeout = 600` (94 s and 55 s in the last CI, before K and the horizon were cut)
+pytestmark = [pytest.mark.sim, pytest.mark.slow, pytest.mark.xdist_group("ray")]
 
-# smoke-sized: K = 8, 2 episodes, the base arm and one arm verified (oracle) at every replan
+# smaller than the smoke preset (K = 8, the task's 50 steps): the records are compared run against run, so K = 4
+# and 24 steps (3 replans, each verified by the oracle in the steered arm) hold the same property at half the cost;
+# 2 episodes, the base arm and one arm verified (oracle) at every replan
 CFG = EvalConfig(tasks=("PickCube-v1@qpos0.2",), arms=(ARMS["base"], ARMS["always"]), episodes=2,
-                 num_candidates=8, workers=1, audit=False)
+                 num_candidates=4, max_episode_steps=24, workers=1, audit=False)
 TIMING = ("latency", "wall_s")
 
 

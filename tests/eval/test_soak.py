@@ -7,7 +7,9 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = [pytest.mark.sim, pytest.mark.vlm, pytest.mark.slow, pytest.mark.timeout(1800)]
+# the per-test cap is setup.cfg's `timeout = 600` (under 35 s in the last CI): no mark of its own, which would win
+# over `--timeout`
+pytestmark = [pytest.mark.sim, pytest.mark.vlm, pytest.mark.slow]
 
 
 def _soak_module():

@@ -17,7 +17,13 @@ from eve_gym.eval.presets import ARMS
 from eve_gym.eval.records import RunDirectory
 from eve_gym.testing.faults import FaultyEpisodes, HangAtStartUp
 
-pytestmark = [pytest.mark.sim, pytest.mark.slow, pytest.mark.timeout(1800)]
+# the per-test cap is setup.cfg's `timeout = 600` (no mark of its own: a mark would win over `--timeout`): the
+# hang ends at LIMIT_S (RAY_LIMIT_S), the other episodes are a few replans, each actor's start-up is bounded by the
+# same limit; 84 s (local) and 156 s (Ray) in the last CI, under the 2-worker suite's load
+pytestmark = [pytest.mark.sim, pytest.mark.slow]
+#: the Ray tests run on one xdist worker with the other Ray module's (`make test` uses --dist loadgroup): one local
+#: Ray cluster at a time on the machine, never two clusters of 2 CPUs each competing for its 2 cores
+RAY_GROUP = pytest.mark.xdist_group("ray")
 
 LIMIT_S = 60.0
 RAY_LIMIT_S = 120.0
@@ -58,6 +64,7 @@ def test_workers_2_a_dead_or_hung_worker_is_an_error_record_and_the_run_goes_on(
     assert (s["n"], s["errors"]) == (2, 3)
 
 
+@RAY_GROUP
 def test_ray_a_dead_or_hung_actor_is_an_error_record_and_the_run_goes_on(tmp_path):
     ray = pytest.importorskip("ray")
     from eve_gym.eval.evaluate import run_eval
@@ -75,6 +82,7 @@ def test_ray_a_dead_or_hung_actor_is_an_error_record_and_the_run_goes_on(tmp_pat
     assert "Ray actor lost 3 times" in recs[1]["error"] and "Ray actor lost 3 times" in recs[2]["error"]
 
 
+@RAY_GROUP
 def test_ray_actors_that_hang_at_start_up_are_replaced_then_stop_the_run_in_one_line(tmp_path):
     ray = pytest.importorskip("ray")
     from eve_gym.eval.evaluate import RunAborted, run_eval

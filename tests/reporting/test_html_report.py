@@ -258,10 +258,15 @@ def _chromium() -> str | None:
     return None
 
 
+#: one Chromium page load (seconds on a quiet machine); the real-run test loads three, all inside setup.cfg's 600 s
+RENDER_TIMEOUT_S = 120
+
+
 def _render(browser: str, page: Path, fragment: str, tmp_path: Path, mode: list[str]) -> subprocess.CompletedProcess:
     return subprocess.run([browser, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'chromium-profile'}",
                            "--virtual-time-budget=8000", *mode, page.as_uri() + fragment],
-                          capture_output=True, text=True, timeout=180, stdin=subprocess.DEVNULL, cwd=tmp_path)
+                          capture_output=True, text=True, timeout=RENDER_TIMEOUT_S, stdin=subprocess.DEVNULL,
+                          cwd=tmp_path)
 
 
 @pytest.mark.sim
@@ -280,9 +285,11 @@ def test_report_of_a_real_run_renders_in_headless_chromium(tmp_path, capsys):
     from eve_gym.testing import ScriptedVLMServer
 
     out = tmp_path / "run"
+    # 24 steps, not the task's 50: 3 replans of the steered arm, each asking pivot and primitive, so the 6 requests
+    # meet each of the 3 cycled replies twice (ok, repaired, failed), whatever order the two verifiers ask in
     with ScriptedVLMServer(replies=["valid", "trailing_comma", "malformed"], cycle=True) as server:
         cfg = EvalConfig(tasks=("PickCube-v1@qpos0.2",), arms=(ARMS["base"], ARMS["always"]), episodes=1,
-                         num_candidates=4, workers=1, videos=1, out=str(out),
+                         num_candidates=4, max_episode_steps=24, workers=1, videos=1, out=str(out),
                          verifier=VerifierBackendConfig(backend="vlm", vlm_base_url=(server.base_url,),
                                                         vlm_model="test-model", sensor_size=128, image_size=224))
         run_eval(cfg, argv=["test"], progress=True)
