@@ -115,6 +115,7 @@ def arm_verifiers(arm: ArmConfig, cfg: EvalConfig, task, seed: int, env=None, po
         magnitude_m=arm.primitive_magnitude_m,
         error_rate=arm.oracle_error_rate,
         margin_m=arm.oracle_margin_m,
+        primitive_baseline=arm.oracle_primitive_baseline,
         base_urls=v.vlm_base_url,
         model=v.vlm_model,
         timeout_s=v.vlm_timeout_s,

@@ -67,6 +67,9 @@ class ArmConfig:
     oracle_error_rate: float = 0.0
     oracle_margin_m: float = 0.0
     """Oracle Pivot answers "none" unless a drawn path beats the nominal chunk by this much (0: never)."""
+    oracle_primitive_baseline: Literal["stay", "nominal"] = "stay"
+    """What the oracle Primitive compares a primitive with: the TCP now ("stay") or where the nominal chunk takes
+    it ("nominal"; :class:`~eve_gym.verifiers.oracle.OracleVerifier`, docs/results/diagnosis/pixel_primitive.md)."""
     primitive_magnitude_m: float = 0.05
     """Length of a Primitive nudge (oracle and VLM Primitive verifiers alike)."""
     threshold_scale: float = 1.0
@@ -117,6 +120,9 @@ class ArmConfig:
                 raise ValueError(f"arm {self.name!r}: `{k}` must be an int >= 0, got {v!r}")
         if not 0.0 <= self.oracle_error_rate <= 1.0:
             raise ValueError(f"arm {self.name!r}: `oracle_error_rate` must be in [0, 1], got {self.oracle_error_rate}")
+        if self.oracle_primitive_baseline not in ("stay", "nominal"):
+            raise ValueError(f"arm {self.name!r}: `oracle_primitive_baseline` must be 'stay' or 'nominal', got "
+                             f"{self.oracle_primitive_baseline!r}")
         if not math.isfinite(self.threshold_scale) or self.threshold_scale <= 0:
             raise ValueError(f"arm {self.name!r}: `threshold_scale` must be > 0, got {self.threshold_scale}")
 

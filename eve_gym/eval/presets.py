@@ -107,6 +107,12 @@ for _name in ("always", "always_pivot", "ceiling"):
 for _name in ("always", "always_primitive"):
     ARMS[f"{_name}_m0.025"] = dataclasses.replace(ARMS[_name], name=f"{_name}_m0.025", primitive_magnitude_m=0.025)
 
+# The ensemble with the oracle Primitive compared with the policy's own chunk, not with the arm standing still: it
+# nudges only where its 5 cm move beats where the nominal chunk takes the TCP (docs/results/diagnosis/
+# pixel_primitive.md: on PutCubeOnPlatePixels-v1 the pixel policy covers ~20 cm per chunk toward the cube, so a
+# nudge judged against standing still brakes it and its fingers close above the cube)
+ARMS["ensemble_nominal"] = dataclasses.replace(ENSEMBLE, name="ensemble_nominal", oracle_primitive_baseline="nominal")
+
 # Pivot alone (one call per ask, ~half the ensemble's calls at every replan), with the reference hold:
 # asked every other replan (always), before the grasp (event), and the matched-budget random controls
 # with the same verifier and hold, Bernoulli(p) asks with no gap (the control isolates *when* from *whom*

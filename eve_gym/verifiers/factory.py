@@ -84,6 +84,7 @@ def make_verifier(
     magnitude_m: float = 0.05,
     error_rate: float = 0.0,
     margin_m: float = 0.0,
+    primitive_baseline: str = "stay",
     base_urls: Sequence[str] = (),
     model: str = "",
     timeout_s: float = 60.0,
@@ -97,9 +98,10 @@ def make_verifier(
 
     ``num_paths``: the candidates a Pivot verifier draws (the rollout verifier executes that many, or all
     K when ``num_paths >= num_candidates``); ``magnitude_m``: a Primitive nudge's length; ``error_rate``,
-    ``margin_m``: the oracle's random answers and its Pivot margin. The client options reach the VLM and
-    pixel backends; ``env`` and ``policy`` the rollout verifier (which continues with the policy's mean
-    action for ``task.rollout_lookahead`` steps).
+    ``margin_m``: the oracle's random answers and its Pivot margin; ``primitive_baseline``: what the oracle
+    Primitive compares a primitive with ("stay" or "nominal", :class:`~eve_gym.verifiers.oracle.OracleVerifier`).
+    The client options reach the VLM and pixel backends; ``env`` and ``policy`` the rollout verifier (which
+    continues with the policy's mean action for ``task.rollout_lookahead`` steps).
     """
     check_backend(backend)
     if backend == "rollout":
@@ -125,6 +127,7 @@ def make_verifier(
             camera=task.camera,
             error_rate=error_rate,
             pivot_margin_m=margin_m,
+            primitive_baseline=primitive_baseline,
             magnitude_m=magnitude_m,
             seed=seed,
         )

@@ -63,14 +63,31 @@ def pivot_costs(paths: np.ndarray, grip_cmds: np.ndarray | None, target: np.ndar
 
 
 def primitive_costs(tcp: np.ndarray, extrinsic_cv: np.ndarray, target: np.ndarray, want: float | None,
-                    gripper_open: bool | None, magnitude_m: float) -> dict[str, float]:
-    """Task error after each primitive (and ``"none"``, doing nothing), for the primitive oracle."""
+                    gripper_open: bool | None, magnitude_m: float,
+                    none_pos: np.ndarray | None = None) -> dict[str, float]:
+    """Task error after each primitive and after ``"none"`` (abstaining), for the primitive oracle.
+
+    A primitive's reference replaces the chunk's motion: it ends at ``tcp + displacement``. Abstaining
+    leaves the chunk to the policy: it ends at ``none_pos``, the nominal chunk's decoded TCP after the
+    executed rows, or at ``tcp`` (the arm standing still) when None.
+
+    Example:
+        >>> E = np.array([[0.0, -1, 0, 0], [0, 0, -1, 0.5], [1, 0, 0, 0.3]])  # looks along world +x
+        >>> tgt = np.array([0.0, 0.1, 0.0])
+        >>> c = primitive_costs(np.zeros(3), E, tgt, None, None, 0.05)
+        >>> min(c, key=c.get), round(c["none"], 3)
+        ('Nudge Left', 0.1)
+        >>> c = primitive_costs(np.zeros(3), E, tgt, None, None, 0.05, none_pos=tgt)  # the policy gets there
+        >>> min(c, key=c.get), round(c["none"], 3)
+        ('none', 0.0)
+    """
     def grip_cost(open_now: bool | None) -> float:
         if want is None or open_now is None:
             return 0.0
         return GRIPPER_PENALTY_M * float(open_now != (want > 0))
 
-    out = {"none": float(np.linalg.norm(tcp - target)) + grip_cost(gripper_open)}
+    stay = tcp if none_pos is None else np.asarray(none_pos, np.float64)
+    out = {"none": float(np.linalg.norm(stay - target)) + grip_cost(gripper_open)}
     for name in PRIMITIVES:
         disp, grip = primitive_displacement(name, extrinsic_cv, magnitude_m)
         open_after = gripper_open if grip is None else grip > 0
@@ -92,6 +109,14 @@ class OracleVerifier:
         noise_std: Gaussian noise (metres) on every option's cost.
         min_improvement_m: primitive mode answers "none" unless the best primitive improves the
             task error by this much.
+        primitive_baseline: what the primitive mode compares a primitive with: ``"stay"`` (the
+            default: the task error now, as if abstaining held the arm still) or ``"nominal"`` (the
+            task error where the nominal chunk, candidate 0, takes the TCP over the rows executed
+            next, decoded as the Pivot's paths are: where the arm goes when the verifier abstains).
+            A nudge's reference replaces the chunk's motion by a 5 cm move, so against a policy that
+            covers more than that per chunk toward the waypoint, ``"stay"`` answers a nudge that
+            brakes it (docs/results/diagnosis/pixel_primitive.md); ``"nominal"`` speaks only where
+            the primitive beats the policy's own chunk by ``min_improvement_m``.
         pivot_margin_m: pivot mode answers "none" (keep the policy's own chunk) unless the best drawn
             path's cost beats the nominal chunk's (candidate 0) by this much; 0 (the default) never
             compares with the nominal. The Pivot counterpart of ``min_improvement_m``: a verifier
@@ -119,7 +144,7 @@ class OracleVerifier:
     def __init__(self, mode: Literal["pivot", "primitive"], *, target_fn: Callable, num_paths: int = 5,
                  camera: str = "base_camera", magnitude_m: float = 0.05, error_rate: float = 0.0,
                  noise_std: float = 0.0, min_improvement_m: float = 0.005, pivot_margin_m: float = 0.0,
-                 seed: int = 0) -> None:
+                 primitive_baseline: Literal["stay", "nominal"] = "stay", seed: int = 0) -> None:
         if mode not in ("pivot", "primitive"):
             raise ValueError(f"`mode` must be 'pivot' or 'primitive', got {mode!r}")
         if not 0.0 <= error_rate <= 1.0:
@@ -128,6 +153,9 @@ class OracleVerifier:
             raise ValueError("`noise_std` must be >= 0, `magnitude_m` > 0 and `num_paths` >= 1")
         if pivot_margin_m < 0:
             raise ValueError(f"`pivot_margin_m` must be >= 0, got {pivot_margin_m}")
+        if primitive_baseline not in ("stay", "nominal"):
+            raise ValueError(f"`primitive_baseline` must be 'stay' or 'nominal', got {primitive_baseline!r}")
+        self.primitive_baseline = primitive_baseline
         self.mode, self.target_fn, self.num_paths, self.camera = mode, target_fn, num_paths, camera
         self.magnitude_m, self.error_rate, self.noise_std = magnitude_m, error_rate, noise_std
         self.min_improvement_m, self.pivot_margin_m = min_improvement_m, pivot_margin_m
@@ -188,13 +216,20 @@ class OracleVerifier:
         if inp.primitive_mapper is None:
             return abstain(self.name, "error", error="no primitive mapper")
         extr = inp.camera_params[self.camera]["extrinsic_cv"]
+        none_pos = None
+        if self.primitive_baseline == "nominal":
+            if inp.paths is None or len(inp.paths) == 0:
+                return abstain(self.name, "error", error="oracle-primitive (baseline nominal) needs decoded paths")
+            nominal = np.asarray(inp.paths[0], np.float64)
+            none_pos = nominal[min(int(inp.meta.get("n_action_steps", len(nominal) - 1)), len(nominal) - 1)]
         costs = primitive_costs(inp.tcp_pose[:3], extr, np.asarray(target), want,
-                                inp.state.get("gripper_open"), self.magnitude_m)
+                                inp.state.get("gripper_open"), self.magnitude_m, none_pos=none_pos)
         h = int(inp.meta.get("chunk_size", inp.candidates.shape[1] if inp.candidates is not None else 16))
         mobile = getattr(inp.primitive_mapper, "mobile_displacements", None)
         if mobile is not None:  # a mobile base (Fetch): base / torso primitives, scored by their modelled TCP motion
             tcp, tgt = np.asarray(inp.tcp_pose[:3], np.float64), np.asarray(target, np.float64)
-            grip0 = costs["none"] - float(np.linalg.norm(tcp - tgt))
+            stay = tcp if none_pos is None else none_pos
+            grip0 = costs["none"] - float(np.linalg.norm(stay - tgt))
             costs.update({k: float(np.linalg.norm(tcp + d - tgt)) + grip0 for k, d in mobile(h).items()})
         names = list(costs)
         values = np.array([costs[n] for n in names])
