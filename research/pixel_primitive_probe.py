@@ -32,8 +32,12 @@ _orig = oracle_mod.OracleVerifier._primitive
 def _logged(self, inp, target, want):
     out = _orig(self, inp, target, want)
     extr = inp.camera_params[self.camera]["extrinsic_cv"]
+    none_pos = None  # the oracle's own "none" (the nominal chunk's decoded end with primitive_baseline="nominal")
+    if getattr(self, "primitive_baseline", "stay") == "nominal" and inp.paths is not None:
+        nominal = np.asarray(inp.paths[0], np.float64)
+        none_pos = nominal[min(int(inp.meta.get("n_action_steps", len(nominal) - 1)), len(nominal) - 1)]
     costs = oracle_mod.primitive_costs(
-        inp.tcp_pose[:3], extr, np.asarray(target), want, inp.state.get("gripper_open"), self.magnitude_m
+        inp.tcp_pose[:3], extr, np.asarray(target), want, inp.state.get("gripper_open"), self.magnitude_m, none_pos
     )
     label = None if out.abstained else out.choice_label
     disp = None if label is None else primitive_displacement(label, extr, self.magnitude_m)[0].tolist()

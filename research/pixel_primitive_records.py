@@ -31,14 +31,15 @@ def summarise(folder: Path) -> dict:
     ens = [r for r in recs if r["arm"] == "ensemble"]
     base = {r["seed"]: r["success_once"] for r in recs if r["arm"] == "base"}
     labels, cross, keep, flip, rescued, lost = Counter(), Counter(), 0, 0, 0, 0
+    keep_lost = flip_lost = 0
     z0 = []
     for r in ens:
         log = r["extra"]["interventions"]
         prims = [i["choice"].get("oracle-primitive") for i in log]
         labels.update(prims)
         nudges = [p for p in prims if p in ("Nudge Left", "Nudge Right")]
-        keep += sum(a == b for a, b in zip(nudges, nudges[1:]))
-        flip += sum(a != b for a, b in zip(nudges, nudges[1:]))
+        keep += sum(x == y for x, y in zip(nudges, nudges[1:]))
+        flip += sum(x != y for x, y in zip(nudges, nudges[1:]))
         at = {i["replan"]: i for i in log}
         opened = (at.get(2, {}).get("choice") or {}).get("oracle-primitive") == "Gripper Open"
         cross[(opened, r["success_once"])] += 1
@@ -46,6 +47,9 @@ def summarise(folder: Path) -> dict:
         b = base.get(r["seed"])
         rescued += bool(b is False and r["success_once"])
         lost += bool(b and not r["success_once"])
+        if b and not r["success_once"]:
+            keep_lost += sum(x == y for x, y in zip(nudges, nudges[1:]))
+            flip_lost += sum(x != y for x, y in zip(nudges, nudges[1:]))
     lengths = [r["length"] for r in recs if r["arm"] == "base" and r["success_once"]]
     return {
         "n": len(ens),
@@ -55,6 +59,8 @@ def summarise(folder: Path) -> dict:
         "labels": dict(labels.most_common()),
         "keep": keep,
         "flip": flip,
+        "keep_lost": keep_lost,
+        "flip_lost": flip_lost,
         "cross": cross,
         "z0": float(np.median(z0)) if z0 else float("nan"),
         "base_len": float(np.median(lengths)),
@@ -70,7 +76,10 @@ def main() -> None:
             f"(of {s['base_successes']} base successes)"
         )
         print(f"  primitive answers {s['labels']}")
-        print(f"  consecutive Left/Right nudges: same sign {s['keep']}, flipped {s['flip']}")
+        print(
+            f"  consecutive Left/Right nudges: same sign {s['keep']}, flipped {s['flip']} "
+            f"(in the lost episodes: {s['keep_lost']}, {s['flip_lost']})"
+        )
         print(
             f"  Gripper Open at replan 2: {c[(True, False)]} failed, {c[(True, True)]} succeeded; "
             f"otherwise: {c[(False, False)]} failed, {c[(False, True)]} succeeded"
