@@ -7,6 +7,8 @@ on stacks built without stepping, around one real ManiSkill3 env per task.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 import eve_gym
@@ -102,7 +104,13 @@ def test_make_builds_what_eve_eval_runs_for_every_preset_arm(one_env_per_task):
             assert ours["policy"].endswith("PickCube-v1-diffusion"), name
         trig = dict(ours["wrappers"])["STACMonitor"]
         assert tuple(trig["triggers"]) == arm.triggers and trig["mode"] == arm.mode, name
-    assert refusals == [n for n, a in ARMS.items() if {"dispersion", "fiper"} & set(a.triggers)]
+    # refused: the dispersion arms (no shipped threshold) and the fiper arms where no fiper.json ships beside the
+    # task's default checkpoint (eve-calibrate --fiper --write-checkpoint ships one for PickCube-v1)
+    ckpt = factory.load_policy(factory.default_checkpoint("PickCube-v1")).checkpoint_dir
+    fiper_shipped = (Path(ckpt) / "fiper.json").is_file()
+    assert refusals == [
+        n for n, a in ARMS.items() if "dispersion" in a.triggers or ("fiper" in a.triggers and not fiper_shipped)
+    ]
 
 
 @pytest.mark.sim

@@ -212,6 +212,8 @@ def test_preflight_refuses_a_fiper_arm_before_any_episode(tmp_path):
 
     ckpt = shutil.copytree(load_policy(default_checkpoint("PickCube-v1")).checkpoint_dir,
                            tmp_path / "PickCube-v1-diffusion")
+    for name in ("fiper.json", "fiper_rnd.safetensors"):  # the shipped calibration removed: an uncalibrated copy
+        (ckpt / name).unlink(missing_ok=True)
     cfg = EvalConfig(tasks=("PickCube-v1@qpos0.1",), arms=(ARMS["base"], ARMS["fiper"]), policy=str(ckpt))
     with pytest.raises(ConfigError, match="--arms fiper: .*needs fiper.json.*--fiper --write-checkpoint"):
         check_policies(cfg)
