@@ -18,7 +18,8 @@ replan it records, from the privileged state and the decoder (``eve_gym.robots.f
 
     PYTHONPATH=. python research/fetch_diagnosis.py --seeds 1005 1019 --execute ceiling --json /tmp/fd.json
 
-Prints one line per replan and a summary per episode; ``--json`` writes every replan's numbers.
+Prints one line per replan and a summary per episode; ``--json`` writes every replan's numbers, ``--from-json``
+prints the summaries of such a file again.
 """
 
 from __future__ import annotations
@@ -145,15 +146,15 @@ def summarise(ep):
 
 
 def _first_close(ep):
-    """The first replan at which any of the K candidates closes the gripper: where, and how many of them."""
+    """The first replan at which at least half of the K candidates close the gripper: where, and how many."""
     reps = ep["replans"]
     for i, r in enumerate(reps):
-        if r["cands_closing_frac"] > 0:
-            nxt = reps[i + 1]["cands_closing_frac"] * 100 if i + 1 < len(reps) else float("nan")
+        if r.get("cands_closing_frac", 0.0) >= 0.5:
+            before = reps[i - 1]["cands_closing_frac"] * 100 if i else float("nan")
             return (
                 f"replan {i} ({r['phase']}), TCP-cube xy {r['tcp_cube_xy_m'] * 100:.1f} cm, "
-                f"{r['tcp_above_cube_m'] * 100:.1f} cm above it, {r['cands_closing_frac'] * 100:.0f}% of K close, "
-                f"next replan {nxt:.0f}%"
+                f"{r['tcp_above_cube_m'] * 100:.1f} cm above it, {r['cands_closing_frac'] * 100:.0f}% of K close "
+                f"(the replan before: {before:.0f}%)"
             )
     return "never"
 
@@ -166,7 +167,13 @@ def main() -> None:
     ap.add_argument("--execute", choices=("nominal", "ceiling"), default="nominal")
     ap.add_argument("--quiet", action="store_true", help="no per-replan lines")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--from-json", default=None, help="print the summaries of a --json file and exit")
     args = ap.parse_args()
+    if args.from_json:
+        with open(args.from_json) as f:
+            for ep in json.load(f):
+                print(summarise(ep))
+        return
     torch.set_num_threads(1)
     env_id = args.task.partition("@")[0]
     policy = load_policy(f"eve_gym/checkpoints/{env_id}-flow")
