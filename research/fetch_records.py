@@ -11,11 +11,17 @@ best-of-40 ``ceiling``, 100 paired episodes each, seeds 1000-1099) and prints:
   ``Gripper Open`` (the oracle reads the fingers as closed while the cube is not held: a premature close).
 
     PYTHONPATH=. python research/fetch_records.py [--folder docs/results/steering_FetchPick-v1_qpos1.0]
+
+With ``--verifier-calls <run>/verifier_calls/<task>__<arm>/verifier_calls.jsonl`` (a ``ceiling`` arm's log, which
+keeps every candidate's cost in its reasoning) it prints instead, per oracle phase, how often the best of the K
+costs beats their median by at least 1 cm: the replans where the samples disagree and selection can matter.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import re
 from collections import Counter, defaultdict
 from pathlib import Path
 
@@ -33,12 +39,34 @@ def _primitive_answers(episode: dict, phase: str, from_replan: int) -> list[str]
     return out
 
 
+def disagreement(path: str) -> None:
+    """Per phase: replans, those where the best cost beats the median by >= 1 cm, and the seeds of those."""
+    rows: dict[str, list[tuple[int, float]]] = defaultdict(list)
+    with open(path) as f:
+        for line in f:
+            call = json.loads(line)
+            phase = re.search(r"phase (\S+),", call["reasoning"] or "")
+            costs = [float(c) for c in re.findall(r"candidate \d+=([\d.]+)", call["reasoning"] or "")]
+            if phase and costs:
+                rows[phase.group(1)].append((call["meta"]["seed"], float(np.median(costs) - min(costs))))
+    for phase, gaps in rows.items():
+        wide = [(seed, g) for seed, g in gaps if g >= 0.01]
+        print(
+            f"  {phase:16s} replans {len(gaps):3d}  best >= 1 cm under the median: {len(wide):3d}  "
+            f"{[(seed, round(g, 3)) for seed, g in wide]}"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--folder", default="docs/results/steering_FetchPick-v1_qpos1.0")
     ap.add_argument("--base", default="base")
     ap.add_argument("--ceiling", default="ceiling")
+    ap.add_argument("--verifier-calls", default=None)
     args = ap.parse_args()
+    if args.verifier_calls:
+        disagreement(args.verifier_calls)
+        return
     by: dict[str, dict[int, dict]] = defaultdict(dict)
     for e in read_records(Path(args.folder)):
         by[e["arm"]][e["seed"]] = e
