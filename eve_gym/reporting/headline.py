@@ -8,6 +8,10 @@ wrote its ``summary.json``) and renders the tables. A document carries a generat
     | ... the table ... |
     <!-- /eve-report -->
 
+A marker whose NAME is no table of the spec is a prose block: its body is ``docs/results/prose/NAME.md`` with
+every template (below) replaced by its figure from the records, so that a sentence of findings.md or README.md
+quotes its numbers from the records, not as a typed copy (edit the source, then ``--write``).
+
 ``eve-report headline --write`` rewrites the text between each pair of markers; ``--check`` exits 1 with a
 unified diff where a document disagrees with the records (tests/reporting/test_headline.py runs it).
 
@@ -47,12 +51,15 @@ from pathlib import Path
 
 from eve_gym.eval.records import RunDirectory, has_records
 from eve_gym.policies.cards import checkpoint_table
-from eve_gym.reporting import default_rule, frontier, tables
+from eve_gym.policies.factory import CHECKPOINT_DIR
+from eve_gym.reporting import default_rule, figures, frontier, tables
 from eve_gym.reporting.report import summarize
 
 #: the committed run folders and the spec, relative to the repository root (where ``eve-report`` runs)
 RESULTS = Path("docs") / "results"
 SPEC = RESULTS / "tables.json"
+#: the sources of the marked prose blocks (under RESULTS): ``prose/NAME.md`` fills ``<!-- eve-report:NAME -->``
+PROSE = "prose"
 #: the documents whose markers ``eve-report headline`` fills
 DOCUMENTS = (Path("README.md"), Path("docs") / "findings.md", Path("docs") / "results.md")
 NOT_RUN = "not run"
@@ -79,7 +86,8 @@ def format_p(p: float) -> str:
 
 
 class Records:
-    """Run folder -> the summary of its committed ``episodes.jsonl``, computed once per folder."""
+    """Run folder -> the summary of its committed ``episodes.jsonl``, computed once per folder (and once per
+    other pairing arm or seed range a template asks for)."""
 
     def __init__(self, results: Path = RESULTS):
         self.results = Path(results)
@@ -88,12 +96,31 @@ class Records:
         return self.results / name
 
     @cache  # noqa: B019 - one Records per command; the folders are read once each
-    def summary(self, folder: Path) -> dict | None:
+    def records(self, folder: Path) -> tuple[dict, ...]:
+        return tuple(RunDirectory(folder).read_records())
+
+    @cache  # noqa: B019
+    def base_arm(self, folder: Path) -> str:
+        committed = folder / "summary.json"
+        return json.loads(committed.read_text()).get("base_arm", "base") if committed.is_file() else "base"
+
+    @cache  # noqa: B019
+    def summary(
+        self, folder: Path, vs: str | None = None, seeds: str | None = None, episodes: str | None = None
+    ) -> dict | None:
+        """The summary of ``folder``'s records (those of ``seeds`` / ``episodes`` ranges only, when given), each
+        arm paired with ``vs`` (default: the folder's base arm)."""
         if not has_records(folder):
             return None
-        committed = folder / "summary.json"
-        base_arm = json.loads(committed.read_text()).get("base_arm", "base") if committed.is_file() else "base"
-        return summarize(RunDirectory(folder).read_records(), base_arm=base_arm)
+        records = list(self.records(folder))
+        if vs and ":" in vs:  # vs=FOLDER:ARM: that folder's arm joins these records as the pairing arm
+            other, _, arm = vs.partition(":")
+            if not has_records(self.folder(other)):
+                raise NotRun(f"{other}: no run folder")
+            records += [{**r, "arm": vs} for r in self.records(self.folder(other)) if r["arm"] == arm]
+        if seeds or episodes:
+            records = figures.select(records, seeds, episodes)
+        return summarize(records, base_arm=vs or self.base_arm(folder))
 
     def for_tables(self, folder: Path) -> dict:
         got = self.summary(Path(folder))
@@ -101,8 +128,7 @@ class Records:
             raise SpecError(f"{folder}: no records (a table of eve_gym.reporting.tables names it)")
         return got
 
-    def row(self, folder: str | Path, arm: str, task: str | None) -> tuple[dict, str]:
-        """(the summary row of ``arm`` on ``task`` in ``folder``, the task); :class:`NotRun` if there is none."""
+    def task_of(self, folder: str | Path, task: str | None) -> str:
         summary = self.summary(self.folder(folder))
         if summary is None:
             raise NotRun(f"{folder}: no run folder")
@@ -111,9 +137,23 @@ class Records:
             if len(per_task) != 1:
                 raise SpecError(f"{folder} holds {len(per_task)} tasks ({', '.join(per_task)}): name the task")
             task = next(iter(per_task))
-        row = per_task.get(task, {}).get(arm)
+        return task
+
+    def row(
+        self,
+        folder: str | Path,
+        arm: str,
+        task: str | None,
+        vs: str | None = None,
+        seeds: str | None = None,
+        episodes: str | None = None,
+    ) -> tuple[dict, str]:
+        """(the summary row of ``arm`` on ``task`` in ``folder``, the task); :class:`NotRun` if there is none."""
+        task = self.task_of(folder, task)
+        summary = self.summary(self.folder(folder), vs, seeds, episodes)
+        row = summary["per_task"].get(task, {}).get(arm)
         if not row or not row["success"]["n"]:
-            raise NotRun(f"{folder}: no {arm!r} episodes on {task}")
+            raise NotRun(f"{folder}: no {arm!r} episodes on {task}" + (f" (seeds {seeds})" if seeds else ""))
         return row, task
 
 
@@ -124,18 +164,34 @@ def _paired(row: dict, what: str) -> dict:
     return p
 
 
-def _field(name: str, row: dict, what: str) -> str:
+def _field(name: str, row: dict, what: str, options: dict | None = None, other: dict | None = None) -> str:
+    options = options or {}
     s = row["success"]
     kn = f"{s['k']}/{s['n']}"
     if name == "kn":
         return kn
+    if name == "k":
+        return str(s["k"])
+    if name == "n":
+        return str(s["n"])
+    if name == "failed":
+        return str(s["n"] - s["k"])
     if name == "rate":
         return f"{s['rate']:.2f}"
-    if name == "calls":
-        return f"{row['cost']['verifier_calls']:.1f}"
-    if name == "interv":
-        return f"{row['cost']['interventions']:.1f}"
+    if name == "count":
+        if "label" not in options:
+            raise SpecError(f"{what}: count wants label=FAILURE_LABEL")
+        return str(row["failure_modes"].get(options["label"], 0))
+    if name in ("calls", "interv"):
+        value = row["cost"]["verifier_calls" if name == "calls" else "interventions"]
+        return f"{value:.{int(options.get('digits', 1))}f}"
     p = _paired(row, what)
+    if name in ("gainshare", "callshare"):
+        if other is None:
+            raise SpecError(f"{what}: {name} wants of=ARM (the arm it is a share of)")
+        if name == "callshare":
+            return f"{100 * row['cost']['verifier_calls'] / other['cost']['verifier_calls']:.0f}"
+        return f"{100 * p['diff'] / _paired(other, what)['diff']:.0f}"
     dp = f"{p['diff']:+.2f}, p = {format_p(p['p_value'])}"
     if p["n_pairs"] != s["n"]:
         raise SpecError(f"{what}: {s['n']} episodes but {p['n_pairs']} pairs (name a folder where they agree)")
@@ -158,12 +214,42 @@ def _field(name: str, row: dict, what: str) -> str:
     return fields[name]
 
 
+def card_kn(name: str) -> str:
+    """``k/n`` of a shipped checkpoint's card (its held-out evaluation, ``python -m eve_gym.policies.cards``)."""
+    path = CHECKPOINT_DIR / name / "card.json"
+    if not path.is_file():
+        raise SpecError(f"no card {path}")
+    e = json.loads(path.read_text())["eval"]
+    return f"{e['successes']}/{e['episodes']}"
+
+
+#: the options a template may carry after its words (``key=value``)
+OPTIONS = {"vs", "seeds", "episodes", "label", "of", "digits", "phase", "outcome", "verifier", "choice"}
+
+
 def render_template(text: str, records: Records, folder: str | None = None, task: str | None = None) -> str:
-    """``text`` with each ``{{ FIELD [FOLDER] ARM [TASK] }}`` replaced by its figure from the records; raises
-    :class:`NotRun` when one names a run that does not exist."""
+    """``text`` with each ``{{ FIELD [FOLDER] ARM [TASK] [KEY=VALUE ...] }}`` replaced by its figure from the
+    records; raises :class:`NotRun` when one names a run that does not exist.
+
+    ``{{ card CHECKPOINT }}``: k/n of a shipped checkpoint's card. Options: ``vs=ARM2`` pairs the arm with ``ARM2``
+    instead of the folder's base arm (``vs=FOLDER:ARM2``: that folder's arm, by episode id); ``seeds=A-B`` /
+    ``episodes=A-B`` read only those episodes; ``of=ARM2`` (or ``of=FOLDER:ARM2``) names the arm a ``gainshare``
+    (paired gain as a percentage of ARM2's) or ``callshare`` (verifier calls as a percentage of ARM2's) is taken of;
+    ``label=L`` the failure label ``count`` counts; ``digits=N`` the decimals of ``calls``, ``interv`` and ``z``;
+    ``phase``, ``outcome``, ``verifier``, ``choice``: the per-intervention figures of
+    :mod:`eve_gym.reporting.figures` (``ends``, ``first``, ``z``, ``abstain``, ``answers``)."""
 
     def one(m: re.Match) -> str:
-        words = m.group(1).split()
+        words, options = [], {}
+        for w in m.group(1).split():
+            key, eq, value = w.partition("=")
+            if not eq:
+                words.append(w)
+            elif key in OPTIONS:
+                options[key] = value
+            else:
+                known = ", ".join(sorted(OPTIONS))
+                raise SpecError(f"template {m.group(0)!r}: unknown option {key!r} (known: {known})")
         if len(words) == 2:
             (name, arm), where, on = words, folder, task
         elif len(words) == 3:
@@ -172,11 +258,27 @@ def render_template(text: str, records: Records, folder: str | None = None, task
         elif len(words) == 4:
             name, where, arm, on = words
         else:
-            raise SpecError(f"template {m.group(0)!r}: want {{{{ FIELD [FOLDER] ARM [TASK] }}}}")
+            raise SpecError(f"template {m.group(0)!r}: want {{{{ FIELD [FOLDER] ARM [TASK] [KEY=VALUE ...] }}}}")
+        if name == "card":  # {{ card CHECKPOINT }}: the shipped checkpoint's card, k/n (eve_gym/checkpoints)
+            return card_kn(arm)
         if where is None:
             raise SpecError(f"template {m.group(0)!r} names no folder and has none around it")
-        row, on = records.row(where, arm, on)
-        return _field(name, row, f"{where} {on} {arm}")
+        vs, seeds, episodes = options.get("vs"), options.get("seeds"), options.get("episodes")
+        row, on = records.row(where, arm, on, vs, seeds, episodes)
+        what = f"{where} {on} {arm}" + "".join(f" {k}={v}" for k, v in options.items())
+        if name in figures.FIELDS:
+            recs = list(records.records(records.folder(where)))
+            if seeds or episodes:
+                recs = figures.select(recs, seeds, episodes)
+            try:
+                return figures.figure(name, recs, on, arm, options, vs or records.base_arm(records.folder(where)))
+            except figures.FigureError as e:
+                raise SpecError(f"template {m.group(0)!r}: {e}") from e
+        other = None
+        if "of" in options:  # of=ARM2 (same folder and task) or of=FOLDER:ARM2 (that folder's only task)
+            of_folder, _, of_arm = options["of"].rpartition(":")
+            other = records.row(of_folder or where, of_arm, None if of_folder else on, vs, seeds, episodes)[0]
+        return _field(name, row, what, options, other)
 
     return PLACEHOLDER.sub(one, text)
 
@@ -233,6 +335,26 @@ def render_table(name: str, spec: dict, records: Records) -> str:
     raise SpecError(f"table {name!r}: unknown kind {kind!r}")
 
 
+def prose_path(name: str, results: Path = RESULTS) -> Path:
+    """The source of a marked prose block ``name``: ``docs/results/prose/NAME.md``."""
+    return Path(results) / PROSE / f"{name}.md"
+
+
+def prose_names(results: Path = RESULTS) -> set[str]:
+    return {p.stem for p in (Path(results) / PROSE).glob("*.md")}
+
+
+def render_block(name: str, spec: dict, records: Records) -> str:
+    """The body of the marker pair ``name``: the spec's table of that name, else the prose block
+    ``docs/results/prose/NAME.md`` with its ``{{ ... }}`` figures read from the records (:func:`render_template`)."""
+    if name in spec["tables"]:
+        return render_table(name, spec, records)
+    source = prose_path(name, records.results)
+    if source.is_file():
+        return render_template(source.read_text(encoding="utf-8").rstrip("\n"), records)
+    raise SpecError(f"marker {name!r}: no table of that name in the spec and no {source}")
+
+
 def load_spec(path: Path = SPEC) -> dict:
     try:
         spec = json.loads(Path(path).read_text())
@@ -275,7 +397,7 @@ def main(
 
         def render(name: str) -> str:
             if name not in rendered:
-                rendered[name] = render_table(name, spec, records)
+                rendered[name] = render_block(name, spec, records)
             return rendered[name]
 
         if not (check or write):
@@ -302,7 +424,8 @@ def main(
         print(f"eve-report headline: error: {e}", file=sys.stderr)
         return 2
     if check:
-        missing = set(spec["tables"]) - {n for doc in docs for n in marker_names(Path(doc).read_text())}
+        shown = {n for doc in docs for n in marker_names(Path(doc).read_text())}
+        missing = (set(spec["tables"]) | prose_names(results)) - shown
         if missing:
             print(f"eve-report headline: no document shows {', '.join(sorted(missing))}", file=sys.stderr)
             return 1
