@@ -35,7 +35,10 @@ FIELDs: ``kn`` (``51/100``), ``rate`` (``0.51``), ``diff`` (paired difference to
 (its exact McNemar p, :func:`format_p`), ``dp`` (``+0.37, p = 7.8e-10``), ``paired`` (``88/100 (+0.37, p =
 7.8e-10)``), ``kdp`` (``88/100, +0.37, p = 7.8e-10``), ``rl`` (rescued/lost, ``39/2``), ``rescued``, ``lost``,
 ``pairs``, ``base_kn`` (the base arm's k/n on the arm's own paired episodes), ``against`` (``11/20 against
-7/20``), ``calls`` (verifier calls per episode), ``interv`` (interventions per episode).
+7/20``), ``calls`` (verifier calls per episode), ``interv`` (interventions per episode), ``diverged``
+(diverged samples per episode), ``k``, ``n``, ``failed``, ``count`` (episodes of one failure label), ``gainshare``
+and ``callshare`` (per cent of another arm's), and the per-intervention figures of :mod:`eve_gym.reporting.figures`;
+options ``key=value`` after the words (:func:`render_template`).
 """
 
 from __future__ import annotations
@@ -182,8 +185,8 @@ def _field(name: str, row: dict, what: str, options: dict | None = None, other: 
         if "label" not in options:
             raise SpecError(f"{what}: count wants label=FAILURE_LABEL")
         return str(row["failure_modes"].get(options["label"], 0))
-    if name in ("calls", "interv"):
-        value = row["cost"]["verifier_calls" if name == "calls" else "interventions"]
+    if name in ("calls", "interv", "diverged"):
+        value = row["cost"][{"calls": "verifier_calls", "interv": "interventions"}.get(name, name)]
         return f"{value:.{int(options.get('digits', 1))}f}"
     p = _paired(row, what)
     if name in ("gainshare", "callshare"):
@@ -223,6 +226,23 @@ def card_kn(name: str) -> str:
     return f"{e['successes']}/{e['episodes']}"
 
 
+def json_value(results: Path, file: str, keys: str, digits: str | None = None) -> str:
+    """One value of a committed JSON file (``file`` under ``results``, else relative to the working directory, the
+    repository root where ``eve-report`` runs), ``keys`` its path (``held_out/PickCube-v1@qpos0.2/auroc``)."""
+    path = Path(results) / file
+    if not path.is_file():
+        path = Path(file)
+    try:
+        value = json.loads(path.read_text())
+        for key in keys.split("/"):
+            value = value[int(key)] if isinstance(value, list) else value[key]
+    except (OSError, json.JSONDecodeError, KeyError, IndexError, ValueError) as e:
+        raise SpecError(f"{file}: no value at {keys!r} ({type(e).__name__}: {e})") from e
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return str(value)
+    return f"{value:.{int(digits)}f}" if digits is not None else str(value)
+
+
 #: the options a template may carry after its words (``key=value``)
 OPTIONS = {"vs", "seeds", "episodes", "label", "of", "digits", "phase", "outcome", "verifier", "choice"}
 
@@ -231,7 +251,8 @@ def render_template(text: str, records: Records, folder: str | None = None, task
     """``text`` with each ``{{ FIELD [FOLDER] ARM [TASK] [KEY=VALUE ...] }}`` replaced by its figure from the
     records; raises :class:`NotRun` when one names a run that does not exist.
 
-    ``{{ card CHECKPOINT }}``: k/n of a shipped checkpoint's card. Options: ``vs=ARM2`` pairs the arm with ``ARM2``
+    ``{{ card CHECKPOINT }}``: k/n of a shipped checkpoint's card; ``{{ json FILE KEY/PATH }}``: a value of a
+    committed JSON file (:func:`json_value`). Options: ``vs=ARM2`` pairs the arm with ``ARM2``
     instead of the folder's base arm (``vs=FOLDER:ARM2``: that folder's arm, by episode id); ``seeds=A-B`` /
     ``episodes=A-B`` read only those episodes; ``of=ARM2`` (or ``of=FOLDER:ARM2``) names the arm a ``gainshare``
     (paired gain as a percentage of ARM2's) or ``callshare`` (verifier calls as a percentage of ARM2's) is taken of;
@@ -261,6 +282,10 @@ def render_template(text: str, records: Records, folder: str | None = None, task
             raise SpecError(f"template {m.group(0)!r}: want {{{{ FIELD [FOLDER] ARM [TASK] [KEY=VALUE ...] }}}}")
         if name == "card":  # {{ card CHECKPOINT }}: the shipped checkpoint's card, k/n (eve_gym/checkpoints)
             return card_kn(arm)
+        if name == "json":  # {{ json FILE KEY/PATH }}: one value of a committed JSON (a calibration, a benchmark)
+            if len(words) != 3:
+                raise SpecError(f"template {m.group(0)!r}: want {{{{ json FILE KEY/PATH [digits=N] }}}}")
+            return json_value(records.results, words[1], words[2], options.get("digits"))
         if where is None:
             raise SpecError(f"template {m.group(0)!r} names no folder and has none around it")
         vs, seeds, episodes = options.get("vs"), options.get("seeds"), options.get("episodes")
