@@ -13,6 +13,7 @@ import gzip
 import json
 import math
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from eve_gym.cli.report import main as report_main
-from eve_gym.eval.records import RunDirectory, read_records
+from eve_gym.eval.records import RunDirectory, gzip_bytes, read_records, read_text
 from eve_gym.policies.cards import checkpoint_table
 from eve_gym.policies.factory import CHECKPOINT_DIR, available_checkpoints
 from eve_gym.reporting import results_doc
@@ -198,3 +199,31 @@ def test_legibility_agreement_is_regenerated_from_its_committed_calls():
     assert proc.returncode == 0, proc.stderr[-2000:]
     body = lambda s: _norm("\n".join(s.splitlines()[1:]))  # noqa: E731 - the first line is the command itself
     assert body(proc.stdout) == body(text)
+
+
+def test_results_doc_check_fails_when_a_record_changes_a_figure_of_its_prose(tmp_path, capsys):
+    """The notes of sections.json and the pages results.md includes quote their figures through templates: one
+    record changed in a copy of docs/results changes them, and `results-doc --check` fails with that diff."""
+    folder, arm = "hold_PickCube-v1_qpos0.1", "always_pivot_hold"
+    results = tmp_path / "results"
+    results.mkdir()
+    for entry in RESULTS.iterdir():
+        if entry.name not in (folder, "header.md"):
+            (results / entry.name).symlink_to(entry)
+    shutil.copytree(RESULTS / folder, results / folder)
+    # an included page goes through the same templates
+    (results / "header.md").write_text((RESULTS / "header.md").read_text() + f"\n\n{{{{kn {folder} {arm}}}}} held.\n")
+    gz = results / folder / "episodes.jsonl.gz"
+    lines = read_text(gz).splitlines()
+    for i, line in enumerate(lines):  # the first successful always_pivot_hold episode now fails
+        rec = json.loads(line)
+        if rec["arm"] == arm and rec["success_once"]:
+            rec["success_once"] = rec["success_at_end"] = False
+            lines[i] = json.dumps(rec)
+            break
+    gz.write_bytes(gzip_bytes(("\n".join(lines) + "\n").encode()))
+    assert results_doc.main(results, check=True, doc=ROOT / "docs" / "results.md") == 1
+    diff = capsys.readouterr().out
+    assert "+82/100 held." in diff  # the included page
+    assert "`always_pivot_hold` reaches +0.31 (82/100, p = " in diff  # the frontier's note
+    assert "-Success gain against verifier calls" in diff and "+0.32 (83/100" in diff

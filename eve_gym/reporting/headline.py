@@ -36,9 +36,10 @@ FIELDs: ``kn`` (``51/100``), ``rate`` (``0.51``), ``diff`` (paired difference to
 7.8e-10)``), ``kdp`` (``88/100, +0.37, p = 7.8e-10``), ``rl`` (rescued/lost, ``39/2``), ``rescued``, ``lost``,
 ``pairs``, ``base_kn`` (the base arm's k/n on the arm's own paired episodes), ``against`` (``11/20 against
 7/20``), ``calls`` (verifier calls per episode), ``interv`` (interventions per episode), ``diverged``
-(diverged samples per episode), ``k``, ``n``, ``failed``, ``count`` (episodes of one failure label), ``gainshare``
-and ``callshare`` (per cent of another arm's), and the per-intervention figures of :mod:`eve_gym.reporting.figures`;
-options ``key=value`` after the words (:func:`render_template`).
+(diverged samples per episode), ``k``, ``n``, ``failed``, ``dk`` (paired difference in episodes, ``+3``),
+``count`` (episodes of one failure label), ``gainshare`` and ``callshare`` (per cent of another arm's), and the
+per-intervention figures of :mod:`eve_gym.reporting.figures`; options ``key=value`` after the words
+(:func:`render_template`).
 """
 
 from __future__ import annotations
@@ -206,6 +207,7 @@ def _field(name: str, row: dict, what: str, options: dict | None = None, other: 
         "paired": f"{kn} ({dp})",
         "kdp": f"{kn}, {dp}",
         "rl": f"{p['rescued']}/{p['lost']}",
+        "dk": f"{p['rescued'] - p['lost']:+d}",
         "rescued": str(p["rescued"]),
         "lost": str(p["lost"]),
         "pairs": str(p["n_pairs"]),

@@ -67,6 +67,7 @@ def test_check_fails_when_a_record_changes(capsys, tmp_path):
     assert "-| PickCube-v1@qpos0.1, diffusion | 51/100 |" in diff
     assert "| 82/100 (+0.31, p = " in diff  # 83/100 -> 82/100, from the perturbed record
     assert "+  | dear (a remote 8B VLM" in diff  # the README's which-arm table reads the same arm
+    assert "gives 82/100 (+0.31, p = " in diff  # and findings.md's prose (docs/results/prose/findings-hold.md)
 
 
 def test_check_fails_when_the_aggregation_rule_changes(capsys, monkeypatch):
@@ -159,3 +160,30 @@ def test_templates_read_each_field_from_the_records():
 )
 def test_format_p_prints_two_significant_figures(p, text):
     assert format_p(p) == text
+
+
+def test_a_prose_figure_typed_over_is_caught_and_write_mends_it(capsys, tmp_path):
+    """findings.md's prose blocks are rendered from docs/results/prose/*.md: a figure edited in the document (not in
+    its source) fails the check, and --write puts the records' figure back."""
+    findings = tmp_path / "findings.md"
+    text = (ROOT / "docs" / "findings.md").read_text()
+    typed = "`always_pivot_hold` gives 83/100 (+0.32"
+    assert text.count(typed) == 1
+    findings.write_text(text.replace(typed, "`always_pivot_hold` gives 84/100 (+0.32"))
+    code, diff = _check(capsys, docs=[findings])
+    assert code == 1 and "-  On PickCube-v1@qpos0.1 `always_pivot_hold` gives 84/100 (+0.32" in diff
+    assert "+  On PickCube-v1@qpos0.1 `always_pivot_hold` gives 83/100 (+0.32" in diff
+    assert headline.main(SPEC, RESULTS, [findings], write=True) == 0
+    assert findings.read_text() == text
+
+
+def test_a_prose_source_no_document_shows_fails_the_check(capsys, tmp_path):
+    results = tmp_path / "results"
+    results.mkdir()
+    for entry in RESULTS.iterdir():
+        if entry.name != headline.PROSE:
+            (results / entry.name).symlink_to(entry)
+    shutil.copytree(RESULTS / headline.PROSE, results / headline.PROSE)
+    (results / headline.PROSE / "findings-orphan.md").write_text("{{kn hold_PickCube-v1_qpos0.1 base}}\n")
+    assert headline.main(SPEC, results, [], check=True) == 1  # no document: nothing rendered, every name missing
+    assert "no document shows findings-orphan" in capsys.readouterr().err
