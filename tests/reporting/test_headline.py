@@ -186,4 +186,6 @@ def test_a_prose_source_no_document_shows_fails_the_check(capsys, tmp_path):
     shutil.copytree(RESULTS / headline.PROSE, results / headline.PROSE)
     (results / headline.PROSE / "findings-orphan.md").write_text("{{kn hold_PickCube-v1_qpos0.1 base}}\n")
     assert headline.main(SPEC, results, [], check=True) == 1  # no document: nothing rendered, every name missing
-    assert "no document shows findings-orphan" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert err.startswith("eve-report headline: no document shows ")
+    assert "findings-orphan" in err.strip().split(" shows ")[1].split(", ")
