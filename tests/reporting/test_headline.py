@@ -46,7 +46,8 @@ def test_headline_tables_agree_with_the_committed_records(capsys):
     assert code == 0, diff[:4000]
     names = {n for doc in DOCS for n in headline.marker_names(doc.read_text())}
     assert {"where-steering-pays", "table1", "shift-grid", "frontier", "checkpoints"} <= names
-    assert names == set(headline.load_spec(SPEC)["tables"])
+    assert names == set(headline.load_spec(SPEC)["tables"]) | headline.prose_names(RESULTS)
+    assert {"findings-hold", "findings-where-steering-pays"} <= headline.prose_names(RESULTS)
 
 
 def test_check_fails_when_a_record_changes(capsys, tmp_path):
