@@ -12,16 +12,19 @@ on them) and the template's ``key=value`` options; :func:`eve_gym.reporting.head
 * ``answers``: how many of an arm's interventions (in ``phase``, of ``outcome`` episodes, when named) have
   ``verifier`` answering ``choice`` (underscores read as spaces: ``choice=Nudge_Right``; ``choice=*``: every call of
   the verifier, abstentions included); ``outcome=not-lost``: the episodes not lost.
+* ``guided``: the share of an arm's replans that were guided (asked or held): its interventions over its replans,
+  ceil(length / ``rows``) per episode, ``rows`` the chunk rows executed per replan (8 for the shipped policies).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 
 from eve_gym.reporting.diagnose_phases import diagnose
 
 #: the template fields this module computes
-FIELDS = ("ends", "first", "z", "abstain", "answers")
+FIELDS = ("ends", "first", "z", "abstain", "answers", "guided")
 
 
 class FigureError(ValueError):
@@ -116,8 +119,27 @@ def answers(
     return n
 
 
+def guided_share(records: Iterable[dict], task: str, arm: str, rows: int) -> float:
+    """Interventions per replan of ``arm`` on ``task`` (crashed episodes left out), ``rows`` rows per replan.
+
+    >>> recs = [{"task": "T", "arm": "a", "length": 16, "interventions": 2, "error": None},
+    ...         {"task": "T", "arm": "a", "length": 20, "interventions": 1, "error": None}]
+    >>> guided_share(recs, "T", "a", 8)  # 3 interventions over 2 + 3 replans
+    0.6
+    """
+    mine = [r for r in records if r["task"] == task and r["arm"] == arm and not r.get("error")]
+    if not mine:
+        raise FigureError(f"no {arm!r} episodes on {task}")
+    if rows < 1:
+        raise FigureError(f"rows must be >= 1, got {rows}")
+    return sum(r["interventions"] for r in mine) / sum(math.ceil(r["length"] / rows) for r in mine)
+
+
 def figure(name: str, records: list[dict], task: str, arm: str, options: dict, base: str = "base") -> str:
     """The text of figure ``name`` (one of :data:`FIELDS`) of ``arm`` on ``task``."""
+    if name == "guided":
+        (rows,) = _need(options, "rows")
+        return f"{guided_share(records, task, arm, int(rows)):.{int(options.get('digits', 2))}f}"
     if name == "answers":
         verifier, choice = _need(options, "verifier", "choice")
         return str(

@@ -31,7 +31,7 @@ from eve_gym.reporting.tables import folder_labels  # the one --label syntax, sh
 
 #: trigger family of an arm name (colour and legend of the plot); first match wins
 FAMILIES = (("base", r"^base$"), ("every replan", r"^always$"), ("random (blind)", r"^random"),
-            ("reference hold", r"^(always|event).*_hold$"), ("event (before the grasp)", r"^event"),
+            ("reference hold", r"^(always|event|every\d+).*_hold$"), ("event (before the grasp)", r"^event"),
             ("one verifier, every replan", r"^always_(pivot|primitive)$"),
             ("fixed rate (blind)", r"^fixed_rate"), ("first n (blind)", r"^first\d"),
             ("budget", r"^budget"), ("dispersion", r"^dispersion"), ("FIPER", r"^fiper"),
@@ -40,8 +40,8 @@ FAMILIES = (("base", r"^base$"), ("every replan", r"^always$"), ("random (blind)
 BLIND = ("random (blind)", "fixed rate (blind)", "first n (blind)")
 #: an arm name is <trigger><kind>: the kind (verifiers, hold: "_pivot_hold") pairs an arm with the random arms
 #: of the same kind, the control that differs from it only in *when* it asks
-TRIGGER_PREFIX = re.compile(r"^(always|event|fiper|random[\d.]+|first\d+|fixed_rate\d*|budget\d+|dispersion[\d.]*|"
-                            r"cumulative(?:_thr[\d.]+)?|thr[\d.]+|alg1)")
+TRIGGER_PREFIX = re.compile(r"^(always|event|fiper|every\d+|random_every\d+|random[\d.]+|first\d+|fixed_rate\d*|"
+                            r"budget\d+|dispersion[\d.]*|cumulative(?:_thr[\d.]+)?|thr[\d.]+|alg1)")
 #: arms named for what they are, not how they ask: the name of the same arm in the trigger-prefix scheme
 #: (``ensemble`` is ``always_hold`` since 2026-12-16; records from before show it as ``alg1`` with --label;
 #: ``fiper`` is the ensemble's kind asked by the FIPER trigger)

@@ -246,7 +246,7 @@ def json_value(results: Path, file: str, keys: str, digits: str | None = None) -
 
 
 #: the options a template may carry after its words (``key=value``)
-OPTIONS = {"vs", "seeds", "episodes", "label", "of", "digits", "phase", "outcome", "verifier", "choice"}
+OPTIONS = {"vs", "seeds", "episodes", "label", "of", "digits", "phase", "outcome", "verifier", "choice", "rows"}
 
 
 def render_template(text: str, records: Records, folder: str | None = None, task: str | None = None) -> str:

@@ -164,3 +164,23 @@ def test_a_marker_names_a_table_or_a_prose_source(tmp_path):
     assert headline.render_block("findings-hold", spec, rec).startswith("- **Ask one verifier")
     with pytest.raises(SpecError, match="no table of that name in the spec and no"):
         headline.render_block("no-such-block", spec, rec)
+
+
+def test_guided_share_counts_interventions_per_replan_and_reads_the_committed_records():
+    recs = [
+        {"task": "T", "arm": "a", "length": 16, "interventions": 2, "error": None},  # 2 replans, both guided
+        {"task": "T", "arm": "a", "length": 17, "interventions": 1, "error": None},  # 3 replans, one guided
+        {"task": "T", "arm": "a", "length": 99, "interventions": 0, "error": "crash"},  # left out
+        {"task": "T", "arm": "b", "length": 8, "interventions": 1, "error": None},
+    ]
+    assert figures.guided_share(recs, "T", "a", 8) == pytest.approx(3 / 5)
+    assert figures.guided_share(recs, "T", "b", 8) == 1.0
+    with pytest.raises(figures.FigureError, match="no 'c' episodes"):
+        figures.guided_share(recs, "T", "c", 8)
+    records = Records(RESULTS)
+    # always_pivot_hold guides every replan (an ask or a held answer); its every-third-replan twin leaves gaps
+    full = render_template("{{ guided hold_PickCube-v1_qpos0.1 always_pivot_hold rows=8 }}", records)
+    every3 = render_template("{{ guided hold_PickCube-v1_qpos0.1 every3_pivot_hold rows=8 }}", records)
+    assert full == "1.00" and 0.5 < float(every3) < 0.9
+    with pytest.raises(SpecError, match="rows="):
+        render_template("{{ guided hold_PickCube-v1_qpos0.1 always_pivot_hold }}", records)

@@ -80,6 +80,10 @@ def test_frontier_pairs_an_arm_with_the_random_arm_of_its_own_kind(frontier, tmp
     # FIPER's arms (issue 37) pair with the random arms of their kind: random{p}_hold, random{p}_pivot_hold
     assert frontier.kind("fiper") == "_hold" and frontier.kind("fiper_pivot_hold") == "_pivot_hold"
     assert frontier.family("fiper") == frontier.family("fiper_pivot_hold") == "FIPER"
+    # the lower-rate regular schedules and their random-timing twins (issue 37) are one kind, the hold family
+    assert frontier.kind("every3_pivot_hold") == frontier.kind("random_every3_pivot_hold") == "_pivot_hold"
+    assert frontier.family("every4_pivot_hold") == "reference hold"
+    assert frontier.family("random_every4_pivot_hold") == "random (blind)"
 
 
 def test_labels_rename_an_arm_in_the_named_folder_only(frontier, tmp_path):
