@@ -186,7 +186,7 @@ def soak(
     from eve_gym.eval.config import EvalConfig, VerifierBackendConfig
     from eve_gym.eval.evaluate import run_eval
     from eve_gym.eval.presets import ARMS
-    from eve_gym.eval.records import RunDirectory, record_key
+    from eve_gym.runs import RunDirectory, record_key
 
     server = _Quiet(replies=MIXED, cycle=True, hang_s=5.0).start()
     verifier = VerifierBackendConfig(

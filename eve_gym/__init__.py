@@ -9,7 +9,7 @@ from eve_gym.numerics import pin_cpu_numerics as _pin_cpu_numerics
 
 _pin_cpu_numerics()
 
-__version__ = "0.1.0"
+from eve_gym.version import __version__  # noqa: E402 (after the numerics pin)
 
 __all__ = ["__version__", "make", "make_steered", "nominal_chunk", "make_env", "load_policy"]
 

@@ -1,6 +1,6 @@
 """Statistics that more than one package reports: the binomial interval of a success rate.
 
-A base module (numpy/scipy only, no eve_gym import), so evaluation (:mod:`eve_gym.eval.metrics`), training's
+A base module (numpy/scipy only, no eve_gym import), so the summary statistics (:mod:`eve_gym.metrics`), training's
 model cards (:mod:`eve_gym.training.train`) and reporting use one formula.
 """
 

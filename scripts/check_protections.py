@@ -48,7 +48,7 @@ MUTATIONS: tuple[Mutation, ...] = (
     Mutation(
         "lock_off",
         "one writer per run folder",
-        "eve_gym/eval/records.py",
+        "eve_gym/runs.py",
         "            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)\n",
         "            pass\n",
         ("tests/eval/test_run_lock.py",),
@@ -56,7 +56,7 @@ MUTATIONS: tuple[Mutation, ...] = (
     Mutation(
         "stale_lock_refused",
         "a killed run's lock is taken over",
-        "eve_gym/eval/records.py",
+        "eve_gym/runs.py",
         "        if previous:\n",
         "        if previous:\n            os.close(fd)\n            raise RunLocked(f'held by {previous}', None)\n",
         ("tests/eval/test_run_lock.py::test_a_live_holder_is_named_and_a_killed_ones_lock_is_taken_over",),
@@ -64,7 +64,7 @@ MUTATIONS: tuple[Mutation, ...] = (
     Mutation(
         "half_line_kept",
         "full disk: no half record line",
-        "eve_gym/eval/records.py",
+        "eve_gym/runs.py",
         "                os.ftruncate(fd, start)  # NOTE: shrinking needs no free space\n",
         "                pass\n",
         ("tests/eval/test_full_disk.py::test_a_line_cut_by_a_full_disk_is_removed_and_one_line_raised",),
@@ -72,7 +72,7 @@ MUTATIONS: tuple[Mutation, ...] = (
     Mutation(
         "enospc_not_diskfull",
         "full disk: one line naming the file (DiskFull), not an OSError",
-        "eve_gym/eval/records.py",
+        "eve_gym/runs.py",
         "            if is_disk_full(exc):\n                raise _disk_full(path, exc) from None\n            raise\n",
         "            raise\n",
         (
@@ -83,7 +83,7 @@ MUTATIONS: tuple[Mutation, ...] = (
     Mutation(
         "write_not_atomic",
         "full disk: manifest / summary / videos replaced atomically",
-        "eve_gym/eval/records.py",
+        "eve_gym/runs.py",
         "    path = Path(path)\n    fd, tmp = tempfile.mkstemp(",
         "    path = Path(path)\n    path.write_bytes(data)\n    return\n    fd, tmp = tempfile.mkstemp(",
         ("tests/eval/test_full_disk.py::test_an_atomic_write_on_a_full_disk_leaves_the_old_file_and_no_temp",),

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from eve_gym.eval.records import read_records
+from eve_gym.runs import read_records
 
 FIELDS = ("success_once", "failure_label", "events", "length", "triggers", "verifier_calls", "return", "stac_max")
 

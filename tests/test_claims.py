@@ -20,7 +20,7 @@ import torch
 
 from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.presets import ARMS
-from eve_gym.eval.records import RunDirectory, read_records
+from eve_gym.runs import RunDirectory, read_records
 
 pytestmark = pytest.mark.sim
 

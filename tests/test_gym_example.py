@@ -61,7 +61,7 @@ def test_shift_and_success_are_seeded_by_the_episode():
 def test_eve_eval_runs_the_worked_example(tmp_path):
     """eve-eval on Pendulum-v1@mass3, base vs the rollout verifier: the same records as ManiSkill tasks."""
     from eve_gym.eval.evaluate import run_eval
-    from eve_gym.eval.records import RunDirectory
+    from eve_gym.runs import RunDirectory
 
     cfg = EvalConfig(tasks=("Pendulum-v1@mass3",), arms=(ARMS["base"], ARMS["rollout_select"], ARMS["rollout_average"]),
                      episodes=1, num_candidates=4, max_episode_steps=12, workers=1, out=str(tmp_path / "run"))

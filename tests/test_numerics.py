@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from eve_gym.eval.records import RunDirectory, build_manifest
 from eve_gym.numerics import OPT_OUT, PINNED, numerics_report, pin_cpu_numerics
+from eve_gym.runs import RunDirectory, build_manifest
 
 ROOT = Path(__file__).resolve().parents[1]
 #: settings that stand for another CPU: ATen's, MKL's and oneDNN's lowest kernel levels (what a machine without

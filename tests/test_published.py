@@ -20,13 +20,13 @@ from pathlib import Path
 import pytest
 
 from eve_gym.cli.report import main as report_main
-from eve_gym.eval.records import RunDirectory, read_records
 from eve_gym.policies.cards import checkpoint_table
 from eve_gym.policies.factory import CHECKPOINT_DIR, available_checkpoints
 from eve_gym.reporting import results_doc
 from eve_gym.reporting.headline import Records, load_spec, render_table
 from eve_gym.reporting.report import summarize
 from eve_gym.reporting.results_doc import table_command
+from eve_gym.runs import RunDirectory, read_records
 from eve_gym.stats import wilson_interval
 
 ROOT = Path(__file__).resolve().parent.parent

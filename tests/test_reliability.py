@@ -14,7 +14,7 @@ import pytest
 from eve_gym.cli import eval as cli
 from eve_gym.eval.config import ArmConfig, EvalConfig
 from eve_gym.eval.preflight import ConfigError, preflight
-from eve_gym.eval.records import read_text
+from eve_gym.runs import read_text
 from eve_gym.testing import ScriptedVLMServer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -217,8 +217,8 @@ def test_a_run_whose_envs_keep_failing_stops(tmp_path, capsys, monkeypatch):
 
 
 def test_error_episodes_are_not_failures_in_k_of_n():
-    from eve_gym.eval.records import make_record
     from eve_gym.reporting.report import format_table, summarize
+    from eve_gym.runs import make_record
 
     recs = [make_record(arm=a, task="T", episode_id=i, seed=i, success_once=ok, error=err)
             for a in ("base", "eve") for i, (ok, err) in enumerate([(True, None), (False, None), (False, "boom")])]
@@ -352,8 +352,8 @@ def test_shipped_json_files_are_strict_and_hold_no_absolute_paths():
 
 
 def test_summary_json_is_strict_json(tmp_path):
-    from eve_gym.eval.records import RunDirectory, make_record
     from eve_gym.reporting.report import write_report
+    from eve_gym.runs import RunDirectory, make_record
 
     run = RunDirectory(tmp_path)
     run.write_manifest({"seeds": [0]})

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from eve_gym.eval.records import RunDirectory
+from eve_gym.runs import RunDirectory
 
 ROOT = Path(__file__).resolve().parents[1]
 REPLAY = ROOT / "docs" / "results" / "replay"

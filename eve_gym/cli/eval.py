@@ -187,8 +187,8 @@ def _resolve(args: EvalArgs):
 
 
 def _merge(argv: list[str]) -> None:
-    from eve_gym.eval.records import merge_runs
     from eve_gym.reporting.report import format_table, write_report
+    from eve_gym.runs import merge_runs
 
     p = argparse.ArgumentParser(prog="eve-eval merge", description="join shard outputs, de-duplicated")
     p.add_argument("inputs", nargs="+")
@@ -196,7 +196,7 @@ def _merge(argv: list[str]) -> None:
     p.add_argument("--compress", action="store_true",
                    help="write episodes.jsonl.gz (gzip, reproducible bytes) instead of episodes.jsonl (to commit)")
     a = p.parse_args(argv)
-    from eve_gym.eval.records import RunLocked
+    from eve_gym.runs import RunLocked
 
     try:
         stats = merge_runs(a.inputs, a.out, compress=a.compress)
@@ -233,7 +233,7 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit(1)
         return
     args = tyro.cli(EvalArgs, args=argv, description=__doc__)
-    from eve_gym.eval.records import DiskFull, RunLock, RunLocked
+    from eve_gym.runs import DiskFull, RunLock, RunLocked
 
     lock = None
     try:

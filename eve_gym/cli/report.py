@@ -19,7 +19,6 @@ import argparse
 import sys
 from pathlib import Path
 
-from eve_gym.eval.records import has_records
 from eve_gym.reporting import (
     diagnose_phases,
     frontier,
@@ -30,6 +29,7 @@ from eve_gym.reporting import (
     results_doc,
     tables,
 )
+from eve_gym.runs import has_records
 
 __all__ = ["main"]
 

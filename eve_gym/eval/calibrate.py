@@ -374,7 +374,7 @@ def _statistic(ep: dict, trigger: str, replans: int | None = None) -> float:
 
 
 def _auroc(stat: np.ndarray, failed: np.ndarray) -> float:
-    from eve_gym.eval.metrics import auroc
+    from eve_gym.metrics import auroc
 
     if not np.isfinite(stat).all() or failed.all() or not failed.any():
         return float("nan")
@@ -530,15 +530,15 @@ def fit_fiper(episodes: list[dict], cfg: CalibrateConfig) -> tuple[dict, torch.n
 def _write_fiper(folder: Path, fiper: dict, predictor: torch.nn.Module) -> None:
     from safetensors.torch import save_file
 
-    from eve_gym.eval.records import _dumps
+    from eve_gym.runs import _dumps
 
     (folder / FIPER_FILE).write_text(_dumps(fiper, indent=2))
     save_file({k: v.detach().contiguous() for k, v in predictor.state_dict().items()}, str(folder / FIPER_RND_FILE))
 
 
 def calibrate(cfg: CalibrateConfig) -> dict:
-    from eve_gym.eval.records import _dumps
     from eve_gym.policies.factory import default_checkpoint, load_policy
+    from eve_gym.runs import _dumps
     from eve_gym.tasks.adapters import get_task
 
     torch.set_num_threads(cfg.torch_threads)

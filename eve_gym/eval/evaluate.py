@@ -37,7 +37,7 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, execu
     :class:`~eve_gym.eval.pool.EpisodePool`: a worker that dies in an episode (a native crash, a
     kill) or overruns the limit costs that episode (an error record), not the run.
 
-    The run folder is locked (:class:`~eve_gym.eval.records.RunLock`) while it is written.
+    The run folder is locked (:class:`~eve_gym.runs.RunLock`) while it is written.
     ``episode_fn`` replaces the worker's job function (``eve_gym.eval.worker._job``; importable by
     name, it is sent to the workers): tests inject crashes and hangs with it.
 
@@ -50,7 +50,7 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, execu
     """
     if executor not in ("local", "ray"):
         raise ValueError(f"`executor` must be 'local' or 'ray', got {executor!r}")
-    from eve_gym.eval.records import RunDirectory, RunLock
+    from eve_gym.runs import RunDirectory, RunLock
 
     run = RunDirectory(cfg.out)
     with RunLock(cfg.out):
@@ -61,7 +61,7 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, execu
 def _lost_record(cfg, job, reason: str) -> dict | list[dict]:
     """The error record of a job whose worker died or overran ``--episode-timeout-s`` (one per episode of a
     group job, ``--num-envs`` > 1)."""
-    from eve_gym.eval.records import make_record
+    from eve_gym.runs import make_record
 
     task, arm_idx, episodes, _ = job
     ids = episodes if isinstance(episodes, tuple) else (episodes,)
@@ -73,8 +73,8 @@ def _lost_record(cfg, job, reason: str) -> dict | list[dict]:
 def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, episode_fn: Callable) -> dict:
     from tqdm import tqdm
 
-    from eve_gym.eval.records import DiskFull, build_manifest, is_disk_full, shard_episodes
     from eve_gym.reporting.report import format_table, write_report
+    from eve_gym.runs import DiskFull, build_manifest, is_disk_full, shard_episodes
 
     if cfg.resume:
         run.repair()

@@ -130,7 +130,7 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
     except ImportError:
         raise SystemExit("eve-eval: --executor ray needs Ray: pip install 'eve_gym[ray]'") from None
     from eve_gym.eval.pool import WorkersCannotStart
-    from eve_gym.eval.records import make_record
+    from eve_gym.runs import make_record
 
     stats = {"episodes": 0, "retries": 0, "lost": 0, "timeouts": 0, "actors": 0, "startup_timeouts": 0}
     limit = getattr(cfg, "episode_timeout_s", None)

@@ -13,7 +13,7 @@ import torch
 
 from eve_gym.eval.build import arm_guidance_scale, build_arm
 from eve_gym.eval.config import ArmConfig, EvalConfig
-from eve_gym.eval.records import make_record
+from eve_gym.runs import make_record
 
 __all__ = ["ArmRuntime", "resolve_guidance_scales", "run_batch", "run_episode"]
 
@@ -102,7 +102,7 @@ def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = Non
         lat["total_s"] = time.perf_counter() - t0
         rec = _episode_record(rt, info, 0, episode_id, seed, lat, time.perf_counter() - t0, interventions)
     except Exception as e:  # noqa: BLE001 - an env or verifier failure must not end the evaluation
-        from eve_gym.eval.records import DiskFull, is_disk_full
+        from eve_gym.runs import DiskFull, is_disk_full
 
         if isinstance(e, DiskFull) or is_disk_full(e):  # a full disk (an audit file) stops the run, unrecorded
             raise e if isinstance(e, DiskFull) else DiskFull(f"no space left on the device writing the outputs "
@@ -289,7 +289,7 @@ def _frame(rt: ArmRuntime, info: dict, b: int = 0) -> np.ndarray:
 
 def _write_video(frames: list[np.ndarray], path: str) -> None:
     """Encodes in memory, then writes the file atomically: a full disk raises DiskFull and leaves no half video."""
-    from eve_gym.eval.records import DiskFull, is_disk_full, write_file_atomic
+    from eve_gym.runs import DiskFull, is_disk_full, write_file_atomic
 
     try:
         import imageio.v3 as iio

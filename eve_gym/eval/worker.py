@@ -139,8 +139,8 @@ def _runtime(task: str, arm_idx: int):
 
 def _group_job(job, emit=None) -> list[dict]:
     """A group of episodes in one batched stack; rebuilds the runtime and goes on after a failure."""
-    from eve_gym.eval.records import make_record
     from eve_gym.eval.runner import run_batch
+    from eve_gym.runs import make_record
 
     task, arm_idx, episodes, videos = job
     queue = list(episodes)
@@ -171,7 +171,7 @@ def _prepare(job):
     rt = _runtime(task, arm_idx)
     if not isinstance(rt, str):
         return None
-    from eve_gym.eval.records import make_record
+    from eve_gym.runs import make_record
 
     return make_record(arm=_CFG.arms[arm_idx].name, task=task, episode_id=episode_id, seed=_CFG.seed + episode_id,
                        error=rt)

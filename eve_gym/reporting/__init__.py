@@ -1,7 +1,7 @@
 """eve_gym.reporting: what is published from eve-eval run folders (``eve-report``, :mod:`eve_gym.cli.report`).
 
-Reads the records that evaluation writes (:mod:`eve_gym.eval.records`, with the statistics of
-:mod:`eve_gym.eval.metrics`) and imports nothing else of :mod:`eve_gym.eval`; evaluation calls
+Reads the run folders that evaluation writes (:mod:`eve_gym.runs`, with the statistics of
+:mod:`eve_gym.metrics`: base modules) and imports nothing of :mod:`eve_gym.eval`; evaluation calls
 :func:`eve_gym.reporting.report.write_report` at the end of a run, eve-calibrate
 :func:`eve_gym.reporting.calibration.format_report`.
 

@@ -22,7 +22,7 @@ import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 
-from eve_gym.eval.records import RunDirectory
+from eve_gym.runs import RunDirectory
 
 PHASE_ORDER = ["pre-grasp", "descend", "close", "carry", "release", "reposition", "push", None]
 

@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eve_gym.eval.metrics import mcnemar_exact
-from eve_gym.eval.records import RunDirectory
+from eve_gym.metrics import mcnemar_exact
 from eve_gym.reporting.tables import folder_labels  # the one --label syntax, shared with the tables
+from eve_gym.runs import RunDirectory
 
 #: trigger family of an arm name (colour and legend of the plot); first match wins
 FAMILIES = (("base", r"^base$"), ("every replan", r"^always$"), ("random (blind)", r"^random"),

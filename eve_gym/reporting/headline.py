@@ -45,10 +45,10 @@ from collections.abc import Callable, Iterable
 from functools import cache
 from pathlib import Path
 
-from eve_gym.eval.records import RunDirectory, has_records
 from eve_gym.policies.cards import checkpoint_table
 from eve_gym.reporting import default_rule, frontier, tables
 from eve_gym.reporting.report import summarize
+from eve_gym.runs import RunDirectory, has_records
 
 #: the committed run folders and the spec, relative to the repository root (where ``eve-report`` runs)
 RESULTS = Path("docs") / "results"

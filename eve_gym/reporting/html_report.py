@@ -34,7 +34,7 @@ reason on the page: a wrong attribution would look real.
 
 Example:
     >>> import tempfile
-    >>> from eve_gym.eval.records import RunDirectory, make_record
+    >>> from eve_gym.runs import RunDirectory, make_record
     >>> run = RunDirectory(tempfile.mkdtemp())
     >>> _ = run.write_manifest({"config": {"tasks": ["T"], "episodes": 2, "workers": 1}})
     >>> for arm, oks in (("base", (0, 1)), ("eve", (1, 1))):
@@ -59,10 +59,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from eve_gym.eval.records import EpisodeRecord, RunDirectory, record_key, shard_episodes
 from eve_gym.reporting.outcomes import is_success, label_is_success, outcome_label
 from eve_gym.reporting.report import _safe_name, summarize
 from eve_gym.reporting.sankey import sankey_counts
+from eve_gym.runs import EpisodeRecord, RunDirectory, record_key, shard_episodes
 
 __all__ = ["ASSETS_DIR", "REPORT_NAME", "collect_episodes", "read_calls", "try_write_html_report",
            "write_html_report"]

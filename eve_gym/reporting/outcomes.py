@@ -8,8 +8,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from eve_gym.eval.records import EpisodeRecord
 from eve_gym.ops.failure_modes import ALL_LABELS, SUCCESS_LABELS
+from eve_gym.runs import EpisodeRecord
 
 __all__ = ["ERROR_LABEL", "is_success", "label_is_success", "label_order", "outcome_label"]
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from scipy.stats import binomtest
 
-from eve_gym.eval.records import read_records
+from eve_gym.runs import read_records
 from eve_gym.stats import wilson_interval
 
 

@@ -1,6 +1,6 @@
 """Aggregates of an evaluation run: success with Wilson intervals, paired tests, costs, tables.
 
-:func:`summarize` turns episode records (:mod:`eve_gym.eval.records`) into ``summary.json``;
+:func:`summarize` turns episode records (:mod:`eve_gym.runs`) into ``summary.json``;
 :func:`format_table` and :func:`failure_mode_table` render it for a terminal; :func:`write_report`
 writes both and the Sankey diagrams of :mod:`eve_gym.reporting.sankey`.
 
@@ -13,7 +13,7 @@ Conventions:
 * Steered arms are paired with the base arm on ``episode_id`` (the same seed in both arms);
   episodes without a partner in the other arm are left out of the paired statistics.
 * Records repeated under one ``(arm, task, episode_id)`` are counted once (the first; a warning
-  is logged): use :func:`eve_gym.eval.records.merge_runs` to de-duplicate runs explicitly.
+  is logged): use :func:`eve_gym.runs.merge_runs` to de-duplicate runs explicitly.
 
 ``summary.json`` layout (strict JSON: an undefined float is ``null``)::
 
@@ -30,7 +30,7 @@ Conventions:
      "faults": {kind: count} (over the whole run)}
 
 Example:
-    >>> from eve_gym.eval.records import make_record
+    >>> from eve_gym.runs import make_record
     >>> records = [make_record(arm=arm, task="T", episode_id=i, seed=i, success_once=ok)
     ...            for arm, oks in (("base", [0, 0, 1, 1]), ("eve", [1, 1, 1, 0]))
     ...            for i, ok in enumerate(map(bool, oks))]
@@ -53,9 +53,9 @@ from typing import Any
 
 import numpy as np
 
-from eve_gym.eval.metrics import auroc, mcnemar_exact, percentiles, summarize_arm
-from eve_gym.eval.records import COST_FIELDS, LATENCY_FIELDS, EpisodeRecord, RunDirectory, record_key
+from eve_gym.metrics import auroc, mcnemar_exact, percentiles, summarize_arm
 from eve_gym.reporting.outcomes import ERROR_LABEL, is_success, label_is_success, label_order, outcome_label
+from eve_gym.runs import COST_FIELDS, LATENCY_FIELDS, EpisodeRecord, RunDirectory, record_key
 
 __all__ = [
     "COST_FIELDS",

@@ -8,10 +8,10 @@ import json
 import sys
 from pathlib import Path
 
-from eve_gym.eval.records import has_records
 from eve_gym.reporting import headline
 from eve_gym.reporting.calibration import format_report
 from eve_gym.reporting.report import summary_text
+from eve_gym.runs import has_records
 
 #: the committed run folders, relative to the repository root (where ``eve-report`` runs)
 RESULTS = Path("docs") / "results"

@@ -11,7 +11,7 @@ under ``from_arm`` (left) to its label under ``to_arm`` (right); labels are thos
   greens, failure labels in reds, crashes in grey, and bands coloured by their destination.
 
 Example:
-    >>> from eve_gym.eval.records import make_record
+    >>> from eve_gym.runs import make_record
     >>> records = [make_record(arm="base", task="T", episode_id=0, seed=0, failure_label="drop_failure"),
     ...            make_record(arm="eve", task="T", episode_id=0, seed=0, success_once=True,
     ...                        failure_label="straightforward_success")]
@@ -26,8 +26,8 @@ import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
-from eve_gym.eval.records import EpisodeRecord
 from eve_gym.reporting.outcomes import ERROR_LABEL, label_is_success, label_order, outcome_label
+from eve_gym.runs import EpisodeRecord
 
 __all__ = ["sankey_counts", "write_sankey_html", "write_sankey_png"]
 

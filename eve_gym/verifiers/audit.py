@@ -62,7 +62,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from eve_gym.eval.records import append_line, write_file_atomic
+from eve_gym.runs import append_line, write_file_atomic
 from eve_gym.verifiers.base import VerifierOutput
 
 __all__ = ["AuditLog"]

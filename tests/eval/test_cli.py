@@ -11,7 +11,7 @@ import pytest
 
 from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.presets import ARMS
-from eve_gym.eval.records import RunDirectory
+from eve_gym.runs import RunDirectory
 
 pytestmark = [pytest.mark.sim, pytest.mark.slow]
 
@@ -63,7 +63,7 @@ def test_resume_skips_exactly_the_recorded_episodes(tmp_path):
 
 
 def test_merge_of_two_shards_equals_the_unsharded_run(tmp_path):
-    from eve_gym.eval.records import merge_runs
+    from eve_gym.runs import merge_runs
 
     whole = dataclasses.replace(TINY, out=str(tmp_path / "whole"), audit=False)
     _run(whole)

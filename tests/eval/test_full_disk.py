@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eve_gym.eval.records import DiskFull, RunDirectory, make_record, write_file_atomic
+from eve_gym.runs import DiskFull, RunDirectory, make_record, write_file_atomic
 
 
 def _enospc(*a, **k):

@@ -44,8 +44,8 @@ def test_default_flow_run_steers_at_the_flow_scale_and_records_it(tmp_path):
     """eve-eval's default arm on a flow policy runs at its card's 7.5 (not DDIM's 2), in the stack, the manifest and
     every steered record; the diffusion policy's at 2; an arm's own scale wins."""
     from eve_gym.eval.evaluate import run_eval
-    from eve_gym.eval.records import RunDirectory
     from eve_gym.eval.runner import ArmRuntime
+    from eve_gym.runs import RunDirectory
 
     task = "PickCube-v1@qpos0.1"
     arms = (ARMS["base"], ARMS["ensemble"], dataclasses.replace(ARMS["always"], name="always_w3", guidance_scale=3.0))

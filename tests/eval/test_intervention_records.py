@@ -6,7 +6,7 @@ import pytest
 
 from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.presets import ARMS
-from eve_gym.eval.records import validate_record
+from eve_gym.runs import validate_record
 
 pytestmark = [pytest.mark.sim, pytest.mark.slow]
 

@@ -76,7 +76,7 @@ def test_kill_9_then_resume_equals_an_uninterrupted_run(tmp_path):
 
 
 def test_half_written_last_line_is_repaired_and_logged(tmp_path, caplog):
-    from eve_gym.eval.records import RunDirectory, make_record
+    from eve_gym.runs import RunDirectory, make_record
 
     run = RunDirectory(tmp_path)
     run.write_manifest({"seeds": [0, 1]})
@@ -85,7 +85,7 @@ def test_half_written_last_line_is_repaired_and_logged(tmp_path, caplog):
     with open(run.episodes_path, "a") as f:
         f.write(json.dumps(make_record(arm="base", task="T", episode_id=1, seed=1)))
     assert run.done_keys() == {("base", "T", 0)}
-    with caplog.at_level(logging.WARNING, logger="eve_gym.eval.records"):
+    with caplog.at_level(logging.WARNING, logger="eve_gym.runs"):
         dropped = RunDirectory(tmp_path).repair()
     assert dropped > 0 and "repaired a half-written last line" in caplog.text
     assert run.episodes_path.read_text().endswith("\n") and len(run.read_records()) == 1

@@ -12,8 +12,8 @@ import torch
 
 from eve_gym.eval.config import EvalConfig, VerifierBackendConfig
 from eve_gym.eval.presets import ARMS
-from eve_gym.eval.records import merge_runs, read_records
 from eve_gym.eval.worker import group_jobs
+from eve_gym.runs import merge_runs, read_records
 
 #: the record fields that must not depend on B (timings do)
 SAME = (

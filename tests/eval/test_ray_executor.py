@@ -9,7 +9,7 @@ import pytest
 
 from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.presets import ARMS
-from eve_gym.eval.records import RunDirectory, record_key
+from eve_gym.runs import RunDirectory, record_key
 
 if os.environ.get("CI") == "true":  # NOTE: CI installs the ray extra: a missing ray fails there, never skips
     import ray

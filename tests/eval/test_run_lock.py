@@ -12,10 +12,10 @@ import time
 
 import pytest
 
-from eve_gym.eval.records import LOCK_NAME, RunDirectory, RunLock, RunLocked, make_record
+from eve_gym.runs import LOCK_NAME, RunDirectory, RunLock, RunLocked, make_record
 
 HOLD = (
-    "import sys, time; from eve_gym.eval.records import RunLock; RunLock(sys.argv[1]).acquire(); "
+    "import sys, time; from eve_gym.runs import RunLock; RunLock(sys.argv[1]).acquire(); "
     "print('held', flush=True); time.sleep(3600)"
 )
 

@@ -16,7 +16,7 @@ import pytest
 
 from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.presets import ARMS
-from eve_gym.eval.records import RunDirectory, record_key
+from eve_gym.runs import RunDirectory, record_key
 from eve_gym.seeding import Reseedable, derive_seed, episode_seed, numpy_generator, reseed_all
 from eve_gym.verifiers.base import VerifierInput, verify
 from eve_gym.verifiers.oracle import OracleVerifier

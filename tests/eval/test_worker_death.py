@@ -14,7 +14,7 @@ import pytest
 
 from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.presets import ARMS
-from eve_gym.eval.records import RunDirectory
+from eve_gym.runs import RunDirectory
 from eve_gym.testing.faults import FaultyEpisodes, HangAtStartUp
 
 pytestmark = [pytest.mark.sim, pytest.mark.slow, pytest.mark.timeout(1800)]

@@ -180,8 +180,8 @@ def test_bad_pixel_observations_are_refused_with_the_sizes_named():
 def test_a_pixel_policy_runs_in_the_eval_runner_on_a_pixels_task_with_a_visual_variant(tmp_path):
     from eve_gym.eval.config import EvalConfig
     from eve_gym.eval.presets import ARMS
-    from eve_gym.eval.records import validate_record
     from eve_gym.eval.runner import ArmRuntime, run_episode
+    from eve_gym.runs import validate_record
     from eve_gym.tasks.simpler_scene import PIXEL_IDS
 
     torch.manual_seed(0)

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from eve_gym.cli.report import main as report_main
-from eve_gym.eval.records import RunDirectory, make_record
 from eve_gym.reporting import diagnose_phases
+from eve_gym.runs import RunDirectory, make_record
 
 
 def _load():

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from eve_gym.eval.records import _dumps, make_record
 from eve_gym.reporting import frontier as frontier_module
 from eve_gym.reporting.tables import parse_labels
+from eve_gym.runs import _dumps, make_record
 
 TASK = "PickCube-v1@qpos0.1"
 

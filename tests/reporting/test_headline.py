@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 
 from eve_gym.cli.report import main as report_main
-from eve_gym.eval.records import gzip_bytes, read_text
 from eve_gym.reporting import headline
 from eve_gym.reporting.headline import NotRun, Records, SpecError, format_p, render_template
+from eve_gym.runs import gzip_bytes, read_text
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "docs" / "results"

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from eve_gym.cli.report import main as report_main
-from eve_gym.eval.records import RunDirectory, make_record, merge_runs
 from eve_gym.reporting.html_report import ASSETS_DIR, REPORT_NAME, write_html_report
+from eve_gym.runs import RunDirectory, make_record, merge_runs
 
 
 def _data(page: Path) -> dict:

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from matplotlib import image as mpimg
 
-from eve_gym.eval.records import RunDirectory, make_record
 from eve_gym.reporting.report import (
     ERROR_LABEL,
     failure_mode_table,
@@ -22,6 +21,7 @@ from eve_gym.reporting.report import (
     write_report,
 )
 from eve_gym.reporting.sankey import sankey_counts, write_sankey_html, write_sankey_png
+from eve_gym.runs import RunDirectory, make_record
 from eve_gym.stats import wilson_interval
 
 # Ten paired episodes of task "T". Episode 9 of "eve" says success_once but crashed: a failure.

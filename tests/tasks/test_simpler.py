@@ -114,8 +114,8 @@ def test_demos_record_the_policy_camera_and_the_state_file_loads_for_training(tm
 def test_scripted_policy_runs_through_the_eval_runner_on_a_visual_variant():
     from eve_gym.eval.config import EvalConfig
     from eve_gym.eval.presets import ARMS
-    from eve_gym.eval.records import validate_record
     from eve_gym.eval.runner import ArmRuntime, run_episode
+    from eve_gym.runs import validate_record
 
     name = "PutCubeOnPlate-v1@light1+distract2"
     cfg = EvalConfig(tasks=(name,), arms=(ARMS["base"],), episodes=1, num_candidates=4, audit=False,

@@ -183,8 +183,8 @@ def test_fault_kind_of_every_status():
 
 
 def test_fault_counts_reach_the_records_and_summary():
-    from eve_gym.eval.records import make_record
     from eve_gym.reporting.report import summarize
+    from eve_gym.runs import make_record
 
     recs = [make_record(arm="eve", task="T", episode_id=i, seed=i, faults={"timeout": 2, "empty": i})
             for i in range(3)] + [make_record(arm="base", task="T", episode_id=0, seed=0)]

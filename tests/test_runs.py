@@ -1,4 +1,4 @@
-"""Tests for eve_gym.eval.records: manifest, crash-safe appends, resume, sharding, merging."""
+"""Tests for eve_gym.runs: manifest, crash-safe appends, resume, sharding, merging."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import eve_gym
-from eve_gym.eval.records import (
+from eve_gym.runs import (
     EPISODES_GZ_NAME,
     EPISODES_NAME,
     LATENCY_FIELDS,
@@ -165,7 +165,7 @@ def test_read_records_skips_truncated_last_line(tmp_path, caplog):
         run.append(r)
     with open(run.episodes_path, "a") as f:
         f.write(json.dumps(records[0])[:40])  # a crash mid-write
-    with caplog.at_level(logging.WARNING, logger="eve_gym.eval.records"):
+    with caplog.at_level(logging.WARNING, logger="eve_gym.runs"):
         back = run.read_records()
     assert [record_key(r) for r in back] == [record_key(r) for r in records]
     assert "half-written last line" in caplog.text
@@ -241,7 +241,7 @@ def test_manifest_git_unknown_outside_a_repo(monkeypatch):
 
 
 def test_manifest_missing_library_is_null(monkeypatch):
-    from eve_gym.eval import records as records_mod
+    from eve_gym import runs as records_mod
 
     monkeypatch.setattr(records_mod, "_LIBRARIES", ("numpy", "no_such_library_xyz"))
     assert build_manifest({}, argv=[], seeds=[])["libraries"]["no_such_library_xyz"] is None

@@ -1,4 +1,5 @@
-"""Aggregate statistics for evaluation summaries: intervals, paired tests, AUROC, percentiles.
+"""Aggregate statistics of run summaries: intervals, paired tests, AUROC, percentiles (a base module:
+evaluation and reporting both import it).
 
 Everything here runs at the eval boundary on numpy (tensors are moved to the CPU first) and
 returns python scalars, so the results drop straight into ``summary.json``.

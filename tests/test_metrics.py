@@ -1,4 +1,4 @@
-"""Tests for eve_gym.eval.metrics against hand-computed values and scipy."""
+"""Tests for eve_gym.metrics against hand-computed values and scipy."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from eve_gym.eval.metrics import auroc, mcnemar_exact, percentiles, summarize_arm
+from eve_gym.metrics import auroc, mcnemar_exact, percentiles, summarize_arm
 from eve_gym.stats import wilson_interval
 
 

@@ -1,5 +1,8 @@
 """Run directories: the manifest, one JSON line per episode, resume, sharding and shard merging.
 
+A base module (evaluation writes through it, reporting reads it, the verifier audit log uses its durable
+writes :func:`append_line` and :func:`write_file_atomic`); it imports no other eve_gym package.
+
 A run directory (``--out``) holds, in the order they are written:
 
 * ``manifest.json``: written first, atomically (temp file + rename), by
@@ -99,8 +102,8 @@ from typing import Any, TypedDict
 
 import numpy as np
 
-import eve_gym
 from eve_gym.numerics import numerics_report
+from eve_gym.version import __version__ as eve_gym_version
 
 __all__ = [
     "COST_FIELDS",
@@ -805,7 +808,7 @@ def _parse_lines(text: str, path: Path, *, whole: bool) -> list[EpisodeRecord]:
 
 def _git_info() -> tuple[str, bool | None]:
     """``(commit, dirty)`` of the checkout eve_gym is imported from; ``("unknown", None)`` outside git."""
-    cwd = Path(eve_gym.__file__).resolve().parent
+    cwd = Path(__file__).resolve().parent  # eve_gym/ (this module sits at its top)
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, timeout=10, check=True
@@ -850,7 +853,7 @@ def build_manifest(
 
     * ``format_version`` (int): 1, bumped when the record schema changes.
     * ``config`` (dict): the resolved config (a dataclass is converted with ``asdict``).
-    * ``eve_gym_version`` (str): ``eve_gym.__version__``.
+    * ``eve_gym_version`` (str): ``eve_gym_version``.
     * ``git_commit`` (str): ``git rev-parse HEAD`` of the eve_gym checkout, ``"unknown"`` outside git.
     * ``git_dirty`` (bool | null): tracked files differ from the commit; null outside git.
     * ``argv`` (list[str]) and ``command`` (str, shell-quoted): the command line.
@@ -864,7 +867,7 @@ def build_manifest(
 
     Example:
         >>> m = build_manifest({"num_episodes": 2}, argv=["eve-eval", "--seed", "0"], seeds=[0, 1])
-        >>> m["command"], m["seeds"], m["eve_gym_version"] == eve_gym.__version__
+        >>> m["command"], m["seeds"], m["eve_gym_version"] == eve_gym_version
         ('eve-eval --seed 0', [0, 1], True)
         >>> sorted(m["libraries"])
         ['diffusers', 'gymnasium', 'mani_skill', 'numpy', 'sapien', 'torch']
@@ -879,7 +882,7 @@ def build_manifest(
             {
                 "format_version": 1,
                 "config": config,
-                "eve_gym_version": eve_gym.__version__,
+                "eve_gym_version": eve_gym_version,
                 "git_commit": commit,
                 "git_dirty": dirty,
                 "argv": argv,
@@ -996,7 +999,7 @@ def _merge_into(
         {
             "merged_from": sources,
             "merge_stats": stats,
-            "eve_gym_version": eve_gym.__version__,
+            "eve_gym_version": eve_gym_version,
             "created": datetime.now(timezone.utc).isoformat(),
         }
     )
