@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -159,6 +159,8 @@ def build_arm(
     out_dir: str | None = None,
     policy=None,
     extra_verifiers: Sequence = (),
+    env_kwargs: Mapping[str, Any] | None = None,
+    track_events: bool = True,
 ) -> Steered:
     """The stack ``eve-eval`` runs for ``(task_name, arm)`` under ``cfg``: the one place that assembles it.
 
@@ -166,8 +168,12 @@ def build_arm(
     ``out_dir``: with ``cfg.audit``, every verifier call is saved under ``<out_dir>/verifier_calls/<task>__<arm>``.
     ``extra_verifiers``: observers asked beside the arm's verifiers at weight 0 (they never steer; their
     outputs reach the audit log), e.g. a probe that measures the prompt images.
+    ``env_kwargs``: what the task env is built with (:func:`eve_gym.tasks.adapters.make_task_env`) instead of
+    ``eve-eval``'s ``sensor_size=cfg.verifier.sensor_size`` (``eve-calibrate``: ``{"render_mode": None}``, the
+    task's own sensors); ``track_events``: False builds the stack without the failure classifier's events
+    (:func:`eve_gym.stack.make_steered`; ``eve-calibrate``'s rollouts need none).
     """
-    from eve_gym.eval.calibrate import arm_trigger_options
+    from eve_gym.eval.trigger_options import arm_trigger_options
     from eve_gym.policies.factory import default_checkpoint, load_policy
     from eve_gym.stack import make_steered
     from eve_gym.tasks.adapters import get_task
@@ -191,7 +197,7 @@ def build_arm(
         meta.control_mode,
         num_envs,
         getattr(cfg, "sim_backend", "cpu"),
-        sensor_size=cfg.verifier.sensor_size,
+        **({"sensor_size": cfg.verifier.sensor_size} if env_kwargs is None else dict(env_kwargs)),
         **({"max_episode_steps": horizon} if horizon else {}),
     )
     device = _place_policy(policy, getattr(cfg, "device", "cpu"))
@@ -223,6 +229,7 @@ def build_arm(
         hold=arm.hold,
         audit=audit,
         seed=cfg.seed,
+        track_events=track_events,
     )
     return Steered(
         env=env,

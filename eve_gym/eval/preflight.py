@@ -155,7 +155,7 @@ def _check_calibration(policy, name: str, cfg) -> None:
 
 def _check_trigger_options(policy, name: str, cfg) -> None:
     """Each arm's trigger parameters resolve for this policy (e.g. a calibrated dispersion threshold)."""
-    from eve_gym.eval.calibrate import arm_trigger_options
+    from eve_gym.eval.trigger_options import arm_trigger_options
 
     for arm in cfg.arms:
         try:

@@ -166,8 +166,9 @@ def test_trigger_report_fiper_rows_alarm_when_both_windowed_scores_pass():
 def test_calibrate_fiper_writes_its_own_files_beside_the_checkpoint_on_a_tiny_real_run(tmp_path):
     import shutil
 
-    from eve_gym.eval.calibrate import arm_trigger_options, calibrate
+    from eve_gym.eval.calibrate import calibrate
     from eve_gym.eval.presets import ARMS
+    from eve_gym.eval.trigger_options import arm_trigger_options
     from eve_gym.policies.factory import default_checkpoint, load_policy
 
     ckpt = shutil.copytree(load_policy(default_checkpoint("PickCube-v1")).checkpoint_dir,

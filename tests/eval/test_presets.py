@@ -93,7 +93,7 @@ class _Policy:
 def test_arm_trigger_options_scales_the_calibrated_dispersion_threshold(tmp_path):
     import json
 
-    from eve_gym.eval.calibrate import arm_trigger_options
+    from eve_gym.eval.trigger_options import arm_trigger_options
 
     (tmp_path / "calibration.json").write_text(json.dumps(
         {"num_candidates": 40, "thresholds": {"per_step": 0.02, "cumulative": 0.08, "dispersion": 0.3}}))
@@ -107,7 +107,7 @@ def test_arm_trigger_options_scales_the_calibrated_dispersion_threshold(tmp_path
 def test_arm_trigger_options_without_a_dispersion_calibration_names_the_fix(tmp_path):
     import json
 
-    from eve_gym.eval.calibrate import arm_trigger_options
+    from eve_gym.eval.trigger_options import arm_trigger_options
 
     (tmp_path / "calibration.json").write_text(json.dumps({"thresholds": {"per_step": 0.02, "cumulative": 0.08}}))
     with pytest.raises(ValueError, match=r"arm 'dispersion': the 'dispersion' trigger needs thresholds\['dispersion'\]"
@@ -189,7 +189,7 @@ class _EmbeddingPolicy(_Policy):
 
 
 def test_arm_trigger_options_without_a_fiper_calibration_names_the_command(tmp_path):
-    from eve_gym.eval.calibrate import arm_trigger_options
+    from eve_gym.eval.trigger_options import arm_trigger_options
 
     with pytest.raises(ValueError, match=r"arm 'fiper': the 'fiper' trigger needs fiper.json beside the checkpoint "
                                          r".*`eve-calibrate --task <task> --fiper --write-checkpoint`"):
