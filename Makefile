@@ -35,7 +35,7 @@ test-fast: setup
 ## ruff, then the import graph (.importlinter: eve_gym's layers, no circle, no upward import; lint-imports reads
 ## the tree in the current directory).
 lint: setup
-	$(VENV)/bin/ruff check eve_gym tests benchmarks scripts
+	$(VENV)/bin/ruff check eve_gym tests benchmarks scripts research
 	$(VENV)/bin/lint-imports --config .importlinter --no-cache
 
 ## ruff format --check on the files already formatted (.ci/formatted.txt; the rest follows file by file).

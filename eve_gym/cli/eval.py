@@ -11,6 +11,7 @@ Examples::
     eve-eval --preset table1 --shard-id 0 --num-shards 2 --out outputs/s0   # on two machines, then:
     eve-eval merge outputs/s0 outputs/s1 --out outputs/merged   # --compress: episodes.jsonl.gz, to commit
     eve-eval report outputs/merged   # (re)write report.html of a folder, finished or still running
+    eve-eval legibility-run --task PickCube-v1@qpos0.1 --out outputs/legibility   # prompt-image legibility
 
 Bad input (unknown task, shift or arm, counts < 1, a policy that does not load, a calibration made
 for another K or policy, an unreachable VLM server, an --out that already holds results,
@@ -225,6 +226,11 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if argv and argv[0] == "merge":
         _merge(argv[1:])
+        return
+    if argv and argv[0] == "legibility-run":  # eve_gym/eval/legibility_run.py: the oracle arm with probes
+        from eve_gym.eval.legibility_run import main as legibility_main
+
+        legibility_main(argv[1:])
         return
     if argv and argv[0] == "report":
         from eve_gym.cli.report import main as report_main  # `eve-eval report` is `eve-report html`

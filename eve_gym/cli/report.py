@@ -7,6 +7,7 @@
     eve-report diagnose-phases RUN... [--base base] [--base-from RUN0] [--eps 1e-6] [--json out.json]
     eve-report legibility-agreement FOLDER... [--out DIR]
     eve-report pixel-compare PIXEL_RUN ORACLE_RUN [--arm always]
+    eve-report compare RUN_A RUN_B [--arms ...]         # field-by-field agreement of two folders' records
     eve-report html DIR... [--base-arm base] [--page-size 25]   # report.html (also `eve-eval report`)
 
 Run from the repository root: the documents' paths (docs/results/...) are relative to it. Each subcommand's
@@ -20,6 +21,7 @@ import sys
 from pathlib import Path
 
 from eve_gym.reporting import (
+    compare_records,
     diagnose_phases,
     frontier,
     headline,
@@ -87,13 +89,18 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None)
 
     p = sub.add_parser("legibility-agreement", help="pixel verifier's agreement with the oracle by legibility")
-    p.add_argument("folders", nargs="+", type=Path, help="output folders of scripts/legibility_run.py --pixel")
+    p.add_argument("folders", nargs="+", type=Path, help="output folders of eve-eval legibility-run --pixel")
     p.add_argument("--out", type=Path, default=None, help="write legibility_agreement.{md,json,png} here")
 
     p = sub.add_parser("pixel-compare", help="a --verifiers pixel run against its oracle run, episode by episode")
     p.add_argument("pixel_run")
     p.add_argument("oracle_run")
     p.add_argument("--arm", default="always")
+
+    p = sub.add_parser("compare", help="field-by-field agreement of two run folders' records, episode by episode")
+    p.add_argument("a", type=Path)
+    p.add_argument("b", type=Path)
+    p.add_argument("--arms", nargs="*", help="only these arms (default: every arm both folders hold)")
 
     p = sub.add_parser("html", help="(re)write report.html of evaluation folders from what is on disk")
     p.add_argument("dirs", nargs="+", help="evaluation output folders (--out of eve-eval or eve-eval merge)")
@@ -136,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
         return diagnose_phases.run(a.run, base=a.base, base_from=a.base_from, eps=a.eps, json_out=a.json)
     if a.command == "legibility-agreement":
         legibility_agreement.run(a.folders, command=command, out=a.out)
+        return 0
+    if a.command == "compare":
+        print(compare_records.compare(a.a, a.b, a.arms))
         return 0
     if a.command == "pixel-compare":
         pixel_compare.compare(a.pixel_run, a.oracle_run, a.arm)

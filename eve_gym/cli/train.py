@@ -1,12 +1,14 @@
 """``eve-train``: train a diffusion or flow-matching chunk policy on ManiSkill3 demos (resumable).
 
 The options are those of :class:`eve_gym.training.train.TrainConfig`; the training loop is
-:func:`eve_gym.training.train.train`.
+:func:`eve_gym.training.train.train`. ``eve-train recard CHECKPOINT ...`` re-evaluates a checkpoint with other
+inference settings and rewrites its card (:mod:`eve_gym.training.recard`).
 """
 
 from __future__ import annotations
 
 import logging
+import sys
 
 from eve_gym.training.train import TrainConfig, check_config, train
 
@@ -16,6 +18,12 @@ __all__ = ["main"]
 def main(argv: list[str] | None = None) -> None:
     import tyro
 
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["recard"]:
+        from eve_gym.training.recard import main as recard_main
+
+        recard_main(argv[1:])
+        return
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     cfg = tyro.cli(TrainConfig, args=argv)
     try:

@@ -1,6 +1,6 @@
 """Legibility against agreement: does the image-only verifier agree with the oracle more where the image is legible?
 
-Reads the per-call audit records that ``scripts/legibility_run.py --pixel`` writes (each pixel probe
+Reads the per-call audit records that ``eve-eval legibility-run --pixel`` writes (each pixel probe
 call carries the image's legibility figures and both choices: the pixel server's, through the VLM
 path, and an oracle's of the same kind on the same input), bins the calls by a legibility figure,
 and prints per bin the number of calls and the agreement rate with its Wilson 95 % interval. It
@@ -51,7 +51,7 @@ def load_calls(folders: list[Path]) -> dict[str, dict[str, list[dict]]]:
                 if r.get("verifier") in PROBES and isinstance(leg, dict) and "agree" in leg:
                     out.setdefault(task, {}).setdefault(r["verifier"], []).append(leg)
     if not out:
-        raise SystemExit(f"no pixel probe calls (legibility_run.py --pixel) under {[str(f) for f in folders]}")
+        raise SystemExit(f"no pixel probe calls (eve-eval legibility-run --pixel) under {[str(f) for f in folders]}")
     return out
 
 

@@ -13,7 +13,7 @@ controller order of ``mani_skill.agents.robots.fetch.Fetch``)::
 current qpos and maps every modelled configuration through Fetch's FK
 (:class:`~eve_gym.robots.fetch_kinematics.FetchKinematics`, whose chain includes the base's x, y, yaw
 root joints and the torso), then to the world with the robot's root pose. The model
-(:class:`FetchGains`, measured by ``scripts/fetch_gain_probe.py``, FetchPick-v1, CPU, seed 1, 8
+(:class:`FetchGains`, measured by ``research/fetch_gain_probe.py``, FetchPick-v1, CPU, seed 1, 8
 steps of a constant command from a still robot):
 
 - arm: each step realises ``arm`` = 0.37 of its commanded delta (cumulative fractions 0.26, 0.32,
@@ -106,7 +106,7 @@ class FetchGains:
 
 
 CALIBRATED = FetchGains()
-"""The measured model (``scripts/fetch_gain_probe.py``)."""
+"""The measured model (``research/fetch_gain_probe.py``)."""
 COMMANDED = FetchGains(arm=1.0, torso=1.0, forward_lag=0.0, yaw_lag=0.0)
 """Every step reaches its target: decodes the commanded targets."""
 

@@ -460,7 +460,7 @@ def replan_seconds(policy, num_candidates: int = 40, reps: int = 5) -> float:
 
 
 def card_readme(card: dict) -> str:
-    """The ``README.md`` of a checkpoint, from its ``card.json`` (written by eve-train and scripts/recard.py).
+    """The ``README.md`` of a checkpoint, from its ``card.json`` (written by eve-train and eve-train recard).
 
     An ``inference`` block (the sampler set after training) and a started image encoder get a line each.
     """
@@ -494,7 +494,7 @@ def card_readme(card: dict) -> str:
 
 
 def card_training_facts(cfg: TrainConfig, num_demos: int, state: dict, policy, command: str) -> dict:
-    """The training part of a checkpoint's ``card.json`` (eve-train's final card, and scripts/recard.py's for a run
+    """The training part of a checkpoint's ``card.json`` (eve-train's final card, and eve-train recard's for a run
     that stopped before it): the settings, the command, the demos, the history and wall time, the size, and the
     guidance scale the policy is steered at by default (its family's, ``GUIDANCE_SCALE_BY_FAMILY``)."""
     return {"env_id": cfg.env_id, "control_mode": cfg.control_mode, "policy_type": cfg.policy_type,

@@ -145,7 +145,7 @@ def test_eve_train_refuses_settings_that_cannot_train_in_one_line_before_writing
 
 
 def test_card_readme_writes_the_inference_and_encoder_lines_only_when_the_card_has_them():
-    """One README format for eve-train's card and scripts/recard.py's re-evaluated one."""
+    """One README format for eve-train's card and eve-train recard's re-evaluated one."""
     from eve_gym.training.train import card_readme
 
     card = {"policy_type": "diffusion", "env_id": "PutCubeOnPlate-v1", "control_mode": "pd_ee_delta_pos",

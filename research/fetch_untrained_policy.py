@@ -4,7 +4,7 @@ Same dims and layout as ``eve-train --env-id FetchPick-v1 --control-mode pd_join
 8 executed rows, 2 observations, qvel dropped), normalisers fitted on random data; no training, no demos.
 Its actions are noise: use it to check that a Fetch evaluation runs end to end, never for a result.
 
-    .venv/bin/python scripts/fetch_untrained_policy.py outputs/fetch_verifiers_smoke/untrained_policy
+    .venv/bin/python research/fetch_untrained_policy.py outputs/fetch_verifiers_smoke/untrained_policy
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Probe a trained chunk policy on its own training windows: does it reproduce the demos' actions?
 
-    python scripts/denoiser_probe.py outputs/train/FetchPick-v1-diffusion/best --demos-dir outputs/demos
-    python scripts/denoiser_probe.py outputs/train/PutCubeOnPlate-v1-pixel-diffusion-b/best \\
+    python research/denoiser_probe.py outputs/train/FetchPick-v1-diffusion/best --demos-dir outputs/demos
+    python research/denoiser_probe.py outputs/train/PutCubeOnPlate-v1-pixel-diffusion-b/best \\
         --demos-dir outputs/pix_demos600 --windows 64    # a pixel policy: its rgb demos
 
 Prints, on ``--windows`` windows spread over the first ``--num-demos`` successful demos: the sampled chunks'

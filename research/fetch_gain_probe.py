@@ -5,7 +5,7 @@ For the arm (shoulder pan), the torso, the base's forward velocity and its yaw r
 the realised fraction of the commanded motion after each step (cumulative), beside what
 :class:`eve_gym.robots.fetch_decoder.FetchGains` models. These are the numbers in fetch_decoder's doc.
 
-    .venv/bin/python scripts/fetch_gain_probe.py
+    .venv/bin/python research/fetch_gain_probe.py
 """
 from __future__ import annotations
 

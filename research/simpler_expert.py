@@ -1,8 +1,8 @@
 """Scripted-expert success and demo-recording cost on the SimplerEnv-style tasks (docs/simpler.md).
 
-    python scripts/simpler_expert.py --seeds 20                      # success per task, seeds 0..19
-    python scripts/simpler_expert.py --seeds 20 --tasks PutCubeOnPlate-v1@light1+tabletex1+bg1+distract4+pcam0.03
-    python scripts/simpler_expert.py --demo-cost 20                  # recording cost, state vs rgb obs
+    python research/simpler_expert.py --seeds 20                      # success per task, seeds 0..19
+    python research/simpler_expert.py --seeds 20 --tasks PutCubeOnPlate-v1@light1+tabletex1+bg1+distract4+pcam0.03
+    python research/simpler_expert.py --demo-cost 20                  # recording cost, state vs rgb obs
 
 Success: ``success`` at some step (released on the target); grasp: ``ever_grasped`` (SimplerEnv's
 partial success). The demo cost records ``--demo-cost`` episodes through ManiSkill's RecordEpisode

@@ -1,6 +1,6 @@
 """Success rate of the scripted Fetch expert (eve_gym.tasks.fetch_expert) on the Fetch subtasks.
 
-Run: ``.venv/bin/python scripts/fetch_expert_eval.py FetchPick-v1 --seeds 20`` (CPU, ~5 s per
+Run: ``.venv/bin/python research/fetch_expert_eval.py FetchPick-v1 --seeds 20`` (CPU, ~5 s per
 episode). Prints one line per seed (first success step, success at the end) and the totals.
 """
 from __future__ import annotations

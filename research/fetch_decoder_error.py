@@ -5,7 +5,7 @@ are cut into ``--chunk``-row chunks, each decoded from the qpos at its start wit
 and with the commanded targets (:mod:`eve_gym.robots.fetch_decoder`), and compared with the TCP the
 simulator reached after every row. Prints the per-chunk max error's median / 90th percentile / max.
 
-    .venv/bin/python scripts/fetch_decoder_error.py --seeds 5
+    .venv/bin/python research/fetch_decoder_error.py --seeds 5
 """
 from __future__ import annotations
 

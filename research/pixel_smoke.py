@@ -1,6 +1,6 @@
 """Training smoke run of a pixel-conditioned policy on SimplerEnv-style rgb demos (docs/simpler.md).
 
-    nice -n 10 python scripts/pixel_smoke.py --budget-s 90 --episodes 2
+    nice -n 10 python research/pixel_smoke.py --budget-s 90 --episodes 2
 
 Records ``--demos`` rgb expert demos of ``--env`` (``eve-demos --obs-mode rgb``; kept if present under
 ``--demo-dir``), trains :class:`eve_gym.policies.vision.PixelDiffusionPolicy` (or flow matching) for

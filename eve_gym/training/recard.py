@@ -1,6 +1,6 @@
-"""Re-evaluate a trained checkpoint with other inference settings and rewrite its card.
+"""``eve-train recard``: re-evaluate a trained checkpoint with other inference settings and rewrite its card.
 
-    python scripts/recard.py outputs/train/PutCubeOnPlate-v1-pixel-diffusion-b/best \\
+    eve-train recard outputs/train/PutCubeOnPlate-v1-pixel-diffusion-b/best \\
         --scheduler ddpm --num-inference-steps 100 --workers 2
 
 The sampler is part of a policy's config (``config.json``: ``scheduler``, ``num_inference_steps``), not of its
@@ -22,6 +22,8 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+__all__ = ["main"]
+
 
 def _evaluate(folder: str, env_id: str, seed: int, episodes: int, horizon: int) -> dict:
     import torch
@@ -38,7 +40,7 @@ def _card_from_training(best: Path) -> dict:
 
     From the run folder (``best/..``): ``train_config.json``, the resume state's history and wall time
     (``resume.json``, :func:`eve_gym.training.train.load_resume`) and the demos it trained on. ``eval`` holds no
-    result (``successes`` None) until this script's evaluation replaces it.
+    result (``successes`` None) until this command's evaluation replaces it.
     """
     import dataclasses
 
@@ -117,7 +119,7 @@ def _probe(folder: Path, config: dict, card: dict, seed0: int, n: int, workers: 
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="eve-train recard", description=__doc__.splitlines()[0].split(": ", 1)[1])
     p.add_argument("checkpoint", help="a checkpoint folder with config.json and card.json (eve-train's best/)")
     p.add_argument("--scheduler", choices=("ddim", "ddpm"), default=None, help="diffusion sampler at inference")
     p.add_argument("--num-inference-steps", type=int, default=None)
@@ -162,7 +164,7 @@ def main(argv: list[str] | None = None) -> dict:
     env_id = eval_env_id(TrainConfig(**card["train_config"]))
     success, lengths = _evaluate_blocks(str(folder), env_id, seed0, n, horizon, a.workers)
     args = argv if argv is not None else sys.argv[1:]
-    command = "python scripts/recard.py " + " ".join(shlex.quote(x) for x in args)
+    command = "eve-train recard " + " ".join(shlex.quote(x) for x in args)
     card["inference"] = {
         "scheduler": config.get("scheduler"),
         "num_inference_steps": config.get("num_inference_steps"),
@@ -189,7 +191,3 @@ def main(argv: list[str] | None = None) -> dict:
         )
     )
     return card
-
-
-if __name__ == "__main__":
-    main()

@@ -1,6 +1,6 @@
 """Why a pixel policy fails: its inputs against the demos', and what it does per replan.
 
-    python scripts/pixel_rollout_probe.py outputs/train/PutCubeOnPlate-v1-pixel-flow/best \\
+    python research/pixel_rollout_probe.py outputs/train/PutCubeOnPlate-v1-pixel-flow/best \\
         --demos outputs/pix_demos/PutCubeOnPlate-v1/motionplanning/trajectory.rgb.pd_ee_delta_pos.physx_cpu.h5
 
 1. Resets the policy's flat-pixel env with the first demo's seed and compares the observation with the demo's

@@ -6,7 +6,7 @@ grasped, the smallest TCP-to-cube distance, the gripper's tilt from pointing str
 of the gripper link's x axis, the approach axis the expert aligns with -z, to the world's -z) and the
 horizontal offset at that step; then the medians for successes and failures.
 
-    .venv/bin/python scripts/fetch_grasp_probe.py --task FetchPick-v1@qpos1.0 --episodes 20
+    .venv/bin/python research/fetch_grasp_probe.py --task FetchPick-v1@qpos1.0 --episodes 20
 """
 
 from __future__ import annotations

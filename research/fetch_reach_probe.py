@@ -8,7 +8,7 @@ so a failed step moves nothing. Fetch's rest pose has the arm almost straight ou
 (gripper ~0.96 m ahead of the torso), so a full +x command (+0.1 m per step) is out of reach and
 every step fails; smaller or other-direction commands move the TCP normally.
 
-Run: ``.venv/bin/python scripts/fetch_reach_probe.py`` (one CPU env, ~20 s). Prints, per step size
+Run: ``.venv/bin/python research/fetch_reach_probe.py`` (one CPU env, ~20 s). Prints, per step size
 along +x, whether IK from the rest pose succeeds, and the TCP displacement after 10 steps of a
 0.3 command along each axis.
 """

@@ -1,4 +1,5 @@
-"""Legibility of the Pivot and Primitive prompt images over a real run, before and after framing.
+"""``eve-eval legibility-run``: legibility of the Pivot and Primitive prompt images over a real run, before and
+after framing.
 
 Runs the oracle ``always`` arm (oracle Pivot + Primitive at every replan, weights 0.3 / 0.7, guided
 incorporation, as ``eve-eval --arms always``) and, beside the oracle, two probes that draw each
@@ -18,8 +19,10 @@ record both choices: ``agreement`` in the output (per call, same candidate index
 Writes ``<out>/verifier_calls/<task>__always/`` (the audit log, with the framed images) and
 ``<out>/legibility.json`` (task -> arm -> probe -> summary, as in ``summary.json``), and prints it.
 
-    nice -n 10 .venv/bin/python scripts/legibility_run.py --task PickCube-v1@qpos0.1 --episodes 10 \
+    nice -n 10 eve-eval legibility-run --task PickCube-v1@qpos0.1 --episodes 10 \
         --seed 1000 --out outputs/legibility/PickCube-v1_qpos0.1
+
+``eve-report legibility-agreement`` reads the ``--pixel`` runs' calls.
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ import torch
 
 from eve_gym.ops.legibility import legibility
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
+
+__all__ = ["AgreementProbe", "LegibilityProbe", "agreement", "main"]
 
 
 class LegibilityProbe:
@@ -122,7 +127,8 @@ def agreement(out: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="eve-eval legibility-run",
+                                description="legibility of the Pivot and Primitive prompt images over a real run")
     p.add_argument("--task", default="PickCube-v1@qpos0.1")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=1000)
@@ -144,7 +150,7 @@ def main(argv: list[str] | None = None) -> None:
     if a.pixel:
         probes += [AgreementProbe(k, task, a.seed) for k in ("pivot", "primitive")]
     out = Path(a.out)
-    # the oracle `always` arm as this script has always run it: make_steered's STAC settings (cumulative, every 4,
+    # the oracle `always` arm as this command has always run it: make_steered's STAC settings (cumulative, every 4,
     # threshold 0) and guidance over every denoising step; the probes beside it at weight 0
     env = build(a.task, "always", verifiers="oracle", out_dir=str(out), extra_verifiers=probes, seed=a.seed,
                 num_candidates=a.num_candidates, sensor_size=a.sensor_size, guidance_steps=None, mode="cumulative",
@@ -163,7 +169,3 @@ def main(argv: list[str] | None = None) -> None:
             "agreement": agreement(out)}
     (out / "legibility.json").write_text(json.dumps(meta, indent=1))
     print(json.dumps(meta, indent=1))
-
-
-if __name__ == "__main__":
-    main()

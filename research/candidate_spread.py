@@ -19,7 +19,7 @@ diffusion and flow policies are compared on identical states. Per replan and pol
 
 It prints the means by policy and by oracle phase and writes every replan's row to ``--out``.
 
-    .venv/bin/python scripts/candidate_spread.py --task PickCube-v1@qpos0.2 --episodes 5 \
+    .venv/bin/python research/candidate_spread.py --task PickCube-v1@qpos0.2 --episodes 5 \
         --policies PickCube-v1-diffusion PickCube-v1-flow --num-candidates 40 --seed 1000 \
         --out outputs/spread/qpos0.2.json
 
