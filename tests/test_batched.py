@@ -8,7 +8,8 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 from eve_gym.batched import BatchedEnv
 from eve_gym.policies.base import PolicyMetadata
-from eve_gym.wrappers import CandidateSampling, ChunkExecution, STACMonitor, nominal_chunk
+from eve_gym.wrappers import nominal_chunk
+from tests.helpers import fake_stack
 
 
 class NoisyPolicy:
@@ -27,9 +28,8 @@ class NoisyPolicy:
 
 
 def _stack(env):
-    env = ChunkExecution(BatchedEnv(env), chunk_size=8, n_action_steps=4, action_offset=1, n_obs_steps=2)
-    env = CandidateSampling(env, NoisyPolicy(), num_candidates=6)
-    return STACMonitor(env, threshold=0.0, n_action_steps=4, mode="per_step")
+    return fake_stack(NoisyPolicy(), chunk_size=8, n_action_steps=4, num_candidates=6, env=BatchedEnv(env),
+                      n_obs_steps=2, monitor={"threshold": 0.0, "mode": "per_step"})
 
 
 def test_plain_gymnasium_env_gets_a_batch_of_one():

@@ -20,6 +20,7 @@ from eve_gym.wrappers import (
     VerifierEnsemble,
     nominal_chunk,
 )
+from tests.helpers import RecordSteps
 
 pytestmark = pytest.mark.sim
 
@@ -27,18 +28,6 @@ K, REPLANS = 8, 3
 ENV_ID = "PickCube-v1"
 
 
-
-
-class RecordSteps(gym.Wrapper):
-    """Keeps every per-step action the env received."""
-
-    def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
-        self.actions: list[torch.Tensor] = []
-
-    def step(self, action):
-        self.actions.append(torch.as_tensor(action).clone())
-        return self.env.step(action)
 
 
 @pytest.fixture(scope="module")

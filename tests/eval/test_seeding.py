@@ -20,6 +20,7 @@ from eve_gym.runs import RunDirectory, record_key
 from eve_gym.seeding import Reseedable, derive_seed, episode_seed, numpy_generator, reseed_all
 from eve_gym.verifiers.base import VerifierInput, verify
 from eve_gym.verifiers.oracle import OracleVerifier
+from tests.helpers import fake_stack
 
 TIMINGS = ("latency", "wall_s")
 
@@ -56,8 +57,8 @@ def test_oracle_errors_are_a_function_of_the_reseed_alone():
 
 
 def test_verifier_ensemble_reset_reseeds_its_verifiers():
-    from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
-    from eve_gym.wrappers import CandidateSampling, ChunkExecution, STACMonitor, VerifierEnsemble, nominal_chunk
+    from eve_gym.testing import ScriptedPolicy
+    from eve_gym.wrappers import nominal_chunk
 
     def ctx(env, b, info):
         inp = _oracle_input()
@@ -75,11 +76,9 @@ def test_verifier_ensemble_reset_reseeds_its_verifiers():
 
     def stack():
         p = ScriptedPolicy(chunk_size=4, n_action_steps=2)
-        env = ChunkExecution(FakeChunkEnv(), chunk_size=4, n_action_steps=2)
-        env = STACMonitor(CandidateSampling(env, p, num_candidates=6), threshold=0.0, n_action_steps=2,
-                          triggers=("always",))
-        return VerifierEnsemble(env, [OracleVerifier("pivot", target_fn=_target, num_paths=6, error_rate=0.5)],
-                                context_fn=ctx)
+        oracle = OracleVerifier("pivot", target_fn=_target, num_paths=6, error_rate=0.5)
+        return fake_stack(p, chunk_size=4, n_action_steps=2, num_candidates=6,
+                          monitor={"threshold": 0.0, "triggers": ("always",)}, verifiers=[oracle], context_fn=ctx)
 
     reused = stack()
     episode(reused, 7)

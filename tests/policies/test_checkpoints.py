@@ -10,11 +10,11 @@ import torch
 
 from eve_gym.ops.incorporation import masked_rms
 from eve_gym.policies import factory
-from eve_gym.policies.configuration import PolicyConfig
 from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from eve_gym.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
 from eve_gym.policies.modeling import CheckpointError, GenerativeChunkPolicy
 from eve_gym.policies.normalize import MinMaxNormalizer
+from tests.helpers import tiny_policy
 
 D_RAW, A = 6, 2
 SHIPPED = factory.available_checkpoints()  # collected once, so the parametrized ids are the names
@@ -27,21 +27,10 @@ GENERATIVE = [n for n in SHIPPED if json.loads((factory.CHECKPOINT_DIR / n / "co
 
 def make_policy(policy_type: str = "diffusion") -> GenerativeChunkPolicy:
     """A tiny policy with non-trivial normalisers and a kept subset of the observation."""
-    cfg = PolicyConfig(
-        policy_type=policy_type,
-        obs_dim_raw=D_RAW,
-        obs_keep=[0, 2, 3, 5],
-        action_dim=A,
-        action_low=[-1.0, -0.5],
-        action_high=[1.0, 0.5],
-        down_dims=[8, 16],
-        num_inference_steps=4,
-    )
-    torch.manual_seed(0)
-    cls = DiffusionPolicy if policy_type == "diffusion" else FlowMatchingPolicy
     obs_n = MinMaxNormalizer(torch.tensor([-2.0, -1.0, 0.0, 0.5]), torch.tensor([2.0, 3.0, 1.0, 0.6]))
     act_n = MinMaxNormalizer(torch.tensor([-0.8, -0.3]), torch.tensor([0.6, 0.4]))
-    return cls(cfg, obs_n, act_n).eval()
+    return tiny_policy(policy_type, obs_dim=D_RAW, action_dim=A, normalizers=(obs_n, act_n), obs_keep=[0, 2, 3, 5],
+                       action_low=[-1.0, -0.5], action_high=[1.0, 0.5], num_inference_steps=4)
 
 
 @pytest.fixture

@@ -12,8 +12,9 @@ import torch
 
 from eve_gym.ops.incorporation import masked_rms
 from eve_gym.policies.base import GuidedSampleOutput
-from eve_gym.policies.configuration import PolicyConfig
 from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from tests.helpers import generator as gen
+from tests.helpers import policy_inputs, tiny_policy
 
 N_OBS, D_RAW, H, A = 2, 5, 16, 2
 
@@ -22,29 +23,12 @@ N_OBS, D_RAW, H, A = 2, 5, 16, 2
 
 def make_policy(scheduler: str = "ddim", seed: int = 0, **overrides) -> DiffusionPolicy:
     """A tiny untrained policy whose random weights are fixed by ``seed``."""
-    cfg = PolicyConfig(
-        obs_dim_raw=D_RAW,
-        action_dim=A,
-        action_low=[-1.0] * A,
-        action_high=[1.0] * A,
-        down_dims=[8, 16],
-        scheduler=scheduler,
-        **overrides,
-    )
-    torch.manual_seed(seed)
-    return DiffusionPolicy(cfg).eval()
+    return tiny_policy("diffusion", seed=seed, obs_dim=D_RAW, action_dim=A, scheduler=scheduler, **overrides)
 
 
 def inputs(b: int = 8):
     """Observations, a reference in [-0.25, 0.25] and initial noise, each from its own seed."""
-    obs = torch.randn(b, N_OBS, D_RAW, generator=torch.Generator().manual_seed(1))
-    z = 0.5 * torch.rand(b, H, A, generator=torch.Generator().manual_seed(2)) - 0.25
-    noise = torch.randn(b, H, A, generator=torch.Generator().manual_seed(3))
-    return obs, z, noise
-
-
-def gen(seed: int = 5) -> torch.Generator:
-    return torch.Generator().manual_seed(seed)
+    return policy_inputs(b, N_OBS, D_RAW, H, A)
 
 
 # --------------------------------------------------------------------------------------------

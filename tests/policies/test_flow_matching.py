@@ -13,6 +13,8 @@ from torch import nn
 from eve_gym.ops.incorporation import masked_rms
 from eve_gym.policies.configuration import PolicyConfig
 from eve_gym.policies.flow_matching.modeling_flow_matching import TIME_SCALE, FlowMatchingPolicy
+from tests.helpers import generator as gen
+from tests.helpers import policy_inputs, tiny_policy
 
 N_OBS, D_RAW, H, A = 2, 5, 16, 2
 
@@ -20,30 +22,13 @@ N_OBS, D_RAW, H, A = 2, 5, 16, 2
 
 
 def make_policy(mode: str = "eve", seed: int = 0, **overrides) -> FlowMatchingPolicy:
-    cfg = PolicyConfig(
-        policy_type="flow_matching",
-        obs_dim_raw=D_RAW,
-        action_dim=A,
-        action_low=[-1.0] * A,
-        action_high=[1.0] * A,
-        down_dims=[8, 16],
-        **overrides,
-    )
-    torch.manual_seed(seed)
-    policy = FlowMatchingPolicy(cfg).eval()
+    policy = tiny_policy("flow_matching", seed=seed, obs_dim=D_RAW, action_dim=A, **overrides)
     policy.guidance_mode = mode
     return policy
 
 
 def inputs(b: int = 8):
-    obs = torch.randn(b, N_OBS, D_RAW, generator=torch.Generator().manual_seed(1))
-    z = 0.5 * torch.rand(b, H, A, generator=torch.Generator().manual_seed(2)) - 0.25
-    noise = torch.randn(b, H, A, generator=torch.Generator().manual_seed(3))
-    return obs, z, noise
-
-
-def gen(seed: int = 5) -> torch.Generator:
-    return torch.Generator().manual_seed(seed)
+    return policy_inputs(b, N_OBS, D_RAW, H, A)
 
 
 class ConstantVelocity(nn.Module):

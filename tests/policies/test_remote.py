@@ -19,6 +19,7 @@ from eve_gym.policies.remote import RemoteChunkPolicy, RemotePolicyError
 from eve_gym.testing import ScriptedPolicy
 from eve_gym.testing.policy_servers import ScriptedServer, free_port, stop
 from eve_gym.testing.policy_servers import start_server as _start_server
+from tests.helpers import fake_stack
 
 CHECKPOINT = "PickCube-v1-diffusion"
 REPO = Path(__file__).resolve().parents[2]
@@ -163,8 +164,7 @@ def test_load_policy_returns_a_remote_policy_and_options_travel_in_the_url(serve
 
 # ---------------------------------------------------------------------- a server with plain infer only
 def test_a_plain_infer_server_gives_candidates_by_k_calls_and_no_guided_sample():
-    from eve_gym.testing import FakeChunkEnv
-    from eve_gym.wrappers import CandidateSampling, ChunkExecution, GuidedIncorporation
+    from eve_gym.wrappers import GuidedIncorporation
 
     calls = []
 
@@ -186,7 +186,7 @@ def test_a_plain_infer_server_gives_candidates_by_k_calls_and_no_guided_sample()
     torch.testing.assert_close(a, b, rtol=0, atol=0)  # seeds drawn from the generator: reproducible
     assert len({tuple(x.reshape(-1).tolist()) for x in a.reshape(6, -1)}) == 6  # K different candidates
     assert getattr(policy, "guided_sample", None) is None
-    env = CandidateSampling(ChunkExecution(FakeChunkEnv(), chunk_size=4, n_action_steps=2), policy, num_candidates=3)
+    env = fake_stack(policy, chunk_size=4, n_action_steps=2, num_candidates=3)
     with pytest.raises(TypeError, match="use 'average', 'override' or 'select'"):
         GuidedIncorporation(env, policy, method="guided")
 

@@ -5,13 +5,13 @@ from __future__ import annotations
 import asyncio
 import base64
 import logging
-import socket
 
 import cv2
 import httpx
 import numpy as np
 import pytest
 
+from eve_gym.testing.policy_servers import free_port
 from eve_gym.verifiers.client import VLMClient, VLMRequestError, resize_for_vlm
 
 SCHEMA = {
@@ -33,12 +33,6 @@ def chat(client: VLMClient, n: int = 1, schema: dict | None = SCHEMA) -> list:
             )
 
     return asyncio.run(main())
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.mark.vlm

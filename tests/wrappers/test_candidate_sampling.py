@@ -7,6 +7,7 @@ import torch
 
 from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
 from eve_gym.wrappers import CandidateSampling, ChunkExecution, nominal_chunk
+from tests.helpers import fake_stack
 
 
 class SpyPolicy(ScriptedPolicy):
@@ -25,9 +26,9 @@ class SpyPolicy(ScriptedPolicy):
 
 def make(num_envs: int = 2, k: int = 6, policy=None, seed: int = 0, n_obs_steps: int = 1, batched_rows=False):
     policy = policy or SpyPolicy(chunk_size=4, n_action_steps=2, n_obs_steps=n_obs_steps)
-    inner = ChunkExecution(FakeChunkEnv(num_envs=num_envs), chunk_size=4, n_action_steps=2,
-                           action_offset=n_obs_steps - 1, n_obs_steps=n_obs_steps)
-    return CandidateSampling(inner, policy, num_candidates=k, seed=seed, batched_rows=batched_rows), policy
+    env = fake_stack(policy, chunk_size=4, n_action_steps=2, num_candidates=k, num_envs=num_envs,
+                     n_obs_steps=n_obs_steps, seed=seed, batched_rows=batched_rows)
+    return env, policy
 
 
 def test_candidate_sampling_makes_one_batched_call_per_replan_with_batched_rows():

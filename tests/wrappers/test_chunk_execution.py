@@ -2,29 +2,12 @@
 
 from __future__ import annotations
 
-import gymnasium as gym
 import pytest
 import torch
 
 from eve_gym.testing import FakeChunkEnv
 from eve_gym.wrappers import ChunkExecution
-
-
-class RecordSteps(gym.Wrapper):
-    """Keeps what every per-step call received and returned (FakeChunkEnv echoes info["action"])."""
-
-    def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
-        self.actions: list[torch.Tensor] = []
-        self.rewards: list[torch.Tensor] = []
-        self.obs: list[torch.Tensor] = []
-
-    def step(self, action):
-        obs, reward, term, trunc, info = self.env.step(action)
-        self.actions.append(info["action"].clone())
-        self.rewards.append(torch.as_tensor(reward).clone())
-        self.obs.append(obs.clone())
-        return obs, reward, term, trunc, info
+from tests.helpers import RecordSteps
 
 
 def distinct_chunk(b: int, h: int, a: int = 2) -> torch.Tensor:

@@ -17,29 +17,13 @@ from eve_gym.wrappers import (
     VerifierEnsemble,
     nominal_chunk,
 )
+from tests.helpers import RecordSteps, fake_stack
 
 H, N_ACT, A, K = 4, 2, 2, 6
 #: a recognisable reference inside the action bounds: row h is (0.1 h - 0.2, 0.3 - 0.1 h)
 REF = np.stack([0.1 * np.arange(H) - 0.2, 0.3 - 0.1 * np.arange(H)], axis=1).astype(np.float32)
 
 
-
-
-class RecordSteps(gym.Wrapper):
-    """Keeps the action of every per-step call (FakeChunkEnv echoes it into info["action"])."""
-
-    def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
-        self.actions: list[torch.Tensor] = []
-
-    def step(self, action):
-        out = self.env.step(action)
-        self.actions.append(out[4]["action"].clone())
-        return out
-
-    def executed(self, last: int = N_ACT) -> torch.Tensor:
-        """(B, last, A): the rows executed by the last chunk."""
-        return torch.stack(self.actions[-last:], dim=1)
 
 
 class RefVerifier:
@@ -65,11 +49,9 @@ def make(method: str = "override", *, verifier=None, policy=None, num_envs: int 
          **kw):
     policy = policy or ScriptedPolicy(chunk_size=H, n_action_steps=N_ACT, n_obs_steps=n_obs_steps)
     rec = RecordSteps(FakeChunkEnv(num_envs=num_envs))
-    env = ChunkExecution(rec, chunk_size=H, n_action_steps=N_ACT, action_offset=n_obs_steps - 1,
-                         n_obs_steps=n_obs_steps)
-    env = STACMonitor(CandidateSampling(env, policy, num_candidates=K), threshold=0.0, n_action_steps=N_ACT,
-                      triggers=("always",))
-    env = VerifierEnsemble(env, [verifier or RefVerifier()], context_fn=ctx)
+    env = fake_stack(policy, chunk_size=H, n_action_steps=N_ACT, num_candidates=K, env=rec, n_obs_steps=n_obs_steps,
+                     monitor={"threshold": 0.0, "triggers": ("always",)}, verifiers=[verifier or RefVerifier()],
+                     context_fn=ctx)
     return GuidedIncorporation(env, policy, method=method, **kw), rec, policy
 
 
@@ -83,7 +65,7 @@ def test_guided_incorporation_override_executes_exactly_the_reference():
     assert inc(info)["applied"].tolist() == [False, False]  # nothing executed yet
     _, _, _, _, info = env.step(nominal_chunk(info))
     ref_rows = torch.as_tensor(REF[:N_ACT]).expand(2, N_ACT, A)
-    torch.testing.assert_close(rec.executed(), ref_rows, rtol=0, atol=0)
+    torch.testing.assert_close(rec.executed(N_ACT), ref_rows, rtol=0, atol=0)
     assert inc(info)["applied"].tolist() == [True, True]
     torch.testing.assert_close(inc(info)["ref_distance"], torch.zeros(2))
 
@@ -95,8 +77,8 @@ def test_guided_incorporation_override_respects_the_reference_mask():
     _, info = env.reset(seed=0)
     agent = nominal_chunk(info)
     env.step(agent)
-    torch.testing.assert_close(rec.executed()[0, :, 0], torch.as_tensor(REF[:N_ACT, 0]), rtol=0, atol=0)
-    torch.testing.assert_close(rec.executed()[0, :, 1], agent[0, :N_ACT, 1].clamp(-1, 1), rtol=0, atol=0)
+    torch.testing.assert_close(rec.executed(N_ACT)[0, :, 0], torch.as_tensor(REF[:N_ACT, 0]), rtol=0, atol=0)
+    torch.testing.assert_close(rec.executed(N_ACT)[0, :, 1], agent[0, :N_ACT, 1].clamp(-1, 1), rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("weight", [0.0, 0.25, 1.0])
@@ -106,7 +88,7 @@ def test_guided_incorporation_average_blends_agent_and_reference(weight):
     agent = nominal_chunk(info)
     _, _, _, _, info = env.step(agent)
     expected = ((1 - weight) * agent[:, :N_ACT] + weight * torch.as_tensor(REF[:N_ACT])).clamp(-1, 1)
-    torch.testing.assert_close(rec.executed(), expected, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(rec.executed(N_ACT), expected, rtol=1e-6, atol=1e-6)
     assert inc(info)["applied"].tolist() == [True]
 
 
@@ -115,7 +97,7 @@ def test_guided_incorporation_select_executes_the_candidate_nearest_the_referenc
     _, info = env.reset(seed=0)
     cands = info["eve"]["candidates"]["chunks"][0].clone()
     env.step(nominal_chunk(info))
-    executed = rec.executed()[0]
+    executed = rec.executed(N_ACT)[0]
     matches = [k for k in range(K) if torch.equal(cands[k, :N_ACT].clamp(-1, 1), executed)]
     assert len(matches) == 1
     dists = (cands - torch.as_tensor(REF)).pow(2).mean((1, 2))
@@ -263,7 +245,7 @@ def test_guided_incorporation_without_a_reference_executes_the_agent_chunk(metho
     _, info = env.reset(seed=0)
     agent = 0.5 * torch.ones(1, H, A)
     _, _, _, _, info = env.step(agent)
-    torch.testing.assert_close(rec.executed(), agent[:, :N_ACT], rtol=0, atol=0)
+    torch.testing.assert_close(rec.executed(N_ACT), agent[:, :N_ACT], rtol=0, atol=0)
     rec_ = inc(info)
     assert rec_["applied"].tolist() == [False] and rec_["num_interventions"].tolist() == [0]
     assert all(torch.isnan(rec_[k]).all() for k in ("ref_distance", "nominal_distance", "max_abs"))
@@ -290,7 +272,7 @@ def test_guided_incorporation_partial_reset_keeps_the_other_envs_pending_referen
     _, _, _, _, info = env.step(nominal_chunk(info))
     assert inc(info)["applied"].tolist() == [True, True]
     ref_rows = torch.as_tensor(REF[:N_ACT]).expand(2, N_ACT, A)
-    torch.testing.assert_close(rec.executed(), ref_rows, rtol=0, atol=0)
+    torch.testing.assert_close(rec.executed(N_ACT), ref_rows, rtol=0, atol=0)
 
 
 def test_guided_incorporation_without_verifier_ensemble_fails_at_construction():
@@ -332,7 +314,7 @@ def test_guided_incorporation_hold_guides_the_silent_replan_with_the_shifted_ans
     executed, held, calls = [], [], []
     for _ in range(4):
         _, _, _, _, info = env.step(nominal_chunk(info))
-        executed.append(rec.executed()[0].clone())
+        executed.append(rec.executed(N_ACT)[0].clone())
         held.append(bool(inc(info)["held"][0]))
         calls.append(int(info["eve"]["verifiers"]["num_calls"][0]))
     ref = torch.as_tensor(REF)
@@ -353,7 +335,7 @@ def test_guided_incorporation_hold_expires_when_the_answer_has_no_rows_left():
         _, _, _, _, info = env.step(agent)
         applied.append(bool(inc(info)["applied"][0]))
     assert applied == [True, True, False]  # fresh rows [0, 2), held rows [2, 4), then nothing is left
-    torch.testing.assert_close(rec.executed(), agent[:, :N_ACT], rtol=0, atol=0)
+    torch.testing.assert_close(rec.executed(N_ACT), agent[:, :N_ACT], rtol=0, atol=0)
 
 
 def test_guided_incorporation_hold_does_not_carry_an_answer_into_a_new_episode():
@@ -374,7 +356,7 @@ def test_guided_incorporation_without_hold_a_silent_replan_executes_the_agent_ch
     agent = 0.5 * torch.ones(1, H, A)
     _, _, _, _, info = env.step(agent)
     assert inc(info)["applied"].tolist() == [False]
-    torch.testing.assert_close(rec.executed(), agent[:, :N_ACT], rtol=0, atol=0)
+    torch.testing.assert_close(rec.executed(N_ACT), agent[:, :N_ACT], rtol=0, atol=0)
 
 
 def test_guided_incorporation_rejects_a_negative_hold():

@@ -11,6 +11,7 @@ from eve_gym.ops.mmd import stac_score
 from eve_gym.ops.triggers import budget_trigger, chunk_dispersion
 from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
 from eve_gym.wrappers import CandidateSampling, ChunkExecution, STACMonitor, nominal_chunk
+from tests.helpers import fake_stack
 
 H, N_ACT, K = 4, 2, 8
 
@@ -33,10 +34,8 @@ class ErraticPolicy(ScriptedPolicy):
 
 def make(policy=None, num_envs: int = 1, k: int = K, **kw) -> STACMonitor:
     policy = policy or ScriptedPolicy(chunk_size=H, n_action_steps=N_ACT)
-    env = ChunkExecution(FakeChunkEnv(num_envs=num_envs), chunk_size=H, n_action_steps=N_ACT)
-    env = CandidateSampling(env, policy, num_candidates=k)
     kw.setdefault("threshold", 0.5)
-    return STACMonitor(env, n_action_steps=N_ACT, **kw)
+    return fake_stack(policy, chunk_size=H, n_action_steps=N_ACT, num_candidates=k, num_envs=num_envs, monitor=kw)
 
 
 def rollout(env, replans: int, seed: int = 0) -> list[dict]:

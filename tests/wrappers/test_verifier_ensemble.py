@@ -13,7 +13,8 @@ from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
 from eve_gym.verifiers.client import VLMClient
 from eve_gym.verifiers.pivot import PivotVerifier
-from eve_gym.wrappers import CandidateSampling, ChunkExecution, STACMonitor, VerifierEnsemble, nominal_chunk
+from eve_gym.wrappers import CandidateSampling, ChunkExecution, VerifierEnsemble, nominal_chunk
+from tests.helpers import fake_stack
 
 H, N_ACT, A, K = 4, 2, 2, 6
 
@@ -62,11 +63,10 @@ def context(env, b: int, info: dict) -> VerifierInput:
 
 def make(verifiers, *, num_envs: int = 1, context_fn=context, triggers=("always",), progress_fn=None,
          **kw) -> VerifierEnsemble:
-    env = ChunkExecution(FakeChunkEnv(num_envs=num_envs), chunk_size=H, n_action_steps=N_ACT)
-    env = CandidateSampling(env, ScriptedPolicy(chunk_size=H, n_action_steps=N_ACT), num_candidates=K)
-    env = STACMonitor(env, threshold=0.0, n_action_steps=N_ACT, triggers=triggers, progress_fn=progress_fn,
-                      progress_window=1)
-    return VerifierEnsemble(env, verifiers, context_fn=context_fn, **kw)
+    monitor = {"threshold": 0.0, "triggers": triggers, "progress_fn": progress_fn, "progress_window": 1}
+    return fake_stack(ScriptedPolicy(chunk_size=H, n_action_steps=N_ACT), chunk_size=H, n_action_steps=N_ACT,
+                      num_candidates=K, num_envs=num_envs, monitor=monitor, verifiers=verifiers,
+                      context_fn=context_fn, **kw)
 
 
 def ver(info: dict) -> dict:
