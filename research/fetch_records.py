@@ -1,6 +1,6 @@
 """What the committed FetchPick-v1@qpos1.0 records say about the failing pre-grasp, per arm and failure label.
 
-Reads a run folder's records (``eve_gym.eval.records.read_records``; default the committed
+Reads a run folder's records (``eve_gym.runs.read_records``; default the committed
 ``docs/results/steering_FetchPick-v1_qpos1.0``: arms base, always, always_pivot_hold, ensemble and the
 best-of-40 ``ceiling``, 100 paired episodes each, seeds 1000-1099) and prints:
 
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eve_gym.eval.records import read_records
+from eve_gym.runs import read_records
 
 
 def _primitive_answers(episode: dict, phase: str, from_replan: int) -> list[str]:

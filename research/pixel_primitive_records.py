@@ -1,6 +1,6 @@
 """Records (issue 37): the ``ensemble`` arm's Primitive answers on the pixel rows against the Panda state rows.
 
-Reads the committed run folders (``eve_gym.eval.records.read_records``) and prints, per folder: the ensemble's
+Reads the committed run folders (``eve_gym.runs.read_records``) and prints, per folder: the ensemble's
 rescued / lost episodes against the folder's base arm (same seeds), the Primitive's answers (counted over
 ``extra.interventions``), how often two consecutive Left / Right nudges of one episode keep or flip their sign,
 the crossing of "the answer at replan 2 is Gripper Open" with the episode's outcome, the median reference-to-nominal
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eve_gym.eval.records import read_records
+from eve_gym.runs import read_records
 
 FOLDERS = [
     f"simpler_steering_PutCubeOnPlatePixels-v1_{v}"

@@ -11,6 +11,7 @@ Examples::
     eve-eval --preset table1 --shard-id 0 --num-shards 2 --out outputs/s0   # on two machines, then:
     eve-eval merge outputs/s0 outputs/s1 --out outputs/merged   # --compress: episodes.jsonl.gz, to commit
     eve-eval report outputs/merged   # (re)write report.html of a folder, finished or still running
+    eve-eval legibility-run --task PickCube-v1@qpos0.1 --out outputs/legibility   # prompt-image legibility
 
 Bad input (unknown task, shift or arm, counts < 1, a policy that does not load, a calibration made
 for another K or policy, an unreachable VLM server, an --out that already holds results,
@@ -187,8 +188,8 @@ def _resolve(args: EvalArgs):
 
 
 def _merge(argv: list[str]) -> None:
-    from eve_gym.eval.records import merge_runs
     from eve_gym.reporting.report import format_table, write_report
+    from eve_gym.runs import merge_runs
 
     p = argparse.ArgumentParser(prog="eve-eval merge", description="join shard outputs, de-duplicated")
     p.add_argument("inputs", nargs="+")
@@ -196,7 +197,7 @@ def _merge(argv: list[str]) -> None:
     p.add_argument("--compress", action="store_true",
                    help="write episodes.jsonl.gz (gzip, reproducible bytes) instead of episodes.jsonl (to commit)")
     a = p.parse_args(argv)
-    from eve_gym.eval.records import RunLocked
+    from eve_gym.runs import RunLocked
 
     try:
         stats = merge_runs(a.inputs, a.out, compress=a.compress)
@@ -226,6 +227,11 @@ def main(argv: list[str] | None = None) -> None:
     if argv and argv[0] == "merge":
         _merge(argv[1:])
         return
+    if argv and argv[0] == "legibility-run":  # eve_gym/eval/legibility_run.py: the oracle arm with probes
+        from eve_gym.eval.legibility_run import main as legibility_main
+
+        legibility_main(argv[1:])
+        return
     if argv and argv[0] == "report":
         from eve_gym.cli.report import main as report_main  # `eve-eval report` is `eve-report html`
 
@@ -233,7 +239,7 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit(1)
         return
     args = tyro.cli(EvalArgs, args=argv, description=__doc__)
-    from eve_gym.eval.records import DiskFull, RunLock, RunLocked
+    from eve_gym.runs import DiskFull, RunLock, RunLocked
 
     lock = None
     try:

@@ -53,11 +53,11 @@ from collections.abc import Callable, Iterable
 from functools import cache
 from pathlib import Path
 
-from eve_gym.eval.records import RunDirectory, has_records
 from eve_gym.policies.cards import checkpoint_table
 from eve_gym.policies.factory import CHECKPOINT_DIR
 from eve_gym.reporting import default_rule, figures, frontier, tables
 from eve_gym.reporting.report import summarize
+from eve_gym.runs import RunDirectory, has_records
 
 #: the committed run folders and the spec, relative to the repository root (where ``eve-report`` runs)
 RESULTS = Path("docs") / "results"

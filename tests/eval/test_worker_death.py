@@ -14,7 +14,7 @@ import pytest
 
 from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.presets import ARMS
-from eve_gym.eval.records import RunDirectory
+from eve_gym.runs import RunDirectory
 from eve_gym.testing.faults import FaultyEpisodes, HangAtStartUp
 
 # the per-test cap is setup.cfg's `timeout = 600` (no mark of its own: a mark would win over `--timeout`): the

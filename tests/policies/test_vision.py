@@ -145,7 +145,7 @@ def test_eve_train_refuses_settings_that_cannot_train_in_one_line_before_writing
 
 
 def test_card_readme_writes_the_inference_and_encoder_lines_only_when_the_card_has_them():
-    """One README format for eve-train's card and scripts/recard.py's re-evaluated one."""
+    """One README format for eve-train's card and eve-train recard's re-evaluated one."""
     from eve_gym.training.train import card_readme
 
     card = {"policy_type": "diffusion", "env_id": "PutCubeOnPlate-v1", "control_mode": "pd_ee_delta_pos",
@@ -180,8 +180,8 @@ def test_bad_pixel_observations_are_refused_with_the_sizes_named():
 def test_a_pixel_policy_runs_in_the_eval_runner_on_a_pixels_task_with_a_visual_variant(tmp_path):
     from eve_gym.eval.config import EvalConfig
     from eve_gym.eval.presets import ARMS
-    from eve_gym.eval.records import validate_record
     from eve_gym.eval.runner import ArmRuntime, run_episode
+    from eve_gym.runs import validate_record
     from eve_gym.tasks.simpler_scene import PIXEL_IDS
 
     torch.manual_seed(0)
