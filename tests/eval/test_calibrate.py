@@ -173,6 +173,8 @@ def test_calibrate_fiper_writes_its_own_files_beside_the_checkpoint_on_a_tiny_re
 
     ckpt = shutil.copytree(load_policy(default_checkpoint("PickCube-v1")).checkpoint_dir,
                            tmp_path / "PickCube-v1-diffusion")
+    for name in ("fiper.json", "fiper_rnd.safetensors"):  # the shipped calibration removed: an uncalibrated copy
+        (ckpt / name).unlink(missing_ok=True)
     policy = load_policy(str(ckpt))
     with pytest.raises(ValueError, match="arm 'fiper': the 'fiper' trigger needs fiper.json beside the checkpoint"):
         arm_trigger_options(ARMS["fiper"], policy, 4)
