@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import gymnasium as gym
+import numpy as np
 import torch
 
 from eve_gym.policies.configuration import PolicyConfig
@@ -109,3 +110,12 @@ def policy_inputs(b: int, n_obs: int, obs_dim: int, horizon: int, action_dim: in
 def generator(seed: int = 5) -> torch.Generator:
     """A CPU torch generator seeded with ``seed``."""
     return torch.Generator().manual_seed(seed)
+
+
+def translation_mapper(disp, grip, h: int):
+    """A primitive mapper for oracle tests: the displacement spread evenly over ``h`` rows, translation rows masked."""
+    traj = np.zeros((h, 4), np.float32)
+    traj[:, :3] = np.asarray(disp) / h
+    mask = np.zeros((h, 4), bool)
+    mask[:, :3] = True
+    return traj, mask

@@ -7,6 +7,7 @@ import pytest
 from eve_gym.tasks.adapters import TASKS
 from eve_gym.verifiers.base import VerifierInput, verify
 from eve_gym.verifiers.oracle import OracleVerifier, pivot_costs
+from tests.helpers import translation_mapper
 
 EXTR = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.5], [1.0, 0.0, 0.0, 0.6]])  # looks along +x
 
@@ -19,14 +20,6 @@ def _inp(paths, state, tcp=(0.0, 0.0, 0.2), mapper=None):
                          np.array([*tcp, 1, 0, 0, 0.0]), "pd_ee_delta_pos", -np.ones(4), np.ones(4),
                          candidates=cands, paths=np.asarray(paths, np.float32), state=state,
                          primitive_mapper=mapper, meta={"chunk_size": 4, "action_offset": 0})
-
-
-def _mapper(disp, grip, h):
-    traj = np.zeros((h, 4), np.float32)
-    traj[:, :3] = np.asarray(disp) / h
-    mask = np.zeros((h, 4), bool)
-    mask[:, :3] = True
-    return traj, mask
 
 
 STATE = {"tcp": np.array([0.0, 0.0, 0.2]), "obj": np.array([0.1, 0.0, 0.02]), "goal": np.array([0.1, 0.0, 0.3]),
@@ -66,10 +59,10 @@ def test_pivot_costs_penalise_sweeping_through_the_object_before_the_grasp():
 def test_oracle_primitive_nudges_toward_the_waypoint_and_abstains_when_nothing_helps():
     v = OracleVerifier("primitive", target_fn=TASKS["PickCube-v1"].oracle, magnitude_m=0.05)
     held = dict(STATE, is_grasped=True, gripper_open=False)
-    out = verify(v, _inp([np.zeros((5, 3))], held, tcp=(0.1, 0.0, 0.2), mapper=_mapper))
+    out = verify(v, _inp([np.zeros((5, 3))], held, tcp=(0.1, 0.0, 0.2), mapper=translation_mapper))
     assert out.choice_label == "Nudge Up" and out.mask is not None and out.trajectory[:, 2].sum() > 0
     at_goal = dict(held, tcp=STATE["goal"].copy())
-    out = verify(v, _inp([np.zeros((5, 3))], at_goal, tcp=tuple(STATE["goal"]), mapper=_mapper))
+    out = verify(v, _inp([np.zeros((5, 3))], at_goal, tcp=tuple(STATE["goal"]), mapper=translation_mapper))
     assert out.abstained and out.parse_status == "abstain"
 
 

@@ -6,6 +6,7 @@ import pytest
 
 from eve_gym.verifiers.base import VerifierInput, verify
 from eve_gym.verifiers.oracle import OracleVerifier
+from tests.helpers import translation_mapper
 
 
 def _inp(end_z: list[float]) -> VerifierInput:
@@ -41,14 +42,6 @@ def test_gate_rejects_a_negative_margin():
 EXTR = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.5], [1.0, 0.0, 0.0, 0.6]])  # looks along +x: right = -y
 
 
-def _mapper(disp, grip, h):
-    traj = np.zeros((h, 4), np.float32)
-    traj[:, :3] = np.asarray(disp) / h
-    mask = np.zeros((h, 4), bool)
-    mask[:, :3] = True
-    return traj, mask
-
-
 def _prim_inp(nominal_end: list[float]) -> VerifierInput:
     """TCP at the origin, the waypoint 15 cm to the camera's left (+y); the nominal path ends at ``nominal_end``
     after the 4 executed rows (the Pivot's decoded paths, candidate 0 = nominal)."""
@@ -56,7 +49,8 @@ def _prim_inp(nominal_end: list[float]) -> VerifierInput:
     return VerifierInput("", {}, {"base_camera": {"intrinsic_cv": np.eye(3), "extrinsic_cv": EXTR}},
                          np.array([0, 0, 0, 1, 0, 0, 0.0]), "pd_ee_delta_pos", -np.ones(4), np.ones(4),
                          candidates=np.zeros((1, 4, 4), np.float32), paths=paths, state={"gripper_open": True},
-                         primitive_mapper=_mapper, meta={"chunk_size": 4, "action_offset": 0, "n_action_steps": 4})
+                         primitive_mapper=translation_mapper,
+                         meta={"chunk_size": 4, "action_offset": 0, "n_action_steps": 4})
 
 
 def _left(state):
