@@ -36,7 +36,7 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
                  guidance_scale: float | None = None, guidance_steps: int | None = None, average_weight: float = 0.5,
                  track_events: bool = True, audit=None, seed: int = 0,
                  trigger_options: Mapping[str, object] | None = None, hold: int | None = None,
-                 min_gap: int | None = None) -> gym.Env:
+                 min_gap: int | None = None, hold_extend: bool = False) -> gym.Env:
     """Wraps ``env`` (a batched ManiSkill3 env) and ``policy`` (a ChunkPolicy) into the EVE stack.
 
     Order, innermost first: EpisodeOutcome -> ChunkExecution -> CandidateSampling -> STACMonitor
@@ -48,7 +48,8 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
     :class:`~eve_gym.wrappers.STACMonitor` (``random_p``, ``first_n``, ``budget``, ``budget_quantile``,
     ``budget_score``, ``dispersion_threshold``, ``min_gap``); its random trigger is seeded from ``seed``;
     the "event" trigger asks before ``task.key_event`` holds. ``hold``: replans an answer keeps guiding,
-    shifted (:class:`~eve_gym.wrappers.GuidedIncorporation`); ``min_gap``: replans the trigger stays
+    shifted (:class:`~eve_gym.wrappers.GuidedIncorporation`; ``hold_extend``: grown back to the full chunk
+    from the nearest fresh candidate at each held replan); ``min_gap``: replans the trigger stays
     silent after it fired. ``guidance_scale`` None (the default): the policy's own, from its card or its family
     (:func:`eve_gym.policies.cards.guidance_scale_of`: 2 for diffusion, 7.5 for flow matching).
 
@@ -103,4 +104,5 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
     context_fn = make_context_fn(policy, task)
     env = VerifierEnsemble(env, verifiers, context_fn=context_fn, weights=weights, audit=audit)
     return GuidedIncorporation(env, policy, method=incorporation, guidance_scale=guidance_scale,
-                               guidance_steps=guidance_steps, average_weight=average_weight, hold=hold, seed=seed)
+                               guidance_steps=guidance_steps, average_weight=average_weight, hold=hold,
+                               hold_extend=hold_extend, seed=seed)

@@ -103,6 +103,13 @@ def test_a_bad_hold_or_min_gap_is_refused(field, value):
         ArmConfig("h", verifiers=("pivot",), weights=(1.0, 0.0), **{field: value})
 
 
+@pytest.mark.parametrize(("kwargs", "match"), [({"hold": 0, "hold_extend": True}, "it needs `hold` >= 1"),
+                                               ({"hold": 2, "hold_extend": 1}, "`hold_extend` must be a bool")])
+def test_an_extended_hold_without_a_hold_or_a_bool_is_refused(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ArmConfig("h", verifiers=("pivot",), weights=(1.0, 0.0), **kwargs)
+
+
 def _policy_copy(tmp_path: Path, **calibration) -> Path:
     import shutil
 

@@ -228,6 +228,7 @@ def build_arm(
         guidance_scale=scale,
         guidance_steps=arm.guidance_steps,
         hold=arm.hold,
+        hold_extend=arm.hold_extend,
         audit=audit,
         seed=cfg.seed,
         track_events=track_events,

@@ -90,6 +90,10 @@ class ArmConfig:
     """Replans the trigger stays silent after it fired (refractory period; 0: none)."""
     hold: int = 0
     """Replans an answer keeps guiding, shifted by the executed steps (reference hold; 0: none)."""
+    hold_extend: bool = False
+    """A held answer is grown back to the full chunk from the nearest fresh candidate at each held replan, so it
+    guides all ``hold`` replans (:func:`eve_gym.ops.incorporation.extend_reference`); False: it runs out after
+    H / n_action_steps - 1 replans (one with the shipped chunks)."""
 
     def __post_init__(self) -> None:
         bad = [v for v in self.verifiers if v not in ("pivot", "primitive")]
@@ -118,6 +122,10 @@ class ArmConfig:
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"arm {self.name!r}: `{k}` must be an int >= 0, got {v!r}")
+        if not isinstance(self.hold_extend, bool):
+            raise ValueError(f"arm {self.name!r}: `hold_extend` must be a bool, got {self.hold_extend!r}")
+        if self.hold_extend and not self.hold:
+            raise ValueError(f"arm {self.name!r}: `hold_extend` extends a held answer: it needs `hold` >= 1")
         if not 0.0 <= self.oracle_error_rate <= 1.0:
             raise ValueError(f"arm {self.name!r}: `oracle_error_rate` must be in [0, 1], got {self.oracle_error_rate}")
         if self.oracle_primitive_baseline not in ("stay", "nominal"):

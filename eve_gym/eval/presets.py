@@ -143,6 +143,14 @@ for _k in EVERY_K[1:]:
     ARMS[f"random_every{_k}_hold"] = dataclasses.replace(ENSEMBLE, name=f"random_every{_k}_hold", **_rnd)
     ARMS[f"random_every{_k}_pivot_hold"] = dataclasses.replace(PIVOT, name=f"random_every{_k}_pivot_hold", **_rnd)
 
+# The same schedules with the held answer extended (issue 37: the guided share of replans, not the timing, set the
+# gain of k >= 3, docs/results.md "A schedule that asks less"): at each held replan the answer is grown back to the
+# full chunk from the candidate nearest its rows (ArmConfig.hold_extend), so it guides all k - 1 replans between
+# asks. `every{k}_pivot_extend` beside its random-timing twin `random_every{k}_pivot_extend` (the same extension).
+for _k in EVERY_K[1:]:
+    for _name in (f"every{_k}_pivot", f"random_every{_k}_pivot"):
+        ARMS[f"{_name}_extend"] = dataclasses.replace(ARMS[f"{_name}_hold"], name=f"{_name}_extend", hold_extend=True)
+
 # FIPER's trigger (issue 37; Römer et al. 2025): ask when both FIPER scores, windowed, pass their conformal
 # thresholds (fiper.json beside the checkpoint: `eve-calibrate --task <task> --fiper --write-checkpoint`), with the
 # schedule's gap and hold: `fiper` both verifiers (the `ensemble` arm's min_gap 1 / hold 1), `fiper_pivot_hold`

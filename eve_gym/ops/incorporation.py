@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["average", "override", "select_nearest", "masked_rms", "shift_reference"]
+__all__ = ["average", "override", "select_nearest", "masked_rms", "shift_reference", "extend_reference"]
 
 
 def _mask(reference: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -86,4 +86,36 @@ def shift_reference(reference: torch.Tensor, mask: torch.Tensor, steps: int) -> 
     if steps < h:
         out[..., : h - steps, :] = reference[..., steps:, :]
         keep[..., : h - steps, :] = mask[..., steps:, :].bool()
+    return out, keep
+
+
+def extend_reference(candidates: torch.Tensor, reference: torch.Tensor,
+                     mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A held reference (B, H, A) grown back to full length from the fresh candidates (B, K, H, A).
+
+    A shifted answer (:func:`shift_reference`) keeps only its first ``H - steps`` rows; after
+    ``H / steps - 1`` replans nothing is left to guide with. Here its own rows stay as they are and
+    the rows it lacks come from the candidate nearest it (:func:`select_nearest` on ``mask``): the
+    policy's own continuation of what the verifier chose, sampled at the new observation. The mask
+    keeps the answer's dimensions (those its rows define) over all H rows, so a primitive that fixes
+    only some dimensions still fixes only those. A row whose mask is empty comes back unchanged.
+
+    Example:
+        >>> c = torch.stack([torch.zeros(3, 1), torch.tensor([[1.5], [2.5], [3.5]])])[None]  # K = 2, H = 3
+        >>> ref, m = shift_reference(torch.arange(0.0, 3.0).reshape(1, 3, 1), torch.ones(1, 3, 1, dtype=torch.bool), 1)
+        >>> z, zm = extend_reference(c, ref, m)
+        >>> z[0, :, 0].tolist(), zm[0, :, 0].tolist()
+        ([1.0, 2.0, 3.5], [True, True, True])
+    """
+    m = mask.bool()
+    has = m.flatten(1).any(1)
+    out, keep = reference.clone(), m.clone()
+    if not bool(has.any()):
+        return out, keep
+    idx = has.nonzero().reshape(-1)
+    pick = select_nearest(candidates[idx], reference[idx].nan_to_num(0.0), m[idx])
+    nearest = candidates[idx, pick].to(reference.dtype)
+    out[idx] = torch.where(m[idx], reference[idx], nearest)
+    dims = m[idx].any(dim=-2, keepdim=True)  # (n, 1, A): the dimensions the answer defines
+    keep[idx] = dims.expand(-1, reference.shape[-2], -1)
     return out, keep

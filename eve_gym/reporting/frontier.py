@@ -36,7 +36,7 @@ FAMILIES = (("base", r"^base$"), ("every replan", r"^always$"), ("random (blind)
             ("fixed rate (blind)", r"^fixed_rate"), ("first n (blind)", r"^first\d"),
             ("budget", r"^budget"), ("dispersion", r"^dispersion"), ("FIPER", r"^fiper"),
             ("STAC cumulative", r"^cumulative"), ("STAC per-step", r"^(alg1|thr)"), ("progress", r"^progress"),
-            ("other", r".*"))
+            ("extended hold", r"^(always|event|every\d+).*_extend$"), ("other", r".*"))
 BLIND = ("random (blind)", "fixed rate (blind)", "first n (blind)")
 #: an arm name is <trigger><kind>: the kind (verifiers, hold: "_pivot_hold") pairs an arm with the random arms
 #: of the same kind, the control that differs from it only in *when* it asks
@@ -177,7 +177,7 @@ def markdown(table: dict[str, list[dict]], command: str) -> str:
 def _colours() -> dict[str, str]:
     names = [n for n, _ in FAMILIES]
     palette = ["#000000", "#d62728", "#7f7f7f", "#e31a1c", "#6a3d9a", "#fb9a99", "#bcbd22", "#17becf",
-               "#9467bd", "#2ca02c", "#33a02c", "#1f77b4", "#ff7f0e", "#8c564b", "#e377c2"]
+               "#9467bd", "#2ca02c", "#33a02c", "#1f77b4", "#ff7f0e", "#8c564b", "#a6761d", "#e377c2"]
     return dict(zip(names, palette))
 
 

@@ -8,7 +8,14 @@ import gymnasium as gym
 import torch
 
 from eve_gym.keys import CANDIDATES, CHUNK, INCORPORATION, VERIFIERS, claim
-from eve_gym.ops.incorporation import average, masked_rms, override, select_nearest, shift_reference
+from eve_gym.ops.incorporation import (
+    average,
+    extend_reference,
+    masked_rms,
+    override,
+    select_nearest,
+    shift_reference,
+)
 from eve_gym.wrappers._util import reset_index, row_generators, seed_rows, set_timing
 
 __all__ = ["GuidedIncorporation", "METHODS"]
@@ -39,6 +46,10 @@ class GuidedIncorporation(gym.Wrapper):
     with chunks of H rows and n executed per replan, the next replan inherits the last H - n rows).
     A held reference costs no verifier call; a fresh answer replaces it. Pair it with
     ``STACMonitor(min_gap=h)`` to ask at most every h + 1 replans without gaps in the guidance.
+    A shifted answer has rows left for ``H / n - 1`` replans only (one with the shipped chunks, H = 16,
+    n = 8); ``hold_extend=True`` grows it back to H rows at every held replan from the candidate nearest
+    its rows (``ops.incorporation.extend_reference``: the verifier's choice continued by the policy's own
+    sample at the new observation), so an answer guides all ``hold`` replans after it.
 
     Every intervention records the guided sample's largest normalised magnitude and its distance to
     z and to the nominal chunk; a sample with ``max_abs > divergence_threshold`` (normalised units;
@@ -88,11 +99,12 @@ class GuidedIncorporation(gym.Wrapper):
         v0.2.0: ``hold``: an answer keeps guiding the next replans, shifted (``held``, ``num_held``).
         v0.2.0: the observation history is read from ``info["eve"]["chunk"]`` (the contract).
         v0.4.0: one generator per env row, seeded from the row's episode seed (+ 7919).
+        v0.5.0: ``hold_extend``: a held answer is grown back to H rows from the nearest fresh candidate.
     """
 
     def __init__(self, env: gym.Env, policy, *, method: str = "guided", guidance_scale: float = 1.0,
                  guidance_steps: int | None = None, average_weight: float = 0.5,
-                 divergence_threshold: float = 5.0, hold: int = 0, seed: int = 0,
+                 divergence_threshold: float = 5.0, hold: int = 0, hold_extend: bool = False, seed: int = 0,
                  batched_rows: bool = False) -> None:
         if method not in METHODS:
             raise ValueError(f"`method` must be one of {METHODS}, got {method!r}")
@@ -105,13 +117,15 @@ class GuidedIncorporation(gym.Wrapper):
             raise ValueError(f"`average_weight` must be in [0, 1], got {average_weight}")
         if isinstance(hold, bool) or not isinstance(hold, int) or hold < 0:
             raise ValueError(f"`hold` must be an int >= 0, got {hold!r}")
+        if hold_extend and not hold:
+            raise ValueError("`hold_extend=True` extends a held answer: it needs `hold` >= 1")
         if not env.has_wrapper_attr("verifiers"):
             raise TypeError("GuidedIncorporation must wrap a stack that contains VerifierEnsemble")
         super().__init__(env)
         self.policy, self.method = policy, method
         self.guidance_scale, self.guidance_steps = float(guidance_scale), guidance_steps
         self.average_weight, self.divergence_threshold = average_weight, divergence_threshold
-        self.hold, self.batched_rows = hold, batched_rows
+        self.hold, self.hold_extend, self.batched_rows = hold, bool(hold_extend), batched_rows
         self.shift = int(env.get_wrapper_attr("n_action_steps")) if hold else 0
         b = self.num_envs = int(getattr(env.unwrapped, "num_envs", 1))
         self.generators = row_generators(seed, b, offset=7919)
@@ -237,6 +251,8 @@ class GuidedIncorporation(gym.Wrapper):
         self.held_age = torch.where(new["has_ref"], torch.zeros_like(self.held_age), self.held_age + 1)
         ref, mask = shift_reference(p["reference"], p["mask"], self.shift)
         use = ~new["has_ref"] & p["has_ref"] & (self.held_age <= self.hold) & mask.flatten(1).any(1)
+        if self.hold_extend and bool(use.any()):
+            ref[use], mask[use] = extend_reference(new["candidates"][use], ref[use], mask[use])
         if bool(use.any()):
             new["reference"][use], new["mask"][use] = ref[use], mask[use]
             new["has_ref"] = new["has_ref"] | use

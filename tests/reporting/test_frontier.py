@@ -84,6 +84,10 @@ def test_frontier_pairs_an_arm_with_the_random_arm_of_its_own_kind(frontier, tmp
     assert frontier.kind("every3_pivot_hold") == frontier.kind("random_every3_pivot_hold") == "_pivot_hold"
     assert frontier.family("every4_pivot_hold") == "reference hold"
     assert frontier.family("random_every4_pivot_hold") == "random (blind)"
+    # the extended hold pairs with its random-timing twin of the same extension, not with the shifted hold
+    assert frontier.kind("every4_pivot_extend") == frontier.kind("random_every4_pivot_extend") == "_pivot_extend"
+    assert frontier.family("every4_pivot_extend") == "extended hold"
+    assert set(frontier._colours()) == {name for name, _ in frontier.FAMILIES}  # every family has its colour
 
 
 def test_labels_rename_an_arm_in_the_named_folder_only(frontier, tmp_path):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from eve_gym.ops.incorporation import select_nearest
 from eve_gym.testing import FakeChunkEnv, ScriptedPolicy
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
 from eve_gym.wrappers import (
@@ -297,7 +298,7 @@ def test_guided_incorporation_rejects_bad_arguments(kwargs, match):
         make(**kwargs)
 
 
-def make_held(hold: int, min_gap: int, *, num_envs: int = 1):
+def make_held(hold: int, min_gap: int, *, num_envs: int = 1, hold_extend: bool = False):
     """An override stack that asks at most every ``min_gap + 1`` replans and holds answers ``hold`` replans."""
     policy = ScriptedPolicy(chunk_size=H, n_action_steps=N_ACT)
     rec = RecordSteps(FakeChunkEnv(num_envs=num_envs))
@@ -305,7 +306,7 @@ def make_held(hold: int, min_gap: int, *, num_envs: int = 1):
     env = STACMonitor(CandidateSampling(env, policy, num_candidates=K), threshold=0.0, n_action_steps=N_ACT,
                       triggers=("always",), min_gap=min_gap)
     env = VerifierEnsemble(env, [RefVerifier()], context_fn=ctx)
-    return GuidedIncorporation(env, policy, method="override", hold=hold), rec
+    return GuidedIncorporation(env, policy, method="override", hold=hold, hold_extend=hold_extend), rec
 
 
 def test_guided_incorporation_hold_guides_the_silent_replan_with_the_shifted_answer():
@@ -381,3 +382,59 @@ def test_guided_incorporation_every_kth_replan_schedule_with_its_hold(k):
     # replan i was steered when it was asked (i % k == 0) or holds the answer of the replan before (i % k == 1)
     assert calls == [1 + (i + 1) // k for i in range(2 * k)]
     assert applied == [i % k in (0, 1) for i in range(2 * k)]
+
+
+@pytest.mark.parametrize("k", [3, 4])
+def test_guided_incorporation_extended_hold_guides_every_replan_between_asks(k):
+    """``hold_extend``: the held answer keeps its own rows and takes the rows it lacks from the candidate nearest
+    it, so it guides all k - 1 replans between asks (the shifted hold alone runs out after one)."""
+    env, rec = make_held(hold=k - 1, min_gap=k - 1, hold_extend=True)
+    _, info = env.reset(seed=0)
+    agent = 0.5 * torch.ones(1, H, A)
+    ref = torch.as_tensor(REF)
+    calls, applied, held, executed, nearest = [], [], [], [], None
+    for i in range(2 * k):
+        if i % k == 1:  # the candidates the first held replan extends the answer from
+            cands = info["eve"]["candidates"]["chunks"]
+            mask = torch.zeros(1, H, A, dtype=torch.bool)
+            mask[:, : H - N_ACT] = True
+            shifted = torch.zeros(1, H, A)
+            shifted[:, : H - N_ACT] = ref[N_ACT:]
+            nearest = cands[0, select_nearest(cands, shifted, mask)[0]]
+        _, _, _, _, info = env.step(agent)
+        calls.append(int(info["eve"]["verifiers"]["num_calls"][0]))
+        applied.append(bool(inc(info)["applied"][0]))
+        held.append(bool(inc(info)["held"][0]))
+        executed.append(rec.executed(N_ACT)[0].clone())
+        if i % k == 1:  # the answer's own held rows run first ...
+            torch.testing.assert_close(executed[-1], ref[N_ACT:2 * N_ACT], rtol=0, atol=0)
+        if i % k == 2:  # ... then the nearest candidate's continuation of them
+            torch.testing.assert_close(executed[-1], nearest[N_ACT:2 * N_ACT], rtol=0, atol=0)
+    assert calls == [1 + (i + 1) // k for i in range(2 * k)]  # the same calls as the shifted hold
+    assert applied == [True] * (2 * k)
+    assert held == [i % k != 0 for i in range(2 * k)]
+
+
+def test_guided_incorporation_extended_hold_keeps_a_primitives_dimensions():
+    """An answer that fixes dimension 0 only is extended on dimension 0 only (the mask keeps its dimensions)."""
+    mask = np.zeros((H, A), bool)
+    mask[:, 0] = True
+    policy = ScriptedPolicy(chunk_size=H, n_action_steps=N_ACT)
+    rec = RecordSteps(FakeChunkEnv())
+    env = STACMonitor(CandidateSampling(ChunkExecution(rec, chunk_size=H, n_action_steps=N_ACT), policy,
+                                        num_candidates=K), threshold=0.0, n_action_steps=N_ACT, triggers=("always",),
+                      min_gap=2)
+    env = GuidedIncorporation(VerifierEnsemble(env, [RefVerifier(mask=mask)], context_fn=ctx), policy,
+                              method="override", hold=2, hold_extend=True)
+    _, info = env.reset(seed=0)
+    agent = 0.5 * torch.ones(1, H, A)
+    for _ in range(3):
+        _, _, _, _, info = env.step(agent)
+    assert bool(inc(info)["held"][0])  # the third replan runs the extended answer ...
+    torch.testing.assert_close(rec.executed(N_ACT)[0, :, 1], agent[0, :N_ACT, 1], rtol=0, atol=0)  # ... on dim 0 only
+    assert not torch.equal(rec.executed(N_ACT)[0, :, 0], agent[0, :N_ACT, 0])
+
+
+def test_guided_incorporation_extended_hold_needs_a_hold():
+    with pytest.raises(ValueError, match="needs `hold` >= 1"):
+        make_held(hold=0, min_gap=0, hold_extend=True)
