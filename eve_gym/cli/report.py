@@ -9,6 +9,7 @@
     eve-report pixel-compare PIXEL_RUN ORACLE_RUN [--arm always]
     eve-report compare RUN_A RUN_B [--arms ...]         # field-by-field agreement of two folders' records
     eve-report html DIR... [--base-arm base] [--page-size 25]   # report.html (also `eve-eval report`)
+    eve-report matched-random FOLDER ARM [--task T] [--rows 8]  # a triggered arm's same-kind random control
 
 Run from the repository root: the documents' paths (docs/results/...) are relative to it. Each subcommand's
 work is a function of :mod:`eve_gym.reporting`; this module only parses the command line.
@@ -20,6 +21,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from eve_gym.eval.presets import ARMS
 from eve_gym.reporting import (
     compare_records,
     diagnose_phases,
@@ -31,7 +33,7 @@ from eve_gym.reporting import (
     results_doc,
     tables,
 )
-from eve_gym.runs import has_records
+from eve_gym.runs import RunDirectory, has_records
 
 __all__ = ["main"]
 
@@ -102,6 +104,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("b", type=Path)
     p.add_argument("--arms", nargs="*", help="only these arms (default: every arm both folders hold)")
 
+    p = sub.add_parser("matched-random", help="the same-kind random control of a triggered arm at matched asks "
+                       "(prints the arm name; the FIPER controls of docs/results.md)")
+    p.add_argument("folder", type=Path, help="a run folder holding the arm's records")
+    p.add_argument("arm")
+    p.add_argument("--task", help="the task of the records (default: the only task the folder holds for the arm)")
+    p.add_argument("--rows", type=int, default=8, help="env steps per replan (the policy's n_action_steps)")
+
     p = sub.add_parser("html", help="(re)write report.html of evaluation folders from what is on disk")
     p.add_argument("dirs", nargs="+", help="evaluation output folders (--out of eve-eval or eve-eval merge)")
     p.add_argument("--base-arm", default="base", help="the unsteered arm the others are paired with")
@@ -150,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.command == "pixel-compare":
         pixel_compare.compare(a.pixel_run, a.oracle_run, a.arm)
         return 0
+    if a.command == "matched-random":
+        return _matched_random(ap, a)
     # html
     if a.page_size < 1:
         ap.error(f"--page-size must be >= 1, got {a.page_size}")
@@ -158,6 +169,23 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{d!r} is not an evaluation folder (no manifest.json or episodes.jsonl)")
     for d in a.dirs:
         print(f"report: {html_report.write_html_report(d, base_arm=a.base_arm, page_size=a.page_size).resolve()}")
+    return 0
+
+
+def _matched_random(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
+    records = RunDirectory(a.folder).read_records() if has_records(a.folder) else []
+    tasks = sorted({r["task"] for r in records if r["arm"] == a.arm})
+    if not tasks:
+        ap.error(f"{a.folder}: no {a.arm!r} records")
+    if a.task is None and len(tasks) > 1:
+        ap.error(f"{a.folder} holds {a.arm!r} on {tasks}: name one with --task")
+    try:
+        name, _ = frontier.matched_random(records, a.task or tasks[0], a.arm, rows=a.rows)
+    except ValueError as e:
+        ap.error(str(e))
+    if name not in ARMS:
+        ap.error(f"the matched control {name!r} is not a preset arm (eve_gym.eval.presets)")
+    print(name)
     return 0
 
 

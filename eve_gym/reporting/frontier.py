@@ -20,6 +20,7 @@ better than the matched random arm with McNemar p < 0.05.
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
@@ -58,6 +59,32 @@ def kind(arm: str) -> str | None:
 def family(arm: str) -> str:
     arm = ALIASES.get(arm, arm)
     return next(name for name, pat in FAMILIES if re.search(pat, arm))
+
+
+def matched_random(records: list[dict], task: str, arm: str, *, rows: int = 8, grid: float = 0.05) -> tuple[str, float]:
+    """``(name, p)``: the same-kind random control of a triggered arm at matched asks (FIPER's, issue 37).
+
+    ``p`` is the arm's asks per replan on ``task`` (its records' ``triggers`` over ceil(length / ``rows``), the
+    replans an episode of that length has; crashed episodes left out), rounded to ``grid`` within
+    [grid, 1 - grid]; the control is ``random{p}`` followed by the arm's kind (``fiper_pivot_hold`` ->
+    ``random0.15_pivot_hold``): Bernoulli(p) asks with the same verifiers and hold, differing only in when.
+
+    >>> recs = [{"task": "T", "arm": "fiper_pivot_hold", "length": 80, "triggers": 2, "error": None}] * 3
+    >>> matched_random(recs, "T", "fiper_pivot_hold")  # 6 asks over 30 replans
+    ('random0.2_pivot_hold', 0.2)
+    """
+    k = kind(arm)
+    if k is None:
+        raise ValueError(f"{arm!r} is not named <trigger><kind> (frontier.TRIGGER_PREFIX): no same-kind random arm")
+    if rows < 1 or not 0 < grid < 0.5:
+        raise ValueError(f"rows must be >= 1 and grid in (0, 0.5), got rows={rows}, grid={grid}")
+    mine = [r for r in records if r["task"] == task and r["arm"] == arm and not r.get("error")]
+    if not mine:
+        raise ValueError(f"no {arm!r} episodes on {task}")
+    rate = sum(int(r["triggers"]) for r in mine) / sum(math.ceil(int(r["length"]) / rows) for r in mine)
+    steps = round(1 / grid)
+    p = min(steps - 1, max(1, round(rate / grid))) / steps
+    return f"random{p:g}{k}", p
 
 
 def load(folders: list[Path], labels: dict[str, dict[str, str]] | None = None) -> dict[str, dict[str, dict[int, dict]]]:

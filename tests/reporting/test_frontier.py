@@ -105,3 +105,22 @@ def test_labels_rename_an_arm_in_the_named_folder_only(frontier, tmp_path):
     assert frontier.family("alg1") == "STAC per-step"
     with pytest.raises(SystemExit, match="RECORDED=SHOWN"):
         parse_labels(["ensemble"])
+
+
+def test_matched_random_is_the_same_kind_control_at_the_arms_asks_per_replan(frontier, tmp_path, capsys):
+    """`eve-report matched-random`: the FIPER arms' controls in docs/results.md come from their committed records
+    (asks over ceil(length / 8) replans, on the 0.05 grid), and a crashed episode does not count."""
+    from eve_gym.cli.report import main
+
+    assert main(["matched-random", "docs/results/hold_PickCube-v1_qpos0.1", "fiper_pivot_hold"]) == 0
+    assert main(["matched-random", "docs/results/steering_StackCube-v1_qpos0.1", "fiper_pivot_hold"]) == 0
+    assert capsys.readouterr().out.split() == ["random0.15_pivot_hold", "random0.05_pivot_hold"]
+    recs = [{"task": TASK, "arm": "fiper", "length": 40, "triggers": 3, "error": None},  # 3 asks / 5 replans
+            {"task": TASK, "arm": "fiper", "length": 40, "triggers": 5, "error": "RuntimeError: boom"}]
+    assert frontier.matched_random(recs, TASK, "fiper") == ("random0.6_hold", 0.6)  # fiper is the ensemble's kind
+    assert frontier.matched_random([{**recs[0], "triggers": 0}], TASK, "fiper")[1] == 0.05  # never below the grid
+    with pytest.raises(ValueError, match="no same-kind random arm"):
+        frontier.matched_random(recs, TASK, "base")
+    with pytest.raises(SystemExit):
+        main(["matched-random", "docs/results/hold_PickCube-v1_qpos0.1", "no_such_arm"])
+    assert "no 'no_such_arm' records" in capsys.readouterr().err
