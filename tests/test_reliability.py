@@ -490,3 +490,14 @@ def test_every_relative_link_of_the_readme_and_docs_resolves():
             if not (doc.parent / path).exists():
                 broken.append(f"{doc.relative_to(ROOT)} -> {target}")
     assert n > 50 and not broken, broken
+
+
+def test_the_soak_row_of_docs_reliability_quotes_the_committed_soak_run():
+    """docs/reliability.md's soak figures are those of benchmarks/soak.json (the run's output, command and machine)."""
+    soak = json.loads((ROOT / "benchmarks" / "soak.json").read_text())
+    row = next(line for line in (ROOT / "docs" / "reliability.md").read_text().splitlines() if line.startswith("| Soak"))
+    g = soak["growth"]
+    assert f"{soak['episodes']:,} episodes, {len(soak['kills'])} kills: {soak['records']:,} records" in row
+    assert f"{soak['errors_from_kills']} of them the killed episodes' error records" in row
+    assert f"worker RSS {g['worker_rss_growth']:+.2%} from episode {g['from_episode']} to {g['to_episode']:,}" in row
+    assert f"descriptors {g['worker_fds_max'][0]} then {g['worker_fds_max'][1]}" in row
