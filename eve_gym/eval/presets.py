@@ -133,7 +133,9 @@ for _p in RANDOM_P:
 # `random0.5_hold` and `random0.5_pivot_hold`.
 # NOTE: a held answer is shifted by the rows executed since (ops.incorporation.shift_reference); with the shipped
 # chunks (H = 16, 8 rows executed per replan) it has rows left for one replan only, so for k >= 3 the replans
-# after the first between run the policy's own chunk: the hold cannot cover more than H / n_action_steps - 1.
+# after the first between run the policy's own chunk: the hold cannot cover more than H / n_action_steps - 1
+# (the `_extend` arms below grow it back from the nearest candidate; measured: docs/results.md, "A schedule that
+# asks less").
 EVERY_K = (2, 3, 4)
 for _k in EVERY_K[1:]:
     _kw = {"triggers": ("always",), "min_gap": _k - 1, "hold": _k - 1}
