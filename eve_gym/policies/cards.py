@@ -21,12 +21,21 @@ import sys
 from pathlib import Path
 
 from eve_gym.policies.configuration import DEFAULT_GUIDANCE_SCALE, GUIDANCE_SCALE_BY_FAMILY
-from eve_gym.policies.factory import CHECKPOINT_DIR, available_checkpoints
 
-__all__ = ["WEIGHT_FILES", "card_path", "checkpoint_table", "guidance_scale_of", "record_weights_sha256",
-           "verify_weights", "weights_sha256"]
+__all__ = ["CHECKPOINT_DIR", "WEIGHT_FILES", "available_checkpoints", "card_path", "checkpoint_table",
+           "guidance_scale_of", "record_weights_sha256", "verify_weights", "weights_sha256"]
 
 logger = logging.getLogger(__name__)
+
+#: the checkpoints shipped with the package (one folder each; :func:`eve_gym.policies.factory.load_policy`
+#: loads them by name).
+CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
+
+
+def available_checkpoints() -> list[str]:
+    """Names of the checkpoints shipped with the package."""
+    return sorted(p.name for p in CHECKPOINT_DIR.glob("*") if (p / "config.json").is_file())
+
 
 WEIGHT_FILES = ("model.safetensors",)
 """The files of a checkpoint folder whose digests a card records."""

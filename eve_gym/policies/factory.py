@@ -3,20 +3,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["CHECKPOINT_DIR", "available_checkpoints", "default_checkpoint", "get_policy_class", "load_policy"]
+from eve_gym.policies.cards import CHECKPOINT_DIR, available_checkpoints
 
-CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
+__all__ = ["CHECKPOINT_DIR", "available_checkpoints", "default_checkpoint", "get_policy_class", "load_policy"]
 
 #: task -> shipped checkpoint used when none is named.
 DEFAULTS = {"PickCube-v1": "PickCube-v1-diffusion", "PushCube-v1": "PushCube-v1-diffusion",
             "StackCube-v1": "StackCube-v1-diffusion", "FetchPick-v1": "FetchPick-v1-flow",
             "FetchOpen-v1": "FetchOpen-v1-flow", "Pendulum-v1": "Pendulum-v1-sac",
             "PutCubeOnPlatePixels-v1": "PutCubeOnPlate-v1-pixel-flow"}
-
-
-def available_checkpoints() -> list[str]:
-    """Names of the checkpoints shipped with the package."""
-    return sorted(p.name for p in CHECKPOINT_DIR.glob("*") if (p / "config.json").is_file())
 
 
 def default_checkpoint(env_id: str) -> str:
