@@ -16,18 +16,18 @@ __all__ = ["__version__", "make", "make_steered", "nominal_chunk", "make_env", "
 
 def __getattr__(name: str):
     if name == "make":  # the steered env eve-eval runs for a task and an arm (eve_gym/eval/build.py)
-        from eve_gym.eval.build import make
+        from eve_gym.eval.build import make  # noqa: PLC0415  lazy public API: import eve_gym stays light
         return make
     if name == "make_steered":
-        from eve_gym.stack import make_steered
+        from eve_gym.stack import make_steered  # noqa: PLC0415  lazy public API: import eve_gym stays light
         return make_steered
     if name == "nominal_chunk":
-        from eve_gym.wrappers import nominal_chunk
+        from eve_gym.wrappers import nominal_chunk  # noqa: PLC0415  lazy public API: import eve_gym stays light
         return nominal_chunk
     if name == "make_env":
-        from eve_gym.envs import make_env
+        from eve_gym.envs import make_env  # noqa: PLC0415  lazy public API: import eve_gym stays light
         return make_env
     if name == "load_policy":
-        from eve_gym.policies.factory import load_policy
+        from eve_gym.policies.factory import load_policy  # noqa: PLC0415  lazy public API: import eve_gym stays light
         return load_policy
     raise AttributeError(f"module 'eve_gym' has no attribute {name!r}")

@@ -19,7 +19,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from eve_gym.sim import VULKAN_FIX, MissingAssetError, RenderingUnavailableError, build_env, state_layout
+from eve_gym.sim import VULKAN_FIX, MissingAssetError, RenderingUnavailableError, build_env, check_backend, state_layout
 
 __all__ = ["VULKAN_FIX", "MissingAssetError", "RenderingUnavailableError", "make_env", "state_layout"]
 
@@ -31,9 +31,8 @@ def make_env(env_id: str, *, num_envs: int = 1, sim_backend: str = "cpu", **kwar
         RenderingUnavailableError, MissingAssetError: with the fix in the message.
         ValueError: ``sim_backend="gpu"`` without CUDA, a bad ``num_envs``.
     """
-    from eve_gym.sim import check_backend
 
     check_backend(sim_backend, "cpu", num_envs)
-    import eve_gym.tasks  # noqa: F401  (registers eve_gym's task variants)
+    import eve_gym.tasks  # noqa: F401, PLC0415  keeps mani_skill off eve-train --help; (registers eve_gym's task variants)
 
     return build_env(env_id, num_envs=num_envs, sim_backend=sim_backend, **kwargs)

@@ -20,6 +20,9 @@ import os
 from typing import Any
 
 import gymnasium as gym
+import torch
+
+from eve_gym.vector import CPUVectorEnv
 
 __all__ = ["SIM_BACKENDS", "VULKAN_FIX", "MissingAssetError", "RenderingUnavailableError", "build_env",
            "check_backend", "resolve_device", "state_layout"]
@@ -46,7 +49,7 @@ class MissingAssetError(RuntimeError):
 
 def _asset_ids(env_id: str) -> list[str]:
     try:
-        from mani_skill.utils.registration import REGISTERED_ENVS
+        from mani_skill.utils.registration import REGISTERED_ENVS  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+1)
 
         return list(getattr(REGISTERED_ENVS.get(env_id), "asset_download_ids", None) or [])
     except Exception:  # noqa: BLE001 - best effort, only used in an error message
@@ -73,8 +76,6 @@ def _no_asset_prompt(env_id: str):
 
 
 def _cuda_available() -> bool:
-    import torch
-
     return bool(torch.cuda.is_available())  # a CPU build of torch answers without loading CUDA
 
 
@@ -110,8 +111,6 @@ def resolve_device(device: str = "auto") -> str:
 
 
 def _default_render_backend() -> str:
-    import torch
-
     return "gpu" if torch.cuda.is_available() else "cpu"
 
 
@@ -140,12 +139,10 @@ def build_env(env_id: str, *, control_mode: str | None = None, obs_mode: str = "
     """
     check_backend(sim_backend, "cpu", num_envs)
     if sim_backend == "cpu" and num_envs > 1:  # ManiSkill's CPU backend refuses num_envs > 1 in one env
-        from eve_gym.vector import CPUVectorEnv
-
         one = dict(control_mode=control_mode, obs_mode=obs_mode, max_episode_steps=max_episode_steps,
                    render_mode=render_mode, sensor_size=sensor_size)
         return CPUVectorEnv.build(lambda: build_env(env_id, **one, **kwargs), num_envs)
-    import mani_skill.envs  # noqa: F401  (registers the envs)
+    import mani_skill.envs  # noqa: F401, PLC0415  keeps mani_skill off eve-eval --help (+1); (registers the envs)
 
     if sensor_size is not None:
         kwargs.setdefault("sensor_configs", {}).update(width=sensor_size, height=sensor_size)

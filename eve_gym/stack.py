@@ -6,6 +6,7 @@ from collections.abc import Mapping, Sequence
 
 import gymnasium as gym
 
+from eve_gym.policies.cards import guidance_scale_of
 from eve_gym.verifiers.inputs import make_context_fn
 from eve_gym.wrappers import (
     CandidateSampling,
@@ -74,7 +75,7 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
         options["min_gap"] = min_gap
     meta = policy.metadata
     if task is None:
-        from eve_gym.tasks.adapters import TASKS
+        from eve_gym.tasks.adapters import TASKS  # noqa: PLC0415  keeps mani_skill off eve-eval --help
 
         task = TASKS.get(env.unwrapped.spec.id if env.unwrapped.spec else "")
     if task is None and (verifiers or track_events):
@@ -97,8 +98,6 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
     if not verifiers:
         return env
     if guidance_scale is None:
-        from eve_gym.policies.cards import guidance_scale_of
-
         guidance_scale = guidance_scale_of(policy)[0]
     context_fn = make_context_fn(policy, task)
     env = VerifierEnsemble(env, verifiers, context_fn=context_fn, weights=weights, audit=audit)

@@ -22,12 +22,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _fails(argv: list[str], capsys, monkeypatch) -> str:
     """Runs eve-eval in-process; asserts exit 2 with one line and no env built; returns that line."""
-    from eve_gym.eval import runner
+    from eve_gym.eval import worker  # the worker builds each (task, arm) runtime
 
     def no_env(*a, **k):
         raise AssertionError("an env was built despite bad input")
 
-    monkeypatch.setattr(runner, "ArmRuntime", no_env)
+    monkeypatch.setattr(worker, "ArmRuntime", no_env)
     with pytest.raises(SystemExit) as exc:
         cli.main(argv)
     assert exc.value.code == 2, exc.value.code
@@ -179,13 +179,13 @@ def test_vlm_endpoint_is_checked_up_front(tmp_path, capsys, monkeypatch):
 
 def test_an_arm_whose_every_episode_errored_exits_non_zero(tmp_path, capsys, monkeypatch):
     """Env faults: a crashing env is recorded per episode, counted under errors (not in k/n), exit 1."""
-    from eve_gym.eval import runner
+    from eve_gym.eval import worker  # the worker builds each (task, arm) runtime
 
     class Broken:
         def __init__(self, *a, **k):
             raise RuntimeError("the simulator is on fire")
 
-    monkeypatch.setattr(runner, "ArmRuntime", Broken)
+    monkeypatch.setattr(worker, "ArmRuntime", Broken)
     out = tmp_path / "run"
     with pytest.raises(SystemExit) as exc:
         cli.main(["--preset", "smoke", "--arms", "base", "--episodes", "3", "--out", str(out)])
@@ -199,13 +199,13 @@ def test_an_arm_whose_every_episode_errored_exits_non_zero(tmp_path, capsys, mon
 
 
 def test_a_run_whose_envs_keep_failing_stops(tmp_path, capsys, monkeypatch):
-    from eve_gym.eval import runner
+    from eve_gym.eval import worker  # the worker builds each (task, arm) runtime
 
     class Broken:
         def __init__(self, *a, **k):
             raise RuntimeError("no rendering device")
 
-    monkeypatch.setattr(runner, "ArmRuntime", Broken)
+    monkeypatch.setattr(worker, "ArmRuntime", Broken)
     out = tmp_path / "run"
     with pytest.raises(SystemExit) as exc:
         cli.main(["--preset", "smoke", "--arms", "base", "--episodes", "50", "--max-consecutive-errors", "4",

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import logging
 
+import tyro
+
 from eve_gym.eval.calibrate import CalibrateConfig, calibrate
 from eve_gym.reporting.calibration import format_report
 
@@ -15,8 +17,6 @@ __all__ = ["main"]
 
 
 def main(argv: list[str] | None = None) -> None:
-    import tyro
-
     logging.basicConfig(level=logging.WARNING)
     cfg = tyro.cli(CalibrateConfig, args=argv)
     print(format_report(calibrate(cfg)))

@@ -34,7 +34,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import tyro
+
 from eve_gym.eval.evaluate import RunAborted, run_eval
+from eve_gym.eval.legibility_run import main as legibility_main
+from eve_gym.eval.preflight import ConfigError, preflight, summary_errors
+from eve_gym.eval.presets import ARMS, PRESETS, get_preset
+from eve_gym.policies.modeling import parse_sampling
+from eve_gym.runs import DiskFull, RunLock, RunLocked, merge_runs
 
 __all__ = ["EvalArgs", "main", "resolve", "run_eval"]
 
@@ -117,8 +124,6 @@ def _flag(name: str) -> str:
 
 def resolve(args: EvalArgs):
     """The preset with the flags applied; raises ConfigError (one line, naming the flag) on bad input."""
-    from eve_gym.eval.preflight import ConfigError
-    from eve_gym.eval.presets import PRESETS
 
     for name, low in _COUNTS.items():
         value = getattr(args, name)
@@ -139,13 +144,8 @@ def resolve(args: EvalArgs):
 
 
 def _resolve(args: EvalArgs):
-    from eve_gym.eval.preflight import ConfigError
-    from eve_gym.eval.presets import ARMS, get_preset
-
     cfg = get_preset(args.preset)
     if args.sampling is not None:
-        from eve_gym.policies.modeling import parse_sampling
-
         try:
             parse_sampling(args.sampling)
         except ValueError as e:
@@ -188,8 +188,7 @@ def _resolve(args: EvalArgs):
 
 
 def _merge(argv: list[str]) -> None:
-    from eve_gym.reporting.report import format_table, write_report
-    from eve_gym.runs import merge_runs
+    from eve_gym.reporting.report import format_table, write_report  # noqa: PLC0415  keeps scipy off eve-eval --help
 
     p = argparse.ArgumentParser(prog="eve-eval merge", description="join shard outputs, de-duplicated")
     p.add_argument("inputs", nargs="+")
@@ -197,7 +196,6 @@ def _merge(argv: list[str]) -> None:
     p.add_argument("--compress", action="store_true",
                    help="write episodes.jsonl.gz (gzip, reproducible bytes) instead of episodes.jsonl (to commit)")
     a = p.parse_args(argv)
-    from eve_gym.runs import RunLocked
 
     try:
         stats = merge_runs(a.inputs, a.out, compress=a.compress)
@@ -205,7 +203,7 @@ def _merge(argv: list[str]) -> None:
         _fail(f"--out: {e}", 2)
     print(f"merged {stats}")
     print(format_table(write_report(a.out)))
-    from eve_gym.reporting.html_report import try_write_html_report
+    from eve_gym.reporting.html_report import try_write_html_report  # noqa: PLC0415  keeps scipy off eve-eval --help
 
     page = try_write_html_report(a.out)
     if page is not None:
@@ -218,28 +216,21 @@ def _fail(msg: str, code: int) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import tyro
-
-    from eve_gym.eval.preflight import ConfigError, preflight, summary_errors
-
     argv = sys.argv[1:] if argv is None else argv
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if argv and argv[0] == "merge":
         _merge(argv[1:])
         return
     if argv and argv[0] == "legibility-run":  # eve_gym/eval/legibility_run.py: the oracle arm with probes
-        from eve_gym.eval.legibility_run import main as legibility_main
-
         legibility_main(argv[1:])
         return
     if argv and argv[0] == "report":
-        from eve_gym.cli.report import main as report_main  # `eve-eval report` is `eve-report html`
+        from eve_gym.cli.report import main as report_main  # noqa: PLC0415  keeps scipy off eve-eval --help; `eve-eval report` is `eve-report html`
 
         if report_main(["html", *argv[1:]]):
             raise SystemExit(1)
         return
     args = tyro.cli(EvalArgs, args=argv, description=__doc__)
-    from eve_gym.runs import DiskFull, RunLock, RunLocked
 
     lock = None
     try:

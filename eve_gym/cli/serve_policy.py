@@ -8,8 +8,11 @@ import os
 from dataclasses import dataclass
 
 import torch
+import tyro
 
 from eve_gym.policies import serve, wire
+from eve_gym.policies.factory import load_policy
+from eve_gym.policies.openpi_adapter import openpi_stand_in
 
 __all__ = ["ServeArgs", "main"]
 
@@ -48,10 +51,6 @@ class ServeArgs:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import tyro
-
-    from eve_gym.policies.factory import load_policy
-
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("websockets").setLevel(logging.WARNING)
     args = tyro.cli(ServeArgs, args=argv, description=serve.__doc__)
@@ -70,8 +69,6 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.torch_threads)
     try:
         if args.openpi_stand_in:
-            from eve_gym.policies.openpi_adapter import openpi_stand_in
-
             if args.image_size is not None:
                 raise ValueError("--image-size is not available with --openpi-stand-in")
             policy = openpi_stand_in(args.policy)

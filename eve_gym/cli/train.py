@@ -10,18 +10,17 @@ from __future__ import annotations
 import logging
 import sys
 
+import tyro
+
+from eve_gym.training.recard import main as recard_main
 from eve_gym.training.train import TrainConfig, check_config, train
 
 __all__ = ["main"]
 
 
 def main(argv: list[str] | None = None) -> None:
-    import tyro
-
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["recard"]:
-        from eve_gym.training.recard import main as recard_main
-
         recard_main(argv[1:])
         return
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

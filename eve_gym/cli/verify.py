@@ -25,6 +25,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import tyro
+
+from eve_gym.eval.config import ArmConfig
+from eve_gym.eval.preflight import ConfigError
+from eve_gym.ops.selection import select_diverse
 
 __all__ = ["VerifyArgs", "main", "verify_once"]
 
@@ -52,7 +57,7 @@ class VerifyArgs:
 
 def _build_verifiers(args: VerifyArgs, task):
     """The verifiers ``args.verifiers`` names, from the factory (eve_gym.verifiers.factory)."""
-    from eve_gym.verifiers.factory import make_verifier
+    from eve_gym.verifiers.factory import make_verifier  # noqa: PLC0415  keeps httpx, cv2 off eve-verify --help
 
     return [make_verifier(backend, kind, task=task, num_paths=args.num_paths, seed=args.seed,
                           base_urls=args.vlm_base_url, model=args.vlm_model, timeout_s=args.vlm_timeout_s)
@@ -61,7 +66,7 @@ def _build_verifiers(args: VerifyArgs, task):
 
 def _verifier_names(args: VerifyArgs) -> list[tuple[str, str]]:
     """``[(backend, kind)]`` of ``args.verifiers``; an unknown name ends the command in one line."""
-    from eve_gym.verifiers.factory import parse_verifier_name
+    from eve_gym.verifiers.factory import parse_verifier_name  # noqa: PLC0415  keeps httpx, cv2 off eve-verify --help
 
     out = []
     for v in args.verifiers:
@@ -75,15 +80,13 @@ def _verifier_names(args: VerifyArgs) -> list[tuple[str, str]]:
 
 
 def verify_once(args: VerifyArgs) -> list[dict]:
-    import cv2
+    import cv2  # noqa: PLC0415  keeps cv2 off eve-verify --help
 
-    from eve_gym.eval.build import build
-    from eve_gym.eval.config import ArmConfig
-    from eve_gym.ops.selection import select_diverse
-    from eve_gym.verifiers.base import aclose_clients
-    from eve_gym.verifiers.inputs import make_context_fn
-    from eve_gym.verifiers.pivot import render_pivot_image
-    from eve_gym.wrappers import nominal_chunk
+    from eve_gym.eval.build import build  # noqa: PLC0415  keeps httpx, cv2 off eve-verify --help
+    from eve_gym.verifiers.base import aclose_clients  # noqa: PLC0415  keeps httpx, cv2 off eve-verify --help
+    from eve_gym.verifiers.inputs import make_context_fn  # noqa: PLC0415  keeps httpx, cv2 off eve-verify --help
+    from eve_gym.verifiers.pivot import render_pivot_image  # noqa: PLC0415  keeps httpx, cv2 off eve-verify --help
+    from eve_gym.wrappers import nominal_chunk  # noqa: PLC0415  keeps httpx, cv2 off eve-verify --help
 
     _verifier_names(args)  # NOTE: before the env: an unknown verifier name is one line, nothing built
     # unsteered: the shipped policy runs as sampled for ``args.step`` replans (the base arm)
@@ -128,11 +131,8 @@ def verify_once(args: VerifyArgs) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import tyro
-
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(1)
-    from eve_gym.eval.preflight import ConfigError
 
     args = tyro.cli(VerifyArgs, args=argv, description=__doc__)
     try:

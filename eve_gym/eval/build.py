@@ -29,8 +29,17 @@ from pathlib import Path
 from typing import Any
 
 from eve_gym.eval.config import ArmConfig, EvalConfig, VerifierBackendConfig
-from eve_gym.eval.presets import DEFAULT_ARM
-from eve_gym.verifiers.factory import make_verifiers
+from eve_gym.eval.preflight import ConfigError, check_policies, check_scaling, check_tasks, check_vlm
+from eve_gym.eval.presets import ARMS, DEFAULT_ARM
+from eve_gym.eval.trigger_options import arm_trigger_options
+from eve_gym.policies.cards import guidance_scale_of
+from eve_gym.policies.factory import default_checkpoint, load_policy
+from eve_gym.policies.modeling import parse_sampling
+from eve_gym.sim import resolve_device
+from eve_gym.stack import make_steered
+from eve_gym.vector import CPUVectorEnv, ToCPU
+from eve_gym.verifiers.audit import AuditLog
+from eve_gym.verifiers.factory import check_backend, make_verifiers
 
 __all__ = [
     "DEFAULT_THRESHOLDS",
@@ -95,7 +104,6 @@ def arm_guidance_scale(arm: ArmConfig, policy) -> tuple[float, str]:
     ablation or ``--guidance-scale``), else the policy's (:func:`eve_gym.policies.cards.guidance_scale_of`)."""
     if arm.guidance_scale is not None:
         return float(arm.guidance_scale), "arm"
-    from eve_gym.policies.cards import guidance_scale_of
 
     return guidance_scale_of(policy)
 
@@ -174,10 +182,7 @@ def build_arm(
     task's own sensors); ``track_events``: False builds the stack without the failure classifier's events
     (:func:`eve_gym.stack.make_steered`; ``eve-calibrate``'s rollouts need none).
     """
-    from eve_gym.eval.trigger_options import arm_trigger_options
-    from eve_gym.policies.factory import default_checkpoint, load_policy
-    from eve_gym.stack import make_steered
-    from eve_gym.tasks.adapters import get_task
+    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help
 
     task, _ = get_task(task_name)
     if policy is None:
@@ -186,8 +191,6 @@ def build_arm(
             accept_modified_weights=getattr(cfg, "accept_modified_weights", False),
         )
     if cfg.sampling:
-        from eve_gym.policies.modeling import parse_sampling
-
         policy.set_sampling(**parse_sampling(cfg.sampling))
     meta = policy.metadata
     if meta.env_id != task.env_id:
@@ -209,8 +212,6 @@ def build_arm(
         vs, weights = [*vs, *extra_verifiers], {**weights, **{v.name: 0.0 for v in extra_verifiers}}
     audit = None
     if vs and cfg.audit and out_dir:
-        from eve_gym.verifiers.audit import AuditLog
-
         audit = AuditLog(Path(out_dir) / "verifier_calls" / f"{task_name.replace('@', '_')}__{arm.name}")
     env = make_steered(
         env,
@@ -254,16 +255,13 @@ def build_arm(
 def _task_env(task_name: str, control_mode: str, num_envs: int, sim_backend: str, **kwargs):
     """``(task, env)``: one task env, B of them as one :class:`~eve_gym.vector.CPUVectorEnv` (each with
     its own shift wrappers, so every row draws its shift from its own episode seed), or the GPU env."""
-    from eve_gym.tasks.adapters import make_task_env
+    from eve_gym.tasks.adapters import make_task_env  # noqa: PLC0415  keeps mani_skill off eve-eval --help
 
     if sim_backend == "gpu":
-        from eve_gym.vector import ToCPU
-
         task, env = make_task_env(task_name, control_mode, num_envs=num_envs, sim_backend="gpu", **kwargs)
         return task, ToCPU(env)
     if num_envs == 1:
         return make_task_env(task_name, control_mode, **kwargs)
-    from eve_gym.vector import CPUVectorEnv
 
     tasks = []
 
@@ -278,7 +276,6 @@ def _task_env(task_name: str, control_mode: str, num_envs: int, sim_backend: str
 
 def _place_policy(policy, device: str) -> str:
     """Moves a torch policy to ``device`` ("cpu", "cuda", "auto"); returns the device it runs on."""
-    from eve_gym.sim import resolve_device
 
     dev = resolve_device(device)
     if dev != "cpu" and callable(getattr(policy, "to", None)):
@@ -308,9 +305,6 @@ def configure(
         eve_gym.eval.preflight.ConfigError: one line naming the bad argument (an unknown task, arm, backend or
             option, a bad value).
     """
-    from eve_gym.eval.preflight import ConfigError, check_tasks
-    from eve_gym.eval.presets import ARMS
-    from eve_gym.verifiers.factory import check_backend
 
     unknown = sorted(set(overrides) - _ARM_FIELDS - _VERIFIER_FIELDS - set(_EVAL_FIELDS))
     if unknown:
@@ -366,7 +360,6 @@ def build(
     """:func:`make`, returning the :class:`Steered` parts (the env, the policy, the task adapter, the verifiers,
     the threshold and the guidance scale with their sources). ``policy`` may also be a loaded ChunkPolicy;
     ``out_dir``: where the verifier calls are saved (the audit log); ``extra_verifiers``: see :func:`build_arm`."""
-    from eve_gym.eval.preflight import check_policies, check_scaling, check_vlm
 
     loaded = policy if policy is not None and not isinstance(policy, (str, Path)) else None
     arm_cfg, cfg = configure(

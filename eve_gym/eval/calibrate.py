@@ -45,8 +45,21 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from eve_gym.eval.config import ArmConfig, EvalConfig
+from eve_gym.eval.trigger_calibration import (
+    alarm_rate_threshold,
+    calibrate_threshold,
+    conformal_threshold,
+    detection_metrics,
+    fiper_thresholds,
+)
 from eve_gym.eval.trigger_options import FIPER_FILE, FIPER_RND_FILE, observation_embedding
+from eve_gym.ops.fiper import fit_rnd, rnd_networks, rnd_score, windowed_mean
+from eve_gym.ops.triggers import budget_trigger, first_n_trigger, progress_stalled
+from eve_gym.policies.factory import default_checkpoint, load_policy
+from eve_gym.runs import _dumps
 
 __all__ = ["CalibrateConfig", "calibrate", "fiper_scores", "fit_fiper", "rollout_scores"]
 
@@ -111,9 +124,8 @@ def rollout_scores(task_name: str, policy, *, episodes: int, seed: int, num_cand
     each replan's observation embedding, of the history its candidates were sampled from (what STACMonitor
     scores the novelty of). The stack is the unsteered one of :func:`eve_gym.eval.build.build_arm`.
     """
-    from eve_gym.eval.build import build_arm
-    from eve_gym.eval.config import ArmConfig, EvalConfig
-    from eve_gym.wrappers import nominal_chunk
+    from eve_gym.eval.build import build_arm  # noqa: PLC0415  keeps httpx, cv2 off eve-calibrate --help
+    from eve_gym.wrappers import nominal_chunk  # noqa: PLC0415  keeps httpx, cv2 off eve-calibrate --help
 
     # the unsteered stack, through the one builder: no trigger, no verifier, the STAC threshold unused (0), the
     # env without events and with the task's own sensors and no render mode (what calibration has always run)
@@ -122,7 +134,6 @@ def rollout_scores(task_name: str, policy, *, episodes: int, seed: int, num_cand
     steered = build_arm(task_name, arm, cfg, policy=policy, env_kwargs={"render_mode": None}, track_events=False)
     task, env = steered.task, steered.env
     out = []
-    from tqdm import tqdm
 
     for i in tqdm(range(episodes), desc=f"rollouts {task_name}", leave=False):
         _, info = env.reset(seed=seed + i, options={"reconfigure": True})
@@ -178,7 +189,6 @@ def _alarms(ep: dict, trigger: str, cfg: CalibrateConfig, thr: dict, *, rng: np.
     alarms. STAC and fixed-rate alarms cannot come at replan 0; "dispersion", "first_n", "random"
     and "always" can.
     """
-    from eve_gym.ops.triggers import budget_trigger, first_n_trigger, progress_stalled
 
     s = _replan_scores(ep)
     n = len(s)
@@ -254,7 +264,7 @@ def _statistic(ep: dict, trigger: str, replans: int | None = None) -> float:
 
 
 def _auroc(stat: np.ndarray, failed: np.ndarray) -> float:
-    from eve_gym.metrics import auroc
+    from eve_gym.metrics import auroc  # noqa: PLC0415  keeps scipy off eve-calibrate --help
 
     if not np.isfinite(stat).all() or failed.all() or not failed.any():
         return float("nan")
@@ -275,7 +285,6 @@ def trigger_report(episodes: list[dict], cfg: CalibrateConfig, thr: dict,
     With ``fiper`` (:func:`fit_fiper`'s dict; the episodes scored by :func:`fiper_scores`), the rows of
     :data:`FIPER_ROWS` follow.
     """
-    from eve_gym.eval.trigger_calibration import detection_metrics
 
     failed = np.array([not e["success"] for e in episodes])
     rep = {"episodes": len(episodes), "failures": int(failed.sum()), "early_replans": cfg.early_replans}
@@ -332,7 +341,6 @@ def thresholds_from(stats: dict, cfg: CalibrateConfig) -> tuple[dict, dict, dict
     episode alarms at about a fraction r of its replans (for "cumulative": once past it, every
     later replan alarms, so r is the fraction of replans past the threshold).
     """
-    from eve_gym.eval.trigger_calibration import alarm_rate_threshold, calibrate_threshold, conformal_threshold
 
     raw, conf, by_rate = {}, {}, {f"{r:g}": {} for r in cfg.target_rates}
     for key, st in stats.items():
@@ -349,7 +357,6 @@ def thresholds_from(stats: dict, cfg: CalibrateConfig) -> tuple[dict, dict, dict
 def fiper_scores(ep: dict, target: torch.nn.Module, predictor: torch.nn.Module, window: int) -> dict:
     """Adds to a recorded episode (with ``embeddings``) its per-replan RND ``novelty`` and the windowed means
     ``ace_windowed`` / ``novelty_windowed`` the alarm compares (:func:`eve_gym.ops.fiper.windowed_mean`)."""
-    from eve_gym.ops.fiper import rnd_score, windowed_mean
 
     ep["novelty"] = rnd_score(target, predictor, ep["embeddings"]).tolist()
     for key in ("ace", "novelty"):
@@ -374,8 +381,6 @@ def fit_fiper(episodes: list[dict], cfg: CalibrateConfig) -> tuple[dict, torch.n
     Raises:
         ValueError: with fewer than 2 episodes.
     """
-    from eve_gym.eval.trigger_calibration import fiper_thresholds
-    from eve_gym.ops.fiper import fit_rnd, rnd_networks
 
     n = len(episodes)
     if n < 2:
@@ -408,18 +413,14 @@ def fit_fiper(episodes: list[dict], cfg: CalibrateConfig) -> tuple[dict, torch.n
 
 
 def _write_fiper(folder: Path, fiper: dict, predictor: torch.nn.Module) -> None:
-    from safetensors.torch import save_file
-
-    from eve_gym.runs import _dumps
+    from safetensors.torch import save_file  # noqa: PLC0415  keeps safetensors off eve-calibrate --help
 
     (folder / FIPER_FILE).write_text(_dumps(fiper, indent=2))
     save_file({k: v.detach().contiguous() for k, v in predictor.state_dict().items()}, str(folder / FIPER_RND_FILE))
 
 
 def calibrate(cfg: CalibrateConfig) -> dict:
-    from eve_gym.policies.factory import default_checkpoint, load_policy
-    from eve_gym.runs import _dumps
-    from eve_gym.tasks.adapters import get_task
+    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-calibrate --help
 
     torch.set_num_threads(cfg.torch_threads)
     task, _ = get_task(cfg.task)

@@ -14,9 +14,14 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from eve_gym.eval.pool import WorkersCannotStart
+from tqdm import tqdm
+
+from eve_gym.eval.pool import EpisodePool, WorkersCannotStart
+from eve_gym.eval.ray_executor import run_on_ray
+from eve_gym.eval.runner import resolve_guidance_scales
 from eve_gym.eval.worker import _init_worker, _job, close_runtimes, group_jobs
 from eve_gym.numerics import numerics_report
+from eve_gym.runs import DiskFull, RunDirectory, RunLock, build_manifest, is_disk_full, make_record, shard_episodes
 
 __all__ = ["RunAborted", "run_eval"]
 
@@ -50,7 +55,6 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, execu
     """
     if executor not in ("local", "ray"):
         raise ValueError(f"`executor` must be 'local' or 'ray', got {executor!r}")
-    from eve_gym.runs import RunDirectory, RunLock
 
     run = RunDirectory(cfg.out)
     with RunLock(cfg.out):
@@ -61,7 +65,6 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, execu
 def _lost_record(cfg, job, reason: str) -> dict | list[dict]:
     """The error record of a job whose worker died or overran ``--episode-timeout-s`` (one per episode of a
     group job, ``--num-envs`` > 1)."""
-    from eve_gym.runs import make_record
 
     task, arm_idx, episodes, _ = job
     ids = episodes if isinstance(episodes, tuple) else (episodes,)
@@ -71,15 +74,11 @@ def _lost_record(cfg, job, reason: str) -> dict | list[dict]:
 
 
 def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, episode_fn: Callable) -> dict:
-    from tqdm import tqdm
-
-    from eve_gym.reporting.report import format_table, write_report
-    from eve_gym.runs import DiskFull, build_manifest, is_disk_full, shard_episodes
+    from eve_gym.reporting.report import format_table, write_report  # noqa: PLC0415  keeps scipy off eve-eval --help
 
     if cfg.resume:
         run.repair()
     episodes = shard_episodes(cfg.episodes, cfg.shard_id, cfg.num_shards)
-    from eve_gym.eval.runner import resolve_guidance_scales
 
     guidance = resolve_guidance_scales(cfg)  # the scale each steered arm runs at, per task (issue 37)
     if not (cfg.resume and Path(cfg.out, "manifest.json").is_file()):
@@ -130,12 +129,8 @@ def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, e
     aborted = None
     try:
         if executor == "ray":
-            from eve_gym.eval.ray_executor import run_on_ray
-
             run_on_ray(cfg, jobs, record, address=ray_address, job_fn=episode_fn)
         elif jobs and ((cfg.workers > 1 and len(jobs) > 1) or cfg.episode_timeout_s is not None):
-            from eve_gym.eval.pool import EpisodePool
-
             with EpisodePool(min(cfg.workers, len(jobs)), target=episode_fn,
                              on_lost=lambda job, why: _lost_record(cfg, job, why), initializer=_init_worker,
                              initargs=(cfg, cfg.torch_threads), finalizer=close_runtimes,
@@ -167,7 +162,7 @@ def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, e
             raise DiskFull(f"no space left on the device of {cfg.out} writing the report ({e.strerror}); the "
                            "records are whole: free space, then rerun with --resume") from None
         raise
-    from eve_gym.reporting.html_report import try_write_html_report
+    from eve_gym.reporting.html_report import try_write_html_report  # noqa: PLC0415  keeps scipy off eve-eval --help
 
     page = try_write_html_report(cfg.out)
     if progress:

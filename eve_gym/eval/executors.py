@@ -32,6 +32,8 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import torch
+
 __all__ = ["ComputeLock", "InFlightEnvs", "ReleasingClient", "release_while_waiting"]
 
 
@@ -143,8 +145,6 @@ class InFlightEnvs:
         self._threads: list[threading.Thread] = []
 
     def _loop(self, i: int, env, seed: int) -> None:
-        import torch
-
         try:
             with self.lock:
                 _, info = env.reset(seed=seed + 1000 * i)

@@ -34,8 +34,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from eve_gym.eval.build import build
 from eve_gym.ops.legibility import legibility
+from eve_gym.ops.selection import select_diverse
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
+from eve_gym.verifiers.factory import make_verifier
+from eve_gym.verifiers.legibility import legibility_by_arm
+from eve_gym.verifiers.pivot import PivotVerifier, project_points, render_pivot_image
+from eve_gym.verifiers.primitive import PRIMITIVE_MARKS, primitive_displacement, render_primitive_image
+from eve_gym.wrappers import nominal_chunk
 
 __all__ = ["AgreementProbe", "LegibilityProbe", "agreement", "main"]
 
@@ -50,10 +57,6 @@ class LegibilityProbe:
         self.name = f"{'legibility' if view == 'framed' else 'sensor'}-{kind}"
 
     async def averify(self, inp: VerifierInput) -> VerifierOutput:
-        from eve_gym.ops.selection import select_diverse
-        from eve_gym.verifiers.pivot import PivotVerifier, project_points, render_pivot_image
-        from eve_gym.verifiers.primitive import PRIMITIVE_MARKS, primitive_displacement, render_primitive_image
-
         cam = next(iter(inp.camera_params))
         if self.view == "framed":
             if self.kind == "pivot":  # what PivotVerifier draws: its spacing rule in this view
@@ -87,8 +90,6 @@ class AgreementProbe:
     and abstains (so the run stays the oracle arm)."""
 
     def __init__(self, kind: str, task, seed: int) -> None:
-        from eve_gym.verifiers.factory import make_verifier
-
         self.kind, self.name, self.uses_candidates = kind, f"pixel-{kind}", kind == "pivot"
         self.inner = make_verifier("pixel", kind, task=task, seed=seed, timeout_s=120.0)
         self.client = self.inner.client
@@ -140,10 +141,7 @@ def main(argv: list[str] | None = None) -> None:
     a = p.parse_args(argv)
     torch.set_num_threads(1)
 
-    from eve_gym.eval.build import build
-    from eve_gym.tasks.adapters import get_task
-    from eve_gym.verifiers.legibility import legibility_by_arm
-    from eve_gym.wrappers import nominal_chunk
+    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help
 
     task, _ = get_task(a.task)  # the adapter the builder steers with (make_task_env returns this one)
     probes = [LegibilityProbe(k, v) for v in ("framed", "sensor") for k in ("pivot", "primitive")]

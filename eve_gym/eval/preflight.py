@@ -31,6 +31,13 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from eve_gym.eval.trigger_options import arm_trigger_options
+from eve_gym.pixels import PixelLayout
+from eve_gym.policies.cards import guidance_scale_of
+from eve_gym.policies.configuration import load_config
+from eve_gym.policies.factory import CHECKPOINT_DIR, DEFAULTS, default_checkpoint, load_policy
+from eve_gym.policies.fields import check_inputs, task_fields
+
 __all__ = ["ConfigError", "RESULT_FILES", "check_output", "check_policy_inputs", "check_scaling", "clear_results",
            "check_policies", "check_tasks", "check_vlm", "preflight", "summary_errors", "uses_calibrated_threshold"]
 
@@ -47,7 +54,7 @@ class ConfigError(ValueError):
 
 def check_tasks(cfg) -> None:
     """Every task id is registered and its shift parses and applies to it."""
-    from eve_gym.tasks.adapters import TASKS, get_task
+    from eve_gym.tasks.adapters import TASKS, get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+1)
 
     for name in cfg.tasks:
         env_id = name.partition("@")[0]
@@ -58,7 +65,7 @@ def check_tasks(cfg) -> None:
         except ValueError as e:
             raise ConfigError(f"--tasks: bad shift in {name!r}: {e}") from None
         if "object_scale" in shift:
-            from eve_gym.tasks.shifts import sized_env_id
+            from eve_gym.tasks.shifts import sized_env_id  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+1)
 
             try:
                 sized_env_id(task.env_id, shift["object_scale"])
@@ -111,8 +118,7 @@ def uses_calibrated_threshold(cfg) -> bool:
 
 def _policy_names(cfg) -> dict[str, list[str]]:
     """policy name -> the tasks evaluated with it."""
-    from eve_gym.policies.factory import default_checkpoint
-    from eve_gym.tasks.adapters import get_task
+    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+1)
 
     names: dict[str, list[str]] = {}
     for t in cfg.tasks:
@@ -155,7 +161,6 @@ def _check_calibration(policy, name: str, cfg) -> None:
 
 def _check_trigger_options(policy, name: str, cfg) -> None:
     """Each arm's trigger parameters resolve for this policy (e.g. a calibrated dispersion threshold)."""
-    from eve_gym.eval.trigger_options import arm_trigger_options
 
     for arm in cfg.arms:
         try:
@@ -170,9 +175,7 @@ def _check_dims(policy, name: str, tasks: list[str]) -> None:
     The sizes a task gives are read from its shipped checkpoint's ``config.json`` (no env is built);
     a task without one is not checked here.
     """
-    from eve_gym.policies.configuration import load_config
-    from eve_gym.policies.factory import CHECKPOINT_DIR, DEFAULTS
-    from eve_gym.tasks.adapters import get_task
+    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+1)
 
     meta, config = getattr(policy, "metadata", None), getattr(policy, "config", None)
     if meta is None or config is None:
@@ -199,7 +202,6 @@ def check_policy_inputs(policy, name: str, tasks: list[str]) -> None:
     inputs = getattr(policy, "inputs", None)
     if not isinstance(inputs, dict) or not inputs:
         return
-    from eve_gym.policies.fields import check_inputs, task_fields
 
     for t in tasks:
         try:
@@ -212,7 +214,6 @@ def _check_guidance_scale(policy, name: str, cfg) -> None:
     """An arm that takes the policy's guidance scale finds a valid one (a card's ``guidance_scale``)."""
     if not any(a.verifiers and a.guidance_scale is None for a in cfg.arms):
         return
-    from eve_gym.policies.cards import guidance_scale_of
 
     try:
         guidance_scale_of(policy)
@@ -226,8 +227,7 @@ def _check_observation(policy, name: str, tasks: list[str]) -> None:
     Its card names the task it was trained on (``PutCubeOnPlate-v1``); the same task seen through the
     policy camera is the ``Pixels`` id, which the message names.
     """
-    from eve_gym.pixels import PixelLayout
-    from eve_gym.tasks.simpler_scene import PIXEL_IDS, SIMPLER_IDS, pixel_id
+    from eve_gym.tasks.simpler_scene import PIXEL_IDS, SIMPLER_IDS, pixel_id  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+1)
 
     layout = getattr(policy, "layout", None)
     if not isinstance(layout, PixelLayout):
@@ -246,7 +246,6 @@ def _check_observation(policy, name: str, tasks: list[str]) -> None:
 
 def check_policies(cfg) -> None:
     """Each policy the run needs loads, fits its tasks' sizes, and its calibration matches when used."""
-    from eve_gym.policies.factory import load_policy
 
     for name, tasks in _policy_names(cfg).items():
         try:
@@ -276,9 +275,9 @@ def check_vlm(cfg, *, timeout_s: float = 10.0) -> None:
     """Each ``vlm_base_url`` answers ``GET /models`` and lists ``vlm_model`` (only when a VLM arm runs)."""
     if not _needs_vlm(cfg):
         return
-    import httpx
+    import httpx  # noqa: PLC0415  keeps httpx off eve-verify --help
 
-    from eve_gym.verifiers.client import api_key_headers
+    from eve_gym.verifiers.client import api_key_headers  # noqa: PLC0415  keeps httpx, cv2 off eve-verify --help
 
     v = cfg.verifier
     for url in v.vlm_base_url:
@@ -306,8 +305,8 @@ def check_scaling(cfg) -> None:
     task whose env cannot batch (a plain Gymnasium task) or an arm that cannot (the rollout verifier
     clones one env's state) is refused. Nothing is built.
     """
-    from eve_gym.sim import check_backend
-    from eve_gym.tasks.gym_tasks import is_gym_task
+    from eve_gym.sim import check_backend  # noqa: PLC0415  keeps gymnasium off eve-verify --help
+    from eve_gym.tasks.gym_tasks import is_gym_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+1)
 
     try:
         check_backend(cfg.sim_backend, cfg.device, cfg.num_envs)

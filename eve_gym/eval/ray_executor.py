@@ -34,9 +34,14 @@ Change logs:
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
+
+from eve_gym.eval import worker
+from eve_gym.eval.pool import WorkersCannotStart
+from eve_gym.runs import make_record
 
 __all__ = ["EpisodeActor", "actor_count", "run_on_ray"]
 
@@ -60,19 +65,14 @@ class EpisodeActor:
     """
 
     def __init__(self, cfg, threads: int, job_fn=None) -> None:
-        from eve_gym.eval import worker
-
         worker._init_worker(cfg, threads)
         self.job_fn = job_fn or worker._job
 
     def pid(self) -> int:
-        import os
-
         return os.getpid()
 
     def prepare(self, job: Job) -> bool:
         """Builds the job's (task, arm) runtime ahead of :meth:`run` (the episode's clock starts after it)."""
-        from eve_gym.eval import worker
 
         worker._prepare(job)  # NOTE: a failed build is recorded by run(), which tries again
         return True
@@ -125,12 +125,10 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
     if max_startup_failures < 1:
         raise ValueError(f"`max_startup_failures` must be >= 1, got {max_startup_failures}")
     try:
-        import ray
-        from ray.exceptions import RayActorError, RayTaskError
+        import ray  # noqa: PLC0415  optional extra: ray
+        from ray.exceptions import RayActorError, RayTaskError  # noqa: PLC0415  optional extra: ray
     except ImportError:
         raise SystemExit("eve-eval: --executor ray needs Ray: pip install 'eve_gym[ray]'") from None
-    from eve_gym.eval.pool import WorkersCannotStart
-    from eve_gym.runs import make_record
 
     stats = {"episodes": 0, "retries": 0, "lost": 0, "timeouts": 0, "actors": 0, "startup_timeouts": 0}
     limit = getattr(cfg, "episode_timeout_s", None)

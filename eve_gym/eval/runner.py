@@ -8,12 +8,16 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
 from eve_gym.eval.build import arm_guidance_scale, build_arm
 from eve_gym.eval.config import ArmConfig, EvalConfig
-from eve_gym.runs import make_record
+from eve_gym.policies.factory import default_checkpoint, load_policy
+from eve_gym.runs import DiskFull, is_disk_full, make_record, write_file_atomic
+from eve_gym.wrappers import nominal_chunk
+from eve_gym.wrappers.verifier_ensemble import intervention_log
 
 __all__ = ["ArmRuntime", "resolve_guidance_scales", "run_batch", "run_episode"]
 
@@ -27,8 +31,7 @@ def resolve_guidance_scales(cfg: EvalConfig) -> dict[str, dict[str, dict[str, An
     policy that does not load is recorded as ``{"scale": None, "source": "unresolved: <error>"}`` (its episodes
     record the error itself).
     """
-    from eve_gym.policies.factory import default_checkpoint, load_policy
-    from eve_gym.tasks.adapters import get_task
+    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help
 
     out: dict[str, dict[str, dict[str, Any]]] = {}
     policies: dict[str, Any] = {}
@@ -76,7 +79,6 @@ def _f(x, b: int = 0) -> float:
 
 def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = None) -> dict[str, Any]:
     """Runs one episode of ``rt``'s arm with seed ``cfg.seed + episode_id``; never raises."""
-    from eve_gym.wrappers import nominal_chunk
 
     seed = rt.cfg.seed + episode_id
     if getattr(rt, "audit", None) is not None:  # every verifier call of this episode names it
@@ -102,8 +104,6 @@ def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = Non
         lat["total_s"] = time.perf_counter() - t0
         rec = _episode_record(rt, info, 0, episode_id, seed, lat, time.perf_counter() - t0, interventions)
     except Exception as e:  # noqa: BLE001 - an env or verifier failure must not end the evaluation
-        from eve_gym.runs import DiskFull, is_disk_full
-
         if isinstance(e, DiskFull) or is_disk_full(e):  # a full disk (an audit file) stops the run, unrecorded
             raise e if isinstance(e, DiskFull) else DiskFull(f"no space left on the device writing the outputs "
                                                              f"of episode {episode_id} ({e})") from None
@@ -121,7 +121,6 @@ def run_episode(rt: ArmRuntime, episode_id: int, *, video_path: str | None = Non
 def _episode_record(rt: ArmRuntime, info: dict, b: int, episode_id: int, seed: int, lat: dict, wall_s: float,
                     interventions: int) -> dict[str, Any]:
     """The record of the episode that env row ``b`` just ended (its last ``info``)."""
-    from eve_gym.wrappers.verifier_ensemble import intervention_log
 
     eve = info["eve"]
     ep, st = eve["episode"], eve["stac"]
@@ -159,7 +158,6 @@ def run_batch(rt: ArmRuntime, queue: list[int], *, videos: dict[int, str] | None
     or verifier failure gives an error record for each episode running, sets ``rt.broken`` and stops
     (the episodes left in ``queue`` are the caller's to run on a rebuilt runtime).
     """
-    from eve_gym.wrappers import nominal_chunk
 
     out: list[dict] = []
     give = (lambda rec, _row: out.append(rec)) if emit is None else emit
@@ -282,17 +280,15 @@ def _frame(rt: ArmRuntime, info: dict, b: int = 0) -> np.ndarray:
     frame = img.cpu().numpy().astype(np.uint8)
     v = info["eve"].get("verifiers")
     if v is not None and bool(v["_reference"][b]):
-        import cv2
         frame = cv2.rectangle(frame.copy(), (1, 1), (frame.shape[1] - 2, frame.shape[0] - 2), (255, 200, 0), 3)
     return frame
 
 
 def _write_video(frames: list[np.ndarray], path: str) -> None:
     """Encodes in memory, then writes the file atomically: a full disk raises DiskFull and leaves no half video."""
-    from eve_gym.runs import DiskFull, is_disk_full, write_file_atomic
 
     try:
-        import imageio.v3 as iio
+        import imageio.v3 as iio  # noqa: PLC0415  optional extra: video (imageio)
 
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         h = min(f.shape[0] for f in frames)

@@ -15,6 +15,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from eve_gym.ops.fiper import windowed_mean
+
 __all__ = [
     "alarm_rate_threshold",
     "calibrate_threshold",
@@ -124,7 +126,6 @@ def fiper_thresholds(
         >>> fiper_thresholds(ace, ace, window=2, alpha=0.4)["ace"]
         2.5
     """
-    from eve_gym.ops.fiper import windowed_mean
 
     if len(ace_episodes) != len(rnd_episodes) or not ace_episodes:
         raise ValueError(f"`ace_episodes` and `rnd_episodes` must be one non-empty list per episode, got "

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from eve_gym.ops.fiper import rnd_networks
+
 __all__ = [
     "FIPER_FILE",
     "FIPER_RND_FILE",
@@ -116,9 +118,7 @@ def load_fiper(policy) -> tuple[dict, torch.nn.Module, torch.nn.Module]:
         ValueError: one line naming the file and the command that makes it, when a file is missing or a
             threshold is not finite (too few calibration episodes for alpha).
     """
-    from safetensors.torch import load_file
-
-    from eve_gym.ops.fiper import rnd_networks
+    from safetensors.torch import load_file  # noqa: PLC0415  keeps safetensors off eve-eval --help (+2)
 
     fix = "run `eve-calibrate --task <task> --fiper --write-checkpoint`"
     folder = getattr(policy, "checkpoint_dir", None)

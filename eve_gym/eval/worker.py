@@ -11,6 +11,13 @@ from __future__ import annotations
 import collections
 import logging
 
+import torch
+
+from eve_gym.eval.pool import episode_started
+from eve_gym.eval.runner import ArmRuntime, run_batch, run_episode
+from eve_gym.runs import make_record
+from eve_gym.verifiers.client import fault_kind
+from eve_gym.wrappers import CandidateSampling, GuidedIncorporation, VerifierEnsemble
 from eve_gym.wrappers._util import find_wrapper
 
 __all__ = ["close_runtimes", "group_jobs"]
@@ -23,8 +30,6 @@ _CFG = None
 
 
 def _init_worker(cfg, threads: int) -> None:
-    import torch
-
     global _CFG
     torch.set_num_threads(threads)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -48,8 +53,6 @@ class _FaultCounter:
         return sum(self.by_row.values(), collections.Counter())
 
     def record(self, output, meta=None):
-        from eve_gym.verifiers.client import fault_kind
-
         kind = fault_kind(output)
         if kind is not None:
             self.by_row[int((meta or {}).get("env_idx", 0))][kind] += 1
@@ -58,7 +61,6 @@ class _FaultCounter:
 
 def _instrument(rt) -> None:
     """Hooks fault counters into a built runtime (the verifier ensemble's audit slot)."""
-    from eve_gym.wrappers import VerifierEnsemble
 
     ens = find_wrapper(rt.env, VerifierEnsemble)
     if ens is not None and not isinstance(ens.audit, _FaultCounter):
@@ -69,7 +71,6 @@ def _episode_faults(rt, row: int | None = None) -> dict[str, int]:
     """The counted faults (verifier abstentions by kind, non-finite policy chunks) of env row ``row``'s episode
     (every row's when None); the verifier counts read are reset (the non-finite counts are the wrappers'
     per-row episode counters, reset with the row)."""
-    from eve_gym.wrappers import CandidateSampling, GuidedIncorporation, VerifierEnsemble
 
     faults: collections.Counter = collections.Counter()
     ens = find_wrapper(rt.env, VerifierEnsemble)
@@ -117,7 +118,6 @@ def group_jobs(jobs: list[tuple], size: int) -> list[tuple]:
 
 def _runtime(task: str, arm_idx: int):
     """The (task, arm) runtime of this process (rebuilt if broken), or the error message of its build."""
-    from eve_gym.eval.runner import ArmRuntime
 
     key = (task, arm_idx)
     rt = _RUNTIMES.get(key)
@@ -139,8 +139,6 @@ def _runtime(task: str, arm_idx: int):
 
 def _group_job(job, emit=None) -> list[dict]:
     """A group of episodes in one batched stack; rebuilds the runtime and goes on after a failure."""
-    from eve_gym.eval.runner import run_batch
-    from eve_gym.runs import make_record
 
     task, arm_idx, episodes, videos = job
     queue = list(episodes)
@@ -171,16 +169,12 @@ def _prepare(job):
     rt = _runtime(task, arm_idx)
     if not isinstance(rt, str):
         return None
-    from eve_gym.runs import make_record
 
     return make_record(arm=_CFG.arms[arm_idx].name, task=task, episode_id=episode_id, seed=_CFG.seed + episode_id,
                        error=rt)
 
 
 def _job(job, emit=None):
-    from eve_gym.eval.pool import episode_started
-    from eve_gym.eval.runner import run_episode
-
     if isinstance(job[2], tuple):  # a group of episodes (--num-envs > 1)
         return _group_job(job, emit)
     task, arm_idx, episode_id, video = job

@@ -88,7 +88,7 @@ def verify_weights(folder: str | Path, *, accept_modified: bool = False) -> None
         eve_gym.policies.modeling.CheckpointError: a digest differs (one line naming the file), unless
             ``accept_modified`` (then a warning is logged), or the card does not parse.
     """
-    from eve_gym.policies.modeling import CheckpointError
+    from eve_gym.policies.modeling import CheckpointError  # noqa: PLC0415  keeps torch off eve-report --help
 
     folder = Path(folder)
     card = card_path(folder)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from eve_gym.policies.cards import CHECKPOINT_DIR, available_checkpoints
+from eve_gym.policies.cards import CHECKPOINT_DIR, available_checkpoints, verify_weights
 
 __all__ = ["CHECKPOINT_DIR", "available_checkpoints", "default_checkpoint", "get_policy_class", "load_policy"]
 
@@ -22,8 +22,8 @@ def default_checkpoint(env_id: str) -> str:
 
 def _register_policy_classes() -> None:
     """Imports the modeling modules, which registers each class in ``eve_gym.policies.modeling.POLICY_CLASSES``."""
-    from eve_gym.policies.diffusion import modeling_diffusion  # noqa: F401  (registers "diffusion")
-    from eve_gym.policies.flow_matching import modeling_flow_matching  # noqa: F401  (registers "flow_matching")
+    from eve_gym.policies.diffusion import modeling_diffusion  # noqa: F401, PLC0415  keeps diffusers, torch off eve-eval --help (+5); (registers "diffusion")
+    from eve_gym.policies.flow_matching import modeling_flow_matching  # noqa: F401, PLC0415  keeps torch off eve-report --help; (registers "flow_matching")
 
 
 def get_policy_class(policy_type: str):
@@ -33,7 +33,7 @@ def get_policy_class(policy_type: str):
         >>> get_policy_class("flow_matching").__name__
         'FlowMatchingPolicy'
     """
-    from eve_gym.policies.modeling import POLICY_CLASSES, CheckpointError
+    from eve_gym.policies.modeling import POLICY_CLASSES, CheckpointError  # noqa: PLC0415  keeps torch off eve-report --help
 
     _register_policy_classes()
     if policy_type not in POLICY_CLASSES:
@@ -56,14 +56,14 @@ def load_policy(name_or_path: str, *, accept_modified_weights: bool = False):
         eve_gym.policies.remote.RemotePolicyError: the server cannot be reached.
     """
     if str(name_or_path).startswith("scripted:"):  # a SimplerEnv-style task's scripted expert (no weights)
-        from eve_gym.policies.scripted import scripted_policy
+        from eve_gym.policies.scripted import scripted_policy  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+5)
 
         return scripted_policy(str(name_or_path)[len("scripted:"):])
     if str(name_or_path).startswith(("ws://", "wss://")):
-        from eve_gym.policies.remote import RemoteChunkPolicy
+        from eve_gym.policies.remote import RemoteChunkPolicy  # noqa: PLC0415  keeps torch, msgpack off eve-eval --help (+5)
 
         return RemoteChunkPolicy(str(name_or_path))
-    from eve_gym.policies.modeling import CheckpointError
+    from eve_gym.policies.modeling import CheckpointError  # noqa: PLC0415  keeps torch off eve-report --help
 
     path = Path(name_or_path)
     if not path.is_dir():
@@ -72,21 +72,20 @@ def load_policy(name_or_path: str, *, accept_modified_weights: bool = False):
         raise CheckpointError(f"no checkpoint {name_or_path!r}: not a folder, and not among the shipped "
                               f"checkpoints {available_checkpoints()}")
     policy = _load_folder(path)
-    from eve_gym.policies.cards import verify_weights
 
     verify_weights(path, accept_modified=accept_modified_weights)  # NOTE: after the load's own, clearer checks
     return policy
 
 
 def _load_folder(path: Path):
-    from eve_gym.policies.modeling import GenerativeChunkPolicy
+    from eve_gym.policies.modeling import GenerativeChunkPolicy  # noqa: PLC0415  keeps torch off eve-report --help
 
     if '"type": "sb3"' in (path / "config.json").read_text() if (path / "config.json").is_file() else False:
-        from eve_gym.policies.sb3 import load_sb3_policy  # an SB3 agent saved as safetensors + JSON
+        from eve_gym.policies.sb3 import load_sb3_policy  # noqa: PLC0415  keeps torch, stable_baselines3 off eve-eval --help (+5); an SB3 agent saved as safetensors + JSON
 
         return load_sb3_policy(path)
     if (path / "vision.json").is_file():  # a pixel-conditioned policy (eve_gym.policies.vision)
-        from eve_gym.policies.vision import load_pixel_policy
+        from eve_gym.policies.vision import load_pixel_policy  # noqa: PLC0415  keeps diffusers, torch off eve-eval --help (+5)
 
         return load_pixel_policy(path)
     _register_policy_classes()

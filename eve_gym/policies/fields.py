@@ -204,7 +204,7 @@ def resize_with_pad(images: np.ndarray, height: int, width: int) -> np.ndarray:
     The same pixels as openpi's ``openpi_client.image_tools.resize_with_pad`` (PIL, as TF's
     ``resize_with_pad``); images already of that size are returned as they are.
     """
-    from PIL import Image
+    from PIL import Image  # noqa: PLC0415  keeps PIL off eve-eval --help (+2)
 
     if images.shape[-3:-1] == (height, width):
         return images
@@ -335,15 +335,15 @@ def env_fields(env, instruction: str | None = None) -> EnvFields:
 
 def task_fields(task_name: str) -> EnvFields:
     """The :class:`EnvFields` of a task (``--tasks`` name), read from its registration: no env is built."""
-    from mani_skill.utils.registration import REGISTERED_ENVS
+    from mani_skill.utils.registration import REGISTERED_ENVS  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+2)
 
-    from eve_gym.tasks.adapters import get_task
+    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+2)
 
     task, _ = get_task(task_name)
     spec = REGISTERED_ENVS.get(task.env_id)
     cls = getattr(spec, "cls", None)
     if cls is not None and getattr(cls, "flat_pixels", False):
-        from eve_gym.tasks.simpler_scene import POLICY_CAMERA, POLICY_IMAGE_SIZE
+        from eve_gym.tasks.simpler_scene import POLICY_CAMERA, POLICY_IMAGE_SIZE  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+2)
 
         size = int((getattr(spec, "default_kwargs", None) or {}).get("policy_image_size", POLICY_IMAGE_SIZE))
         layout = PixelLayout(25, (size, size, 3), POLICY_CAMERA)

@@ -2,6 +2,7 @@
 normalisation, checkpoint I/O and the ChunkPolicy metadata."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -105,7 +106,6 @@ def parse_sampling(specs) -> dict:
         >>> parse_sampling(["temperature=1.5", "mix_steps=3"])
         {'temperature': 1.5, 'mix_steps': 3}
     """
-    import dataclasses
 
     known = {f.name: f for f in dataclasses.fields(SamplingOptions)}
     out: dict = {}
@@ -193,7 +193,6 @@ class GenerativeChunkPolicy(nn.Module):
             >>> GenerativeChunkPolicy(cfg).set_sampling(temperature=1.5).temperature
             1.5
         """
-        import dataclasses
 
         known = {f.name for f in dataclasses.fields(SamplingOptions)}
         unknown = sorted(set(options) - known)
@@ -327,7 +326,7 @@ class GenerativeChunkPolicy(nn.Module):
     # ------------------------------------------------------------------ I/O
     def save_pretrained(self, folder: str | Path) -> None:
         """Writes ``config.json`` and ``model.safetensors`` (never pickle)."""
-        from safetensors.torch import save_file
+        from safetensors.torch import save_file  # noqa: PLC0415  keeps safetensors off eve-eval --help (+1)
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
@@ -338,8 +337,8 @@ class GenerativeChunkPolicy(nn.Module):
     @classmethod
     def from_pretrained(cls, folder: str | Path) -> GenerativeChunkPolicy:
         """Loads a checkpoint folder; raises :class:`CheckpointError` naming what is wrong."""
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
+        from safetensors import SafetensorError  # noqa: PLC0415  keeps safetensors off eve-eval --help (+1)
+        from safetensors.torch import load_file  # noqa: PLC0415  keeps safetensors off eve-eval --help (+1)
 
         folder = Path(folder)
         for name in ("config.json", "model.safetensors"):

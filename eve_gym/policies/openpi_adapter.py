@@ -35,6 +35,8 @@ import torch
 from eve_gym.ops.guidance import guided_step_mask, guided_velocity
 from eve_gym.policies import fields
 from eve_gym.policies.base import GuidedSampleOutput, PolicyMetadata
+from eve_gym.policies.factory import load_policy
+from eve_gym.policies.flow_matching.modeling_flow_matching import TIME_SCALE
 
 __all__ = ["OpenPIAdapter", "Pi0StandIn", "openpi_stand_in"]
 
@@ -232,8 +234,6 @@ class Pi0StandIn:
 
     @torch.no_grad()
     def flow_velocity(self, obs: dict, x_t: torch.Tensor, t: float) -> torch.Tensor:
-        from eve_gym.policies.flow_matching.modeling_flow_matching import TIME_SCALE
-
         hist, _ = self._flat(obs)
         tau = 1.0 - t
         t_in = torch.full((x_t.shape[0],), tau * TIME_SCALE)
@@ -254,7 +254,6 @@ def openpi_stand_in(
     ``batched=False`` serves K candidates by K ``infer`` calls; ``guided=False`` hides the velocity (no
     guided sampling), as for an openpi policy whose sampling loop is not opened up.
     """
-    from eve_gym.policies.factory import load_policy
 
     policy = load_policy(name)
     model = Pi0StandIn(policy)

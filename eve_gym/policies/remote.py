@@ -318,7 +318,7 @@ class RemoteChunkPolicy:
     def _with_retries(self, fn, what: str):
         """Runs ``fn`` on an open connection, reconnecting after a timeout or a drop, at most
         ``max_retries`` more times."""
-        from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+        from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI  # noqa: PLC0415  optional extra: remote (websockets)
 
         with self._lock:
             attempt, errors = 0, []
@@ -352,8 +352,8 @@ class RemoteChunkPolicy:
                 time.sleep(self.backoff_s * 2 ** (attempt - 1))
 
     def _connect(self) -> None:
-        from websockets.exceptions import InvalidStatus
-        from websockets.sync.client import connect
+        from websockets.exceptions import InvalidStatus  # noqa: PLC0415  optional extra: remote (websockets)
+        from websockets.sync.client import connect  # noqa: PLC0415  optional extra: remote (websockets)
 
         # no keepalive pings: every request has its own timeout, and a client or server busy in C code
         # for 20 s under load would otherwise drop a healthy connection ("keepalive ping timeout")

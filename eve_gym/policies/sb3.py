@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Literal
 
+import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
+from safetensors.torch import load_file, save_file
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.distributions import (
     DiagGaussianDistribution,
@@ -15,6 +19,7 @@ from stable_baselines3.common.distributions import (
 )
 
 from eve_gym.policies.base import PolicyMetadata
+from eve_gym.policies.cards import weights_sha256
 
 __all__ = ["SB3ChunkPolicy", "load_sb3_checkpoint", "load_sb3_policy", "save_sb3_checkpoint"]
 
@@ -226,8 +231,6 @@ class _SpacesEnv:
     """The two spaces an SB3 algorithm needs to build its policy (never stepped)."""
 
     def __init__(self, observation_space: spaces.Box, action_space: spaces.Box) -> None:
-        import gymnasium as gym
-
         class _Env(gym.Env):
             def reset(self, *, seed=None, options=None):
                 return observation_space.sample(), {}
@@ -256,10 +259,6 @@ def save_sb3_checkpoint(model: BaseAlgorithm, folder, *, env_id: str, extra: dic
     Only the policy is saved (no replay buffer, no optimiser state): enough to act, not to resume training.
     ``config.json`` records the weights' SHA-256 (``weights_sha256``), which loading verifies.
     """
-    import json
-    from pathlib import Path
-
-    from safetensors.torch import save_file
 
     algo = type(model).__name__
     if algo not in ALGORITHMS:
@@ -269,7 +268,6 @@ def save_sb3_checkpoint(model: BaseAlgorithm, folder, *, env_id: str, extra: dic
     state = {k: v.detach().cpu().contiguous() for k, v in model.policy.state_dict().items()}
     save_file(state, str(out / "model.safetensors"))
     kwargs = {k: v for k, v in model.policy_kwargs.items() if k in ("net_arch", "log_std_init", "n_critics")}
-    from eve_gym.policies.cards import weights_sha256
 
     cfg = {"type": "sb3", "algorithm": algo, "env_id": env_id, "policy_kwargs": kwargs,
            "observation_space": _box_json(model.observation_space), "action_space": _box_json(model.action_space),
@@ -283,11 +281,8 @@ def load_sb3_checkpoint(folder) -> BaseAlgorithm:
     Raises:
         ValueError: the config names an unknown algorithm or the weights do not match it.
     """
-    import json
-    from pathlib import Path
 
-    import stable_baselines3
-    from safetensors.torch import load_file
+    import stable_baselines3  # noqa: PLC0415  optional extra: sb3
 
     path = Path(folder)
     cfg = json.loads((path / "config.json").read_text())
@@ -309,8 +304,6 @@ def load_sb3_checkpoint(folder) -> BaseAlgorithm:
 
 def load_sb3_policy(folder, *, chunk_size: int = 4, n_action_steps: int = 2, mode: Literal["hold", "iid"] = "hold"):
     """An :class:`SB3ChunkPolicy` around the checkpoint in ``folder`` (chunk settings from its config)."""
-    import json
-    from pathlib import Path
 
     cfg = json.loads((Path(folder) / "config.json").read_text())
     chunk = cfg.get("chunk", {})

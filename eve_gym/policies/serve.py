@@ -267,7 +267,7 @@ class PolicyServer:
 
     # ------------------------------------------------------------------ serving
     async def _handler(self, ws) -> None:
-        import websockets
+        import websockets  # noqa: PLC0415  optional extra: remote (websockets)
 
         logger.info("connection from %s", ws.remote_address)
         self.num_connections += 1
@@ -297,7 +297,7 @@ class PolicyServer:
 
     async def serve(self) -> None:
         """Serves until :meth:`close` (or the task is cancelled)."""
-        from websockets.asyncio.server import serve
+        from websockets.asyncio.server import serve  # noqa: PLC0415  optional extra: remote (websockets)
 
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         # no keepalive pings (as RemoteChunkPolicy): requests carry their own timeouts on the client

@@ -23,6 +23,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
+from safetensors.torch import load_file
 from torch import nn
 
 from eve_gym.pixels import PixelLayout
@@ -200,7 +201,6 @@ def make_pixel_policy(layout: PixelLayout, *, policy_type: str = "diffusion", en
 
 def load_pixel_policy(folder) -> _PixelConditioning:
     """Loads a pixel policy checkpoint folder (``config.json``, ``model.safetensors``, ``vision.json``)."""
-    from safetensors.torch import load_file
 
     folder = Path(folder)
     for name in ("config.json", "model.safetensors", "vision.json"):

@@ -182,10 +182,10 @@ def _colours() -> dict[str, str]:
 
 
 def plot_png(table: dict[str, list[dict]], path: Path) -> None:
-    import matplotlib
+    import matplotlib  # noqa: PLC0415  optional extra: report (matplotlib)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: PLC0415  optional extra: report (matplotlib)
 
     colours = _colours()
     fig, axes = plt.subplots(1, len(table), figsize=(6.5 * len(table), 5), squeeze=False)
@@ -214,8 +214,8 @@ def plot_png(table: dict[str, list[dict]], path: Path) -> None:
 
 
 def plot_html(table: dict[str, list[dict]], path: Path) -> None:
-    import plotly.graph_objects as go
-    from plotly.subplots import make_subplots
+    import plotly.graph_objects as go  # noqa: PLC0415  optional extra: report (plotly)
+    from plotly.subplots import make_subplots  # noqa: PLC0415  optional extra: report (plotly)
 
     colours = _colours()
     fig = make_subplots(rows=1, cols=len(table), subplot_titles=list(table))

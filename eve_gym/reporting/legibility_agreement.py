@@ -112,10 +112,10 @@ def markdown(res: dict, command: str) -> str:
 
 
 def plot(res: dict, path: Path) -> None:
-    import matplotlib
+    import matplotlib  # noqa: PLC0415  optional extra: report (matplotlib)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: PLC0415  optional extra: report (matplotlib)
 
     keys = list(BINS)
     fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.6), sharey=True)

@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from eve_gym.metrics import auroc, mcnemar_exact, percentiles, summarize_arm
+from eve_gym.reporting import sankey  # plotly and matplotlib are imported only when drawing
 from eve_gym.reporting.outcomes import ERROR_LABEL, is_success, label_is_success, label_order, outcome_label
 from eve_gym.runs import COST_FIELDS, LATENCY_FIELDS, EpisodeRecord, RunDirectory, record_key
 
@@ -366,12 +367,11 @@ def write_report(
         records: the records to summarise; read from ``out_dir/episodes.jsonl`` when None.
         base_arm: the unsteered arm.
     """
-    from eve_gym.reporting import sankey  # plotly and matplotlib are imported only when drawing
 
     run = RunDirectory(out_dir)
     records = run.read_records() if records is None else list(records)
     summary = summarize(records, base_arm=base_arm)
-    from eve_gym.verifiers.legibility import legibility_by_arm  # per-arm prompt-image legibility (audit logs)
+    from eve_gym.verifiers.legibility import legibility_by_arm  # noqa: PLC0415  keeps torch, httpx off eve-report --help; per-arm prompt-image legibility (audit logs)
 
     summary["legibility"] = legibility_by_arm(run.out_dir, summary["tasks"])
     run.write_summary(summary)

@@ -73,7 +73,7 @@ def _sides(counts: SankeyCounts) -> tuple[list[str], list[str], dict[str, int], 
 
 def _palette(labels: list[str]) -> dict[str, tuple[float, float, float]]:
     """Greens for successes, reds for failures, grey for crashes; shades vary within a group."""
-    from matplotlib import colormaps
+    from matplotlib import colormaps  # noqa: PLC0415  optional extra: report (matplotlib)
 
     succ = [lab for lab in labels if label_is_success(lab)]
     fail = [lab for lab in labels if not label_is_success(lab) and lab != ERROR_LABEL]
@@ -105,7 +105,7 @@ def write_sankey_html(
     Returns:
         The path written.
     """
-    import plotly.graph_objects as go
+    import plotly.graph_objects as go  # noqa: PLC0415  optional extra: report (plotly)
 
     left, right, left_n, right_n = _sides(counts)
     colours = _palette(list(dict.fromkeys(left + right)))
@@ -138,8 +138,8 @@ def write_sankey_html(
 
 def _band(ax, x0: float, x1: float, l_top: float, l_bot: float, r_top: float, r_bot: float, colour) -> None:
     """A band from the left interval [l_bot, l_top] at x0 to the right one at x1 (cubic Bézier edges)."""
-    from matplotlib.patches import PathPatch
-    from matplotlib.path import Path as MplPath
+    from matplotlib.patches import PathPatch  # noqa: PLC0415  optional extra: report (matplotlib)
+    from matplotlib.path import Path as MplPath  # noqa: PLC0415  optional extra: report (matplotlib)
 
     xm = 0.5 * (x0 + x1)
     verts = [
@@ -197,9 +197,9 @@ def write_sankey_png(
     Returns:
         The path written.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    from matplotlib.patches import Rectangle
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415  optional extra: report (matplotlib)
+    from matplotlib.figure import Figure  # noqa: PLC0415  optional extra: report (matplotlib)
+    from matplotlib.patches import Rectangle  # noqa: PLC0415  optional extra: report (matplotlib)
 
     left, right, left_n, right_n = _sides(counts)
     colours = _palette(list(dict.fromkeys(left + right)))

@@ -11,6 +11,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import gymnasium as gym
+import mani_skill.envs  # noqa: F401  (registers the tasks)
 import numpy as np
 
 from eve_gym.ops.ee_control import integrate_ee_delta_pos
@@ -21,9 +23,6 @@ __all__ = ["calibrate_ee_gain", "calibrate_joint_gain"]
 
 
 def _make_env(env_id: str, control_mode: str):
-    import gymnasium as gym
-    import mani_skill.envs  # noqa: F401  (registers the tasks)
-
     return gym.make(
         env_id,
         obs_mode="state",

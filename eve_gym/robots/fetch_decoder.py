@@ -48,6 +48,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch
 
 from eve_gym.robots.fetch_kinematics import ARM_SLICE, FetchKinematics, chain_qpos, dls_step, rotation_error
 
@@ -317,6 +318,4 @@ def fetch_context_parts(policy: Any) -> tuple[FetchPathDecoder, Any]:
 
 
 def _np(x: Any) -> np.ndarray:
-    import torch
-
     return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)

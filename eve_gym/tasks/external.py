@@ -52,7 +52,7 @@ def make_external_env(env_id: str, **kwargs):
                 f"{env_id} needs the `mshab` package (arth-shukla/mshab, which registers the MS-HAB envs) and the "
                 "ManiSkill assets `ycb`, `ReplicaCAD` and `ReplicaCADRearrange` (task plans and spawn data); none "
                 "can be downloaded here. Install them where a network is available.")
-        import mshab.envs  # noqa: F401  (registers the subtask envs)
+        import mshab.envs  # noqa: F401, PLC0415  optional package: mshab (ManiSkill-HAB); (registers the subtask envs)
     elif env_id not in SIMPLER_TASKS:
         raise KeyError(f"{env_id!r} is not an external task; known: {sorted(MSHAB_TASKS) + sorted(SIMPLER_TASKS)}")
     task = MSHAB_TASKS.get(env_id) or SIMPLER_TASKS[env_id]

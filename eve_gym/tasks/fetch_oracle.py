@@ -29,6 +29,9 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
+
+from eve_gym.tasks.fetch_home import COUNTER_TOP, CUBE_HALF
 
 __all__ = ["FETCH_PHASES", "REACH_M", "fetch_extra_state", "fetch_oracle"]
 
@@ -51,14 +54,11 @@ FETCH_PHASES = {
 
 
 def _np(x: Any) -> np.ndarray:
-    import torch
-
     return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
 
 
 def fetch_extra_state(env: Any, b: int) -> dict[str, Any]:
     """The Fetch subtasks' privileged state beyond ``TaskAdapter.state`` (env ``b``)."""
-    from eve_gym.tasks.fetch_home import COUNTER_TOP, CUBE_HALF
 
     qpos = _np(env.agent.robot.get_qpos()[b]).astype(np.float64)
     base = env.base_pose

@@ -26,6 +26,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 from eve_gym.batched import BatchedEnv
 from eve_gym.seeding import numpy_generator
@@ -167,7 +168,6 @@ class GymTask:
 
     def rollout_continuation(self, policy):
         """``obs (B, D) -> action (B, A)``: the policy's noise-free action (RolloutVerifier's look-ahead)."""
-        import torch
 
         meta = policy.metadata
 

@@ -34,8 +34,12 @@ from __future__ import annotations
 import re
 
 import gymnasium as gym
+import mani_skill.envs  # noqa: F401
 import numpy as np
+import sapien
 import torch
+from mani_skill.utils.registration import REGISTERED_ENVS, register_env
+from mani_skill.utils.structs.pose import Pose
 
 __all__ = ["ActionPerturbation", "SceneShift", "parse_shift", "apply_shift", "env_kwargs", "sized_env_id"]
 
@@ -185,23 +189,17 @@ class SceneShift(gym.Wrapper):
         self._scaled_actor = actor
 
     def _set_friction(self, actor) -> None:
-        import sapien
-
         mat = sapien.physx.PhysxMaterial(self.friction, self.friction, 0.0)
         for body in actor._bodies:
             for shape in body.get_collision_shapes():
                 shape.set_physical_material(mat)
 
     def _move_robot(self, u) -> None:
-        from mani_skill.utils.structs.pose import Pose
-
         raw = u.agent.robot.pose.raw_pose.clone()
         raw[:, 2] -= self.table_height
         u.agent.robot.set_pose(Pose.create(raw))
 
     def _move_goal(self, u, n: int) -> None:
-        from mani_skill.utils.structs.pose import Pose
-
         actor = getattr(u, self.goal)
         if actor.px_body_type == "dynamic":
             raise ValueError(f"goal{self.goal_offset:g}: the goal {self.goal!r} of {u.spec.id} is an object, "
@@ -215,8 +213,6 @@ class SceneShift(gym.Wrapper):
         self.last["goal_delta"] = delta
 
     def _jitter_camera(self, u) -> None:
-        import sapien
-
         sensors = getattr(u, "_sensors", {})
         if self.camera not in sensors:
             raise KeyError(f"cam{self.camera_jitter:g}: camera {self.camera!r} not among {sorted(sensors)}")
@@ -271,8 +267,6 @@ def sized_env_id(env_id: str, scale: float) -> str:
         >>> sized_env_id("PickCube-v1", 1.5)
         'PickCube-size1.5-v1'
     """
-    import mani_skill.envs  # noqa: F401
-    from mani_skill.utils.registration import REGISTERED_ENVS, register_env
 
     if env_id not in ("PickCube-v1", "PushCube-v1", "PullCube-v1"):
         raise ValueError(f"size<s> is supported on PickCube-v1, PushCube-v1 and PullCube-v1, not {env_id!r} "

@@ -51,6 +51,7 @@ import torch
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
+from mani_skill.utils.building import actors
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
@@ -361,8 +362,6 @@ class PutCubeOnPlateEnv(SimplerTabletopEnv):
     target_xy_radius, target_top, source_half = 0.08, 0.006, 0.02
 
     def _build_objects(self) -> None:
-        from mani_skill.utils.building import actors
-
         self.source = actors.build_cube(
             self.scene,
             half_size=self.source_half,
@@ -400,8 +399,6 @@ class PutSphereInBasketEnv(SimplerTabletopEnv):
         return self.floor_t
 
     def _build_objects(self) -> None:
-        from mani_skill.utils.building import actors
-
         self.source = actors.build_sphere(
             self.scene,
             radius=self.source_half,
@@ -436,8 +433,6 @@ class StackGreenOnYellowEnv(SimplerTabletopEnv):
     target_xy_radius, target_top, source_half, clearance = 0.015 * np.sqrt(2), 0.015, 0.015, 0.04
 
     def _build_objects(self) -> None:
-        from mani_skill.utils.building import actors
-
         self.source = actors.build_cube(
             self.scene,
             half_size=0.015,

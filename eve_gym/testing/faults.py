@@ -28,6 +28,9 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from eve_gym.eval import worker
+from eve_gym.wrappers import chunk_execution
+
 __all__ = ["FaultyEpisodes", "HangAtStartUp", "toy_job"]
 
 
@@ -69,9 +72,6 @@ class FaultyEpisodes:
     after_steps: int = 2
 
     def __call__(self, job):
-        from eve_gym.eval import worker
-        from eve_gym.wrappers import chunk_execution
-
         episode_id = job[2]
         kind = next((k for k in ("segv", "kill", "hang") if episode_id in getattr(self, k)), None)
         if kind is None:
@@ -124,6 +124,5 @@ class HangAtStartUp:
     def __call__(self, job):
         if self.job_fn is not None:
             return self.job_fn(job)
-        from eve_gym.eval import worker
 
         return worker._job(job)

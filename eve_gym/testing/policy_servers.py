@@ -66,7 +66,7 @@ class ScriptedServer:
         self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
 
     async def _main(self) -> None:
-        from websockets.asyncio.server import serve
+        from websockets.asyncio.server import serve  # noqa: PLC0415  optional extra: remote (websockets)
 
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         async with serve(self.handler, "127.0.0.1", 0, compression=None, max_size=None) as server:

@@ -16,21 +16,35 @@ periodic seeds, 10000..), so that the card's seeds stay held out.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shlex
+import shutil
 import sys
+import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+import torch
+
+from eve_gym.policies.factory import load_policy
+from eve_gym.training.demos import demo_files
+from eve_gym.training.rollout import evaluate_policy
+from eve_gym.training.train import (
+    TrainConfig,
+    card_eval,
+    card_readme,
+    card_training_facts,
+    eval_env_id,
+    load_resume,
+    replan_seconds,
+)
 
 __all__ = ["main"]
 
 
 def _evaluate(folder: str, env_id: str, seed: int, episodes: int, horizon: int) -> dict:
-    import torch
-
     torch.set_num_threads(1)
-    from eve_gym.policies.factory import load_policy
-    from eve_gym.training.rollout import evaluate_policy
 
     return evaluate_policy(load_policy(folder), env_id, num_episodes=episodes, seed=seed, max_episode_steps=horizon)
 
@@ -42,12 +56,8 @@ def _card_from_training(best: Path) -> dict:
     (``resume.json``, :func:`eve_gym.training.train.load_resume`) and the demos it trained on. ``eval`` holds no
     result (``successes`` None) until this command's evaluation replaces it.
     """
-    import dataclasses
 
-    from eve_gym.policies.factory import load_policy
-    from eve_gym.training.dataset import successful_episodes
-    from eve_gym.training.demos import demo_files
-    from eve_gym.training.train import TrainConfig, card_training_facts, load_resume
+    from eve_gym.training.dataset import successful_episodes  # noqa: PLC0415  keeps h5py off eve-train --help
 
     run = best.parent
     if not (run / "train_config.json").is_file():
@@ -92,10 +102,6 @@ def _evaluate_blocks(folder: str, env_id: str, seed0: int, n: int, horizon: int,
 
 def _probe(folder: Path, config: dict, card: dict, seed0: int, n: int, workers: int) -> dict:
     """Evaluates ``config`` on a temporary copy of the checkpoint; prints and returns the outcomes."""
-    import shutil
-    import tempfile
-
-    from eve_gym.training.train import TrainConfig, eval_env_id
 
     env_id = eval_env_id(TrainConfig(**card["train_config"]))
     with tempfile.TemporaryDirectory() as tmp:
@@ -135,11 +141,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     a = p.parse_args(argv)
 
-    import torch
-
     torch.set_num_threads(1)
-    from eve_gym.policies.factory import load_policy
-    from eve_gym.training.train import TrainConfig, card_eval, card_readme, eval_env_id, replan_seconds
 
     folder = Path(a.checkpoint)
     card_path, config_path = folder / "card.json", folder / "config.json"

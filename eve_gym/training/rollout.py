@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from eve_gym.envs import make_env
 
@@ -30,7 +31,6 @@ def evaluate_policy(policy, env_id: str, *, num_episodes: int, seed: int, max_ep
     successes, at_end, lengths = [], [], []
     it = range(num_episodes)
     if progress:
-        from tqdm import tqdm
         it = tqdm(it, desc=f"eval {env_id}", leave=False)
     try:
         for i in it:

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
+from tqdm import tqdm
 
 from eve_gym.envs import make_env, state_layout
 from eve_gym.policies.cards import weights_sha256
@@ -160,7 +161,7 @@ def save_resume(out: str | os.PathLike[str], objects: dict[str, Any], meta: dict
     SHA-256) atomically, then older ``resume-*.safetensors`` are removed. A kill at any point leaves
     a ``resume.json`` that names a complete tensor file.
     """
-    from safetensors.torch import save_file
+    from safetensors.torch import save_file  # noqa: PLC0415  keeps safetensors off eve-train --help
 
     out = Path(out)
     tensors: dict[str, torch.Tensor] = {}
@@ -184,8 +185,8 @@ def load_resume(out: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[str, 
         ResumeError: naming the file: a legacy pickle ``resume.pt``, an unreadable ``resume.json``, a
             tensor file that is missing, truncated or not the one ``resume.json`` was written with.
     """
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
+    from safetensors import SafetensorError  # noqa: PLC0415  keeps safetensors off eve-train --help
+    from safetensors.torch import load_file  # noqa: PLC0415  keeps safetensors off eve-train --help
 
     out = Path(out)
     path = out / RESUME_NAME
@@ -248,7 +249,7 @@ def eval_env_id(cfg: TrainConfig) -> str:
     """The env a trained policy is evaluated on: the task itself, or its flat-pixel id for ``obs_mode="rgb"``."""
     if cfg.obs_mode == "state":
         return cfg.env_id
-    from eve_gym.tasks.simpler_scene import SIMPLER_IDS, pixel_id
+    from eve_gym.tasks.simpler_scene import SIMPLER_IDS, pixel_id  # noqa: PLC0415  keeps mani_skill off eve-train --help
 
     if cfg.env_id not in SIMPLER_IDS:
         raise ValueError(f"obs_mode='rgb' trains on SimplerEnv-style tasks {list(SIMPLER_IDS)}, got {cfg.env_id!r}")
@@ -288,7 +289,7 @@ def init_image_encoder(model, folder: str | os.PathLike[str]) -> None:
 
     Raises ValueError naming what differs when the camera layout or the encoder's size is not ``model``'s.
     """
-    from eve_gym.policies.vision import load_pixel_policy  # pulls diffusers: imported for pixel policies only
+    from eve_gym.policies.vision import load_pixel_policy  # noqa: PLC0415  keeps diffusers, safetensors off eve-train --help; pulls diffusers: imported for pixel policies only
 
     source = load_pixel_policy(folder)
     if source.layout != model.layout:
@@ -316,7 +317,7 @@ def _env_facts(cfg: TrainConfig) -> dict:
 
 def _build(cfg: TrainConfig, facts: dict, data, layout=None):
     if layout is not None:  # obs_mode="rgb": image + proprioception
-        from eve_gym.policies.vision import fit_normalizers, make_pixel_policy  # diffusers: for pixel policies only
+        from eve_gym.policies.vision import fit_normalizers, make_pixel_policy  # noqa: PLC0415  keeps diffusers, safetensors off eve-train --help; diffusers: for pixel policies only
 
         obs_n, act_n = fit_normalizers(data, layout)
         return make_pixel_policy(layout, policy_type=cfg.policy_type, env_id=eval_env_id(cfg),
@@ -343,11 +344,10 @@ def _build(cfg: TrainConfig, facts: dict, data, layout=None):
 
 def train(cfg: TrainConfig) -> Path:
     """Runs (or resumes) training; returns the ``best/`` checkpoint folder."""
-    from diffusers.optimization import get_cosine_schedule_with_warmup
-    from diffusers.training_utils import EMAModel
-    from tqdm import tqdm
+    from diffusers.optimization import get_cosine_schedule_with_warmup  # noqa: PLC0415  keeps diffusers off eve-train --help
+    from diffusers.training_utils import EMAModel  # noqa: PLC0415  keeps diffusers off eve-train --help
 
-    from eve_gym.training.dataset import load_demos, load_pixel_demos  # h5py, the `demos` extra: when training
+    from eve_gym.training.dataset import load_demos, load_pixel_demos  # noqa: PLC0415  keeps h5py off eve-train --help; h5py, the `demos` extra: when training
 
     check_config(cfg)
     torch.set_num_threads(cfg.num_threads)
@@ -363,7 +363,7 @@ def train(cfg: TrainConfig) -> Path:
     facts = _env_facts(cfg)
     layout = None
     if cfg.obs_mode == "rgb":
-        from eve_gym.policies.vision import random_shift  # diffusers: for pixel policies only
+        from eve_gym.policies.vision import random_shift  # noqa: PLC0415  keeps diffusers, safetensors off eve-train --help; diffusers: for pixel policies only
 
         data, layout = load_pixel_demos(files, n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size,
                                         num_demos=cfg.num_demos, gripper_index=facts["gripper_index"])
@@ -507,7 +507,7 @@ def card_training_facts(cfg: TrainConfig, num_demos: int, state: dict, policy, c
 
 def card_eval(success_once: list[bool], lengths: list[int], seed: int, max_episode_steps: int) -> dict:
     """A card's ``eval`` block from an unsteered evaluation's per-episode outcomes (seeds ``seed``, ``seed + 1``...)."""
-    from eve_gym.stats import wilson_interval  # scipy: when a card is written
+    from eve_gym.stats import wilson_interval  # noqa: PLC0415  keeps scipy off eve-train --help; scipy: when a card is written
 
     k, n = sum(success_once), len(success_once)
     lo, hi = wilson_interval(k, n)

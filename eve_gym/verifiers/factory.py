@@ -34,6 +34,13 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from eve_gym.verifiers.client import VLMClient
+from eve_gym.verifiers.oracle import OracleVerifier
+from eve_gym.verifiers.pivot import PivotVerifier
+from eve_gym.verifiers.pixel_backend import MODEL, shared_server
+from eve_gym.verifiers.primitive import PrimitiveVerifier
+from eve_gym.verifiers.rollout import RolloutVerifier
+
 __all__ = ["BACKENDS", "KINDS", "check_backend", "make_verifier", "make_verifiers", "parse_verifier_name"]
 
 #: the verifier backends the factory builds
@@ -105,8 +112,6 @@ def make_verifier(
     """
     check_backend(backend)
     if backend == "rollout":
-        from eve_gym.verifiers.rollout import RolloutVerifier
-
         everything = num_candidates is not None and num_paths >= num_candidates
         look = int(getattr(task, "rollout_lookahead", 0))  # gym tasks: continue with the policy's mean action
         return RolloutVerifier(
@@ -118,8 +123,6 @@ def make_verifier(
     if kind not in KINDS:
         raise ValueError(f"unknown verifier kind {kind!r} for backend {backend!r}; known: {', '.join(KINDS)}")
     if backend == "oracle":
-        from eve_gym.verifiers.oracle import OracleVerifier
-
         return OracleVerifier(
             kind,
             target_fn=task.oracle,
@@ -131,14 +134,9 @@ def make_verifier(
             magnitude_m=magnitude_m,
             seed=seed,
         )
-    from eve_gym.verifiers.client import VLMClient
-    from eve_gym.verifiers.pivot import PivotVerifier
-    from eve_gym.verifiers.primitive import PrimitiveVerifier
 
     urls = list(base_urls)
     if backend == "pixel":  # the image-only verifier on loopback, one per process
-        from eve_gym.verifiers.pixel_backend import MODEL, shared_server
-
         urls, model = [shared_server().base_url], MODEL
     client = VLMClient(urls, model, timeout_s=timeout_s, max_concurrency=max_concurrency, image_size=image_size)
     if kind == "pivot":

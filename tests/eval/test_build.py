@@ -47,6 +47,7 @@ def one_env_per_task():
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(adapters, "make_task_env", shared_env)
         mp.setattr(factory, "load_policy", cached_policy)
+        mp.setattr("eve_gym.eval.build.load_policy", cached_policy)  # build_arm's own name for it
         yield calls
     for _, env in envs.values():
         env.close()

@@ -93,7 +93,7 @@ def test_a_video_or_audit_image_on_a_full_disk_raises_instead_of_being_dropped(t
 
 def test_a_full_disk_inside_an_episode_stops_the_run_instead_of_an_error_record(tmp_path, monkeypatch):
     """run_episode records an env's exception, but a full disk is no fact about the episode: it is raised."""
-    from eve_gym.eval import runner
+    from eve_gym.eval import worker  # the worker builds each (task, arm) runtime
     from eve_gym.eval.config import EvalConfig
     from eve_gym.eval.evaluate import run_eval
     from eve_gym.eval.presets import ARMS
@@ -112,7 +112,7 @@ def test_a_full_disk_inside_an_episode_stops_the_run_instead_of_an_error_record(
         def close(self):
             pass
 
-    monkeypatch.setattr(runner, "ArmRuntime", FullDisk)
+    monkeypatch.setattr(worker, "ArmRuntime", FullDisk)
     cfg = EvalConfig(tasks=("PickCube-v1",), arms=(ARMS["base"],), episodes=2, out=str(tmp_path / "run"))
     with pytest.raises(DiskFull):
         run_eval(cfg, argv=["test"], progress=False)
