@@ -233,21 +233,22 @@ def main(argv: list[str] | None = None) -> None:
     args = tyro.cli(EvalArgs, args=argv, description=__doc__)
 
     lock = None
-    try:
-        cfg = resolve(args)
-        if cfg.out is not None and Path(cfg.out).is_dir():  # held before preflight's checks and --overwrite
-            lock = RunLock(cfg.out).acquire()
-        preflight(cfg)
-    except ConfigError as e:
-        _fail(str(e), 2)
-    except RunLocked as e:
-        _fail(f"--out: {e}", 2)
-    try:
-        summary = run_eval(cfg, argv=["eve-eval", *argv], executor=args.executor, ray_address=args.ray_address)
-    except RunLocked as e:  # the folder appeared (another run made it) after the check above
-        _fail(f"--out: {e}", 2)
-    except (RunAborted, DiskFull) as e:
-        _fail(str(e), 1)
+    try:  # the lock is released however this ends (a refused config too: a caller may run main again)
+        try:
+            cfg = resolve(args)
+            if cfg.out is not None and Path(cfg.out).is_dir():  # held before preflight's checks and --overwrite
+                lock = RunLock(cfg.out).acquire()
+            preflight(cfg)
+        except ConfigError as e:
+            _fail(str(e), 2)
+        except RunLocked as e:
+            _fail(f"--out: {e}", 2)
+        try:
+            summary = run_eval(cfg, argv=["eve-eval", *argv], executor=args.executor, ray_address=args.ray_address)
+        except RunLocked as e:  # the folder appeared (another run made it) after the check above
+            _fail(f"--out: {e}", 2)
+        except (RunAborted, DiskFull) as e:
+            _fail(str(e), 1)
     finally:
         if lock is not None:
             lock.release()

@@ -48,6 +48,31 @@ def test_a_live_holder_is_named_and_a_killed_ones_lock_is_taken_over(tmp_path, c
     assert (tmp_path / LOCK_NAME).read_text() == ""  # a clean release leaves no pid behind
 
 
+def test_a_refused_config_releases_the_lock_for_the_next_call_in_the_same_process(tmp_path, capsys):
+    """eve-eval takes --out's lock before preflight; a ConfigError there exits 2 and releases it, so a second
+    in-process call is refused for its config again (not for a stale lock) and another writer can take it."""
+    import fcntl
+
+    from eve_gym.cli import eval as cli
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")  # results: refused without --resume / --overwrite
+    for _ in range(2):
+        with pytest.raises(SystemExit) as exc:
+            cli.main(["--tasks", "Pendulum-v1", "--arms", "base", "--out", str(out)])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "already holds results" in err[0], err
+        assert RunLock._held == {}
+        assert (out / LOCK_NAME).read_text() == ""  # a clean release: no pid left behind
+    fd = os.open(out / LOCK_NAME, os.O_RDWR)  # a new open file description: conflicts with a lock still held
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    finally:
+        os.close(fd)
+
+
 def test_merge_into_a_folder_another_process_writes_is_refused(tmp_path, capsys):
     from eve_gym.cli import eval as cli
 
