@@ -178,7 +178,8 @@ def build_arm(
     ``extra_verifiers``: observers asked beside the arm's verifiers at weight 0 (they never steer; their
     outputs reach the audit log), e.g. a probe that measures the prompt images.
     ``env_kwargs``: what the task env is built with (:func:`eve_gym.tasks.adapters.make_task_env`) instead of
-    ``eve-eval``'s ``sensor_size=cfg.verifier.sensor_size`` (``eve-calibrate``: ``{"render_mode": None}``, the
+    ``eve-eval``'s ``sensor_size=cfg.verifier.sensor_size`` (:func:`_sensor_kwargs`: a task's own size wins over
+    the default) (``eve-calibrate``: ``{"render_mode": None}``, the
     task's own sensors); ``track_events``: False builds the stack without the failure classifier's events
     (:func:`eve_gym.stack.make_steered`; ``eve-calibrate``'s rollouts need none).
     """
@@ -201,7 +202,7 @@ def build_arm(
         meta.control_mode,
         num_envs,
         getattr(cfg, "sim_backend", "cpu"),
-        **({"sensor_size": cfg.verifier.sensor_size} if env_kwargs is None else dict(env_kwargs)),
+        **(_sensor_kwargs(task, cfg) if env_kwargs is None else dict(env_kwargs)),
         **({"max_episode_steps": horizon} if horizon else {}),
     )
     device = _place_policy(policy, getattr(cfg, "device", "cpu"))
@@ -250,6 +251,21 @@ def build_arm(
         num_envs=num_envs,
         audit=audit,
     )
+
+
+_DEFAULT_SENSOR_SIZE = {f.name: f.default for f in dataclasses.fields(VerifierBackendConfig)}["sensor_size"]
+
+
+def _sensor_kwargs(task, cfg) -> dict[str, Any]:
+    """The verifier camera's resolution the task env is built with: a ``cfg.verifier.sensor_size`` set away from
+    its default (``eve-eval --sensor-size``, ``make(..., sensor_size=...)``) wins; else a sensor size the task's own
+    ``env_kwargs`` set (``sensor_size`` / ``sensor_configs``, left to :func:`~eve_gym.tasks.adapters.make_task_env`);
+    else the default. (An explicit ``--sensor-size`` equal to the default reads as the default.)"""
+    size = cfg.verifier.sensor_size
+    own = getattr(task, "env_kwargs", None) or {}
+    if size == _DEFAULT_SENSOR_SIZE and ("sensor_size" in own or "sensor_configs" in own):
+        return {}
+    return {"sensor_size": size}
 
 
 def _task_env(task_name: str, control_mode: str, num_envs: int, sim_backend: str, **kwargs):

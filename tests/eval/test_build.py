@@ -136,6 +136,33 @@ def test_make_takes_the_scale_policy_and_client_options_eve_eval_takes(one_env_p
     assert _make_stack(TASK, "ensemble", calls, policy="PickCube-v1-flow")[0]["guidance_scale"] == 7.5
 
 
+@pytest.mark.parametrize(
+    ("own", "overrides", "built_with"),
+    [
+        ({}, {}, {"sensor_size": 256}),  # the builder's default
+        ({"sensor_size": 128}, {}, {"sensor_size": 128}),  # the task's own size wins over the default
+        ({"sensor_size": 128}, {"sensor_size": 512}, {"sensor_size": 512}),  # an explicit size wins over both
+    ],
+)
+def test_a_tasks_own_sensor_size_wins_over_the_builders_default(monkeypatch, own, overrides, built_with):
+    """What the task env is asked for (make_task_env merges the task's env_kwargs under the builder's kwargs)."""
+    seen = []
+
+    class Built(Exception):
+        pass
+
+    def capture(name, control_mode, **kwargs):
+        task, _ = adapters.get_task(name)
+        seen.append({k: v for k, v in {**task.env_kwargs, **kwargs}.items() if k == "sensor_size"})
+        raise Built
+
+    monkeypatch.setitem(adapters.TASKS, "PickCube-v1", adapters.TASKS["PickCube-v1"].with_kwargs(**own))
+    monkeypatch.setattr(adapters, "make_task_env", capture)
+    with pytest.raises(Built):
+        eve_gym.make("PickCube-v1", arm="base", **overrides)
+    assert seen == [built_with]
+
+
 @pytest.fixture
 def no_env(monkeypatch):
     monkeypatch.setattr(adapters, "make_task_env", lambda *a, **k: pytest.fail("an env was built"))
