@@ -28,9 +28,6 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from eve_gym.eval import worker
-from eve_gym.wrappers import chunk_execution
-
 __all__ = ["FaultyEpisodes", "HangAtStartUp", "toy_job"]
 
 
@@ -72,6 +69,9 @@ class FaultyEpisodes:
     after_steps: int = 2
 
     def __call__(self, job):
+        from eve_gym.eval import worker  # noqa: PLC0415  keeps torch and the eval stack off the toy-job workers' start-up (tests/eval/test_pool.py)
+        from eve_gym.wrappers import chunk_execution  # noqa: PLC0415  keeps torch and the eval stack off the toy-job workers' start-up (tests/eval/test_pool.py)
+
         episode_id = job[2]
         kind = next((k for k in ("segv", "kill", "hang") if episode_id in getattr(self, k)), None)
         if kind is None:
@@ -124,5 +124,6 @@ class HangAtStartUp:
     def __call__(self, job):
         if self.job_fn is not None:
             return self.job_fn(job)
+        from eve_gym.eval import worker  # noqa: PLC0415  keeps torch and the eval stack off the toy-job workers' start-up (tests/eval/test_pool.py)
 
         return worker._job(job)
