@@ -104,8 +104,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("b", type=Path)
     p.add_argument("--arms", nargs="*", help="only these arms (default: every arm both folders hold)")
 
-    p = sub.add_parser("matched-random", help="the same-kind random control of a triggered arm at matched asks "
-                       "(prints the arm name; the FIPER controls of docs/results.md)")
+    p = sub.add_parser(
+        "matched-random",
+        help="the same-kind random control of a triggered arm at matched asks "
+        "(prints the arm name; the FIPER controls of docs/results.md)",
+    )
     p.add_argument("folder", type=Path, help="a run folder holding the arm's records")
     p.add_argument("arm")
     p.add_argument("--task", help="the task of the records (default: the only task the folder holds for the arm)")
