@@ -293,12 +293,18 @@ def _write_run(path, records):
     return run
 
 
+def _write_shards(tmp_path, records, num_episodes, num_shards):
+    """``records`` of ``num_episodes`` episodes split over ``num_shards`` run folders, as ``--shard`` writes them."""
+    shards = []
+    for s in range(num_shards):
+        ids = set(shard_episodes(num_episodes, s, num_shards))
+        shards.append(_write_run(tmp_path / f"shard{s}", [r for r in records if r["episode_id"] in ids]))
+    return shards
+
+
 def test_merge_of_shards_equals_unsharded(tmp_path):
     records = synthetic_records(7)
-    shards = []
-    for s in range(3):
-        ids = set(shard_episodes(7, s, 3))
-        shards.append(_write_run(tmp_path / f"shard{s}", [r for r in records if r["episode_id"] in ids]))
+    shards = _write_shards(tmp_path, records, 7, 3)
     stats = merge_runs([sh.out_dir for sh in shards], tmp_path / "merged")
     assert stats == {"records": len(records), "duplicates": 0, "conflicts": 0}
     merged = RunDirectory(tmp_path / "merged").read_records()
@@ -374,10 +380,7 @@ def test_a_compressed_folder_resumes_into_a_plain_file_and_compresses_again(tmp_
 
 def test_merge_reads_compressed_shards_and_writes_either_form(tmp_path):
     records = synthetic_records(5)
-    shards = []
-    for s in range(2):
-        ids = set(shard_episodes(5, s, 2))
-        shards.append(_write_run(tmp_path / f"shard{s}", [r for r in records if r["episode_id"] in ids]))
+    shards = _write_shards(tmp_path, records, 5, 2)
     compress_records(shards[0].out_dir)  # one shard compressed, one plain
     expected = sorted(records, key=lambda r: (r["task"], r["arm"], r["episode_id"]))
     stats = merge_runs([sh.out_dir for sh in shards], tmp_path / "merged", compress=True)

@@ -119,6 +119,15 @@ def answers(
     return n
 
 
+def replans(record: dict, rows: int) -> int:
+    """The replans an episode of ``record["length"]`` env steps has, ``rows`` executed per replan.
+
+    >>> replans({"length": 20}, 8)
+    3
+    """
+    return math.ceil(int(record["length"]) / rows)
+
+
 def guided_share(records: Iterable[dict], task: str, arm: str, rows: int) -> float:
     """Interventions per replan of ``arm`` on ``task`` (crashed episodes left out), ``rows`` rows per replan.
 
@@ -132,7 +141,7 @@ def guided_share(records: Iterable[dict], task: str, arm: str, rows: int) -> flo
         raise FigureError(f"no {arm!r} episodes on {task}")
     if rows < 1:
         raise FigureError(f"rows must be >= 1, got {rows}")
-    return sum(r["interventions"] for r in mine) / sum(math.ceil(r["length"] / rows) for r in mine)
+    return sum(r["interventions"] for r in mine) / sum(replans(r, rows) for r in mine)
 
 
 def figure(name: str, records: list[dict], task: str, arm: str, options: dict, base: str = "base") -> str:

@@ -20,13 +20,13 @@ better than the matched random arm with McNemar p < 0.05.
 from __future__ import annotations
 
 import json
-import math
 import re
 from pathlib import Path
 
 import numpy as np
 
 from eve_gym.metrics import mcnemar_exact
+from eve_gym.reporting.figures import replans
 from eve_gym.reporting.tables import folder_labels  # the one --label syntax, shared with the tables
 from eve_gym.runs import RunDirectory
 
@@ -81,7 +81,7 @@ def matched_random(records: list[dict], task: str, arm: str, *, rows: int = 8, g
     mine = [r for r in records if r["task"] == task and r["arm"] == arm and not r.get("error")]
     if not mine:
         raise ValueError(f"no {arm!r} episodes on {task}")
-    rate = sum(int(r["triggers"]) for r in mine) / sum(math.ceil(int(r["length"]) / rows) for r in mine)
+    rate = sum(int(r["triggers"]) for r in mine) / sum(replans(r, rows) for r in mine)
     steps = round(1 / grid)
     p = min(steps - 1, max(1, round(rate / grid))) / steps
     return f"random{p:g}{k}", p

@@ -251,9 +251,9 @@ class GuidedIncorporation(gym.Wrapper):
         self.held_age = torch.where(new["has_ref"], torch.zeros_like(self.held_age), self.held_age + 1)
         ref, mask = shift_reference(p["reference"], p["mask"], self.shift)
         use = ~new["has_ref"] & p["has_ref"] & (self.held_age <= self.hold) & mask.flatten(1).any(1)
-        if self.hold_extend and bool(use.any()):
-            ref[use], mask[use] = extend_reference(new["candidates"][use], ref[use], mask[use])
         if bool(use.any()):
+            if self.hold_extend:
+                ref[use], mask[use] = extend_reference(new["candidates"][use], ref[use], mask[use])
             new["reference"][use], new["mask"][use] = ref[use], mask[use]
             new["has_ref"] = new["has_ref"] | use
             new["held"] = use
