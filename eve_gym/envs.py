@@ -1,7 +1,7 @@
 """``make_env``: build a ManiSkill3 env by id, ManiSkill's own or one of eve_gym's tasks, B envs at once.
 
 :func:`make_env` registers eve_gym's task variants (``OpenDrawer-v1``, the Fetch and SimplerEnv-style
-scenes, sized objects: it imports :mod:`eve_gym.tasks`) and builds with :func:`eve_gym.sim.build_env`,
+scenes, sized objects: it imports :mod:`eve_gym.tasks.adapters`) and builds with :func:`eve_gym.sim.build_env`,
 which turns the two failures of a bare SAPIEN/ManiSkill set-up into messages that name the fix
 (:class:`RenderingUnavailableError`, :class:`MissingAssetError`). ``num_envs=B`` gives one batched
 env: B CPU envs as a :class:`~eve_gym.vector.CPUVectorEnv`, or with ``sim_backend="gpu"`` ManiSkill's
@@ -33,6 +33,6 @@ def make_env(env_id: str, *, num_envs: int = 1, sim_backend: str = "cpu", **kwar
     """
 
     check_backend(sim_backend, "cpu", num_envs)
-    import eve_gym.tasks  # noqa: F401, PLC0415  keeps mani_skill off eve-train --help; (registers eve_gym's task variants)
+    import eve_gym.tasks.adapters  # noqa: F401, PLC0415  keeps mani_skill off eve-train --help; (registers eve_gym's envs)
 
     return build_env(env_id, num_envs=num_envs, sim_backend=sim_backend, **kwargs)

@@ -7,6 +7,7 @@ from collections.abc import Mapping, Sequence
 import gymnasium as gym
 
 from eve_gym.policies.cards import guidance_scale_of
+from eve_gym.tasks.registry import TASKS
 from eve_gym.verifiers.inputs import make_context_fn
 from eve_gym.wrappers import (
     CandidateSampling,
@@ -43,7 +44,7 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
     Order, innermost first: EpisodeOutcome -> ChunkExecution -> CandidateSampling -> STACMonitor
     -> VerifierEnsemble -> GuidedIncorporation. With no ``verifiers`` the stack stops at the
     monitor (the unsteered arm: same candidates, same scores, nothing changed). ``task`` (a
-    :class:`~eve_gym.tasks.adapters.TaskAdapter`) supplies the verifier inputs, the MS-HAB signals
+    :class:`~eve_gym.tasks.registry.TaskAdapter`) supplies the verifier inputs, the MS-HAB signals
     and the progress trigger; by default it is looked up from the env id. Every wrapper is usable on
     its own; each checks that what it reads is inside it. ``trigger_options`` are passed to
     :class:`~eve_gym.wrappers.STACMonitor` (``random_p``, ``first_n``, ``budget``, ``budget_quantile``,
@@ -76,11 +77,9 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
         options["min_gap"] = min_gap
     meta = policy.metadata
     if task is None:
-        from eve_gym.tasks.adapters import TASKS  # noqa: PLC0415  keeps mani_skill off eve-eval --help
-
         task = TASKS.get(env.unwrapped.spec.id if env.unwrapped.spec else "")
     if task is None and (verifiers or track_events):
-        raise ValueError("no task adapter for this env: pass `task=` (see eve_gym.tasks.adapters)")
+        raise ValueError("no task adapter for this env: pass `task=` (see eve_gym.tasks.registry)")
     bind = getattr(policy, "bind_env", None)
     if callable(bind):  # a remote policy builds its requests' named fields (images, prompt) from this env
         bind(env, instruction=task.instruction if task is not None else None)

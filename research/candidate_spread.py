@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
-    import eve_gym.tasks  # noqa: F401  (registers the tasks)
+    import eve_gym.tasks.adapters  # noqa: F401  (registers the envs)
     from eve_gym.policies.factory import load_policy
     from eve_gym.robots.panda import EE_DELTA_POS_GAIN
     from eve_gym.robots.path_decoder import make_path_decoder

@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-import eve_gym.tasks  # noqa: F401  (registers the envs)
+import eve_gym.tasks.adapters  # noqa: F401  (registers the envs)
 from eve_gym.robots.fetch_decoder import CALIBRATED, COMMANDED, FetchPathDecoder
 from eve_gym.robots.fetch_kinematics import FetchKinematics
 from eve_gym.tasks.fetch_expert import FetchExpert

@@ -36,14 +36,12 @@ from typing import Literal
 
 import tyro
 
-from eve_gym.eval.evaluate import RunAborted, run_eval
-from eve_gym.eval.legibility_run import main as legibility_main
 from eve_gym.eval.preflight import ConfigError, preflight, summary_errors
 from eve_gym.eval.presets import ARMS, PRESETS, get_preset
 from eve_gym.policies.modeling import parse_sampling
 from eve_gym.runs import DiskFull, RunLock, RunLocked, merge_runs
 
-__all__ = ["EvalArgs", "main", "resolve", "run_eval"]
+__all__ = ["EvalArgs", "main", "resolve"]
 
 logger = logging.getLogger(__name__)
 
@@ -222,6 +220,8 @@ def main(argv: list[str] | None = None) -> None:
         _merge(argv[1:])
         return
     if argv and argv[0] == "legibility-run":  # eve_gym/eval/legibility_run.py: the oracle arm with probes
+        from eve_gym.eval.legibility_run import main as legibility_main  # noqa: PLC0415  cli defers the implementation (the simulator) until after parsing
+
         legibility_main(argv[1:])
         return
     if argv and argv[0] == "report":
@@ -231,6 +231,7 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit(1)
         return
     args = tyro.cli(EvalArgs, args=argv, description=__doc__)
+    from eve_gym.eval.evaluate import RunAborted, run_eval  # noqa: PLC0415  cli defers the implementation (the simulator) until after parsing
 
     lock = None
     try:  # the lock is released however this ends (a refused config too: a caller may run main again)
@@ -255,6 +256,14 @@ def main(argv: list[str] | None = None) -> None:
     bad = summary_errors(summary)
     if bad:
         _fail("; ".join(bad) + " (see error in episodes.jsonl)", 1)
+
+
+def __getattr__(name: str):
+    if name == "run_eval":  # eve_gym.eval.evaluate.run_eval, imported when first used (not by --help)
+        from eve_gym.eval.evaluate import run_eval  # noqa: PLC0415  cli defers the implementation (the simulator) until after parsing
+
+        return run_eval
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 if __name__ == "__main__":

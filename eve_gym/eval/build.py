@@ -1,6 +1,6 @@
 """One builder: a task name and an arm -> the steered env that ``eve-eval`` runs for that arm (``eve_gym.make``).
 
-The path from a task name to a steered env is: the task and its shifts (:func:`~eve_gym.tasks.adapters.get_task`),
+The path from a task name to a steered env is: the task and its shifts (:func:`~eve_gym.tasks.registry.get_task`),
 the policy (the task's shipped default, a checkpoint name or folder, or a ``ws://`` url:
 :func:`~eve_gym.policies.factory.load_policy`), the env in the policy's control mode with the task's horizon and
 the shifts applied (:func:`~eve_gym.tasks.adapters.make_task_env`), the STAC threshold from the policy's
@@ -37,6 +37,8 @@ from eve_gym.policies.factory import default_checkpoint, load_policy
 from eve_gym.policies.modeling import parse_sampling
 from eve_gym.sim import resolve_device
 from eve_gym.stack import make_steered
+from eve_gym.tasks.adapters import make_task_env
+from eve_gym.tasks.registry import get_task
 from eve_gym.vector import CPUVectorEnv, ToCPU
 from eve_gym.verifiers.audit import AuditLog
 from eve_gym.verifiers.factory import check_backend, make_verifiers
@@ -142,7 +144,7 @@ class Steered:
     env: Any
     policy: Any
     task: Any
-    """The :class:`~eve_gym.tasks.adapters.TaskAdapter` (its shift applied)."""
+    """The :class:`~eve_gym.tasks.registry.TaskAdapter` (its shift applied)."""
     task_name: str
     arm: ArmConfig
     cfg: EvalConfig
@@ -183,8 +185,6 @@ def build_arm(
     task's own sensors); ``track_events``: False builds the stack without the failure classifier's events
     (:func:`eve_gym.stack.make_steered`; ``eve-calibrate``'s rollouts need none).
     """
-    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help
-
     task, _ = get_task(task_name)
     if policy is None:
         policy = load_policy(
@@ -272,8 +272,6 @@ def _sensor_kwargs(task, cfg) -> dict[str, Any]:
 def _task_env(task_name: str, control_mode: str, num_envs: int, sim_backend: str, **kwargs):
     """``(task, env)``: one task env, B of them as one :class:`~eve_gym.vector.CPUVectorEnv` (each with
     its own shift wrappers, so every row draws its shift from its own episode seed), or the GPU env."""
-    from eve_gym.tasks.adapters import make_task_env  # noqa: PLC0415  keeps mani_skill off eve-eval --help
-
     if sim_backend == "gpu":
         task, env = make_task_env(task_name, control_mode, num_envs=num_envs, sim_backend="gpu", **kwargs)
         return task, ToCPU(env)

@@ -60,6 +60,7 @@ from eve_gym.ops.fiper import fit_rnd, rnd_networks, rnd_score, windowed_mean
 from eve_gym.ops.triggers import budget_trigger, first_n_trigger, progress_stalled
 from eve_gym.policies.factory import default_checkpoint, load_policy
 from eve_gym.runs import _dumps
+from eve_gym.tasks.registry import get_task
 
 __all__ = ["CalibrateConfig", "calibrate", "fiper_scores", "fit_fiper", "rollout_scores"]
 
@@ -420,8 +421,6 @@ def _write_fiper(folder: Path, fiper: dict, predictor: torch.nn.Module) -> None:
 
 
 def calibrate(cfg: CalibrateConfig) -> dict:
-    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-calibrate --help
-
     torch.set_num_threads(cfg.torch_threads)
     task, _ = get_task(cfg.task)
     policy = load_policy(cfg.policy or default_checkpoint(task.env_id))

@@ -21,6 +21,8 @@ from eve_gym.eval.ray_executor import run_on_ray
 from eve_gym.eval.runner import resolve_guidance_scales
 from eve_gym.eval.worker import _init_worker, _job, close_runtimes, group_jobs
 from eve_gym.numerics import numerics_report
+from eve_gym.reporting.html_report import try_write_html_report
+from eve_gym.reporting.report import format_table, write_report
 from eve_gym.runs import DiskFull, RunDirectory, RunLock, build_manifest, is_disk_full, make_record, shard_episodes
 
 __all__ = ["RunAborted", "run_eval"]
@@ -74,8 +76,6 @@ def _lost_record(cfg, job, reason: str) -> dict | list[dict]:
 
 
 def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, episode_fn: Callable) -> dict:
-    from eve_gym.reporting.report import format_table, write_report  # noqa: PLC0415  keeps scipy off eve-eval --help
-
     if cfg.resume:
         run.repair()
     episodes = shard_episodes(cfg.episodes, cfg.shard_id, cfg.num_shards)
@@ -162,7 +162,6 @@ def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, e
             raise DiskFull(f"no space left on the device of {cfg.out} writing the report ({e.strerror}); the "
                            "records are whole: free space, then rerun with --resume") from None
         raise
-    from eve_gym.reporting.html_report import try_write_html_report  # noqa: PLC0415  keeps scipy off eve-eval --help
 
     page = try_write_html_report(cfg.out)
     if progress:

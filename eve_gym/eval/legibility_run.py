@@ -37,6 +37,7 @@ import torch
 from eve_gym.eval.build import build
 from eve_gym.ops.legibility import legibility
 from eve_gym.ops.selection import select_diverse
+from eve_gym.tasks.registry import get_task
 from eve_gym.verifiers.base import VerifierInput, VerifierOutput, abstain
 from eve_gym.verifiers.factory import make_verifier
 from eve_gym.verifiers.legibility import legibility_by_arm
@@ -140,8 +141,6 @@ def main(argv: list[str] | None = None) -> None:
                    help="also ask the pixel server (VLM path) and an oracle on every call: choice agreement")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-
-    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help
 
     task, _ = get_task(a.task)  # the adapter the builder steers with (make_task_env returns this one)
     probes = [LegibilityProbe(k, v) for v in ("framed", "sensor") for k in ("pivot", "primitive")]

@@ -37,6 +37,8 @@ from eve_gym.policies.cards import guidance_scale_of
 from eve_gym.policies.configuration import load_config
 from eve_gym.policies.factory import CHECKPOINT_DIR, DEFAULTS, default_checkpoint, load_policy
 from eve_gym.policies.fields import check_inputs, task_fields
+from eve_gym.tasks.registry import TASKS, get_task, is_gym_task, sized_id
+from eve_gym.tasks.simpler_ids import PIXEL_IDS, SIMPLER_IDS, pixel_id
 
 __all__ = ["ConfigError", "RESULT_FILES", "check_output", "check_policy_inputs", "check_scaling", "clear_results",
            "check_policies", "check_tasks", "check_vlm", "preflight", "summary_errors", "uses_calibrated_threshold"]
@@ -54,8 +56,6 @@ class ConfigError(ValueError):
 
 def check_tasks(cfg) -> None:
     """Every task id is registered and its shift parses and applies to it."""
-    from eve_gym.tasks.adapters import TASKS, get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+1)
-
     for name in cfg.tasks:
         env_id = name.partition("@")[0]
         try:
@@ -65,10 +65,8 @@ def check_tasks(cfg) -> None:
         except ValueError as e:
             raise ConfigError(f"--tasks: bad shift in {name!r}: {e}") from None
         if "object_scale" in shift:
-            from eve_gym.tasks.shifts import sized_env_id  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+1)
-
             try:
-                sized_env_id(task.env_id, shift["object_scale"])
+                sized_id(task.env_id, shift["object_scale"])
             except (ValueError, KeyError) as e:
                 raise ConfigError(f"--tasks: {name!r}: {e}") from None
         if "goal_offset" in shift and task.env_id == "StackCube-v1":
@@ -118,8 +116,6 @@ def uses_calibrated_threshold(cfg) -> bool:
 
 def _policy_names(cfg) -> dict[str, list[str]]:
     """policy name -> the tasks evaluated with it."""
-    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+1)
-
     names: dict[str, list[str]] = {}
     for t in cfg.tasks:
         env_id = get_task(t)[0].env_id
@@ -175,8 +171,6 @@ def _check_dims(policy, name: str, tasks: list[str]) -> None:
     The sizes a task gives are read from its shipped checkpoint's ``config.json`` (no env is built);
     a task without one is not checked here.
     """
-    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+1)
-
     meta, config = getattr(policy, "metadata", None), getattr(policy, "config", None)
     if meta is None or config is None:
         return
@@ -227,8 +221,6 @@ def _check_observation(policy, name: str, tasks: list[str]) -> None:
     Its card names the task it was trained on (``PutCubeOnPlate-v1``); the same task seen through the
     policy camera is the ``Pixels`` id, which the message names.
     """
-    from eve_gym.tasks.simpler_scene import PIXEL_IDS, SIMPLER_IDS, pixel_id  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+1)
-
     layout = getattr(policy, "layout", None)
     if not isinstance(layout, PixelLayout):
         return
@@ -306,7 +298,6 @@ def check_scaling(cfg) -> None:
     clones one env's state) is refused. Nothing is built.
     """
     from eve_gym.sim import check_backend  # noqa: PLC0415  keeps gymnasium off eve-verify --help
-    from eve_gym.tasks.gym_tasks import is_gym_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+1)
 
     try:
         check_backend(cfg.sim_backend, cfg.device, cfg.num_envs)

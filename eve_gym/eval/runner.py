@@ -16,6 +16,7 @@ from eve_gym.eval.build import arm_guidance_scale, build_arm
 from eve_gym.eval.config import ArmConfig, EvalConfig
 from eve_gym.policies.factory import default_checkpoint, load_policy
 from eve_gym.runs import DiskFull, is_disk_full, make_record, write_file_atomic
+from eve_gym.tasks.registry import get_task
 from eve_gym.wrappers import nominal_chunk
 from eve_gym.wrappers.verifier_ensemble import intervention_log
 
@@ -31,8 +32,6 @@ def resolve_guidance_scales(cfg: EvalConfig) -> dict[str, dict[str, dict[str, An
     policy that does not load is recorded as ``{"scale": None, "source": "unresolved: <error>"}`` (its episodes
     record the error itself).
     """
-    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help
-
     out: dict[str, dict[str, dict[str, Any]]] = {}
     policies: dict[str, Any] = {}
     try:

@@ -33,6 +33,8 @@ import numpy as np
 from eve_gym.pixels import PixelLayout
 from eve_gym.policies.configuration import load_config
 from eve_gym.policies.factory import CHECKPOINT_DIR, DEFAULTS
+from eve_gym.tasks.registry import get_task
+from eve_gym.tasks.simpler_ids import PIXEL_IDS, POLICY_CAMERA, POLICY_IMAGE_SIZE
 
 __all__ = [
     "EnvFields",
@@ -335,18 +337,9 @@ def env_fields(env, instruction: str | None = None) -> EnvFields:
 
 def task_fields(task_name: str) -> EnvFields:
     """The :class:`EnvFields` of a task (``--tasks`` name), read from its registration: no env is built."""
-    from mani_skill.utils.registration import REGISTERED_ENVS  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+2)
-
-    from eve_gym.tasks.adapters import get_task  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+2)
-
     task, _ = get_task(task_name)
-    spec = REGISTERED_ENVS.get(task.env_id)
-    cls = getattr(spec, "cls", None)
-    if cls is not None and getattr(cls, "flat_pixels", False):
-        from eve_gym.tasks.simpler_scene import POLICY_CAMERA, POLICY_IMAGE_SIZE  # noqa: PLC0415  keeps mani_skill off eve-eval --help (+2)
-
-        size = int((getattr(spec, "default_kwargs", None) or {}).get("policy_image_size", POLICY_IMAGE_SIZE))
-        layout = PixelLayout(25, (size, size, 3), POLICY_CAMERA)
+    if task.env_id in PIXEL_IDS:  # observed as flat pixels (eve_gym.tasks.simpler_scene, registered at 64 px)
+        layout = PixelLayout(25, (POLICY_IMAGE_SIZE, POLICY_IMAGE_SIZE, 3), POLICY_CAMERA)
         return EnvFields(layout.dim, layout, task.instruction)
     ref = CHECKPOINT_DIR / DEFAULTS.get(task.env_id, "") / "config.json"
     dim = load_config(ref).obs_dim_raw if task.env_id in DEFAULTS and ref.is_file() else None

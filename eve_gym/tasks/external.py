@@ -15,28 +15,13 @@ from __future__ import annotations
 import importlib.util
 
 from eve_gym.sim import MissingAssetError, build_env
-from eve_gym.tasks.adapters import TaskAdapter, register_task
+from eve_gym.tasks.registry import MSHAB_IDS, SIMPLER_ENV_IDS, TASKS
 
 __all__ = ["MSHAB_TASKS", "SIMPLER_TASKS", "make_external_env"]
 
-MSHAB_TASKS = {
-    "PickSubtaskTrain-v0": TaskAdapter("PickSubtaskTrain-v0", "pick up the target object", "pick", 200,
-                                       "subtask_objs", None, camera="fetch_hand"),
-    "PlaceSubtaskTrain-v0": TaskAdapter("PlaceSubtaskTrain-v0", "place the held object at the goal", "place", 200,
-                                        "subtask_objs", None, camera="fetch_hand"),
-    "OpenSubtaskTrain-v0": TaskAdapter("OpenSubtaskTrain-v0", "open the fridge or drawer", "open", 200,
-                                       "subtask_articulations", None, camera="fetch_hand", articulation=True),
-}
-SIMPLER_TASKS = {
-    "PutCarrotOnPlateInScene-v1": TaskAdapter("PutCarrotOnPlateInScene-v1", "put the carrot on the plate", "place",
-                                              60, "objs", None, camera="3rd_view_camera"),
-    "PutEggplantInBasketScene-v1": TaskAdapter("PutEggplantInBasketScene-v1", "put the eggplant in the basket",
-                                               "place", 120, "objs", None, camera="3rd_view_camera"),
-    "PutSpoonOnTableClothInScene-v1": TaskAdapter("PutSpoonOnTableClothInScene-v1", "put the spoon on the towel",
-                                                  "place", 60, "objs", None, camera="3rd_view_camera"),
-}
-for _t in (*MSHAB_TASKS.values(), *SIMPLER_TASKS.values()):
-    register_task(_t)
+MSHAB_TASKS = {i: TASKS[i] for i in MSHAB_IDS}
+SIMPLER_TASKS = {i: TASKS[i] for i in SIMPLER_ENV_IDS}
+"""Their adapters are registered by :mod:`eve_gym.tasks.registry` (no simulator import)."""
 
 
 def make_external_env(env_id: str, **kwargs):

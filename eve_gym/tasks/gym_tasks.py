@@ -1,6 +1,6 @@
 """Task adapters for plain Gymnasium envs (outside ManiSkill): Pendulum-v1, shifted, as a BatchedEnv.
 
-A :class:`GymTask` is the small part of :class:`~eve_gym.tasks.adapters.TaskAdapter` that the eval
+A :class:`GymTask` is the small part of :class:`~eve_gym.tasks.registry.TaskAdapter` that the eval
 runner and :func:`~eve_gym.stack.make_steered` use: the horizon, a success test, the shifts, and the
 verifier input (candidates and chunk bookkeeping; no images, no privileged state: the only verifier
 that applies is the privileged simulator one, :class:`~eve_gym.verifiers.rollout.RolloutVerifier`).
@@ -30,6 +30,7 @@ import torch
 
 from eve_gym.batched import BatchedEnv
 from eve_gym.seeding import numpy_generator
+from eve_gym.tasks.registry import is_gym_task
 from eve_gym.tasks.shifts import ActionPerturbation
 
 __all__ = ["GYM_TASKS", "GymTask", "MassShift", "SuccessInfo", "get_gym_task", "is_gym_task", "make_gym_task_env",
@@ -184,10 +185,6 @@ GYM_TASKS: dict[str, GymTask] = {
                            success_fn=_pendulum_success, success_hold=20,
                            success_at_end=True, rollout_lookahead=10),
 }
-
-
-def is_gym_task(name: str) -> bool:
-    return name.partition("@")[0] in GYM_TASKS
 
 
 def get_gym_task(name: str) -> tuple[GymTask, dict]:

@@ -31,8 +31,6 @@ uses the jittered camera's own parameters, so drawn paths stay registered to the
 """
 from __future__ import annotations
 
-import re
-
 import gymnasium as gym
 import mani_skill.envs  # noqa: F401
 import numpy as np
@@ -41,50 +39,9 @@ import torch
 from mani_skill.utils.registration import REGISTERED_ENVS, register_env
 from mani_skill.utils.structs.pose import Pose
 
+from eve_gym.tasks.registry import _SCENE_KEYS, env_kwargs, parse_shift, sized_id
+
 __all__ = ["ActionPerturbation", "SceneShift", "parse_shift", "apply_shift", "env_kwargs", "sized_env_id"]
-
-_TOKEN = re.compile(r"^(qpos|anoise|delay|tabletex|table|size|mass|fric|goal|cam|light|bg|distract|pcam|basexy|baseyaw"
-                    r"|ddamp)(-?[0-9.]+)$")
-_KEYS = {"qpos": "robot_init_qpos_noise", "anoise": "action_noise", "delay": "action_delay",
-         "table": "table_height", "size": "object_scale", "mass": "mass_scale", "fric": "friction",
-         "goal": "goal_offset", "cam": "camera_jitter", "basexy": "base_xy_noise", "baseyaw": "base_yaw_noise",
-         "ddamp": "drawer_damping_scale",
-         **{k: "visual_" + k for k in ("light", "tabletex", "bg", "distract", "pcam")}}  # simpler_variants
-_SCENE_KEYS = ("table_height", "mass_scale", "friction", "goal_offset", "camera_jitter")
-# passed to gym.make as they are
-_ENV_KEYS = ("robot_init_qpos_noise", "base_xy_noise", "base_yaw_noise", "drawer_damping_scale")
-
-
-def parse_shift(spec: str) -> dict:
-    """``"qpos0.2+delay1"`` -> ``{"robot_init_qpos_noise": 0.2, "action_delay": 1}``.
-
-    Example:
-        >>> parse_shift("qpos0.1+anoise0.25")
-        {'robot_init_qpos_noise': 0.1, 'action_noise': 0.25}
-        >>> parse_shift("table-0.03+mass5")
-        {'table_height': -0.03, 'mass_scale': 5.0}
-    """
-    out: dict = {}
-    for tok in filter(None, spec.split("+")):
-        m = _TOKEN.match(tok)
-        if not m:
-            raise ValueError(f"unknown shift {tok!r}; expected one of "
-                             + ", ".join(f"{k}<value>" for k in _KEYS))
-        kind, val = m.groups()
-        try:
-            value = float(val)
-        except ValueError:
-            raise ValueError(f"shift {tok!r}: {val!r} is not a number") from None
-        key = _KEYS[kind]
-        if key == "action_delay":
-            value = int(value)
-        if key != "table_height" and value < 0:
-            raise ValueError(f"shift {tok!r} must be >= 0")
-        if key in ("object_scale", "mass_scale") and value <= 0:
-            raise ValueError(f"shift {tok!r}: a scale must be > 0")
-        out[key] = value
-    return out
-
 
 class ActionPerturbation(gym.Wrapper):
     """Adds seeded Gaussian noise to, and/or delays, every per-step action (a shift in actuation).
@@ -268,11 +225,7 @@ def sized_env_id(env_id: str, scale: float) -> str:
         'PickCube-size1.5-v1'
     """
 
-    if env_id not in ("PickCube-v1", "PushCube-v1", "PullCube-v1"):
-        raise ValueError(f"size<s> is supported on PickCube-v1, PushCube-v1 and PullCube-v1, not {env_id!r} "
-                         "(its object sizes are literals in the scene builder)")
-    name, _, version = env_id.rpartition("-v")
-    uid = f"{name}-size{scale:g}-v{version}"
+    uid = sized_id(env_id, scale)  # raises ValueError where size<s> does not apply
     if uid in REGISTERED_ENVS:
         return uid
     spec = REGISTERED_ENVS[env_id]
@@ -295,7 +248,7 @@ def sized_env_id(env_id: str, scale: float) -> str:
 def apply_shift(env: gym.Env, shift: dict, task=None) -> gym.Env:
     """Wraps ``env`` with the wrapper-level parts of ``shift`` (kwarg parts go to ``gym.make``).
 
-    ``task`` (a :class:`~eve_gym.tasks.adapters.TaskAdapter`) names the object, goal and camera that
+    ``task`` (a :class:`~eve_gym.tasks.registry.TaskAdapter`) names the object, goal and camera that
     scene shifts act on; it is required when ``shift`` has any.
     """
     scene = {k: shift[k] for k in _SCENE_KEYS if k in shift}
@@ -306,12 +259,3 @@ def apply_shift(env: gym.Env, shift: dict, task=None) -> gym.Env:
     if shift.get("action_noise", 0) or shift.get("action_delay", 0):
         env = ActionPerturbation(env, noise_std=shift.get("action_noise", 0.0), delay=shift.get("action_delay", 0))
     return env
-
-
-def env_kwargs(shift: dict) -> dict:
-    """The ``gym.make`` keyword parts of ``shift``."""
-    out = {k: v for k, v in shift.items() if k in _ENV_KEYS}
-    visual = {k[len("visual_"):]: v for k, v in shift.items() if k.startswith("visual_")}
-    if visual:  # only the SimplerEnv-style tasks (eve_gym.tasks.simpler_scene) take this kwarg
-        out["visual_variants"] = visual
-    return out

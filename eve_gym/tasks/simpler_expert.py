@@ -1,7 +1,7 @@
 """The scripted pick-and-place expert of the SimplerEnv-style tasks (:mod:`eve_gym.tasks.simpler_scene`).
 
 :func:`expert_action` is one ``pd_ee_delta_pos`` action from privileged state (the oracle's phase machine,
-:func:`eve_gym.tasks.adapters._pick_then`); :func:`run_expert_episode` runs it on an env. It records the
+:func:`eve_gym.tasks.registry._pick_then`); :func:`run_expert_episode` runs it on an env. It records the
 demonstrations (:func:`eve_gym.training.demos.generate_simpler_demos`) and, rolled forward on a kinematic
 model, is a chunk policy (:class:`eve_gym.policies.scripted.ScriptedChunkPolicy`).
 """
@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from eve_gym.tasks.adapters import _pick_then
+from eve_gym.tasks import simpler_scene  # noqa: F401  (registers the scenes the expert runs in)
+from eve_gym.tasks.registry import _pick_then
 
 __all__ = ["GAIN_M_PER_STEP", "expert_action", "run_expert_episode"]
 
@@ -31,7 +32,7 @@ def expert_action(
 ) -> tuple[np.ndarray, str]:
     """One ``pd_ee_delta_pos`` action (4,) of the scripted pick-and-place expert, and its phase.
 
-    The phase machine is the oracle's (:func:`eve_gym.tasks.adapters._pick_then` with release and
+    The phase machine is the oracle's (:func:`eve_gym.tasks.registry._pick_then` with release and
     clearance): above the object, down, close, carry above the place point, lower, open, retreat.
     The arm moves toward the phase's target with a proportional step (``gain`` of the remaining
     distance per step, at most the controller's 0.1 m command). Hysteresis keeps a lowering phase

@@ -6,7 +6,7 @@ over visual variants. Its WidowX and Google Robot assets and the Bridge scenes c
 here; this module builds the same family from what can: ManiSkill's Panda and table, and primitive
 shapes (a plate is a flat cylinder, a basket a floor and four walls).
 
-Tasks (``max_episode_steps`` as registered; :mod:`eve_gym.tasks.adapters` horizon 160):
+Tasks (``max_episode_steps`` as registered; :mod:`eve_gym.tasks.registry` horizon 160):
 
 | id | instruction | source | target |
 |---|---|---|---|
@@ -57,8 +57,17 @@ from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
 
 from eve_gym.pixels import PixelLayout
-from eve_gym.tasks.adapters import TaskAdapter, _pick_then, register_task
 from eve_gym.tasks.shifts import _axis_angle_quat, _quat_mul
+from eve_gym.tasks.simpler_ids import (
+    CLEARANCE,
+    INSTRUCTIONS,
+    PIXEL_IDS,
+    POLICY_CAMERA,
+    POLICY_IMAGE_SIZE,
+    SIMPLER_IDS,
+    VERIFIER_CAMERA,
+    pixel_id,
+)
 from eve_gym.tasks.simpler_variants import (
     _AMBIENT,
     _FILL_LIGHT,
@@ -83,10 +92,6 @@ __all__ = [
     "pixel_id",
 ]
 
-POLICY_CAMERA = "policy_camera"
-"""The camera a pixel-conditioned policy observes."""
-VERIFIER_CAMERA = "base_camera"
-POLICY_IMAGE_SIZE = 64
 CAMERA_EYE, CAMERA_TARGET, CAMERA_FOV = (0.50, 0.20, 0.42), (-0.20, -0.05, 0.05), 0.95
 """A third-person view facing the robot from the front-left, as Bridge's ``3rd_view_camera``: the
 workspace in the lower half, the robot and the back wall (the background) above it."""
@@ -151,7 +156,7 @@ class SimplerTabletopEnv(VisualVariants, BaseEnv):
 
     @property
     def cube_half_size(self) -> float:
-        """The source's half size (what :class:`~eve_gym.tasks.adapters.TaskAdapter` reads as ``half_size``)."""
+        """The source's half size (what :class:`~eve_gym.tasks.registry.TaskAdapter` reads as ``half_size``)."""
         return float(self.source_half)
 
     # ------------------------------------------------------------------ language
@@ -357,7 +362,7 @@ def _kinematic(scene, name: str, builder_fn, color) -> Any:
 class PutCubeOnPlateEnv(SimplerTabletopEnv):
     """SimplerEnv's "put carrot on plate", with a 4 cm red cube and a plate of radius 8 cm."""
 
-    instruction = "put the red cube on the plate"
+    instruction, clearance = INSTRUCTIONS["PutCubeOnPlate-v1"], CLEARANCE["PutCubeOnPlate-v1"]
     plate_radius, plate_half = 0.08, 0.006
     target_xy_radius, target_top, source_half = 0.08, 0.006, 0.02
 
@@ -429,8 +434,8 @@ class PutSphereInBasketEnv(SimplerTabletopEnv):
 class StackGreenOnYellowEnv(SimplerTabletopEnv):
     """SimplerEnv's "stack the green block on the yellow block" (3 cm cubes; the yellow one is dynamic)."""
 
-    instruction = "stack the green block on the yellow block"
-    target_xy_radius, target_top, source_half, clearance = 0.015 * np.sqrt(2), 0.015, 0.015, 0.04
+    instruction, clearance = INSTRUCTIONS["StackGreenOnYellow-v1"], CLEARANCE["StackGreenOnYellow-v1"]
+    target_xy_radius, target_top, source_half = 0.015 * np.sqrt(2), 0.015, 0.015
 
     def _build_objects(self) -> None:
         self.source = actors.build_cube(
@@ -452,7 +457,6 @@ class StackGreenOnYellowEnv(SimplerTabletopEnv):
         return 0.015
 
 
-SIMPLER_IDS = ("PutCubeOnPlate-v1", "PutSphereInBasket-v1", "StackGreenOnYellow-v1")
 _CLASSES = {
     "PutCubeOnPlate-v1": PutCubeOnPlateEnv,
     "PutSphereInBasket-v1": PutSphereInBasketEnv,
@@ -460,13 +464,6 @@ _CLASSES = {
 }
 
 
-def pixel_id(env_id: str) -> str:
-    """``"PutCubeOnPlate-v1"`` -> ``"PutCubeOnPlatePixels-v1"``, the same task observed as flat pixels."""
-    name, _, version = env_id.rpartition("-v")
-    return f"{name}Pixels-v{version}"
-
-
-PIXEL_IDS = tuple(pixel_id(i) for i in SIMPLER_IDS)
 for _id, _cls in list(_CLASSES.items()):
     _pix = type(
         _cls.__name__.replace("Env", "PixelsEnv"),
@@ -479,39 +476,3 @@ for _id, _cls in list(_CLASSES.items()):
     )
     register_env(pixel_id(_id), max_episode_steps=160)(_pix)
     globals()[_pix.__name__] = _pix
-
-
-# ---------------------------------------------------------------------- task adapters
-def _simpler_oracle(cls):
-    def oracle(state: dict):
-        return _pick_then(state, state["place"], release=True, clearance=cls.clearance)
-
-    return oracle
-
-
-def _simpler_extra(env, b: int) -> dict:
-    return {"place": env._place_point()[b].cpu().numpy().astype(np.float64)}
-
-
-for _id, _cls, _obj, _goal, _radius in (
-    ("PutCubeOnPlate-v1", PutCubeOnPlateEnv, "red cube", "plate", 0.08),
-    ("PutSphereInBasket-v1", PutSphereInBasketEnv, "blue ball", "yellow basket", 0.06),
-    ("StackGreenOnYellow-v1", StackGreenOnYellowEnv, "green block", "yellow block", 0.04),
-):
-    for _task_id in (_id, pixel_id(_id)):
-        register_task(
-            TaskAdapter(
-                _task_id,
-                _cls.instruction,
-                "place",
-                160,
-                "source",
-                "target",
-                camera=VERIFIER_CAMERA,
-                goal_radius=_radius,
-                oracle=_simpler_oracle(_cls),
-                extra_state=_simpler_extra,
-                object_name=_obj,
-                goal_name=_goal,
-            )
-        )

@@ -17,6 +17,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from eve_gym.tasks.simpler_ids import SIMPLER_IDS
+
 __all__ = ["demo_files", "generate_demos", "generate_fetch_demos", "generate_simpler_demos", "record_scripted_demos"]
 
 logger = logging.getLogger(__name__)
@@ -69,8 +71,6 @@ def generate_demos(env_id: str, num: int, control_modes: list[str], out: str | P
 
 
 def _simpler_ids() -> tuple[str, ...]:
-    from eve_gym.tasks.simpler_scene import SIMPLER_IDS  # noqa: PLC0415  keeps mani_skill off eve-train --help (+1); the simulator: imported only when demos are made
-
     return SIMPLER_IDS
 
 
@@ -161,7 +161,6 @@ def generate_simpler_demos(env_id: str, num: int, out="demos", *, obs_mode: str 
             successful ones are still saved.
     """
     from eve_gym.tasks.simpler_expert import run_expert_episode  # noqa: PLC0415  keeps mani_skill off eve-train --help (+1); the simulator: imported when demos are recorded
-    from eve_gym.tasks.simpler_scene import SIMPLER_IDS  # noqa: PLC0415  keeps mani_skill off eve-train --help (+1)
 
     if env_id not in SIMPLER_IDS:
         raise KeyError(f"{env_id!r} is not a SimplerEnv-style task; known: {sorted(SIMPLER_IDS)}")

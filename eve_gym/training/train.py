@@ -34,6 +34,7 @@ from eve_gym.policies.cards import weights_sha256
 from eve_gym.policies.configuration import GUIDANCE_SCALE_BY_FAMILY, PolicyConfig
 from eve_gym.policies.factory import get_policy_class, load_policy
 from eve_gym.policies.normalize import MinMaxNormalizer
+from eve_gym.tasks.simpler_ids import SIMPLER_IDS, pixel_id
 from eve_gym.training.demos import demo_files
 from eve_gym.training.rollout import evaluate_policy
 
@@ -249,7 +250,6 @@ def eval_env_id(cfg: TrainConfig) -> str:
     """The env a trained policy is evaluated on: the task itself, or its flat-pixel id for ``obs_mode="rgb"``."""
     if cfg.obs_mode == "state":
         return cfg.env_id
-    from eve_gym.tasks.simpler_scene import SIMPLER_IDS, pixel_id  # noqa: PLC0415  keeps mani_skill off eve-train --help
 
     if cfg.env_id not in SIMPLER_IDS:
         raise ValueError(f"obs_mode='rgb' trains on SimplerEnv-style tasks {list(SIMPLER_IDS)}, got {cfg.env_id!r}")

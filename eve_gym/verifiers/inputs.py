@@ -12,7 +12,7 @@
 - the camera, rendered on demand and framed on the gripper, the paths and the objects the task names
   (:func:`render_view`, :func:`frame_view`).
 
-The task adapter (:class:`~eve_gym.tasks.adapters.TaskAdapter`) contributes only task knowledge: the
+The task adapter (:class:`~eve_gym.tasks.registry.TaskAdapter`) contributes only task knowledge: the
 instruction, the camera's name, the goal, the named objects (``landmarks``) and the privileged
 ``state`` the oracle reads. A task without a camera (a plain Gymnasium task) gets the candidates and
 the chunk bookkeeping only; a task that defines ``context_fn(policy)`` builds its own input.
@@ -38,7 +38,7 @@ from eve_gym.verifiers.base import CONTEXT_SUFFIX, VerifierInput
 
 if TYPE_CHECKING:
     from eve_gym.policies.base import ChunkPolicy
-    from eve_gym.tasks.adapters import TaskAdapter
+    from eve_gym.tasks.registry import TaskAdapter
 
 __all__ = ["CONTEXT_SUFFIX", "PRIMITIVE_REACH_M", "ContextFn", "build_verifier_input", "candidates_input",
            "frame_view", "make_context_fn", "primitive_mapper_factory", "render_view"]
@@ -145,7 +145,7 @@ def build_verifier_input(task: TaskAdapter, env, b: int, info: dict, *, policy: 
     as configured (the view before framing, for comparisons).
 
     Args:
-        task: a :class:`~eve_gym.tasks.adapters.TaskAdapter` (instruction, camera, goal, landmarks, state).
+        task: a :class:`~eve_gym.tasks.registry.TaskAdapter` (instruction, camera, goal, landmarks, state).
         env: the unwrapped ManiSkill3 env.
         b: the env index.
         info: the step's info, with ``info["eve"]["candidates"]``.
