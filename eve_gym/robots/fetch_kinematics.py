@@ -79,7 +79,7 @@ def fetch_urdf_path() -> str:
         >>> fetch_urdf_path().endswith(os.path.join("robots", "fetch", "fetch.urdf"))
         True
     """
-    import mani_skill  # noqa: PLC0415  keeps mani_skill off eve-eval --help
+    import mani_skill  # noqa: PLC0415  keeps mani_skill off the steering stack's import (eve_gym.stack, eve_gym.verifiers)
 
     return os.path.join(os.path.dirname(mani_skill.__file__), "assets", "robots", "fetch", "fetch.urdf")
 
@@ -156,7 +156,7 @@ class FetchKinematics:
     """FK and Jacobians of Fetch's 11-joint chain root -> ``gripper_link`` (see the module doc)."""
 
     def __init__(self, urdf_path: str | None = None, ee_link: str = "gripper_link") -> None:
-        import pytorch_kinematics as pk  # noqa: PLC0415  keeps pytorch_kinematics off eve-eval --help
+        import pytorch_kinematics as pk  # noqa: PLC0415  keeps pytorch_kinematics off the steering stack's import (eve_gym.stack, eve_gym.verifiers)
 
         path = fetch_urdf_path() if urdf_path is None else urdf_path
         if not os.path.isfile(path):
@@ -183,7 +183,7 @@ class FetchKinematics:
 
     def fk(self, q: Any) -> tuple[np.ndarray, np.ndarray]:
         """TCP ``(position (..., 3), quaternion wxyz (..., 4))`` in the robot's root frame."""
-        import pytorch_kinematics as pk  # noqa: PLC0415  keeps pytorch_kinematics off eve-eval --help
+        import pytorch_kinematics as pk  # noqa: PLC0415  keeps pytorch_kinematics off the steering stack's import (eve_gym.stack, eve_gym.verifiers)
 
         m = self.fk_matrix(q)
         quat = pk.matrix_to_quaternion(torch.as_tensor(m[..., :3, :3])).numpy()

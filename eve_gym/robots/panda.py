@@ -48,7 +48,7 @@ def panda_urdf_path() -> str:
         >>> panda_urdf_path().endswith(os.path.join("robots", "panda", "panda_v2.urdf"))
         True
     """
-    import mani_skill  # noqa: PLC0415  keeps mani_skill off eve-eval --help
+    import mani_skill  # noqa: PLC0415  keeps mani_skill off the steering stack's import (eve_gym.stack, eve_gym.verifiers)
 
     return os.path.join(os.path.dirname(mani_skill.__file__), "assets", "robots", "panda", "panda_v2.urdf")
 
@@ -87,7 +87,7 @@ class PandaKinematics:
             ee_link: the link whose pose is "the TCP" (ManiSkill's ``agent.tcp`` is
                 ``panda_hand_tcp``).
         """
-        import pytorch_kinematics as pk  # noqa: PLC0415  keeps pytorch_kinematics off eve-eval --help
+        import pytorch_kinematics as pk  # noqa: PLC0415  keeps pytorch_kinematics off the steering stack's import (eve_gym.stack, eve_gym.verifiers)
 
         path = panda_urdf_path() if urdf_path is None else urdf_path
         if not os.path.isfile(path):
@@ -145,7 +145,7 @@ class PandaKinematics:
             ``(pos, quat)``: (..., 3) float positions in metres and (..., 4) float wxyz
             quaternions (sign as ``pytorch_kinematics`` gives it; q and -q are the same rotation).
         """
-        import pytorch_kinematics as pk  # noqa: PLC0415  keeps pytorch_kinematics off eve-eval --help
+        import pytorch_kinematics as pk  # noqa: PLC0415  keeps pytorch_kinematics off the steering stack's import (eve_gym.stack, eve_gym.verifiers)
 
         m = self._fk_matrix(self._arm(qpos))
         quat = pk.matrix_to_quaternion(m[..., :3, :3])

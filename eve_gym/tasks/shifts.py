@@ -19,6 +19,9 @@ A shift is written after the task id: ``"PickCube-v1@qpos0.2"``. Several combine
 | ``ddamp<s>`` | Fetch drawer joint damping times s (default 5 N s/m) | env kwarg ``drawer_damping_scale`` |
 | ``light``, ``tabletex``, ``bg``, ``distract``, ``pcam`` | SimplerEnv-style visual variants | ``visual_variants`` |
 
+The names are parsed by :func:`eve_gym.tasks.registry.parse_shift` (and :func:`~eve_gym.tasks.registry.env_kwargs`,
+re-exported here), which import no simulator; this module applies them to a built env.
+
 ``basexy``, ``baseyaw`` and ``ddamp`` apply to the Fetch subtasks only
 (:mod:`eve_gym.tasks.fetch_home`).
 The last row (lighting, table texture, background, distractors, policy camera pose) applies to the
