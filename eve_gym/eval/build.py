@@ -37,7 +37,7 @@ from eve_gym.policies.factory import default_checkpoint, load_policy
 from eve_gym.policies.modeling import parse_sampling
 from eve_gym.sim import resolve_device
 from eve_gym.stack import make_steered
-from eve_gym.tasks.adapters import make_task_env
+from eve_gym.tasks import adapters  # make_task_env, called through its module (tests stand in for it there)
 from eve_gym.tasks.registry import get_task
 from eve_gym.vector import CPUVectorEnv, ToCPU
 from eve_gym.verifiers.audit import AuditLog
@@ -273,15 +273,15 @@ def _task_env(task_name: str, control_mode: str, num_envs: int, sim_backend: str
     """``(task, env)``: one task env, B of them as one :class:`~eve_gym.vector.CPUVectorEnv` (each with
     its own shift wrappers, so every row draws its shift from its own episode seed), or the GPU env."""
     if sim_backend == "gpu":
-        task, env = make_task_env(task_name, control_mode, num_envs=num_envs, sim_backend="gpu", **kwargs)
+        task, env = adapters.make_task_env(task_name, control_mode, num_envs=num_envs, sim_backend="gpu", **kwargs)
         return task, ToCPU(env)
     if num_envs == 1:
-        return make_task_env(task_name, control_mode, **kwargs)
+        return adapters.make_task_env(task_name, control_mode, **kwargs)
 
     tasks = []
 
     def one():
-        task, env = make_task_env(task_name, control_mode, **kwargs)
+        task, env = adapters.make_task_env(task_name, control_mode, **kwargs)
         tasks.append(task)
         return env
 
