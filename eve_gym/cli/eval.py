@@ -231,7 +231,6 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit(1)
         return
     args = tyro.cli(EvalArgs, args=argv, description=__doc__)
-    from eve_gym.eval.evaluate import RunAborted, run_eval  # noqa: PLC0415  cli defers the implementation (the simulator) until after parsing
 
     lock = None
     try:  # the lock is released however this ends (a refused config too: a caller may run main again)
@@ -244,6 +243,8 @@ def main(argv: list[str] | None = None) -> None:
             _fail(str(e), 2)
         except RunLocked as e:
             _fail(f"--out: {e}", 2)
+        from eve_gym.eval.evaluate import RunAborted, run_eval  # noqa: PLC0415  cli defers the implementation (the simulator) until the config is checked
+
         try:
             summary = run_eval(cfg, argv=["eve-eval", *argv], executor=args.executor, ray_address=args.ray_address)
         except RunLocked as e:  # the folder appeared (another run made it) after the check above
