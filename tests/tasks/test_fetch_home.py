@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-import eve_gym.tasks  # noqa: F401  (registers the Fetch envs and their adapters)
+import eve_gym.tasks.adapters  # noqa: F401  (registers eve_gym's envs, the Fetch subtasks among them)
 from eve_gym.tasks.adapters import TASKS
 from eve_gym.tasks.fetch_home import REST_QPOS
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-import eve_gym.tasks  # noqa: F401  (registers the Fetch envs and their adapters)
+import eve_gym.tasks.adapters  # noqa: F401  (registers eve_gym's envs, the Fetch subtasks among them)
 from eve_gym.keys import CANDIDATES, EVE
 from eve_gym.policies.base import PolicyMetadata
 from eve_gym.robots.fetch_decoder import BASE_FORWARD_ROW, BASE_YAW_ROW, GRIPPER_ROW, FetchPrimitiveMapper
