@@ -10,7 +10,7 @@ Tasks are addressed as ``"<env id>"`` or ``"<env id>@<shift>"`` like the ManiSki
   (``mass3``: the shift of the worked example, docs/any_env.md),
   seeded by the episode seed (:class:`MassShift`);
 * ``anoise<std>``: seeded Gaussian action noise, ``delay<n>``: actions delayed by n steps
-  (:class:`~eve_gym.tasks.shifts.ActionPerturbation`); joined by ``+``.
+  (:class:`~eve_gym.tasks.perturbation.ActionPerturbation`); joined by ``+``.
 
 Success (Pendulum): balanced, i.e. upright and nearly still (``cos(theta) > 0.95`` and ``|theta_dot| < 1``
 rad/s) over the episode's last 20 steps (1 s), reported on its last step in ``info["success"]`` (so
@@ -30,8 +30,8 @@ import torch
 
 from eve_gym.batched import BatchedEnv
 from eve_gym.seeding import numpy_generator
+from eve_gym.tasks.perturbation import ActionPerturbation
 from eve_gym.tasks.registry import is_gym_task
-from eve_gym.tasks.shifts import ActionPerturbation
 
 __all__ = ["GYM_TASKS", "GymTask", "MassShift", "SuccessInfo", "get_gym_task", "is_gym_task", "make_gym_task_env",
            "parse_gym_shift"]

@@ -42,44 +42,10 @@ import torch
 from mani_skill.utils.registration import REGISTERED_ENVS, register_env
 from mani_skill.utils.structs.pose import Pose
 
+from eve_gym.tasks.perturbation import ActionPerturbation
 from eve_gym.tasks.registry import _SCENE_KEYS, env_kwargs, parse_shift, sized_id
 
 __all__ = ["ActionPerturbation", "SceneShift", "parse_shift", "apply_shift", "env_kwargs", "sized_env_id"]
-
-class ActionPerturbation(gym.Wrapper):
-    """Adds seeded Gaussian noise to, and/or delays, every per-step action (a shift in actuation).
-
-    Example:
-        >>> from eve_gym.testing import FakeChunkEnv
-        >>> env = ActionPerturbation(FakeChunkEnv(), delay=1)
-        >>> _ = env.reset(seed=0)
-        >>> *_, info = env.step(torch.ones(1, 2)); info["action"].tolist()
-        [[0.0, 0.0]]
-    """
-
-    def __init__(self, env: gym.Env, *, noise_std: float = 0.0, delay: int = 0) -> None:
-        if noise_std < 0 or delay < 0:
-            raise ValueError(f"`noise_std` and `delay` must be >= 0, got {noise_std}, {delay}")
-        super().__init__(env)
-        self.noise_std, self.delay = noise_std, delay
-        self.generator = torch.Generator().manual_seed(0)
-        self.queue: list[torch.Tensor] = []
-
-    def reset(self, *, seed=None, options=None):
-        if seed is not None:
-            self.generator.manual_seed(int(seed) + 104729)
-        self.queue = []
-        return self.env.reset(seed=seed, options=options)
-
-    def step(self, action):
-        a = torch.as_tensor(action, dtype=torch.float32)
-        if self.noise_std > 0:
-            a = a + self.noise_std * torch.randn(a.shape, generator=self.generator)
-        if self.delay > 0:
-            self.queue.append(a)
-            a = self.queue.pop(0) if len(self.queue) > self.delay else torch.zeros_like(a)
-        return self.env.step(a)
-
 
 def _axis_angle_quat(axis: np.ndarray, angle: float) -> np.ndarray:
     axis = axis / max(np.linalg.norm(axis), 1e-12)

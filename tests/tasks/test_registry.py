@@ -145,3 +145,16 @@ def test_make_task_env_is_the_simulator_sides():
     assert adapters.get_task is get_task and adapters.TASKS is TASKS
     with pytest.raises(AttributeError):
         eve_gym.tasks.no_such_name  # noqa: B018
+
+
+def test_a_gymnasium_task_is_made_and_stepped_without_the_simulator():
+    """A Pendulum task with every gym-side shift (mass, action noise, delay) builds, resets and steps in a fresh
+    interpreter that never imports ManiSkill or SAPIEN: the actuation shift lives in tasks/perturbation.py."""
+    got = _fresh(
+        "import json, sys, torch; from eve_gym.tasks.gym_tasks import make_gym_task_env; "
+        "task, env = make_gym_task_env('Pendulum-v1@mass1.5+anoise0.1+delay1', max_episode_steps=3); "
+        "obs, _ = env.reset(seed=0); obs, r, term, trunc, info = env.step(torch.zeros(1, 1)); "
+        "print(json.dumps({'heavy': [m for m in ('mani_skill', 'sapien') if m in sys.modules], "
+        "'obs': list(obs.shape), 'wrapper': type(env).__name__}))"
+    )
+    assert got == {"heavy": [], "obs": [1, 3], "wrapper": "ActionPerturbation"}
