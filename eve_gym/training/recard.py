@@ -28,17 +28,10 @@ from pathlib import Path
 import torch
 
 from eve_gym.policies.factory import load_policy
+from eve_gym.training.config import TrainConfig, eval_env_id
 from eve_gym.training.demos import demo_files
 from eve_gym.training.rollout import evaluate_policy
-from eve_gym.training.train import (
-    TrainConfig,
-    card_eval,
-    card_readme,
-    card_training_facts,
-    eval_env_id,
-    load_resume,
-    replan_seconds,
-)
+from eve_gym.training.train import card_eval, card_readme, card_training_facts, load_resume, replan_seconds
 
 __all__ = ["main"]
 

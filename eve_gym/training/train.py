@@ -22,11 +22,14 @@ import shlex
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
+from diffusers.optimization import get_cosine_schedule_with_warmup
+from diffusers.training_utils import EMAModel
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from eve_gym.envs import make_env, state_layout
@@ -34,7 +37,9 @@ from eve_gym.policies.cards import weights_sha256
 from eve_gym.policies.configuration import GUIDANCE_SCALE_BY_FAMILY, PolicyConfig
 from eve_gym.policies.factory import get_policy_class, load_policy
 from eve_gym.policies.normalize import MinMaxNormalizer
-from eve_gym.tasks.simpler_ids import SIMPLER_IDS, pixel_id
+from eve_gym.policies.vision import fit_normalizers, load_pixel_policy, make_pixel_policy, random_shift
+from eve_gym.stats import wilson_interval
+from eve_gym.training.config import TrainConfig, check_config, eval_env_id
 from eve_gym.training.demos import demo_files
 from eve_gym.training.rollout import evaluate_policy
 
@@ -43,57 +48,6 @@ __all__ = ["RESUME_NAME", "ResumeError", "TrainConfig", "load_resume", "replan_s
 RESUME_NAME = "resume.json"
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class TrainConfig:
-    """Training run settings (every field is a CLI flag)."""
-
-    env_id: str = "PickCube-v1"
-    """ManiSkill task to train on."""
-    control_mode: str = "pd_ee_delta_pos"
-    """Controller of the demos and of the policy (pd_ee_delta_pos trains far better than delta_pose here)."""
-    policy_type: Literal["diffusion", "flow_matching"] = "diffusion"
-    obs_mode: Literal["state", "rgb"] = "state"
-    """``rgb``: a pixel-conditioned policy (``eve_gym.policies.vision``) on ``eve-demos --obs-mode rgb`` demos of a
-    SimplerEnv-style task (policy camera + proprioception), evaluated on the task's ``...Pixels-v1`` id."""
-    encoder_channels: int = 16
-    """(rgb) width of the image encoder's first conv layers (SpatialSoftmaxEncoder ``channels``)."""
-    image_shift: int = 4
-    """(rgb) random-shift augmentation: each training window's images move by up to this many pixels
-    (``eve_gym.policies.vision.random_shift``; 0 = none)."""
-    init_encoder: str | None = None
-    """(rgb) start the image encoder from this pixel checkpoint's encoder (same camera layout and encoder size), e.g.
-    the flow variant's, instead of from random weights; the denoiser always starts fresh."""
-    freeze_encoder: bool = False
-    """(rgb, with ``init_encoder``) keep the started encoder fixed: only the denoiser is trained."""
-    demos_dir: str = "demos"
-    """Where eve-demos wrote the converted demos."""
-    num_demos: int | None = None
-    """Use at most this many demos (None = all)."""
-    iterations: int = 6000
-    batch_size: int = 256
-    lr: float = 1e-4
-    weight_decay: float = 1e-6
-    warmup_steps: int = 500
-    ema_power: float = 0.75
-    down_dims: list[int] = field(default_factory=lambda: [32, 64, 128])
-    n_obs_steps: int = 2
-    chunk_size: int = 16
-    n_action_steps: int = 8
-    num_inference_steps: int = 10
-    drop_qvel: bool = True
-    """Drop joint velocities from the observation (34% vs 60% success at 2.5k iterations in a pilot)."""
-    max_episode_steps: int = 150
-    """Evaluation horizon (registered limits are shorter than the demos)."""
-    eval_every: int = 1000
-    eval_episodes: int = 20
-    eval_seed: int = 10_000
-    final_eval_episodes: int = 100
-    final_eval_seed: int = 1000
-    seed: int = 0
-    num_threads: int = 2
-    out: str = "runs/train/PickCube-v1-diffusion"
 
 
 class ResumeError(ValueError):
@@ -162,7 +116,6 @@ def save_resume(out: str | os.PathLike[str], objects: dict[str, Any], meta: dict
     SHA-256) atomically, then older ``resume-*.safetensors`` are removed. A kill at any point leaves
     a ``resume.json`` that names a complete tensor file.
     """
-    from safetensors.torch import save_file  # noqa: PLC0415  keeps safetensors off eve-train --help
 
     out = Path(out)
     tensors: dict[str, torch.Tensor] = {}
@@ -186,8 +139,6 @@ def load_resume(out: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[str, 
         ResumeError: naming the file: a legacy pickle ``resume.pt``, an unreadable ``resume.json``, a
             tensor file that is missing, truncated or not the one ``resume.json`` was written with.
     """
-    from safetensors import SafetensorError  # noqa: PLC0415  keeps safetensors off eve-train --help
-    from safetensors.torch import load_file  # noqa: PLC0415  keeps safetensors off eve-train --help
 
     out = Path(out)
     path = out / RESUME_NAME
@@ -246,16 +197,6 @@ PIXEL_ENCODER = {"feature_dim": 64, "num_keypoints": 16}
 """The image encoder of ``obs_mode="rgb"`` policies (its ``channels`` is ``TrainConfig.encoder_channels``)."""
 
 
-def eval_env_id(cfg: TrainConfig) -> str:
-    """The env a trained policy is evaluated on: the task itself, or its flat-pixel id for ``obs_mode="rgb"``."""
-    if cfg.obs_mode == "state":
-        return cfg.env_id
-
-    if cfg.env_id not in SIMPLER_IDS:
-        raise ValueError(f"obs_mode='rgb' trains on SimplerEnv-style tasks {list(SIMPLER_IDS)}, got {cfg.env_id!r}")
-    return pixel_id(cfg.env_id)
-
-
 def _trainable(model, freeze_encoder: bool = False) -> list[torch.nn.Parameter]:
     """The parameters the optimiser and the EMA follow: the denoiser, and the image encoder of a pixel policy
     unless it is frozen."""
@@ -265,31 +206,11 @@ def _trainable(model, freeze_encoder: bool = False) -> list[torch.nn.Parameter]:
     return params
 
 
-def check_encoder_options(cfg: TrainConfig) -> None:
-    """Raises ValueError on ``init_encoder`` / ``freeze_encoder`` settings that cannot apply (before any work)."""
-    if cfg.freeze_encoder and not cfg.init_encoder:
-        raise ValueError("`freeze_encoder` keeps a started encoder fixed; it needs `init_encoder` (a random "
-                         "encoder would stay random)")
-    if cfg.init_encoder is None:
-        return
-    if cfg.obs_mode != "rgb":
-        raise ValueError(f"`init_encoder` starts a pixel policy's image encoder; obs_mode is {cfg.obs_mode!r}")
-    if not Path(cfg.init_encoder, "vision.json").is_file():
-        raise ValueError(f"`init_encoder` {cfg.init_encoder} is not a pixel checkpoint (no vision.json)")
-
-
-def check_config(cfg: TrainConfig) -> None:
-    """Raises ValueError on settings that cannot train, before anything is read or written (eve-train prints it)."""
-    check_encoder_options(cfg)
-    eval_env_id(cfg)
-
-
 def init_image_encoder(model, folder: str | os.PathLike[str]) -> None:
     """Copies the image encoder of the pixel checkpoint ``folder`` into ``model`` (a pixel policy).
 
     Raises ValueError naming what differs when the camera layout or the encoder's size is not ``model``'s.
     """
-    from eve_gym.policies.vision import load_pixel_policy  # noqa: PLC0415  keeps diffusers, safetensors off eve-train --help; pulls diffusers: imported for pixel policies only
 
     source = load_pixel_policy(folder)
     if source.layout != model.layout:
@@ -317,7 +238,6 @@ def _env_facts(cfg: TrainConfig) -> dict:
 
 def _build(cfg: TrainConfig, facts: dict, data, layout=None):
     if layout is not None:  # obs_mode="rgb": image + proprioception
-        from eve_gym.policies.vision import fit_normalizers, make_pixel_policy  # noqa: PLC0415  keeps diffusers, safetensors off eve-train --help; diffusers: for pixel policies only
 
         obs_n, act_n = fit_normalizers(data, layout)
         return make_pixel_policy(layout, policy_type=cfg.policy_type, env_id=eval_env_id(cfg),
@@ -344,8 +264,6 @@ def _build(cfg: TrainConfig, facts: dict, data, layout=None):
 
 def train(cfg: TrainConfig) -> Path:
     """Runs (or resumes) training; returns the ``best/`` checkpoint folder."""
-    from diffusers.optimization import get_cosine_schedule_with_warmup  # noqa: PLC0415  keeps diffusers off eve-train --help
-    from diffusers.training_utils import EMAModel  # noqa: PLC0415  keeps diffusers off eve-train --help
 
     from eve_gym.training.dataset import load_demos, load_pixel_demos  # noqa: PLC0415  keeps h5py off eve-train --help; h5py, the `demos` extra: when training
 
@@ -363,7 +281,6 @@ def train(cfg: TrainConfig) -> Path:
     facts = _env_facts(cfg)
     layout = None
     if cfg.obs_mode == "rgb":
-        from eve_gym.policies.vision import random_shift  # noqa: PLC0415  keeps diffusers, safetensors off eve-train --help; diffusers: for pixel policies only
 
         data, layout = load_pixel_demos(files, n_obs_steps=cfg.n_obs_steps, chunk_size=cfg.chunk_size,
                                         num_demos=cfg.num_demos, gripper_index=facts["gripper_index"])
@@ -507,7 +424,6 @@ def card_training_facts(cfg: TrainConfig, num_demos: int, state: dict, policy, c
 
 def card_eval(success_once: list[bool], lengths: list[int], seed: int, max_episode_steps: int) -> dict:
     """A card's ``eval`` block from an unsteered evaluation's per-episode outcomes (seeds ``seed``, ``seed + 1``...)."""
-    from eve_gym.stats import wilson_interval  # noqa: PLC0415  keeps scipy off eve-train --help; scipy: when a card is written
 
     k, n = sum(success_once), len(success_once)
     lo, hi = wilson_interval(k, n)

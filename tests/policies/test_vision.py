@@ -103,7 +103,8 @@ def test_pixel_policy_learns_an_image_only_rule_and_round_trips_through_load_pol
 def test_init_image_encoder_copies_a_checkpoints_encoder_and_refuses_another_layout_or_size(tmp_path):
     """``eve-train --init-encoder``: the image encoder starts from another pixel checkpoint's (e.g. the flow variant's
     for a diffusion one) and nothing else does; another camera layout or encoder size is refused by name."""
-    from eve_gym.training.train import TrainConfig, check_encoder_options, init_image_encoder
+    from eve_gym.training.config import TrainConfig, check_encoder_options
+    from eve_gym.training.train import init_image_encoder
 
     torch.manual_seed(0)
     source = make_pixel_policy(LAYOUT, policy_type="flow_matching", encoder=ENC, **SMALL)
