@@ -40,14 +40,15 @@ import dataclasses
 import logging
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.torch import save_file
 from tqdm import tqdm
 
-from eve_gym.eval.config import ArmConfig, EvalConfig
+from eve_gym.eval.build import build_arm
+from eve_gym.eval.config import ArmConfig, CalibrateConfig, EvalConfig
 from eve_gym.eval.trigger_calibration import (
     alarm_rate_threshold,
     calibrate_threshold,
@@ -56,11 +57,13 @@ from eve_gym.eval.trigger_calibration import (
     fiper_thresholds,
 )
 from eve_gym.eval.trigger_options import FIPER_FILE, FIPER_RND_FILE, observation_embedding
+from eve_gym.metrics import auroc
 from eve_gym.ops.fiper import fit_rnd, rnd_networks, rnd_score, windowed_mean
 from eve_gym.ops.triggers import budget_trigger, first_n_trigger, progress_stalled
 from eve_gym.policies.factory import default_checkpoint, load_policy
 from eve_gym.runs import _dumps
 from eve_gym.tasks.registry import get_task
+from eve_gym.wrappers import nominal_chunk
 
 __all__ = ["CalibrateConfig", "calibrate", "fiper_scores", "fit_fiper", "rollout_scores"]
 
@@ -70,49 +73,6 @@ FIPER_ROWS = ("fiper", "fiper_ace", "fiper_novelty")
 NOMINAL_ARM = "nominal"
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class CalibrateConfig:
-    task: str = "PickCube-v1"
-    """Task whose nominal rollouts calibrate the threshold."""
-    policy: str | None = None
-    """Checkpoint name or folder (None = the task's shipped default)."""
-    calib_episodes: int = 50
-    calib_seed: int = 5000
-    eval_tasks: tuple[str, ...] = ("PickCube-v1", "PickCube-v1@qpos0.2")
-    eval_episodes: int = 50
-    eval_seed: int = 6000
-    num_candidates: int = 40
-    quantile: float = 0.95
-    progress_window: int = 3
-    progress_min_delta: float = 0.005
-    fixed_every: int = 2
-    first_n: int = 6
-    """"first_n" row: the first n replans alarm."""
-    random_p: float = 0.5
-    """"random" row: Bernoulli probability per replan (seeded per episode)."""
-    budget: int = 6
-    budget_quantile: float = 0.75
-    """"budget" row: at most ``budget`` alarms, on STAC scores >= this running quantile."""
-    conformal_alpha: float = 0.05
-    """Split-conformal thresholds: false-alarm rate at most alpha on successful nominal episodes."""
-    target_rates: tuple[float, ...] = (0.1, 0.25, 0.5)
-    """Also set thresholds that alarm at these fractions of nominal replans."""
-    early_replans: int = 5
-    """"AUROC<n": each statistic over the first n replans only (timeliness)."""
-    out: str = "outputs/calibration"
-    write_checkpoint: bool = False
-    torch_threads: int = 1
-    fiper: bool = False
-    """Calibrate FIPER's trigger (module docstring, 3.): writes fiper.json and fiper_rnd.safetensors; with
-    --write-checkpoint these two beside the checkpoint instead of calibration.json."""
-    fiper_window: int = 3
-    """FIPER: replans each score is averaged over before it meets its threshold."""
-    fiper_seed: int = 0
-    """FIPER: seed of the RND networks, of the predictor's fit and of the split into halves."""
-    fiper_fit_steps: int = 500
-    """FIPER: Adam steps fitting the RND predictor."""
 
 
 def rollout_scores(task_name: str, policy, *, episodes: int, seed: int, num_candidates: int,
@@ -125,9 +85,6 @@ def rollout_scores(task_name: str, policy, *, episodes: int, seed: int, num_cand
     each replan's observation embedding, of the history its candidates were sampled from (what STACMonitor
     scores the novelty of). The stack is the unsteered one of :func:`eve_gym.eval.build.build_arm`.
     """
-    from eve_gym.eval.build import build_arm  # noqa: PLC0415  keeps httpx, cv2 off eve-calibrate --help
-    from eve_gym.wrappers import nominal_chunk  # noqa: PLC0415  keeps httpx, cv2 off eve-calibrate --help
-
     # the unsteered stack, through the one builder: no trigger, no verifier, the STAC threshold unused (0), the
     # env without events and with the task's own sensors and no render mode (what calibration has always run)
     arm = ArmConfig(NOMINAL_ARM, triggers=("never",), mode="cumulative", every=4)
@@ -265,8 +222,6 @@ def _statistic(ep: dict, trigger: str, replans: int | None = None) -> float:
 
 
 def _auroc(stat: np.ndarray, failed: np.ndarray) -> float:
-    from eve_gym.metrics import auroc  # noqa: PLC0415  keeps scipy off eve-calibrate --help
-
     if not np.isfinite(stat).all() or failed.all() or not failed.any():
         return float("nan")
     return float(auroc(stat, failed.astype(int)))
@@ -414,8 +369,6 @@ def fit_fiper(episodes: list[dict], cfg: CalibrateConfig) -> tuple[dict, torch.n
 
 
 def _write_fiper(folder: Path, fiper: dict, predictor: torch.nn.Module) -> None:
-    from safetensors.torch import save_file  # noqa: PLC0415  keeps safetensors off eve-calibrate --help
-
     (folder / FIPER_FILE).write_text(_dumps(fiper, indent=2))
     save_file({k: v.detach().contiguous() for k, v in predictor.state_dict().items()}, str(folder / FIPER_RND_FILE))
 

@@ -6,7 +6,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Literal
 
-__all__ = ["ArmConfig", "VerifierBackendConfig", "EvalConfig"]
+__all__ = ["ArmConfig", "CalibrateConfig", "VerifierBackendConfig", "EvalConfig"]
 
 
 def _weights_by_kind(arm: str, weights) -> dict[str, float]:
@@ -260,3 +260,48 @@ class EvalConfig:
             raise ValueError("`resume` and `overwrite` exclude each other: pick one")
         if not self.tasks:
             raise ValueError("`tasks` must name at least one task")
+
+
+@dataclass
+class CalibrateConfig:
+    """``eve-calibrate``'s settings (every field a flag); the procedure is :func:`eve_gym.eval.calibrate.calibrate`."""
+
+    task: str = "PickCube-v1"
+    """Task whose nominal rollouts calibrate the threshold."""
+    policy: str | None = None
+    """Checkpoint name or folder (None = the task's shipped default)."""
+    calib_episodes: int = 50
+    calib_seed: int = 5000
+    eval_tasks: tuple[str, ...] = ("PickCube-v1", "PickCube-v1@qpos0.2")
+    eval_episodes: int = 50
+    eval_seed: int = 6000
+    num_candidates: int = 40
+    quantile: float = 0.95
+    progress_window: int = 3
+    progress_min_delta: float = 0.005
+    fixed_every: int = 2
+    first_n: int = 6
+    """"first_n" row: the first n replans alarm."""
+    random_p: float = 0.5
+    """"random" row: Bernoulli probability per replan (seeded per episode)."""
+    budget: int = 6
+    budget_quantile: float = 0.75
+    """"budget" row: at most ``budget`` alarms, on STAC scores >= this running quantile."""
+    conformal_alpha: float = 0.05
+    """Split-conformal thresholds: false-alarm rate at most alpha on successful nominal episodes."""
+    target_rates: tuple[float, ...] = (0.1, 0.25, 0.5)
+    """Also set thresholds that alarm at these fractions of nominal replans."""
+    early_replans: int = 5
+    """"AUROC<n": each statistic over the first n replans only (timeliness)."""
+    out: str = "outputs/calibration"
+    write_checkpoint: bool = False
+    torch_threads: int = 1
+    fiper: bool = False
+    """Calibrate FIPER's trigger (module docstring, 3.): writes fiper.json and fiper_rnd.safetensors; with
+    --write-checkpoint these two beside the checkpoint instead of calibration.json."""
+    fiper_window: int = 3
+    """FIPER: replans each score is averaged over before it meets its threshold."""
+    fiper_seed: int = 0
+    """FIPER: seed of the RND networks, of the predictor's fit and of the split into halves."""
+    fiper_fit_steps: int = 500
+    """FIPER: Adam steps fitting the RND predictor."""
