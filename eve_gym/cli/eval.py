@@ -101,8 +101,11 @@ class EvalArgs:
     episode_timeout_s: float | None = None
     """Wall-clock limit of one episode in seconds: a worker still in it is killed and replaced, and the episode
     is recorded as an error (episodes then run in worker processes, even with --workers 1). A worker's start-up
-    (imports, initializer) gets the same limit: one that hangs there is replaced and its episode run by the
-    next; three in a row stop the run. Default: none."""
+    (imports, initializer) gets the same limit (unless --startup-timeout-s): one that hangs there is replaced
+    and its episode run by the next; three in a row stop the run. Default: none."""
+    startup_timeout_s: float | None = None
+    """Wall-clock limit of a worker's (or Ray actor's) start-up in seconds, apart from --episode-timeout-s
+    (episodes then run in worker processes, even with --workers 1). Default: the episode limit."""
     accept_modified_weights: bool = False
     """Load a checkpoint whose weights do not match the SHA-256 in its card.json (local experiments only)."""
     num_envs: int | None = None
@@ -152,8 +155,8 @@ def _resolve(args: EvalArgs):
             raise ConfigError(f"--sampling: {e}") from None
     over = {k: getattr(args, k) for k in ("tasks", "episodes", "seed", "out", "workers", "policy", "sampling",
                                           "stac_threshold", "num_candidates", "videos", "max_consecutive_errors",
-                                          "max_episode_steps", "episode_timeout_s", "num_envs", "sim_backend",
-                                          "device")
+                                          "max_episode_steps", "episode_timeout_s", "startup_timeout_s", "num_envs",
+                                          "sim_backend", "device")
             if getattr(args, k) is not None}
     if args.accept_modified_weights:
         over["accept_modified_weights"] = True

@@ -213,6 +213,10 @@ class EvalConfig:
     episode_timeout_s: float | None = None
     """Wall-clock limit of one episode, in seconds: a worker still in it is killed and replaced, the episode
     recorded as an error. Set, episodes run in worker processes even with ``workers=1``. None: no limit."""
+    startup_timeout_s: float | None = None
+    """Wall-clock limit of a worker process's (or Ray actor's) start-up, in seconds: one whose imports or
+    initializer hang is killed and replaced, its episode run by the next. None: ``episode_timeout_s``.
+    Set, episodes run in worker processes even with ``workers=1``."""
     accept_modified_weights: bool = False
     """Load a checkpoint whose weights no longer match the SHA-256 in its card (local experiments only)."""
     num_envs: int = 1
@@ -254,6 +258,9 @@ class EvalConfig:
         if self.episode_timeout_s is not None and not (math.isfinite(self.episode_timeout_s)
                                                         and self.episode_timeout_s > 0):
             raise ValueError(f"`episode_timeout_s` must be finite seconds > 0, got {self.episode_timeout_s}")
+        if self.startup_timeout_s is not None and not (math.isfinite(self.startup_timeout_s)
+                                                        and self.startup_timeout_s > 0):
+            raise ValueError(f"`startup_timeout_s` must be finite seconds > 0, got {self.startup_timeout_s}")
         if self.stac_threshold is not None and not (math.isfinite(self.stac_threshold) and self.stac_threshold >= 0):
             raise ValueError(f"`stac_threshold` must be finite and >= 0, got {self.stac_threshold}")
         if self.resume and self.overwrite:

@@ -38,7 +38,7 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, execu
 
     ``executor="ray"`` runs the episodes on Ray actors (:mod:`eve_gym.eval.ray_executor`) at
     ``ray_address`` (None: a local Ray instance); this process still writes every record. With
-    ``cfg.workers > 1`` or ``cfg.episode_timeout_s`` set, episodes run in an
+    ``cfg.workers > 1`` or a limit (``cfg.episode_timeout_s``, ``cfg.startup_timeout_s``) set, episodes run in an
     :class:`~eve_gym.eval.pool.EpisodePool`: a worker that dies in an episode (a native crash, a
     kill) or overruns the limit costs that episode (an error record), not the run.
 
@@ -130,11 +130,12 @@ def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, e
     try:
         if executor == "ray":
             run_on_ray(cfg, jobs, record, address=ray_address, job_fn=episode_fn)
-        elif jobs and ((cfg.workers > 1 and len(jobs) > 1) or cfg.episode_timeout_s is not None):
+        elif jobs and ((cfg.workers > 1 and len(jobs) > 1) or cfg.episode_timeout_s is not None
+                       or cfg.startup_timeout_s is not None):
             with EpisodePool(min(cfg.workers, len(jobs)), target=episode_fn,
                              on_lost=lambda job, why: _lost_record(cfg, job, why), initializer=_init_worker,
                              initargs=(cfg, cfg.torch_threads), finalizer=close_runtimes,
-                             timeout_s=cfg.episode_timeout_s) as pool:
+                             timeout_s=cfg.episode_timeout_s, startup_timeout_s=cfg.startup_timeout_s) as pool:
                 for rec in pool.run(jobs):
                     record(rec)
         else:

@@ -271,8 +271,8 @@ class EpisodePool:
         self.stats["startup_timeouts"] += 1
         self._startup_streak += 1
         logger.warning(
-            "worker pid %d did not start within the %g s limit (--episode-timeout-s): its imports or "
-            "initializer hang; killed, its job %s goes to a new worker",
+            "worker pid %d did not start within the %g s limit (--startup-timeout-s, default "
+            "--episode-timeout-s): its imports or initializer hang; killed, its job %s goes to a new worker",
             w.proc.pid,
             self.startup_timeout_s,
             w.job,
@@ -282,9 +282,9 @@ class EpisodePool:
         if self._startup_streak >= self.max_startup_failures:
             raise WorkersCannotStart(
                 f"{self._startup_streak} worker processes in a row did not start within the "
-                f"{self.startup_timeout_s:g} s limit (--episode-timeout-s): their imports or initializer hang "
-                "(a stuck import, GPU or renderer driver?); the records so far are kept, rerun with --resume "
-                "once workers start"
+                f"{self.startup_timeout_s:g} s limit (--startup-timeout-s, default --episode-timeout-s): their "
+                "imports or initializer hang (a stuck import, GPU or renderer driver?); the records so far are "
+                "kept, rerun with --resume once workers start"
             )
         return w.key, w.job
 

@@ -105,12 +105,14 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
         on_submit: called as ``on_submit(actor, job, attempt)`` after each submission (tests use
             it to kill an actor mid-episode).
         job_fn: the actors' job function (default ``eve_gym.eval.worker._job``; tests inject faults).
-        max_startup_failures: actors in a row that do not start within ``cfg.episode_timeout_s`` (their
-            imports or ``_init_worker`` hang; each is killed and replaced) before the run stops.
+        max_startup_failures: actors in a row that do not start within ``cfg.startup_timeout_s`` (default
+            ``cfg.episode_timeout_s``; their imports or ``_init_worker`` hang; each is killed and replaced) before
+            the run stops.
 
     An episode still running ``cfg.episode_timeout_s`` seconds after its submission to a live actor (set) is
     recorded as an error, not retried (a hang is no lost node), and its actor is killed and replaced. An
-    actor that is not up within the same limit (it hangs at start-up) is killed and replaced.
+    actor that is not up within ``cfg.startup_timeout_s`` (default: the same limit; it hangs at start-up) is
+    killed and replaced.
 
     Raises:
         WorkersCannotStart: ``max_startup_failures`` actors in a row hung at start-up.
@@ -145,7 +147,8 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
     n = actor_count(workers=cfg.workers, cluster_cpus=ray.cluster_resources().get("CPU", 1), jobs=len(jobs))
     logger.info("running %d episodes on %d Ray actors", len(jobs), n)
 
-    startup_s = limit  # an actor's start (imports, _init_worker) gets the episode's limit too
+    # an actor's start (imports, _init_worker): its own limit, else the episode's
+    startup_s = getattr(cfg, "startup_timeout_s", None) or limit
     startup_streak = [0]  # actors in a row that did not start within it
 
     def new_actors(k: int) -> list:
@@ -171,16 +174,17 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
                     continue
                 stats["startup_timeouts"] += 1
                 startup_streak[0] += 1
-                logger.warning("a Ray actor did not start within the %g s limit (--episode-timeout-s): its imports "
-                               "or initializer hang; killed, starting another", startup_s)
+                logger.warning("a Ray actor did not start within the %g s limit (--startup-timeout-s, default "
+                               "--episode-timeout-s): its imports or initializer hang; killed, starting another",
+                               startup_s)
                 ray.kill(actor, no_restart=True)
             if startup_streak[0] >= max_startup_failures:
                 for actor in actors:
                     ray.kill(actor, no_restart=True)
                 raise WorkersCannotStart(
                     f"{startup_streak[0]} Ray actors in a row did not start within the {startup_s:g} s limit "
-                    "(--episode-timeout-s): their imports or initializer hang; the records so far are kept, rerun "
-                    "with --resume once actors start")
+                    "(--startup-timeout-s, default --episode-timeout-s): their imports or initializer hang; the "
+                    "records so far are kept, rerun with --resume once actors start")
         return actors
 
     def new_actor():

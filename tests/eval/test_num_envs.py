@@ -118,14 +118,16 @@ def test_eve_eval_stops_with_one_line_and_exit_2_before_any_env_is_built(tmp_pat
     [
         pytest.param("PickCube-v1@qpos0.1", 64, ("base", "ensemble", "always", "always_err0.5"),
                      id="PickCube-v1@qpos0.1-64"),
-        # the second task checks the batched env (two cubes, its own reset) with the two verifying arms only:
-        # base and ensemble at B = 4 are held on PickCube, and the steered records depend on the env's states too
-        pytest.param("StackCube-v1", 40, ("always", "always_err0.5"), id="StackCube-v1-40"),
+        # the second task checks the batched env (two cubes, its own reset) with one verifying arm: base, ensemble
+        # and the oracle's injected errors (always_err0.5: each row's own seeded error stream) at B = 4 are held on
+        # PickCube, and the steered records depend on the env's states too (every reset, step and render path of
+        # the batched StackCube env runs in the one arm; 107 s in the last CI with both verifying arms)
+        pytest.param("StackCube-v1", 40, ("always",), id="StackCube-v1-40"),
     ],
 )
 def test_num_envs_4_gives_the_records_of_single_env_runs(tmp_path, monkeypatch, task, horizon, arms):
     """The arms at B = 1 and at B = 4: the same record, episode by episode (PickCube: base, ensemble, always and
-    always_err0.5; StackCube: always and always_err0.5).
+    always_err0.5; StackCube: always).
 
     5 episodes, so one row is reset alone with the fifth episode's seed while the other rows go on;
     on PickCube the steered arms' episodes end at different steps within the batch. Cheap settings

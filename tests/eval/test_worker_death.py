@@ -18,15 +18,18 @@ from eve_gym.runs import RunDirectory
 from eve_gym.testing.faults import FaultyEpisodes, HangAtStartUp
 
 # the per-test cap is setup.cfg's `timeout = 600` (no mark of its own: a mark would win over `--timeout`): the
-# hang ends at LIMIT_S (RAY_LIMIT_S), the other episodes are a few replans, each actor's start-up is bounded by the
-# same limit; 84 s (local) and 156 s (Ray) in the last CI, under the 2-worker suite's load
+# hang ends at LIMIT_S, the other episodes are a few replans (each env build and each episode has LIMIT_S), each
+# worker's or actor's start-up is bounded by its own STARTUP_S (--startup-timeout-s), so the hang, which never
+# ends by construction, need not wait out a start-up bound; 88 s (local) and 199 s (Ray, then one limit of 120 s
+# for both) in the last CI, under the 2-worker suite's load
 pytestmark = [pytest.mark.sim, pytest.mark.slow]
 #: the Ray tests run on one xdist worker with the other Ray module's (`make test` uses --dist loadgroup): one local
 #: Ray cluster at a time on the machine, never two clusters of 2 CPUs each competing for its 2 cores
 RAY_GROUP = pytest.mark.xdist_group("ray")
 
 LIMIT_S = 60.0
-RAY_LIMIT_S = 120.0
+#: generous: 6 Ray actors are lost and restarted around the episodes that finish, each start-up under this bound
+STARTUP_S = 120.0
 CFG = EvalConfig(
     tasks=("PickCube-v1",),
     arms=(ARMS["base"],),
@@ -36,18 +39,19 @@ CFG = EvalConfig(
     max_episode_steps=24,
     audit=False,
     episode_timeout_s=LIMIT_S,
+    startup_timeout_s=STARTUP_S,
 )
 FAULTS = FaultyEpisodes(segv=frozenset({1}), kill=frozenset({2}), hang=frozenset({3}), after_steps=1)
 
 
-def _check(out, limit_s: float = LIMIT_S) -> None:
+def _check(out) -> None:
     recs = {r["episode_id"]: r for r in RunDirectory(out).read_records()}
     assert sorted(recs) == [0, 1, 2, 3, 4]  # every episode has exactly one record
     for i in (0, 4):  # the run went on around the lost workers
         assert recs[i]["error"] is None and recs[i]["length"] == 24, recs[i]["error"]
     assert "SIGSEGV" in recs[1]["error"] or "lost" in recs[1]["error"], recs[1]["error"]
     assert "SIGKILL" in recs[2]["error"] or "lost" in recs[2]["error"], recs[2]["error"]
-    assert f"ran past the {limit_s:g} s limit" in recs[3]["error"]
+    assert f"ran past the {LIMIT_S:g} s limit" in recs[3]["error"]
     assert not any(recs[i]["success_once"] for i in (1, 2, 3))
 
 
@@ -72,12 +76,12 @@ def test_ray_a_dead_or_hung_actor_is_an_error_record_and_the_run_goes_on(tmp_pat
     out = tmp_path / "ray"
     ray.init(num_cpus=2, include_dashboard=False, object_store_memory=128 * 1024**2, log_to_driver=False)
     try:
-        # a longer limit than the local run's: 6 actors are lost and restarted around the episodes that finish
-        cfg = dataclasses.replace(CFG, out=str(out), episode_timeout_s=RAY_LIMIT_S)
-        run_eval(cfg, argv=["test"], progress=False, executor="ray", episode_fn=FAULTS)
+        run_eval(
+            dataclasses.replace(CFG, out=str(out)), argv=["test"], progress=False, executor="ray", episode_fn=FAULTS
+        )
     finally:
         ray.shutdown()
-    _check(out, RAY_LIMIT_S)
+    _check(out)
     recs = {r["episode_id"]: r for r in RunDirectory(out).read_records()}
     assert "Ray actor lost 3 times" in recs[1]["error"] and "Ray actor lost 3 times" in recs[2]["error"]
 
@@ -88,9 +92,10 @@ def test_ray_actors_that_hang_at_start_up_are_replaced_then_stop_the_run_in_one_
     from eve_gym.eval.evaluate import RunAborted, run_eval
 
     # every actor hangs while it unpickles its job function: no healthy actor must start in time, so the limit
-    # can be short; each is killed and another started, until three in a row stop the run; nothing recorded
+    # can be short; each is killed and another started, until three in a row stop the run; nothing recorded.
+    # No --startup-timeout-s: the start-up gets the episode's limit (the default)
     never = HangAtStartUp(str(tmp_path / "never"), always=True)
-    cfg = dataclasses.replace(CFG, out=str(tmp_path / "run"), episodes=3, episode_timeout_s=5.0)
+    cfg = dataclasses.replace(CFG, out=str(tmp_path / "run"), episodes=3, episode_timeout_s=5.0, startup_timeout_s=None)
     ray.init(num_cpus=2, include_dashboard=False, object_store_memory=128 * 1024**2, log_to_driver=False)
     try:
         with pytest.raises(RunAborted, match=r"^4 Ray actors in a row did not start within the 5 s limit") as exc:
@@ -104,8 +109,9 @@ def test_ray_actors_that_hang_at_start_up_are_replaced_then_stop_the_run_in_one_
 def test_workers_2_workers_that_never_start_stop_the_run_in_one_line(tmp_path, capsys):
     from eve_gym.eval.evaluate import RunAborted, run_eval
 
+    # the start-up's own limit (--startup-timeout-s) stops the run, the episode limit left at LIMIT_S
     never = HangAtStartUp(str(tmp_path / "never"), always=True)
-    cfg = dataclasses.replace(CFG, out=str(tmp_path / "run"), episodes=3, episode_timeout_s=5.0)
+    cfg = dataclasses.replace(CFG, out=str(tmp_path / "run"), episodes=3, startup_timeout_s=5.0)
     with pytest.raises(RunAborted, match=r"^3 worker processes in a row did not start within the 5 s limit") as e:
         run_eval(cfg, argv=["test"], progress=False, episode_fn=never)
     assert "\n" not in str(e.value) and RunDirectory(tmp_path / "run").read_records() == []
@@ -118,3 +124,16 @@ def test_episode_timeout_flag_is_checked(tmp_path):
     assert resolve(EvalArgs(preset="smoke", episode_timeout_s=30.0, out=str(tmp_path))).episode_timeout_s == 30.0
     with pytest.raises(ConfigError, match="episode_timeout_s.*> 0, got -1"):
         resolve(EvalArgs(preset="smoke", episode_timeout_s=-1.0, out=str(tmp_path)))
+
+
+def test_startup_timeout_flag_is_checked_and_defaults_to_the_episode_limit(tmp_path):
+    from eve_gym.cli.eval import EvalArgs, resolve
+    from eve_gym.eval.preflight import ConfigError
+
+    cfg = resolve(EvalArgs(preset="smoke", episode_timeout_s=30.0, out=str(tmp_path)))
+    assert (cfg.episode_timeout_s, cfg.startup_timeout_s) == (30.0, None)  # None: the episode's limit
+    cfg = resolve(EvalArgs(preset="smoke", startup_timeout_s=90.0, out=str(tmp_path)))
+    assert (cfg.episode_timeout_s, cfg.startup_timeout_s) == (None, 90.0)
+    for bad in (0.0, -1.0, float("inf")):
+        with pytest.raises(ConfigError, match=f"startup_timeout_s.*> 0, got {bad:g}"):
+            resolve(EvalArgs(preset="smoke", startup_timeout_s=bad, out=str(tmp_path)))
