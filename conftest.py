@@ -23,10 +23,26 @@ def _rank(item: pytest.Item) -> int:
     return 1 if item.get_closest_marker("sim") or item.get_closest_marker("vlm") else 2
 
 
+def _shares_a_module_fixture(item: pytest.Item) -> bool:
+    """``item`` uses a module-scoped fixture defined in its own file (an env, a server, a wheel built once)."""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:  # a doctest
+        return False
+    path = item.nodeid.split("::")[0]
+    return any(
+        defs and defs[-1].scope == "module" and defs[-1].baseid == path for defs in info.name2fixturedefs.values()
+    )
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         if isinstance(item, pytest.DoctestItem) and item.name in SIM_DOCTESTS:
             item.add_marker(pytest.mark.sim)
+        # the tests of a file that share a module-scoped fixture of that file go to one xdist worker (`make test`:
+        # --dist loadgroup), so that the fixture is built once per suite, not once on each worker that runs one of
+        # them; a test that names its own xdist_group keeps it
+        if not item.get_closest_marker("xdist_group") and _shares_a_module_fixture(item):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
     # The files that hold slow tests first, then those with sim or vlm tests, then the rest; each file's tests
     # together and in their own order (its module fixtures built once). pytest-xdist hands out work in this order
     # (`--dist loadgroup`: the xdist_group groups first, then one test at a time), so the long tests start early
