@@ -16,13 +16,6 @@ SIM_DOCTESTS = frozenset(
 )
 
 
-def _rank(item: pytest.Item) -> int:
-    """0: a test marked slow (> ~20 s), 1: sim or vlm (an env or a server to build), 2: the rest."""
-    if item.get_closest_marker("slow"):
-        return 0
-    return 1 if item.get_closest_marker("sim") or item.get_closest_marker("vlm") else 2
-
-
 def _shares_a_module_fixture(item: pytest.Item) -> bool:
     """``item`` uses a module-scoped fixture defined in its own file (an env, a server, a wheel built once)."""
     info = getattr(item, "_fixtureinfo", None)
@@ -43,13 +36,3 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         # them; a test that names its own xdist_group keeps it
         if not item.get_closest_marker("xdist_group") and _shares_a_module_fixture(item):
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
-    # The files that hold slow tests first, then those with sim or vlm tests, then the rest; each file's tests
-    # together and in their own order (its module fixtures built once). pytest-xdist hands out work in this order
-    # (`--dist loadgroup`: the xdist_group groups first, then one test at a time), so the long tests start early
-    # and the many short ones fill the end: the two workers finish together instead of one running a long test
-    # alone at the end. A stable sort: the order within a rank is the collection order.
-    rank: dict[str, int] = {}
-    for item in items:
-        path = item.nodeid.split("::")[0]
-        rank[path] = min(rank.get(path, 2), _rank(item))
-    items.sort(key=lambda item: rank[item.nodeid.split("::")[0]])

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -48,9 +49,17 @@ def test_cli_smoke_subprocess_prints_table(tmp_path):
     assert calls and calls[0].read_text().strip(), "the steered arm's verifier calls were not recorded"
 
 
-def test_resume_skips_exactly_the_recorded_episodes(tmp_path):
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    """TINY run whole once (4 episodes, audited), read by the merge test and copied by the resume test."""
+    out = tmp_path_factory.mktemp("tiny") / "whole"
+    _run(dataclasses.replace(TINY, out=str(out)))
+    return out
+
+
+def test_resume_skips_exactly_the_recorded_episodes(tmp_path, tiny_run):
     cfg = dataclasses.replace(TINY, out=str(tmp_path / "run"))
-    _run(cfg)
+    shutil.copytree(tiny_run, cfg.out)  # the whole run, made once for the module; this test cuts and resumes a copy
     run = RunDirectory(cfg.out)
     lines = run.episodes_path.read_text().splitlines()
     assert len(lines) == 4
@@ -62,19 +71,17 @@ def test_resume_skips_exactly_the_recorded_episodes(tmp_path):
     assert {json.dumps(json.loads(x), sort_keys=True) for x in after[:3]} == before
 
 
-def test_merge_of_two_shards_equals_the_unsharded_run(tmp_path):
+def test_merge_of_two_shards_equals_the_unsharded_run(tmp_path, tiny_run):
     from eve_gym.runs import merge_runs
 
-    whole = dataclasses.replace(TINY, out=str(tmp_path / "whole"), audit=False)
-    _run(whole)
     shards = []
-    for k in range(2):
-        s = dataclasses.replace(whole, out=str(tmp_path / f"s{k}"), shard_id=k, num_shards=2)
+    for k in range(2):  # the shards without the audit log (the records do not depend on it)
+        s = dataclasses.replace(TINY, out=str(tmp_path / f"s{k}"), audit=False, shard_id=k, num_shards=2)
         _run(s)
         shards.append(s.out)
     stats = merge_runs(shards, tmp_path / "merged")
     assert stats["records"] == 4 and stats["conflicts"] == 0
-    assert _outcomes(tmp_path / "merged") == _outcomes(Path(whole.out))
+    assert _outcomes(tmp_path / "merged") == _outcomes(tiny_run)
 
 
 def test_calibrate_writes_thresholds_and_trigger_report(tmp_path):

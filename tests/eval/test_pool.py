@@ -9,9 +9,6 @@ from eve_gym.testing.faults import HangAtStartUp, toy_job
 
 # a healthy worker's start-up (spawn, import eve_gym) takes seconds: the limits are there for the hangs only
 STARTUP_S = 120.0
-#: where a worker hangs at start-up by construction: the healthy replacement still starts well within it (a spawn
-#: and `import eve_gym.testing.faults`: 2.5 s wall on the shared 2-core machine at load 4, 2026-12-24)
-HUNG_STARTUP_S = 30.0
 
 
 def _lost(job, reason):
@@ -39,11 +36,9 @@ def test_a_worker_that_dies_or_hangs_costs_its_job_and_is_replaced():
 def test_a_worker_that_hangs_at_start_up_is_replaced_and_the_run_goes_on(tmp_path):
     # the first worker hangs for ever while it unpickles its job function (its first import of the worker
     # code): it is killed at the limit and a new worker takes its job and the others
-    # (its own start-up limit: the hang, which never ends by construction, is cut at HUNG_STARTUP_S, not at the
-    # jobs' limit; the replacement's start-up, a spawn and one light import, takes seconds, well within it)
     target = HangAtStartUp(str(tmp_path / "hung"), job_fn=toy_job)
     jobs = [("ok", i) for i in range(4)]
-    with EpisodePool(1, target=target, on_lost=_lost, timeout_s=60.0, startup_timeout_s=HUNG_STARTUP_S) as pool:
+    with EpisodePool(1, target=target, on_lost=_lost, timeout_s=60.0) as pool:
         out = list(pool.run(jobs))
         stats = dict(pool.stats)
     assert out == [0, 1, 2, 3]  # no job lost, none twice, in order

@@ -44,6 +44,17 @@ CFG = EvalConfig(
 FAULTS = FaultyEpisodes(segv=frozenset({1}), kill=frozenset({2}), hang=frozenset({3}), after_steps=1)
 
 
+@pytest.fixture(scope="module")
+def cluster():
+    """One local Ray cluster of 2 CPUs for the module's two Ray tests (one start-up, not one per test)."""
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=128 * 1024**2, log_to_driver=False)
+    try:
+        yield
+    finally:
+        ray.shutdown()
+
+
 def _check(out) -> None:
     recs = {r["episode_id"]: r for r in RunDirectory(out).read_records()}
     assert sorted(recs) == [0, 1, 2, 3, 4]  # every episode has exactly one record
@@ -69,26 +80,18 @@ def test_workers_2_a_dead_or_hung_worker_is_an_error_record_and_the_run_goes_on(
 
 
 @RAY_GROUP
-def test_ray_a_dead_or_hung_actor_is_an_error_record_and_the_run_goes_on(tmp_path):
-    ray = pytest.importorskip("ray")
+def test_ray_a_dead_or_hung_actor_is_an_error_record_and_the_run_goes_on(tmp_path, cluster):
     from eve_gym.eval.evaluate import run_eval
 
     out = tmp_path / "ray"
-    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=128 * 1024**2, log_to_driver=False)
-    try:
-        run_eval(
-            dataclasses.replace(CFG, out=str(out)), argv=["test"], progress=False, executor="ray", episode_fn=FAULTS
-        )
-    finally:
-        ray.shutdown()
+    run_eval(dataclasses.replace(CFG, out=str(out)), argv=["test"], progress=False, executor="ray", episode_fn=FAULTS)
     _check(out)
     recs = {r["episode_id"]: r for r in RunDirectory(out).read_records()}
     assert "Ray actor lost 3 times" in recs[1]["error"] and "Ray actor lost 3 times" in recs[2]["error"]
 
 
 @RAY_GROUP
-def test_ray_actors_that_hang_at_start_up_are_replaced_then_stop_the_run_in_one_line(tmp_path):
-    ray = pytest.importorskip("ray")
+def test_ray_actors_that_hang_at_start_up_are_replaced_then_stop_the_run_in_one_line(tmp_path, cluster):
     from eve_gym.eval.evaluate import RunAborted, run_eval
 
     # every actor hangs while it unpickles its job function: no healthy actor must start in time, so the limit
@@ -96,12 +99,8 @@ def test_ray_actors_that_hang_at_start_up_are_replaced_then_stop_the_run_in_one_
     # No --startup-timeout-s: the start-up gets the episode's limit (the default)
     never = HangAtStartUp(str(tmp_path / "never"), always=True)
     cfg = dataclasses.replace(CFG, out=str(tmp_path / "run"), episodes=3, episode_timeout_s=5.0, startup_timeout_s=None)
-    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=128 * 1024**2, log_to_driver=False)
-    try:
-        with pytest.raises(RunAborted, match=r"^4 Ray actors in a row did not start within the 5 s limit") as exc:
-            run_eval(cfg, argv=["test"], progress=False, executor="ray", episode_fn=never)
-    finally:
-        ray.shutdown()
+    with pytest.raises(RunAborted, match=r"^4 Ray actors in a row did not start within the 5 s limit") as exc:
+        run_eval(cfg, argv=["test"], progress=False, executor="ray", episode_fn=never)
     assert "\n" not in str(exc.value) and "--resume" in str(exc.value)
     assert RunDirectory(tmp_path / "run").read_records() == []
 
