@@ -19,7 +19,8 @@ from typing import Any
 
 import gymnasium as gym
 
-from eve_gym.sim import VULKAN_FIX, MissingAssetError, RenderingUnavailableError, build_env, check_backend, state_layout
+import eve_gym.tasks.adapters  # noqa: F401  (registers eve_gym's envs)
+from eve_gym.sim import VULKAN_FIX, MissingAssetError, RenderingUnavailableError, build_env, state_layout
 
 __all__ = ["VULKAN_FIX", "MissingAssetError", "RenderingUnavailableError", "make_env", "state_layout"]
 
@@ -29,10 +30,7 @@ def make_env(env_id: str, *, num_envs: int = 1, sim_backend: str = "cpu", **kwar
 
     Raises:
         RenderingUnavailableError, MissingAssetError: with the fix in the message.
-        ValueError: ``sim_backend="gpu"`` without CUDA, a bad ``num_envs``.
+        ValueError: ``sim_backend="gpu"`` without CUDA, a bad ``num_envs`` (:func:`~eve_gym.sim.check_backend`,
+            before anything is built).
     """
-
-    check_backend(sim_backend, "cpu", num_envs)
-    import eve_gym.tasks.adapters  # noqa: F401, PLC0415  keeps mani_skill off eve-train --help; (registers eve_gym's envs)
-
     return build_env(env_id, num_envs=num_envs, sim_backend=sim_backend, **kwargs)

@@ -20,7 +20,9 @@ import os
 from typing import Any
 
 import gymnasium as gym
+import mani_skill.envs  # noqa: F401  (registers ManiSkill's envs)
 import torch
+from mani_skill.utils.registration import REGISTERED_ENVS
 
 from eve_gym.vector import CPUVectorEnv
 
@@ -49,8 +51,6 @@ class MissingAssetError(RuntimeError):
 
 def _asset_ids(env_id: str) -> list[str]:
     try:
-        from mani_skill.utils.registration import REGISTERED_ENVS  # noqa: PLC0415  keeps mani_skill off eve-train --help
-
         return list(getattr(REGISTERED_ENVS.get(env_id), "asset_download_ids", None) or [])
     except Exception:  # noqa: BLE001 - best effort, only used in an error message
         return []
@@ -142,8 +142,6 @@ def build_env(env_id: str, *, control_mode: str | None = None, obs_mode: str = "
         one = dict(control_mode=control_mode, obs_mode=obs_mode, max_episode_steps=max_episode_steps,
                    render_mode=render_mode, sensor_size=sensor_size)
         return CPUVectorEnv.build(lambda: build_env(env_id, **one, **kwargs), num_envs)
-    import mani_skill.envs  # noqa: F401, PLC0415  keeps mani_skill off eve-train --help; (registers the envs)
-
     if sensor_size is not None:
         kwargs.setdefault("sensor_configs", {}).update(width=sensor_size, height=sensor_size)
     if control_mode is not None:

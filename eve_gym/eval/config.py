@@ -255,12 +255,10 @@ class EvalConfig:
             raise ValueError(f"`torch_threads` must be >= 1, got {self.torch_threads}")
         if self.max_consecutive_errors < 1:
             raise ValueError(f"`max_consecutive_errors` must be >= 1, got {self.max_consecutive_errors}")
-        if self.episode_timeout_s is not None and not (math.isfinite(self.episode_timeout_s)
-                                                        and self.episode_timeout_s > 0):
-            raise ValueError(f"`episode_timeout_s` must be finite seconds > 0, got {self.episode_timeout_s}")
-        if self.startup_timeout_s is not None and not (math.isfinite(self.startup_timeout_s)
-                                                        and self.startup_timeout_s > 0):
-            raise ValueError(f"`startup_timeout_s` must be finite seconds > 0, got {self.startup_timeout_s}")
+        for name in ("episode_timeout_s", "startup_timeout_s"):
+            limit = getattr(self, name)
+            if limit is not None and not (math.isfinite(limit) and limit > 0):
+                raise ValueError(f"`{name}` must be finite seconds > 0, got {limit}")
         if self.stac_threshold is not None and not (math.isfinite(self.stac_threshold) and self.stac_threshold >= 0):
             raise ValueError(f"`stac_threshold` must be finite and >= 0, got {self.stac_threshold}")
         if self.resume and self.overwrite:

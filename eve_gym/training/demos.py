@@ -88,8 +88,8 @@ def generate_fetch_demos(env_id: str, num: int, out: str | Path = "demos", *, se
         RuntimeError: If fewer than ``num`` episodes succeed within ``max_tries`` seeds
             (default ``3 * num``); the successful ones are still saved.
     """
-    import eve_gym.tasks.fetch_home  # noqa: F401, PLC0415  keeps mani_skill off eve-train --help (+1); (registers the Fetch envs)
-    from eve_gym.tasks.fetch_expert import FetchExpert  # noqa: PLC0415  keeps mani_skill off eve-train --help (+1)
+    import eve_gym.tasks.fetch_home  # noqa: F401, PLC0415  keeps mani_skill off eve-demos --help; (registers the Fetch envs)
+    from eve_gym.tasks.fetch_expert import FetchExpert  # noqa: PLC0415  keeps mani_skill off eve-demos --help
 
     def episode(env, seed: int) -> bool:
         env.reset(seed=seed)
@@ -120,7 +120,7 @@ def record_scripted_demos(env_id: str, out, episode, *, num: int, obs_mode: str,
             (default ``3 * num``); the successful ones are still saved.
     """
     import gymnasium as gym  # noqa: PLC0415  keeps gymnasium off eve-demos --help
-    from mani_skill.utils.wrappers.record import RecordEpisode  # noqa: PLC0415  keeps mani_skill off eve-train --help (+1)
+    from mani_skill.utils.wrappers.record import RecordEpisode  # noqa: PLC0415  keeps mani_skill off eve-demos --help
 
     folder = Path(out) / env_id / "motionplanning"
     name = f"trajectory.{obs_mode}.{control_mode}.physx_cpu"
@@ -160,7 +160,7 @@ def generate_simpler_demos(env_id: str, num: int, out="demos", *, obs_mode: str 
         RuntimeError: fewer than ``num`` successes within ``max_tries`` seeds (default 3 num); the
             successful ones are still saved.
     """
-    from eve_gym.tasks.simpler_expert import run_expert_episode  # noqa: PLC0415  keeps mani_skill off eve-train --help (+1); the simulator: imported when demos are recorded
+    from eve_gym.tasks.simpler_expert import run_expert_episode  # noqa: PLC0415  keeps mani_skill off eve-demos --help; the simulator: imported when demos are recorded
 
     if env_id not in SIMPLER_IDS:
         raise KeyError(f"{env_id!r} is not a SimplerEnv-style task; known: {sorted(SIMPLER_IDS)}")

@@ -50,7 +50,7 @@ def _card_from_training(best: Path) -> dict:
     result (``successes`` None) until this command's evaluation replaces it.
     """
 
-    from eve_gym.training.dataset import successful_episodes  # noqa: PLC0415  keeps h5py off eve-train --help
+    from eve_gym.training.dataset import successful_episodes  # noqa: PLC0415  optional extra: demos (h5py)
 
     run = best.parent
     if not (run / "train_config.json").is_file():

@@ -265,7 +265,7 @@ def _build(cfg: TrainConfig, facts: dict, data, layout=None):
 def train(cfg: TrainConfig) -> Path:
     """Runs (or resumes) training; returns the ``best/`` checkpoint folder."""
 
-    from eve_gym.training.dataset import load_demos, load_pixel_demos  # noqa: PLC0415  keeps h5py off eve-train --help; h5py, the `demos` extra: when training
+    from eve_gym.training.dataset import load_demos, load_pixel_demos  # noqa: PLC0415  optional extra: demos (h5py)
 
     check_config(cfg)
     torch.set_num_threads(cfg.num_threads)
