@@ -227,8 +227,7 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
                   "--hide-scrollbars", "--enable-logging=stderr", "--v=0"]
 
-# Injected at the top of a copy of the page: every JS error, console.error and failed resource is
-# written into the DOM; at the end, whether each image decoded and whether the video's metadata loaded.
+# Injected at the top of a copy of the page: every JS error, console.error and failed resource is collected.
 HARNESS = """<script>
 window.__errs = [];
 addEventListener("error", (e) => {
@@ -239,15 +238,31 @@ for (const k of ["error", "warn"]) {
   const f = console[k];
   console[k] = (...a) => { __errs.push(k + ": " + a.join(" ")); f(...a); };
 }
-addEventListener("load", () => setTimeout(() => {
-  const v = document.querySelector("video");
-  const out = document.createElement("pre"); out.id = "__harness";
-  out.textContent = JSON.stringify({errors: __errs, video: v ? v.readyState : null,
-    images: [...document.querySelectorAll("#detail img")]
-      .map((i) => [i.getAttribute("src"), i.complete && i.naturalWidth > 0])});
-  document.body.append(out);
-}, 1500));
 </script>"""
+
+# Injected after HARNESS into a page that _served_render serves: once the video has its metadata (or failed) and
+# every image of the episode panel has loaded (or failed), or after REPORT_AFTER_MS of real time, the page POSTs
+# the errors, the video's readyState, each image's state and its DOM to the server. It waits on the media's own
+# events, not on a clock: a video's metadata decodes off the page's thread, so the fixed wait this replaced
+# (1.5 s of Chromium's virtual time, then --dump-dom) sampled readyState 0 on a loaded machine (CI, 2026-12-24).
+REPORT_AFTER_MS = 60_000
+REPORTER = """<script>
+const __settled = (x, ok, event) => new Promise((done) => {
+  if (!x || ok(x)) return done();
+  x.addEventListener(event, done, {once: true});
+  x.addEventListener("error", done, {once: true});
+});
+addEventListener("load", async () => {
+  const v = document.querySelector("video"), imgs = [...document.querySelectorAll("#detail img")];
+  await Promise.race([
+    Promise.all([__settled(v, (x) => x.readyState >= 1 || x.error, "loadedmetadata"),
+                 ...imgs.map((i) => __settled(i, (x) => x.complete, "load"))]),
+    new Promise((done) => setTimeout(done, REPORT_AFTER_MS))]);
+  await fetch("/__harness", {method: "POST", body: JSON.stringify({errors: __errs, video: v ? v.readyState : null,
+    images: imgs.map((i) => [i.getAttribute("src"), i.complete && i.naturalWidth > 0]),
+    html: document.documentElement.outerHTML})});
+});
+</script>""".replace("REPORT_AFTER_MS", str(REPORT_AFTER_MS))
 
 
 def _chromium() -> str | None:
@@ -267,6 +282,54 @@ def _render(browser: str, page: Path, fragment: str, tmp_path: Path, mode: list[
                            "--virtual-time-budget=8000", *mode, page.as_uri() + fragment],
                           capture_output=True, text=True, timeout=RENDER_TIMEOUT_S, stdin=subprocess.DEVNULL,
                           cwd=tmp_path)
+
+
+def _served_render(browser: str, folder: Path, page: str, fragment: str, tmp_path: Path) -> tuple[dict, str]:
+    """Serve ``folder`` on loopback, open ``page`` (carrying REPORTER) in headless Chromium, and return what the page
+    POSTed and Chromium's stderr. Chromium runs in real time, not virtual time, until the page reports."""
+    import functools
+    import http.server
+    import threading
+
+    posted: list[bytes] = []
+    reported = threading.Event()
+
+    class Handler(http.server.SimpleHTTPRequestHandler):
+        def do_POST(self):  # noqa: N802 (http.server's name)
+            posted.append(self.rfile.read(int(self.headers["Content-Length"])))
+            self.send_response(204)
+            self.end_headers()
+            reported.set()
+
+        def log_message(self, *args):  # quiet: the test reads Chromium's stderr, not the server's
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Handler, directory=str(folder)))
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_port}/{page}{fragment}"
+    stderr_lines: list[str] = []
+    try:
+        proc = subprocess.Popen([browser, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'chromium-profile'}",
+                                 "--window-size=1400,40000", url], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                text=True, stdin=subprocess.DEVNULL, cwd=tmp_path)
+        try:
+            reader = threading.Thread(target=lambda: stderr_lines.extend(proc.stderr), daemon=True)
+            reader.start()
+            in_time = reported.wait(RENDER_TIMEOUT_S)
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    finally:
+        server.shutdown()
+        server.server_close()
+    reader.join(timeout=10)
+    stderr = "".join(stderr_lines)
+    assert in_time, f"the page did not report within {RENDER_TIMEOUT_S} s; Chromium's stderr ends: {stderr[-2000:]}"
+    return json.loads(posted[0]), stderr
 
 
 @pytest.mark.sim
@@ -297,16 +360,14 @@ def test_report_of_a_real_run_renders_in_headless_chromium(tmp_path, capsys):
     assert page.is_file(), "run_eval did not write report.html"
     assert f"report: {page.resolve()}" in capsys.readouterr().out  # what `make demo` ends with
     probe = out / "report_probe.html"  # beside the page, so that its relative links resolve alike
-    probe.write_text(page.read_text(encoding="utf-8").replace("<head>", "<head>" + HARNESS, 1), encoding="utf-8")
+    probe.write_text(page.read_text(encoding="utf-8").replace("<head>", "<head>" + HARNESS + REPORTER, 1),
+                     encoding="utf-8")
     fragment = "#ep=" + "PickCube-v1%40qpos0.2%7Calways%7C0"  # opens the steered episode's details
     # NOTE: a tall window, so that every lazily loaded image of the episode panel is in view and loads
-    dom = _render(browser, probe, fragment, tmp_path, ["--window-size=1400,40000", "--dump-dom"])
-    assert dom.returncode == 0, dom.stderr[-2000:]
-    html = dom.stdout
-    console = [line for line in dom.stderr.splitlines() if ":CONSOLE" in line]
+    harness, stderr = _served_render(browser, out, probe.name, fragment, tmp_path)
+    html = harness["html"]
+    console = [line for line in stderr.splitlines() if ":CONSOLE" in line]
     assert not console, console
-    harness = json.loads(re.search(r'<pre id="__harness">(.*?)</pre>', html, re.S).group(1)
-                         .replace("&quot;", '"').replace("&lt;", "<").replace("&gt;", ">").replace("&amp;", "&"))
     assert harness["errors"] == [], harness["errors"]
     assert 'data-ready="1"' in html
     # the paired table, the Sankey, the episode tables, the opened episode with its video and calls
