@@ -8,6 +8,7 @@ import gymnasium as gym
 
 from eve_gym.policies.cards import guidance_scale_of
 from eve_gym.tasks.registry import TASKS
+from eve_gym.verifiers.base import needs_images
 from eve_gym.verifiers.inputs import make_context_fn
 from eve_gym.wrappers import (
     CandidateSampling,
@@ -99,7 +100,7 @@ def make_steered(env: gym.Env, policy, *, verifiers: Sequence = (), task=None, n
         return env
     if guidance_scale is None:
         guidance_scale = guidance_scale_of(policy)[0]
-    context_fn = make_context_fn(policy, task)
+    context_fn = make_context_fn(policy, task, images=needs_images(verifiers))  # the oracle's: no renders
     env = VerifierEnsemble(env, verifiers, context_fn=context_fn, weights=weights, audit=audit)
     return GuidedIncorporation(env, policy, method=incorporation, guidance_scale=guidance_scale,
                                guidance_steps=guidance_steps, average_weight=average_weight, hold=hold,

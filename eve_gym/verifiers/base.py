@@ -44,6 +44,7 @@ __all__ = [
     "VerifierOutput",
     "abstain",
     "ask_json",
+    "needs_images",
     "verify",
 ]
 
@@ -185,6 +186,8 @@ class Verifier(Protocol):
 
     `uses_candidates` is True for generator-conditioned verifiers (they choose among the base
     policy's candidates) and False for generator-agnostic ones (they propose their own motion).
+    An optional `uses_images` (default True) says whether the verifier reads `inp.images` / `inp.depth`;
+    a stack whose verifiers all say False renders none (:func:`needs_images`).
 
     Example:
         >>> from eve_gym.verifiers.pivot import PivotVerifier
@@ -201,6 +204,19 @@ class Verifier(Protocol):
     async def averify(self, inp: VerifierInput) -> VerifierOutput:
         """Answer for one env; never raises for server or parse problems."""
         ...
+
+
+def needs_images(verifiers) -> bool:
+    """Whether any of ``verifiers`` reads the input's images: its ``uses_images``, True when it has none.
+
+    Example:
+        >>> from eve_gym.verifiers.oracle import OracleVerifier
+        >>> from eve_gym.verifiers.pivot import PivotVerifier
+        >>> oracle = OracleVerifier("pivot", target_fn=lambda s: None)
+        >>> needs_images([oracle]), needs_images([oracle, PivotVerifier(client=None)]), needs_images([object()])
+        (False, True, True)
+    """
+    return any(getattr(v, "uses_images", True) for v in verifiers)
 
 
 def abstain(

@@ -10,7 +10,9 @@
   gain of the policy's control mode) and a primitive mapper (displacement -> action chunk,
   :func:`primitive_mapper_factory`);
 - the camera, rendered on demand and framed on the gripper, the paths and the objects the task names
-  (:func:`render_view`, :func:`frame_view`).
+  (:func:`render_view`, :func:`frame_view`); ``make_context_fn(..., images=False)`` (the stack's choice
+  when no verifier reads pixels, :func:`~eve_gym.verifiers.base.needs_images`) sets the camera up the same
+  way and reads its parameters but captures no image: the oracle's input without its renders.
 
 The task adapter (:class:`~eve_gym.tasks.registry.TaskAdapter`) contributes only task knowledge: the
 instruction, the camera's name, the goal, the named objects (``landmarks``) and the privileged
@@ -97,12 +99,14 @@ def primitive_mapper_factory(policy: ChunkPolicy, kinematics: PandaKinematics | 
 
 
 # ---------------------------------------------------------------------- the context function
-def make_context_fn(policy: ChunkPolicy, task) -> ContextFn:
+def make_context_fn(policy: ChunkPolicy, task, *, images: bool = True) -> ContextFn:
     """``context_fn(unwrapped_env, env_idx, info, step=None) -> VerifierInput`` for ``task`` and ``policy``.
 
     Builds the path decoder (calibrated gain; Panda FK for joint control) and the primitive mapper
     once. A task with ``camera=None`` gets :func:`candidates_input`; a task that defines
-    ``context_fn(policy)`` supplies its own.
+    ``context_fn(policy)`` supplies its own. ``images=False``: the inputs carry no images or depth
+    (``build_verifier_input(render=False)``), for verifiers that read none (the oracle's); everything
+    else, camera parameters and view metadata included, is the same.
     """
     if hasattr(task, "context_fn"):
         return task.context_fn(policy)
@@ -121,7 +125,7 @@ def make_context_fn(policy: ChunkPolicy, task) -> ContextFn:
 
     def context_fn(unwrapped, b, info, step=None):
         return build_verifier_input(task, unwrapped, b, info, policy=policy, decoder=decoder,
-                                    mapper_factory=factory, step=step)
+                                    mapper_factory=factory, step=step, render=images)
 
     return context_fn
 
@@ -137,7 +141,7 @@ def candidates_input(task, policy: ChunkPolicy, b: int, info: dict, *, step: int
 
 
 def build_verifier_input(task: TaskAdapter, env, b: int, info: dict, *, policy: ChunkPolicy, decoder, mapper_factory,
-                         step: int | None = None) -> VerifierInput:
+                         step: int | None = None, render: bool = True) -> VerifierInput:
     """Everything a verifier may use about env ``b`` now; renders the camera on demand.
 
     The camera is framed on the gripper, the candidate paths and the named objects
@@ -153,6 +157,9 @@ def build_verifier_input(task: TaskAdapter, env, b: int, info: dict, *, policy: 
         decoder: ``(chunks, tcp_pose, qpos, base_pose) -> paths`` (:mod:`eve_gym.robots.path_decoder`).
         mapper_factory: :func:`primitive_mapper_factory`'s result.
         step: the env step, recorded in ``meta``.
+        render: False: no image is captured (``images`` and ``depth`` are empty); the camera is set up
+            as for the render and its parameters read back (:func:`render_view`'s ``capture=False``),
+            so ``camera_params`` and ``meta["view"]`` are those of the rendered input.
     """
     meta = policy.metadata
     tcp_pose = _np(env.agent.tcp.pose.raw_pose[b]).astype(np.float64)
@@ -165,14 +172,17 @@ def build_verifier_input(task: TaskAdapter, env, b: int, info: dict, *, policy: 
     framed = os.environ.get("EVE_VERIFIER_VIEW", "framed") != "sensor"
     focus, level = (frame_view(env, task.camera, b, tcp_pose[:3], chunks, paths, marks) if framed
                     else (None, "sensor"))
-    view = render_view(env, task.camera, b, focus)
-    images, cams, depth = {task.camera: view["rgb"]}, {}, {task.camera: view["depth"]}
+    view = render_view(env, task.camera, b, focus, capture=render)
+    images, cams, depth = {}, {}, {}
+    if render:
+        images[task.camera], depth[task.camera] = view["rgb"], view["depth"]
     if framed:  # the Primitive view: the gripper's reach (5 cm nudges) and the named objects
         reach = [tcp_pose[None, :3] + PRIMITIVE_REACH_M * _BOX]
         reach += [m["pos"][None] + m["radius"] * _BOX for m in marks.values()]
-        context = render_view(env, task.camera, b, np.concatenate(reach))
+        context = render_view(env, task.camera, b, np.concatenate(reach), capture=render)
         key = task.camera + CONTEXT_SUFFIX
-        images[key], depth[key] = context["rgb"], context["depth"]
+        if render:
+            images[key], depth[key] = context["rgb"], context["depth"]
         cams[key] = {"intrinsic_cv": context["intrinsic_cv"], "extrinsic_cv": context["extrinsic_cv"]}
     cam = {task.camera: {"intrinsic_cv": view["intrinsic_cv"], "extrinsic_cv": view["extrinsic_cv"]}, **cams}
     return VerifierInput(
@@ -222,7 +232,7 @@ def frame_view(env, camera: str, b: int, tcp: np.ndarray, chunks: np.ndarray, pa
 
 
 def render_view(env, camera: str, b: int = 0, focus: np.ndarray | None = None, *, margin: float = 0.12,
-                max_zoom: float = 20.0, segmentation: bool = False) -> dict[str, Any]:
+                max_zoom: float = 20.0, segmentation: bool = False, capture: bool = True) -> dict[str, Any]:
     """Renders sensor ``camera`` of sub-scene ``b``, zoomed onto the world points ``focus`` (N, 3).
 
     The camera keeps its pose; its focal length and principal point are set by
@@ -230,7 +240,8 @@ def render_view(env, camera: str, b: int = 0, focus: np.ndarray | None = None, *
     ``margin`` per side, at most ``max_zoom`` times the sensor's focal length, never wider than
     it), and restored afterwards, so observations and later renders are unchanged. Objects the
     task hides from sensors (``_hidden_objects``) stay hidden. ``focus=None`` renders the sensor
-    as configured.
+    as configured. ``capture=False`` does all of it but the capture: the camera parameters as they
+    would be rendered, no ``rgb`` / ``depth`` / ``segmentation`` (a capture is ~0.2 s of CPU rendering).
 
     Returns:
         ``rgb`` (H, W, 3) uint8; ``depth`` (H, W) float32 camera depth in metres (inf where
@@ -259,13 +270,16 @@ def render_view(env, camera: str, b: int = 0, focus: np.ndarray | None = None, *
         for obj in env._hidden_objects:
             obj.hide_visual()
         env.scene.update_render(update_sensors=True, update_human_render_cameras=False)
-        sensor.capture()
-        obs = sensor.get_obs(rgb=True, depth=True, position=False, segmentation=segmentation)
+        if capture:
+            sensor.capture()
+            obs = sensor.get_obs(rgb=True, depth=True, position=False, segmentation=segmentation)
         params = sensor.get_params()
-        out = {"rgb": _np(obs["rgb"][b]).astype(np.uint8),
-               "intrinsic_cv": _np(params["intrinsic_cv"][b]).astype(np.float64),
+        out = {"intrinsic_cv": _np(params["intrinsic_cv"][b]).astype(np.float64),
                "extrinsic_cv": _np(params["extrinsic_cv"][b]).astype(np.float64), "zoom": round(float(zoom), 4),
                "sensor_intrinsic_cv": k0}
+        if not capture:
+            return out
+        out["rgb"] = _np(obs["rgb"][b]).astype(np.uint8)
         depth = _np(obs["depth"][b][..., 0]).astype(np.float32) / 1000.0  # int16 millimetres
         out["depth"] = np.where(depth > 0, depth, np.inf).astype(np.float32)
         if segmentation:

@@ -140,6 +140,7 @@ class OracleVerifier:
     """
 
     uses_candidates: bool
+    uses_images = False  # it reads the privileged state, the decoded paths and the camera's extrinsics
 
     def __init__(self, mode: Literal["pivot", "primitive"], *, target_fn: Callable, num_paths: int = 5,
                  camera: str = "base_camera", magnitude_m: float = 0.05, error_rate: float = 0.0,

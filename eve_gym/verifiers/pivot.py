@@ -394,6 +394,7 @@ class PivotVerifier:
 
     name = "pivot"
     uses_candidates = True
+    uses_images = True
 
     def __init__(
         self,

@@ -323,6 +323,7 @@ class PrimitiveVerifier:
 
     name = "primitive"
     uses_candidates = False
+    uses_images = True
 
     def __init__(
         self,

@@ -251,6 +251,7 @@ class RolloutVerifier:
 
     name = "rollout"
     uses_candidates = True
+    uses_images = False  # it reads the candidates and meta and rolls them out in the simulator
 
     def __init__(self, env, *, save: SaveFn | None = None, restore: RestoreFn | None = None,
                  score: Literal["reward", "success"] = "reward", num_paths: int | None = None,

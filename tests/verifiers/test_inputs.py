@@ -101,3 +101,73 @@ def test_verifier_input_from_a_real_env_renders_and_decodes():
         assert mask[1:9, :3].all() and not mask[0].any() and not mask[9:].any() and traj[1:9, 2].min() > 0
     finally:
         env.close()
+
+
+class _Spy:
+    """A verifier that keeps the inputs it was given and abstains; ``uses_images`` as constructed (absent: None)."""
+
+    name, uses_candidates = "spy", True
+
+    def __init__(self, uses_images: bool | None) -> None:
+        if uses_images is not None:
+            self.uses_images = uses_images
+        self.inputs = []
+
+    async def averify(self, inp):
+        from eve_gym.verifiers.base import abstain
+
+        self.inputs.append(inp)
+        return abstain(self.name, "abstain")
+
+
+@pytest.mark.sim
+def test_a_stack_whose_verifiers_read_no_images_renders_none_and_gives_the_same_input_otherwise(monkeypatch):
+    """The oracle's stack (every verifier ``uses_images = False``) captures no camera image; its inputs are the
+    rendered inputs less ``images`` and ``depth``: the same camera parameters (as rendered), view metadata,
+    paths, state and poses. A verifier that does not say (``uses_images`` absent) gets the images."""
+    from mani_skill.sensors.camera import Camera
+
+    from eve_gym.envs import make_env
+    from eve_gym.policies.configuration import PolicyConfig
+    from eve_gym.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from eve_gym.stack import make_steered
+
+    captures = []
+    real_capture = Camera.capture
+    monkeypatch.setattr(Camera, "capture", lambda self: (captures.append(self.config.uid), real_capture(self))[1])
+    keep = [i for i in range(42) if not 9 <= i < 18]
+    policy = DiffusionPolicy(PolicyConfig(obs_dim_raw=42, obs_keep=keep, down_dims=[8, 16], num_inference_steps=2))
+    seen = {}
+    for says in (False, None):
+        spy = _Spy(says)
+        env = make_steered(
+            make_env("PickCube-v1", control_mode="pd_ee_delta_pos", max_episode_steps=20, sensor_size=128),
+            policy,
+            task=TASKS["PickCube-v1"],
+            num_candidates=6,
+            triggers=("always",),
+            verifiers=[spy],
+            seed=0,
+        )
+        try:
+            captures.clear()
+            env.reset(seed=0)
+            env.step(np.zeros(env.action_space.shape, np.float32))
+            seen[says] = (spy.inputs, list(captures))
+        finally:
+            env.close()
+    (blind, blind_captures), (sighted, sighted_captures) = seen[False], seen[None]
+    assert len(blind) == len(sighted) >= 2 and blind_captures == [] and "base_camera" in sighted_captures
+    for a, b in zip(blind, sighted):
+        assert a.images == {} and a.depth == {} and set(b.images) == {"base_camera", "base_camera:context"}
+        assert b.images["base_camera"].std() > 5
+        assert a.camera_params.keys() == b.camera_params.keys() == b.images.keys()
+        for cam in b.camera_params:
+            for k in ("intrinsic_cv", "extrinsic_cv"):
+                np.testing.assert_array_equal(a.camera_params[cam][k], b.camera_params[cam][k])
+        assert a.meta == b.meta and a.meta["view"]["framed"]
+        np.testing.assert_array_equal(a.paths, b.paths)
+        np.testing.assert_array_equal(a.tcp_pose, b.tcp_pose)
+        assert a.state.keys() == b.state.keys()
+        for k in a.state:
+            np.testing.assert_array_equal(a.state[k], b.state[k])
