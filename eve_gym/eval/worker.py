@@ -9,6 +9,7 @@ their records as a list (or hands each to ``emit`` as it ends).
 from __future__ import annotations
 
 import collections
+import gc
 import logging
 
 import torch
@@ -27,6 +28,7 @@ logger = logging.getLogger(__name__)
 
 _RUNTIMES: dict = {}
 _CFG = None
+_FROZE = False  # this module froze the heap (gc.freeze) and unfreezes it in close_runtimes
 
 
 def _init_worker(cfg, threads: int) -> None:
@@ -34,6 +36,23 @@ def _init_worker(cfg, threads: int) -> None:
     torch.set_num_threads(threads)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     _CFG = cfg
+    _freeze_heap()
+
+
+def _freeze_heap() -> None:
+    """Moves the objects alive now (the imported modules: ~450k objects) out of the garbage collector's scans.
+
+    ManiSkill's env calls ``gc.collect()`` at every reconfiguration (``_clear``), i.e. at every reset of an
+    evaluation, which rebuilds the scene; a full collection over the imported stack costs ~0.2 s (10% of a
+    steered PickCube evaluation's time). After ``gc.freeze()`` it scans only what was created since (envs,
+    policies, episodes). Done once, after a collection, and only where nothing else froze the heap;
+    :func:`close_runtimes` unfreezes it.
+    """
+    global _FROZE
+    if not _FROZE and gc.get_freeze_count() == 0:
+        gc.collect()
+        gc.freeze()
+        _FROZE = True
 
 
 class _FaultCounter:
@@ -195,3 +214,7 @@ def close_runtimes() -> None:
         except Exception:  # noqa: BLE001
             logger.exception("closing a runtime failed")
     _RUNTIMES.clear()
+    global _FROZE
+    if _FROZE:
+        gc.unfreeze()
+        _FROZE = False
