@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gc
+
 import pytest
 
 #: doctests that build real ManiSkill3 envs (doctests cannot carry markers): marked `sim` here, so that
@@ -36,3 +38,12 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         # them; a test that names its own xdist_group keeps it
         if not item.get_closest_marker("xdist_group") and _shares_a_module_fixture(item):
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Freeze the heap once the tests are collected (each xdist worker collects): torch, ManiSkill, sapien, diffusers
+    and eve_gym are imported by then (~580k objects). ManiSkill calls ``gc.collect()`` at every reconfiguring reset
+    and env close, ~0.2 s each over such a heap; frozen, these objects are out of its scans (what an evaluation
+    process does for itself: ``eve_gym.eval.worker._freeze_heap``)."""
+    gc.collect()
+    gc.freeze()
