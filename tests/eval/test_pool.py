@@ -35,10 +35,12 @@ def test_a_worker_that_dies_or_hangs_costs_its_job_and_is_replaced():
 @pytest.mark.slow
 def test_a_worker_that_hangs_at_start_up_is_replaced_and_the_run_goes_on(tmp_path):
     # the first worker hangs for ever while it unpickles its job function (its first import of the worker
-    # code): it is killed at the limit and a new worker takes its job and the others
+    # code): it is killed at the limit and a new worker takes its job and the others. The limit must exceed a
+    # healthy worker's start-up: a spawn that imports eve_gym.eval.pool and eve_gym.testing.faults, no torch
+    # (under a second here; 20 s leaves a loaded machine a wide margin)
     target = HangAtStartUp(str(tmp_path / "hung"), job_fn=toy_job)
     jobs = [("ok", i) for i in range(4)]
-    with EpisodePool(1, target=target, on_lost=_lost, timeout_s=60.0) as pool:
+    with EpisodePool(1, target=target, on_lost=_lost, timeout_s=20.0) as pool:
         out = list(pool.run(jobs))
         stats = dict(pool.stats)
     assert out == [0, 1, 2, 3]  # no job lost, none twice, in order
