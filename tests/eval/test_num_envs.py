@@ -116,8 +116,9 @@ def test_eve_eval_stops_with_one_line_and_exit_2_before_any_env_is_built(tmp_pat
 @pytest.mark.parametrize(
     "task, horizon, arms",
     [
-        pytest.param("PickCube-v1@qpos0.1", 64, ("base", "ensemble", "always", "always_err0.5"),
-                     id="PickCube-v1@qpos0.1-64"),
+        # base, the STAC-triggered ensemble, and the every-replan arm with the oracle's injected errors (each row's
+        # own seeded error stream; the plain `always` arm runs the same code without that stream: StackCube's)
+        pytest.param("PickCube-v1@qpos0.1", 64, ("base", "ensemble", "always_err0.5"), id="PickCube-v1@qpos0.1-64"),
         # the second task checks the batched env (two cubes, its own reset) with one verifying arm: base, ensemble
         # and the oracle's injected errors (always_err0.5: each row's own seeded error stream) at B = 4 are held on
         # PickCube, and the steered records depend on the env's states too (every reset, step and render path of
@@ -126,7 +127,7 @@ def test_eve_eval_stops_with_one_line_and_exit_2_before_any_env_is_built(tmp_pat
     ],
 )
 def test_num_envs_4_gives_the_records_of_single_env_runs(tmp_path, monkeypatch, task, horizon, arms):
-    """The arms at B = 1 and at B = 4: the same record, episode by episode (PickCube: base, ensemble, always and
+    """The arms at B = 1 and at B = 4: the same record, episode by episode (PickCube: base, ensemble and
     always_err0.5; StackCube: always).
 
     5 episodes, so one row is reset alone with the fifth episode's seed while the other rows go on;
@@ -156,7 +157,7 @@ def test_num_envs_4_gives_the_records_of_single_env_runs(tmp_path, monkeypatch, 
     assert any(r["verifier_calls"] for r in one.values())  # the steered arms asked
     assert any(r["interventions"] for r in one.values())
     if task.startswith("PickCube"):  # episodes of different lengths in one batch
-        assert any(len({one[(task, arm, i)]["length"] for i in range(4)}) > 1 for arm in ("ensemble", "always"))
+        assert any(len({one[(task, arm, i)]["length"] for i in range(4)}) > 1 for arm in ("ensemble", "always_err0.5"))
     manifest = json.loads((tmp_path / "b4" / "manifest.json").read_text())
     assert manifest["config"]["num_envs"] == 4
 
