@@ -291,6 +291,8 @@ def _served_render(browser: str, folder: Path, page: str, fragment: str, tmp_pat
     import http.server
     import threading
 
+    from eve_gym.testing.policy_servers import stop
+
     posted: list[bytes] = []
     reported = threading.Event()
 
@@ -317,12 +319,7 @@ def _served_render(browser: str, folder: Path, page: str, fragment: str, tmp_pat
             reader.start()
             in_time = reported.wait(RENDER_TIMEOUT_S)
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop(proc)  # terminate, kill after 10 s
     finally:
         server.shutdown()
         server.server_close()
