@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -25,17 +24,12 @@ import eve_gym.stack
 from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.evaluate import run_eval
 from eve_gym.eval.presets import ARMS
-
-#: record fields that are timings (they differ between any two runs)
-TIMINGS = ("latency", "wall_s")
+from eve_gym.runs import read_records, record_key, without_timings
 
 
 def _records(out: Path) -> dict:
-    recs = {}
-    for line in (out / "episodes.jsonl").read_text(encoding="utf-8").splitlines():
-        r = json.loads(line)
-        recs[(r["task"], r["arm"], r["episode_id"])] = {k: v for k, v in r.items() if k not in TIMINGS}
-    return recs
+    """The run's records by key, without their timings."""
+    return {record_key(r): without_timings(r) for r in read_records(out)}
 
 
 def _run(cfg: EvalConfig, out: Path, *, renders: bool) -> tuple[float, float]:

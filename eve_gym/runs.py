@@ -135,6 +135,7 @@ __all__ = [
     "record_key",
     "shard_episodes",
     "validate_record",
+    "without_timings",
 ]
 
 logger = logging.getLogger(__name__)
@@ -926,10 +927,19 @@ def shard_episodes(num_episodes: int, shard_id: int, num_shards: int) -> list[in
     return list(range(int(shard_id), int(num_episodes), int(num_shards)))
 
 
+def without_timings(record: EpisodeRecord | dict[str, Any]) -> dict[str, Any]:
+    """``record`` without the fields that never repeat between two runs of one episode (``latency``, ``wall_s``).
+
+    Example:
+        >>> without_timings({"arm": "eve", "length": 3, "latency": {"total_s": 1.0}, "wall_s": 2.0})
+        {'arm': 'eve', 'length': 3}
+    """
+    return {k: v for k, v in record.items() if k not in _TIMING_FIELDS}
+
+
 def _same_outcome(a: dict[str, Any], b: dict[str, Any]) -> bool:
     """Whether two records of one key agree on everything but timings (NaN equals NaN)."""
-    strip = lambda r: {k: v for k, v in r.items() if k not in _TIMING_FIELDS}
-    return _dumps(strip(a), sort_keys=True) == _dumps(strip(b), sort_keys=True)
+    return _dumps(without_timings(a), sort_keys=True) == _dumps(without_timings(b), sort_keys=True)
 
 
 def merge_runs(

@@ -13,13 +13,11 @@ from pathlib import Path
 
 import pytest
 
-from eve_gym.runs import RunDirectory
+from eve_gym.runs import RunDirectory, without_timings
 
 ROOT = Path(__file__).resolve().parents[1]
 REPLAY = ROOT / "docs" / "results" / "replay"
 FOLDERS = sorted(p.name for p in REPLAY.iterdir() if (p / "manifest.json").is_file())
-#: record fields that are not a function of the inputs
-TIMINGS = ("latency", "wall_s")
 
 
 def _key(r: dict) -> tuple:
@@ -27,7 +25,7 @@ def _key(r: dict) -> tuple:
 
 
 def _strip(r: dict) -> dict:
-    return {k: v for k, v in r.items() if k not in TIMINGS}
+    return without_timings(r)  # the fields that are not a function of the inputs
 
 
 def test_the_replay_folders_cover_steered_arms_of_three_policy_kinds():

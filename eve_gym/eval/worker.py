@@ -207,14 +207,14 @@ def _job(job, emit=None):
 
 
 def close_runtimes() -> None:
-    """Closes and forgets every runtime this process built (the end of a run)."""
+    """Closes and forgets every runtime this process built (the end of a run), and unfreezes the heap it froze."""
+    global _FROZE
     for rt in _RUNTIMES.values():
         try:
             rt.close()
         except Exception:  # noqa: BLE001
             logger.exception("closing a runtime failed")
     _RUNTIMES.clear()
-    global _FROZE
     if _FROZE:
         gc.unfreeze()
         _FROZE = False

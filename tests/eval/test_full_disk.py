@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eve_gym.runs import DiskFull, RunDirectory, make_record, write_file_atomic
+from eve_gym.runs import DiskFull, RunDirectory, make_record, without_timings, write_file_atomic
 
 
 def _enospc(*a, **k):
@@ -121,7 +121,6 @@ def test_a_full_disk_inside_an_episode_stops_the_run_instead_of_an_error_record(
 
 # ------------------------------------------------------------------ a real full filesystem
 ARGS = ["--preset", "smoke", "--episodes", "2", "--num-candidates", "4", "--max-episode-steps", "24", "--videos", "1"]
-_TIMINGS = {"latency", "wall_s"}
 
 
 def _cli(out: Path, *extra: str) -> subprocess.CompletedProcess:
@@ -136,7 +135,7 @@ def _cli(out: Path, *extra: str) -> subprocess.CompletedProcess:
 
 def _records(out: Path) -> dict:
     rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
-    return {(r["arm"], r["task"], r["episode_id"]): {k: v for k, v in r.items() if k not in _TIMINGS} for r in rows}
+    return {(r["arm"], r["task"], r["episode_id"]): without_timings(r) for r in rows}
 
 
 def _pages(folder: Path) -> int:

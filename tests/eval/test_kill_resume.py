@@ -12,10 +12,11 @@ from pathlib import Path
 
 import pytest
 
+from eve_gym.runs import without_timings
+
 pytestmark = [pytest.mark.sim, pytest.mark.slow]
 
 ARGS = ["--preset", "smoke", "--arms", "base", "--episodes", "2", "--num-candidates", "4"]
-_TIMINGS = {"latency", "wall_s"}
 #: the four eve-eval processes share one budget inside the per-test cap (setup.cfg's `timeout = 600`), so that a
 #: hung one fails here with its stderr, not in pytest-timeout; ~1 min in all on a loaded 2-core machine
 BUDGET_S = 510.0
@@ -48,7 +49,7 @@ def _cli(out: Path, *extra: str) -> subprocess.Popen:
 
 def _records(out: Path) -> list[dict]:
     lines = (out / "episodes.jsonl").read_text().splitlines()
-    return [{k: v for k, v in json.loads(x).items() if k not in _TIMINGS} for x in lines]
+    return [without_timings(json.loads(x)) for x in lines]
 
 
 def _measured(out: Path) -> dict:

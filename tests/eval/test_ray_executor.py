@@ -9,7 +9,7 @@ import pytest
 
 from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.presets import ARMS
-from eve_gym.runs import RunDirectory, record_key
+from eve_gym.runs import RunDirectory, record_key, without_timings
 
 if os.environ.get("CI") == "true":  # NOTE: CI installs the ray extra: a missing ray fails there, never skips
     import ray
@@ -26,15 +26,13 @@ pytestmark = [pytest.mark.sim, pytest.mark.slow, pytest.mark.xdist_group("ray")]
 # 2 episodes, the base arm and one arm verified (oracle) at every replan
 CFG = EvalConfig(tasks=("PickCube-v1@qpos0.2",), arms=(ARMS["base"], ARMS["always"]), episodes=2,
                  num_candidates=4, max_episode_steps=24, workers=1, audit=False)
-TIMING = ("latency", "wall_s")
 
 
 def _comparable(records) -> dict:
     """Records by (arm, task, episode) without their timings, as canonical JSON."""
     out = {}
     for r in records:
-        r = {k: v for k, v in r.items() if k not in TIMING}
-        out[record_key(r)] = json.dumps(r, sort_keys=True, default=str)
+        out[record_key(r)] = json.dumps(without_timings(r), sort_keys=True, default=str)
     return out
 
 
