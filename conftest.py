@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import gc
+import multiprocessing
 
 import pytest
+
+from eve_gym.eval.worker import PRELOAD
 
 #: doctests that build real ManiSkill3 envs (doctests cannot carry markers): marked `sim` here, so that
 #: `make test-fast` (-m "not sim and not slow") needs no simulator or Vulkan device
@@ -44,6 +47,11 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     """Freeze the heap once the tests are collected (each xdist worker collects): torch, ManiSkill, sapien, diffusers
     and eve_gym are imported by then (~580k objects). ManiSkill calls ``gc.collect()`` at every reconfiguring reset
     and env close, ~0.2 s each over such a heap; frozen, these objects are out of its scans (what an evaluation
-    process does for itself: ``eve_gym.eval.worker._freeze_heap``)."""
+    process does for itself: ``eve_gym.eval.worker._freeze_heap``).
+
+    Whichever test starts this process's fork server first (``eve_gym.eval.pool.EpisodePool``: one per process,
+    its preload fixed when it starts), it imports the evaluation stack once, so that every later pool's workers,
+    a toy pool's too, fork from it instead of importing torch and ManiSkill again."""
     gc.collect()
     gc.freeze()
+    multiprocessing.set_forkserver_preload(["__main__", *PRELOAD])

@@ -60,23 +60,39 @@ def _proc(pid: int) -> dict[str, float] | None:
     return {"rss_mb": round(rss, 1), "fds": fds}
 
 
-def worker_pids() -> list[int]:
-    """This process's pool workers (its children started by multiprocessing's spawn, not its resource tracker)."""
-    pids = []
-    for task in os.listdir(f"/proc/{os.getpid()}/task"):
-        try:
-            pids += [int(p) for p in Path(f"/proc/{os.getpid()}/task/{task}/children").read_text().split()]
-        except OSError:
-            continue
+def _children(pid: int) -> list[int]:
+    """The child processes of ``pid`` (every thread's)."""
     out = []
-    for pid in sorted(set(pids)):
+    for task in os.listdir(f"/proc/{pid}/task"):
         try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+            out += [int(p) for p in Path(f"/proc/{pid}/task/{task}/children").read_text().split()]
         except OSError:
             continue
-        if "spawn_main" in cmd and "resource_tracker" not in cmd:
+    return sorted(set(out))
+
+
+def _cmdline(pid: int) -> str | None:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+    except OSError:
+        return None
+
+
+def worker_pids() -> list[int]:
+    """This process's pool workers: its fork server's children (or its spawned ones), not its resource tracker."""
+    out = []
+    for pid in _children(os.getpid()):
+        cmd = _cmdline(pid)
+        if cmd is None or "resource_tracker" in cmd:
+            continue
+        if "forkserver" in cmd:  # the workers are forked by this process's fork server
+            try:
+                out += _children(pid)
+            except OSError:
+                continue
+        elif "spawn_main" in cmd:
             out.append(pid)
-    return out
+    return sorted(out)
 
 
 class _Quiet:

@@ -92,6 +92,9 @@ class EvalArgs:
     """Where episodes run: "local" (this process, or --workers processes) or "ray" (Ray actors)."""
     ray_address: str | None = None
     """With --executor ray: a running cluster (HOST:PORT or "auto"); None starts a local one."""
+    ray_max_retries: int = 2
+    """With --executor ray: re-runs of an episode whose actor was lost (its process or node died), then an error
+    record; 0 records the first loss (a crash that repeats costs one actor start-up, not three)."""
     max_consecutive_errors: int | None = None
     """Stop after this many failed episodes in a row (default 10)."""
     max_episode_steps: int | None = None
@@ -116,7 +119,7 @@ class EvalArgs:
 
 _COUNTS = {"episodes": 1, "workers": 1, "num_candidates": 2, "videos": 0, "seed": 0, "num_shards": 1,
            "shard_id": 0, "image_size": 28, "sensor_size": 16, "guidance_steps": 1, "max_consecutive_errors": 1,
-           "max_episode_steps": 1, "num_envs": 1}
+           "max_episode_steps": 1, "num_envs": 1, "ray_max_retries": 0}
 
 
 def _flag(name: str) -> str:
@@ -249,7 +252,8 @@ def main(argv: list[str] | None = None) -> None:
         from eve_gym.eval.evaluate import RunAborted, run_eval  # noqa: PLC0415  cli defers the implementation (the simulator) until the config is checked
 
         try:
-            summary = run_eval(cfg, argv=["eve-eval", *argv], executor=args.executor, ray_address=args.ray_address)
+            summary = run_eval(cfg, argv=["eve-eval", *argv], executor=args.executor, ray_address=args.ray_address,
+                               ray_max_retries=args.ray_max_retries)
         except RunLocked as e:  # the folder appeared (another run made it) after the check above
             _fail(f"--out: {e}", 2)
         except (RunAborted, DiskFull) as e:

@@ -19,7 +19,7 @@ from tqdm import tqdm
 from eve_gym.eval.pool import EpisodePool, WorkersCannotStart
 from eve_gym.eval.ray_executor import run_on_ray
 from eve_gym.eval.runner import resolve_guidance_scales
-from eve_gym.eval.worker import _init_worker, _job, close_runtimes, group_jobs
+from eve_gym.eval.worker import PRELOAD, _init_worker, _job, close_runtimes, group_jobs
 from eve_gym.numerics import numerics_report
 from eve_gym.reporting.html_report import try_write_html_report
 from eve_gym.reporting.report import format_table, write_report
@@ -35,11 +35,12 @@ class RunAborted(RuntimeError):
 
 
 def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, executor: str = "local",
-             ray_address: str | None = None, episode_fn: Callable | None = None) -> dict:
+             ray_address: str | None = None, ray_max_retries: int = 2, episode_fn: Callable | None = None) -> dict:
     """Runs (or resumes) ``cfg``; writes manifest first, one record per finished episode, the report.
 
     ``executor="ray"`` runs the episodes on Ray actors (:mod:`eve_gym.eval.ray_executor`) at
-    ``ray_address`` (None: a local Ray instance); this process still writes every record. With
+    ``ray_address`` (None: a local Ray instance), an episode whose actor was lost re-run at most
+    ``ray_max_retries`` times; this process still writes every record. With
     ``cfg.workers > 1`` or a limit (``cfg.episode_timeout_s``, ``cfg.startup_timeout_s``) set, episodes run in an
     :class:`~eve_gym.eval.pool.EpisodePool`: a worker that dies in an episode (a native crash, a
     kill) or overruns the limit costs that episode (an error record), not the run.
@@ -57,11 +58,13 @@ def run_eval(cfg, *, argv: list[str] | None = None, progress: bool = True, execu
     """
     if executor not in ("local", "ray"):
         raise ValueError(f"`executor` must be 'local' or 'ray', got {executor!r}")
+    if ray_max_retries < 0:
+        raise ValueError(f"`ray_max_retries` must be >= 0, got {ray_max_retries}")
 
     run = RunDirectory(cfg.out)
     with RunLock(cfg.out):
         return _run_locked(cfg, run, argv=argv, progress=progress, executor=executor, ray_address=ray_address,
-                           episode_fn=episode_fn or _job)
+                           ray_max_retries=ray_max_retries, episode_fn=episode_fn or _job)
 
 
 def _lost_record(cfg, job, reason: str) -> dict | list[dict]:
@@ -75,7 +78,8 @@ def _lost_record(cfg, job, reason: str) -> dict | list[dict]:
     return recs if isinstance(episodes, tuple) else recs[0]
 
 
-def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, episode_fn: Callable) -> dict:
+def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, ray_max_retries: int,
+                episode_fn: Callable) -> dict:
     if cfg.resume:
         run.repair()
     episodes = shard_episodes(cfg.episodes, cfg.shard_id, cfg.num_shards)
@@ -129,13 +133,14 @@ def _run_locked(cfg, run, *, argv, progress: bool, executor: str, ray_address, e
     aborted = None
     try:
         if executor == "ray":
-            run_on_ray(cfg, jobs, record, address=ray_address, job_fn=episode_fn)
+            run_on_ray(cfg, jobs, record, address=ray_address, max_retries=ray_max_retries, job_fn=episode_fn)
         elif jobs and ((cfg.workers > 1 and len(jobs) > 1) or cfg.episode_timeout_s is not None
                        or cfg.startup_timeout_s is not None):
             with EpisodePool(min(cfg.workers, len(jobs)), target=episode_fn,
                              on_lost=lambda job, why: _lost_record(cfg, job, why), initializer=_init_worker,
                              initargs=(cfg, cfg.torch_threads), finalizer=close_runtimes,
-                             timeout_s=cfg.episode_timeout_s, startup_timeout_s=cfg.startup_timeout_s) as pool:
+                             timeout_s=cfg.episode_timeout_s, startup_timeout_s=cfg.startup_timeout_s,
+                             preload=PRELOAD) as pool:
                 for rec in pool.run(jobs):
                     record(rec)
         else:

@@ -13,6 +13,15 @@ its initializer block, so it never takes its first job) is killed after ``startu
 line: ``eve-eval`` stops, exit 1, the records so far kept). Exceptions the job function raises in a worker
 are raised again in the caller (``eve-eval``'s full-disk stop), after every worker is stopped.
 
+Workers start from a fork server (``multiprocessing``'s ``"forkserver"`` start method, where the platform has
+it; ``"spawn"`` elsewhere): one clean process that imported the modules in ``preload`` once and forks each
+worker from that state, so that a worker, a replacement included, starts without importing torch and
+ManiSkill again (~5 s of CPU each). The fork server is the process's, started by its first pool; it forks
+from a single thread, never from the caller (whose threads may hold locks). Each worker still gets the
+caller's environment variables, working directory and ``sys.path`` of the moment it starts, as a spawned one
+would; only what the preloaded modules read at import time (``OMP_NUM_THREADS``, ``MS_ASSET_DIR``, ...) stays
+as it was when the fork server started.
+
 Example:
     >>> with EpisodePool(2, target=abs, on_lost=lambda job, why: why) as pool:
     ...     sorted(pool.run([-1, -2, 3]))
@@ -26,13 +35,14 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import signal
 import time
 from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.connection import wait
 from typing import Any
 
-__all__ = ["EpisodePool", "WorkersCannotStart", "describe_exit", "episode_started"]
+__all__ = ["EpisodePool", "WorkersCannotStart", "default_start_method", "describe_exit", "episode_started"]
 
 logger = logging.getLogger(__name__)
 
@@ -52,6 +62,11 @@ def describe_exit(exitcode: int | None) -> str:
     return f"exited with status {exitcode}"
 
 
+def default_start_method() -> str:
+    """``"forkserver"`` where this platform has it (Linux, macOS), else ``"spawn"``."""
+    return "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+
+
 class WorkersCannotStart(RuntimeError):
     """Worker processes kept hanging at start-up (before their first job) past the pool's limit."""
 
@@ -69,10 +84,24 @@ def episode_started() -> None:
         _CONN.send(("started", None))
 
 
-def _serve(conn, target: Callable, initializer: Callable | None, initargs: tuple, finalizer: Callable | None) -> None:
-    """A worker's loop: ``("started", None)`` when it takes a job, then ``("ok", result)`` or ``("raise", exc)``."""
+def _serve(
+    conn,
+    environ: dict[str, str],
+    target: Callable,
+    initializer: Callable | None,
+    initargs: tuple,
+    finalizer: Callable | None,
+) -> None:
+    """A worker's loop: ``("started", None)`` when it takes a job, then ``("ok", result)`` or ``("raise", exc)``.
+
+    ``environ`` is the caller's environment when the worker was started (a forked worker would otherwise have
+    the fork server's, as it was when that started).
+    """
     global _CONN
     _CONN = conn
+    if dict(os.environ) != environ:
+        os.environ.clear()
+        os.environ.update(environ)
     if initializer is not None:
         initializer(*initargs)
     try:
@@ -100,7 +129,7 @@ def _serve(conn, target: Callable, initializer: Callable | None, initargs: tuple
 class _Worker:
     def __init__(self, ctx, args: tuple, name: str) -> None:
         self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=_serve, args=(child, *args), name=name, daemon=True)
+        self.proc = ctx.Process(target=_serve, args=(child, dict(os.environ), *args), name=name, daemon=True)
         self.proc.start()
         child.close()
         self.job: Any = None
@@ -125,7 +154,7 @@ class _Worker:
 
 
 class EpisodePool:
-    """``n`` spawned worker processes running ``target(job)``; a lost worker costs one job, not the run.
+    """``n`` worker processes running ``target(job)``; a lost worker costs one job, not the run.
 
     Args:
         n: worker processes (>= 1).
@@ -139,6 +168,10 @@ class EpisodePool:
             and take the job it was sent; default ``timeout_s``.
         max_startup_failures: workers in a row that do not start within ``startup_timeout_s`` before the pool
             raises :class:`WorkersCannotStart`; each one's job goes to the next worker.
+        context: the ``multiprocessing`` start method; None: :func:`default_start_method`.
+        preload: modules the fork server imports once, before it forks the first worker (``"forkserver"``
+            only; a no-op once this process's fork server runs, which keeps what it imported). A module that
+            fails to import there is imported by each worker as it needs it.
 
     ``pids()`` lists the live workers' pids; ``stats`` counts ``started`` workers, ``lost`` jobs,
     ``timeouts`` among them, and ``startup_timeouts`` (workers killed before they took a job).
@@ -156,7 +189,8 @@ class EpisodePool:
         timeout_s: float | None = None,
         startup_timeout_s: float | None = None,
         max_startup_failures: int = 3,
-        context: str = "spawn",
+        context: str | None = None,
+        preload: Sequence[str] = (),
     ) -> None:
         if n < 1:
             raise ValueError(f"`n` must be >= 1, got {n}")
@@ -170,7 +204,10 @@ class EpisodePool:
         self.max_startup_failures = max_startup_failures
         self._startup_streak = 0  # workers in a row killed at start-up
         self.n, self.on_lost, self.timeout_s = n, on_lost, timeout_s
-        self._ctx = mp.get_context(context)
+        self._ctx = mp.get_context(context or default_start_method())
+        if self._ctx.get_start_method() == "forkserver" and preload:
+            # "__main__" first, as multiprocessing's own default: a job function defined in the caller's script
+            self._ctx.set_forkserver_preload(["__main__", *preload])
         self._args = (target, initializer, initargs, finalizer)
         self._workers: list[_Worker] = []
         self.stats = {"started": 0, "lost": 0, "timeouts": 0, "startup_timeouts": 0}

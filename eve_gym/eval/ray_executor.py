@@ -82,6 +82,11 @@ class EpisodeActor:
         return self.job_fn(job)
 
 
+def _times(n: int) -> str:
+    """``"once"``, ``"3 times"``."""
+    return "once" if n == 1 else f"{n} times"
+
+
 def actor_count(*, workers: int, cluster_cpus: float, jobs: int) -> int:
     """``workers`` actors if more than one was asked for, else one per CPU of the cluster; never more than jobs."""
     n = workers if workers > 1 else max(1, int(cluster_cpus))
@@ -269,7 +274,7 @@ def run_on_ray(cfg, jobs: Sequence[Job], record: Callable[[dict[str, Any]], None
                 stats["lost"] += 1
                 # a group job (--num-envs > 1) holds several episodes: one error record each
                 rec = [make_record(arm=cfg.arms[arm_idx].name, task=task, episode_id=ep, seed=cfg.seed + ep,
-                                   error=f"Ray actor lost {attempts[job]} times (max_retries={max_retries}): "
+                                   error=f"Ray actor lost {_times(attempts[job])} (max_retries={max_retries}): "
                                          f"{type(e).__name__}")
                        for ep in (episode_id if isinstance(episode_id, tuple) else (episode_id,))]
                 rec = rec if isinstance(episode_id, tuple) else rec[0]

@@ -21,9 +21,21 @@ from eve_gym.verifiers.client import fault_kind
 from eve_gym.wrappers import CandidateSampling, GuidedIncorporation, VerifierEnsemble
 from eve_gym.wrappers._util import find_wrapper
 
-__all__ = ["close_runtimes", "group_jobs"]
+__all__ = ["PRELOAD", "close_runtimes", "group_jobs"]
 
 logger = logging.getLogger(__name__)
+
+#: what a job imports (this module, then what building a runtime imports on demand: both policy families,
+#: guidance, the task signals, the legibility view): an :class:`~eve_gym.eval.pool.EpisodePool`'s fork server
+#: imports them once, and each worker starts from them (~5 s of CPU saved per worker started)
+PRELOAD = (
+    "eve_gym.eval.worker",
+    "eve_gym.policies.diffusion.modeling_diffusion",
+    "eve_gym.policies.flow_matching.modeling_flow_matching",
+    "eve_gym.ops.guidance",
+    "eve_gym.tasks.signals",
+    "eve_gym.verifiers.legibility",
+)
 
 
 _RUNTIMES: dict = {}

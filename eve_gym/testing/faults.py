@@ -13,7 +13,9 @@ and there it hangs, as with an import or a driver that blocks (the first process
 an exclusive file create, or every one).
 
 :func:`toy_job` is the same for plain values (the pool's own tests): ``("segv", x)``,
-``("kill", x)``, ``("hang", x)``, ``("raise", x)``, or ``("ok", x)`` which returns ``x``.
+``("kill", x)``, ``("hang", x)``, ``("raise", x)``, or ``("ok", x)`` which returns ``x``;
+:func:`process_facts` reports what the worker process that runs it sees (environment, directory,
+modules already imported).
 
 Example:
     >>> toy_job(("ok", 3))
@@ -24,11 +26,12 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-__all__ = ["FaultyEpisodes", "HangAtStartUp", "toy_job"]
+__all__ = ["FaultyEpisodes", "HangAtStartUp", "process_facts", "toy_job"]
 
 
 def _crash(kind: str) -> None:
@@ -51,6 +54,26 @@ def toy_job(job):
         raise RuntimeError(f"raised on {value!r}")
     _crash(kind)
     return value
+
+
+def process_facts(names: tuple[tuple[str, ...], tuple[str, ...]]) -> dict:
+    """``(env_vars, modules)`` -> what this process sees: those variables, its directory, which modules it imported.
+
+    Example:
+        >>> facts = process_facts((("EVE_NO_SUCH_VAR",), ("sys",)))
+        >>> facts["env"]
+        {'EVE_NO_SUCH_VAR': None}
+        >>> facts["modules"]
+        {'sys': True}
+    """
+    env_vars, modules = names
+    return {
+        "pid": os.getpid(),
+        "ppid": os.getppid(),
+        "env": {n: os.environ.get(n) for n in env_vars},
+        "cwd": os.getcwd(),
+        "modules": {m: m in sys.modules for m in modules},
+    }
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+import textwrap
+
 import pytest
 
 from eve_gym.eval.pool import EpisodePool, WorkersCannotStart
@@ -36,8 +41,9 @@ def test_a_worker_that_dies_or_hangs_costs_its_job_and_is_replaced():
 def test_a_worker_that_hangs_at_start_up_is_replaced_and_the_run_goes_on(tmp_path):
     # the first worker hangs for ever while it unpickles its job function (its first import of the worker
     # code): it is killed at the limit and a new worker takes its job and the others. The limit must exceed a
-    # healthy worker's start-up: a spawn that imports eve_gym.eval.pool and eve_gym.testing.faults, no torch
-    # (under a second here; 20 s leaves a loaded machine a wide margin)
+    # healthy worker's start-up: a fork of the fork server (which the hung worker's start had already started)
+    # that imports eve_gym.testing.faults, no torch (under a second here; 20 s leaves a loaded machine a wide
+    # margin)
     target = HangAtStartUp(str(tmp_path / "hung"), job_fn=toy_job)
     jobs = [("ok", i) for i in range(4)]
     with EpisodePool(1, target=target, on_lost=_lost, timeout_s=20.0) as pool:
@@ -74,3 +80,36 @@ def test_bad_arguments_are_refused():
         EpisodePool(1, target=toy_job, on_lost=_lost, startup_timeout_s=-1)
     with pytest.raises(ValueError, match="`max_startup_failures` must be >= 1"):
         EpisodePool(1, target=toy_job, on_lost=_lost, max_startup_failures=0)
+
+
+def test_workers_fork_from_a_server_that_imported_the_preload_and_see_the_callers_environment(tmp_path):
+    # a fresh interpreter that never imports torch: its workers have torch only if the fork server preloaded it.
+    # The second pool finds the fork server running (its preload is fixed); its worker still sees the
+    # environment variable and the directory the caller has when that worker starts, as a spawned one would
+    code = textwrap.dedent(f"""
+        import json, os, sys
+        from eve_gym.eval.pool import EpisodePool, default_start_method
+        from eve_gym.testing.faults import process_facts
+        assert default_start_method() == "forkserver" and "torch" not in sys.modules
+        ask = (("EVE_POOL_PROBE",), ("torch", "eve_gym.eval.worker"))
+        out = []
+        os.environ["EVE_POOL_PROBE"] = "first"
+        with EpisodePool(2, target=process_facts, on_lost=print, preload=["eve_gym.eval.worker"]) as pool:
+            out += list(pool.run([ask, ask]))
+        os.environ["EVE_POOL_PROBE"] = "second"
+        os.chdir({str(tmp_path)!r})
+        with EpisodePool(1, target=process_facts, on_lost=print) as pool:
+            out += list(pool.run([ask]))
+        assert "torch" not in sys.modules
+        print(json.dumps({{"caller": os.getpid(), "out": out}}))
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    seen = json.loads(proc.stdout.strip().splitlines()[-1])
+    first, second = seen["out"][:2], seen["out"][2]
+    for facts in seen["out"]:
+        assert facts["modules"] == {"torch": True, "eve_gym.eval.worker": True}  # imported once, by the server
+        assert facts["ppid"] != seen["caller"]  # forked by the server, not by the caller
+    assert len({f["ppid"] for f in seen["out"]}) == 1  # one fork server for the process's pools
+    assert [f["env"]["EVE_POOL_PROBE"] for f in first] == ["first", "first"]
+    assert second["env"]["EVE_POOL_PROBE"] == "second" and second["cwd"] == str(tmp_path)

@@ -28,7 +28,7 @@ pytestmark = [pytest.mark.sim, pytest.mark.slow]
 RAY_GROUP = pytest.mark.xdist_group("ray")
 
 LIMIT_S = 60.0
-#: generous: 6 Ray actors are lost and restarted around the episodes that finish, each start-up under this bound
+#: generous: Ray actors are lost and restarted around the episodes that finish, each start-up under this bound
 STARTUP_S = 120.0
 CFG = EvalConfig(
     tasks=("PickCube-v1",),
@@ -83,11 +83,21 @@ def test_workers_2_a_dead_or_hung_worker_is_an_error_record_and_the_run_goes_on(
 def test_ray_a_dead_or_hung_actor_is_an_error_record_and_the_run_goes_on(tmp_path, cluster):
     from eve_gym.eval.evaluate import run_eval
 
+    # no re-run of a lost actor's episode (--ray-max-retries 0): the crash would only repeat, at one actor start-up
+    # each (test_ray_executor's killed actor is re-run, then recorded)
     out = tmp_path / "ray"
-    run_eval(dataclasses.replace(CFG, out=str(out)), argv=["test"], progress=False, executor="ray", episode_fn=FAULTS)
+    run_eval(
+        dataclasses.replace(CFG, out=str(out)),
+        argv=["test"],
+        progress=False,
+        executor="ray",
+        ray_max_retries=0,
+        episode_fn=FAULTS,
+    )
     _check(out)
     recs = {r["episode_id"]: r for r in RunDirectory(out).read_records()}
-    assert "Ray actor lost 3 times" in recs[1]["error"] and "Ray actor lost 3 times" in recs[2]["error"]
+    for i in (1, 2):
+        assert recs[i]["error"].startswith("Ray actor lost once (max_retries=0)"), recs[i]["error"]
 
 
 @RAY_GROUP
@@ -123,6 +133,21 @@ def test_episode_timeout_flag_is_checked(tmp_path):
     assert resolve(EvalArgs(preset="smoke", episode_timeout_s=30.0, out=str(tmp_path))).episode_timeout_s == 30.0
     with pytest.raises(ConfigError, match="episode_timeout_s.*> 0, got -1"):
         resolve(EvalArgs(preset="smoke", episode_timeout_s=-1.0, out=str(tmp_path)))
+
+
+def test_ray_max_retries_flag_is_checked_before_any_work(tmp_path):
+    from eve_gym.cli.eval import EvalArgs, resolve
+    from eve_gym.eval.evaluate import run_eval
+    from eve_gym.eval.preflight import ConfigError
+
+    with pytest.raises(ConfigError, match="--ray-max-retries must be >= 0, got -1"):
+        resolve(EvalArgs(preset="smoke", ray_max_retries=-1, out=str(tmp_path)))
+    out = tmp_path / "run"
+    with pytest.raises(ValueError, match="`ray_max_retries` must be >= 0, got -1"):
+        run_eval(
+            dataclasses.replace(CFG, out=str(out)), argv=["test"], progress=False, executor="ray", ray_max_retries=-1
+        )
+    assert not out.exists()  # refused before the manifest
 
 
 def test_startup_timeout_flag_is_checked_and_defaults_to_the_episode_limit(tmp_path):
