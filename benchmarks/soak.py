@@ -56,8 +56,10 @@ def _proc(pid: int) -> dict[str, float] | None:
         fds = len(os.listdir(f"/proc/{pid}/fd"))
     except (OSError, ValueError):
         return None
-    rss = next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:")) / 1024
-    return {"rss_mb": round(rss, 1), "fds": fds}
+    kib = next((int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:")), None)
+    if kib is None:  # a zombie: it exited, its parent (the fork server) has not reaped it yet
+        return None
+    return {"rss_mb": round(kib / 1024, 1), "fds": fds}
 
 
 def _children(pid: int) -> list[int]:
@@ -85,9 +87,9 @@ def worker_pids() -> list[int]:
         cmd = _cmdline(pid)
         if cmd is None or "resource_tracker" in cmd:
             continue
-        if "forkserver" in cmd:  # the workers are forked by this process's fork server
+        if "forkserver" in cmd:  # the workers are forked by this process's fork server (a zombie is no worker)
             try:
-                out += _children(pid)
+                out += [w for w in _children(pid) if _proc(w) is not None]
             except OSError:
                 continue
         elif "spawn_main" in cmd:
