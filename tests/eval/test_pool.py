@@ -23,7 +23,7 @@ def _lost(job, reason):
 def test_a_worker_that_dies_or_hangs_costs_its_job_and_is_replaced():
     jobs = [("ok", 0), ("segv", 1), ("ok", 2), ("kill", 3), ("ok", 4), ("hang", 5), ("ok", 6), ("ok", 7)]
     # the limit only ends the hang (which never ends by construction); the other jobs take milliseconds
-    with EpisodePool(2, target=toy_job, on_lost=_lost, timeout_s=10.0, startup_timeout_s=STARTUP_S) as pool:
+    with EpisodePool(2, target=toy_job, on_lost=_lost, timeout_s=5.0, startup_timeout_s=STARTUP_S) as pool:
         out = list(pool.run(jobs))
         stats = dict(pool.stats)
     assert sorted(r for r in out if not isinstance(r, tuple)) == [0, 2, 4, 6, 7]  # every other job ran
@@ -31,7 +31,7 @@ def test_a_worker_that_dies_or_hangs_costs_its_job_and_is_replaced():
     assert sorted(lost) == [1, 3, 5] and len(out) == len(jobs)
     assert "killed by SIGSEGV during the episode" in lost[1]
     assert "killed by SIGKILL during the episode" in lost[3]
-    assert "ran past the 10 s limit (--episode-timeout-s)" in lost[5]
+    assert "ran past the 5 s limit (--episode-timeout-s)" in lost[5]
     assert stats["lost"] == 3 and stats["timeouts"] == 1
     # the workers lost to jobs 1 and 3 were replaced (jobs were left); the hang was the last job running
     assert stats["started"] >= 2 + 2
@@ -41,12 +41,14 @@ def test_a_worker_that_dies_or_hangs_costs_its_job_and_is_replaced():
 def test_a_worker_that_hangs_at_start_up_is_replaced_and_the_run_goes_on(tmp_path):
     # the first worker hangs for ever while it unpickles its job function (its first import of the worker
     # code): it is killed at the limit and a new worker takes its job and the others. The limit must exceed a
-    # healthy worker's start-up: a fork of the fork server (which the hung worker's start had already started)
-    # that imports eve_gym.testing.faults, no torch (under a second here; 20 s leaves a loaded machine a wide
+    # healthy worker's start-up: a fork of the fork server (started first, by a pool of its own: its start-up
+    # imports the stack once, whichever test comes first) that imports eve_gym.testing.faults, no torch (under a second here; 10 s leaves a loaded machine a wide
     # margin)
+    with EpisodePool(1, target=toy_job, on_lost=_lost, startup_timeout_s=STARTUP_S) as warm:  # the server is up
+        assert list(warm.run([("ok", -1)])) == [-1]
     target = HangAtStartUp(str(tmp_path / "hung"), job_fn=toy_job)
     jobs = [("ok", i) for i in range(4)]
-    with EpisodePool(1, target=target, on_lost=_lost, timeout_s=20.0) as pool:
+    with EpisodePool(1, target=target, on_lost=_lost, timeout_s=10.0) as pool:
         out = list(pool.run(jobs))
         stats = dict(pool.stats)
     assert out == [0, 1, 2, 3]  # no job lost, none twice, in order

@@ -28,6 +28,10 @@ pytestmark = [pytest.mark.sim, pytest.mark.slow]
 RAY_GROUP = pytest.mark.xdist_group("ray")
 
 LIMIT_S = 60.0
+#: the local pool's limit: its workers fork from the fork server (no imports) and each episode's clock starts again
+#: once its runtime is built (`episode_started`), so it bounds one 24-step base episode at K = 4 (a few seconds);
+#: a Ray actor's limit also covers its env build, hence LIMIT_S there
+LOCAL_LIMIT_S = 30.0
 #: generous: Ray actors are lost and restarted around the episodes that finish, each start-up under this bound
 STARTUP_S = 120.0
 CFG = EvalConfig(
@@ -55,14 +59,14 @@ def cluster():
         ray.shutdown()
 
 
-def _check(out) -> None:
+def _check(out, limit_s: float = LIMIT_S) -> None:
     recs = {r["episode_id"]: r for r in RunDirectory(out).read_records()}
     assert sorted(recs) == [0, 1, 2, 3, 4]  # every episode has exactly one record
     for i in (0, 4):  # the run went on around the lost workers
         assert recs[i]["error"] is None and recs[i]["length"] == 24, recs[i]["error"]
     assert "SIGSEGV" in recs[1]["error"] or "lost" in recs[1]["error"], recs[1]["error"]
     assert "SIGKILL" in recs[2]["error"] or "lost" in recs[2]["error"], recs[2]["error"]
-    assert f"ran past the {LIMIT_S:g} s limit" in recs[3]["error"]
+    assert f"ran past the {limit_s:g} s limit" in recs[3]["error"]
     assert not any(recs[i]["success_once"] for i in (1, 2, 3))
 
 
@@ -70,8 +74,9 @@ def test_workers_2_a_dead_or_hung_worker_is_an_error_record_and_the_run_goes_on(
     from eve_gym.eval.evaluate import run_eval
 
     out = tmp_path / "run"
-    summary = run_eval(dataclasses.replace(CFG, out=str(out)), argv=["test"], progress=False, episode_fn=FAULTS)
-    _check(out)
+    cfg = dataclasses.replace(CFG, out=str(out), episode_timeout_s=LOCAL_LIMIT_S)
+    summary = run_eval(cfg, argv=["test"], progress=False, episode_fn=FAULTS)
+    _check(out, LOCAL_LIMIT_S)
     recs = {r["episode_id"]: r for r in RunDirectory(out).read_records()}
     assert "killed by SIGSEGV during the episode" in recs[1]["error"]
     assert "killed by SIGKILL during the episode" in recs[2]["error"]
