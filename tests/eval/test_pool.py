@@ -42,8 +42,8 @@ def test_a_worker_that_hangs_at_start_up_is_replaced_and_the_run_goes_on(tmp_pat
     # the first worker hangs for ever while it unpickles its job function (its first import of the worker
     # code): it is killed at the limit and a new worker takes its job and the others. The limit must exceed a
     # healthy worker's start-up: a fork of the fork server (started first, by a pool of its own: its start-up
-    # imports the stack once, whichever test comes first) that imports eve_gym.testing.faults, no torch (under a second here; 10 s leaves a loaded machine a wide
-    # margin)
+    # imports the stack once, whichever test comes first) that imports eve_gym.testing.faults, no torch (under a
+    # second here; 10 s leaves a loaded machine a wide margin)
     with EpisodePool(1, target=toy_job, on_lost=_lost, startup_timeout_s=STARTUP_S) as warm:  # the server is up
         assert list(warm.run([("ok", -1)])) == [-1]
     target = HangAtStartUp(str(tmp_path / "hung"), job_fn=toy_job)

@@ -33,3 +33,15 @@ def test_a_worker_freezes_the_heap_for_the_run_and_leaves_a_heap_someone_else_fr
     """)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-2000:]
+
+
+def test_the_fork_servers_preload_names_modules_that_import():
+    # multiprocessing's fork server skips a preload module that fails to import, silently: a misspelt name would
+    # only make every worker import the stack again
+    import importlib
+
+    from eve_gym.eval.worker import PRELOAD
+
+    assert PRELOAD[0] == "eve_gym.eval.worker"
+    for name in PRELOAD:
+        importlib.import_module(name)
