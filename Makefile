@@ -2,8 +2,10 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
-## pytest-xdist processes for `make test` (auto: one per core); TEST_WORKERS=0 runs in this process.
-TEST_WORKERS ?= auto
+## pytest-xdist processes for `make test`: one per core, plus one (on 2 cores the suite left ~10% of the CPU idle
+## while its tests waited on subprocesses, servers and hangs; a fresh clone of 6da18e3 ran its pytest in 928.6 s
+## with 3 workers, 1041.9 s with 2); TEST_WORKERS=auto: one per core; TEST_WORKERS=0 runs in this process.
+TEST_WORKERS ?= $(shell echo $$(( $$(nproc) + 1 )))
 
 .PHONY: setup setup-gpu gpu-check demo test test-fast lint format-check bench
 setup:
