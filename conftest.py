@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import gc
-import multiprocessing
 
 import pytest
 
+from eve_gym.eval.pool import preload_fork_server
 from eve_gym.eval.worker import PRELOAD
 
 #: doctests that build real ManiSkill3 envs (doctests cannot carry markers): marked `sim` here, so that
@@ -54,4 +54,4 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     a toy pool's too, fork from it instead of importing torch and ManiSkill again."""
     gc.collect()
     gc.freeze()
-    multiprocessing.set_forkserver_preload(["__main__", *PRELOAD])
+    preload_fork_server(PRELOAD)

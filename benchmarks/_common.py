@@ -51,6 +51,14 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def comparable_records(out: str | Path) -> dict:
+    """A run's records by key, without their timings, as canonical JSON (so that an error record's NaNs compare
+    equal): two runs gave the same records when these are equal."""
+    from eve_gym.runs import read_records, record_key, without_timings
+
+    return {record_key(r): json.dumps(without_timings(r), sort_keys=True) for r in read_records(out)}
+
+
 def write_json(path: str | None, data: dict[str, Any]) -> None:
     if path:
         Path(path).parent.mkdir(parents=True, exist_ok=True)

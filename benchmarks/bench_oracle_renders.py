@@ -18,18 +18,12 @@ import time
 from pathlib import Path
 from unittest import mock
 
-from _common import machine, write_json
+from _common import comparable_records, machine, write_json
 
 import eve_gym.stack
 from eve_gym.eval.config import EvalConfig
 from eve_gym.eval.evaluate import run_eval
 from eve_gym.eval.presets import ARMS
-from eve_gym.runs import read_records, record_key, without_timings
-
-
-def _records(out: Path) -> dict:
-    """The run's records by key, without their timings."""
-    return {record_key(r): without_timings(r) for r in read_records(out)}
 
 
 def _run(cfg: EvalConfig, out: Path, *, renders: bool) -> tuple[float, float]:
@@ -64,7 +58,7 @@ def main() -> None:
             _run(cfg, Path(d) / "renders", renders=True),
             _run(cfg, Path(d) / "none", renders=False),
         )
-        same = _records(Path(d) / "renders") == _records(Path(d) / "none")
+        same = comparable_records(Path(d) / "renders") == comparable_records(Path(d) / "none")
     out = {
         "task": args.task,
         "arm": args.arm,

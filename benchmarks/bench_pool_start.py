@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 from unittest import mock
 
-from _common import machine, write_json
+from _common import comparable_records, machine, write_json
 
 KILLED = frozenset({1, 3})  # the episodes that kill their worker (SIGKILL after one step)
 
@@ -66,13 +66,6 @@ def _run(method: str, out: Path, episodes: int) -> tuple[float, float]:
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
-def _records(out: Path) -> dict:
-    """The run's records by key, without their timings, as canonical JSON (an error record's NaNs compare equal)."""
-    from eve_gym.runs import read_records, record_key, without_timings
-
-    return {record_key(r): json.dumps(without_timings(r), sort_keys=True) for r in read_records(out)}
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=6)
@@ -87,7 +80,7 @@ def main() -> None:
     print(m)
     with tempfile.TemporaryDirectory() as d:
         (wall_s, cpu_s), (wall_f, cpu_f) = (_run(k, Path(d) / k, args.episodes) for k in ("spawn", "forkserver"))
-        a, b = _records(Path(d) / "spawn"), _records(Path(d) / "forkserver")
+        a, b = comparable_records(Path(d) / "spawn"), comparable_records(Path(d) / "forkserver")
         same = a == b
         errors = sorted(k[2] for k, r in b.items() if json.loads(r)["error"])
     out = {

@@ -42,7 +42,14 @@ from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.connection import wait
 from typing import Any
 
-__all__ = ["EpisodePool", "WorkersCannotStart", "default_start_method", "describe_exit", "episode_started"]
+__all__ = [
+    "EpisodePool",
+    "WorkersCannotStart",
+    "default_start_method",
+    "describe_exit",
+    "episode_started",
+    "preload_fork_server",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -65,6 +72,15 @@ def describe_exit(exitcode: int | None) -> str:
 def default_start_method() -> str:
     """``"forkserver"`` where this platform has it (Linux, macOS), else ``"spawn"``."""
     return "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+
+
+def preload_fork_server(modules: Sequence[str]) -> None:
+    """The modules this process's fork server imports when it starts (no effect on one already running).
+
+    ``"__main__"`` comes first, as in ``multiprocessing``'s own default, for a job function defined in the caller's
+    script.
+    """
+    mp.set_forkserver_preload(["__main__", *modules])
 
 
 class WorkersCannotStart(RuntimeError):
@@ -206,8 +222,7 @@ class EpisodePool:
         self.n, self.on_lost, self.timeout_s = n, on_lost, timeout_s
         self._ctx = mp.get_context(context or default_start_method())
         if self._ctx.get_start_method() == "forkserver" and preload:
-            # "__main__" first, as multiprocessing's own default: a job function defined in the caller's script
-            self._ctx.set_forkserver_preload(["__main__", *preload])
+            preload_fork_server(preload)
         self._args = (target, initializer, initargs, finalizer)
         self._workers: list[_Worker] = []
         self.stats = {"started": 0, "lost": 0, "timeouts": 0, "startup_timeouts": 0}
